@@ -1,0 +1,44 @@
+# One-command setup on a fresh Debian machine: system packages (only when missing),
+# a virtual environment in .venv, the package in editable mode. Idempotent.
+VENV ?= .venv
+PY := $(VENV)/bin/python
+PIP := $(PY) -m pip
+DEB_PACKAGES := libosmesa6 libusb-1.0-0 libegl1 libgl1 libgl1-mesa-dri
+STAMP := $(VENV)/.trustloc-installed
+
+.PHONY: setup system-deps demo test lint bench clean
+
+setup: $(STAMP)
+
+system-deps:
+	@missing=""; for p in $(DEB_PACKAGES); do \
+	  dpkg-query -W -f='$${Status}' $$p 2>/dev/null | grep -q "install ok installed" || missing="$$missing $$p"; \
+	done; \
+	if [ -n "$$missing" ]; then \
+	  echo "installing Debian packages:$$missing"; \
+	  SUDO=""; [ "$$(id -u)" = 0 ] || SUDO=sudo; \
+	  $$SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq $$missing; \
+	fi
+
+$(STAMP): pyproject.toml | system-deps
+	@test -x $(PY) || python3 -m venv $(VENV)
+	$(PIP) install -q --upgrade pip
+	$(PIP) install -q -e '.[dev]'
+	$(PIP) install -q --no-deps 'pyrender==0.1.45'
+	@touch $(STAMP)
+
+demo: setup
+	$(VENV)/bin/trustloc demo
+
+test: setup
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/python -m pytest -q
+
+lint: setup
+	$(VENV)/bin/ruff check .
+
+bench: setup
+	$(PY) scripts/bench_render.py
+
+clean:
+	rm -rf $(VENV) build *.egg-info .pytest_cache

@@ -1,0 +1,1 @@
+"""trustloc confidence package."""

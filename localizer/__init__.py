@@ -1,0 +1,1 @@
+"""trustloc localizer package."""

@@ -1,0 +1,1 @@
+"""trustloc pipeline package."""

@@ -1,0 +1,93 @@
+"""The `trustloc` command line. Each subcommand calls a stage's `main()`, which is also its
+Python API. Exit codes: 0 done, 1 bad data or a failed run, 2 bad usage."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from pathlib import Path
+
+from localizer.camera import CameraError
+from localizer.pose import PoseError, ResultsFileError
+
+from .datasets import DatasetError
+
+logger = logging.getLogger("pipeline")
+
+DATA_ERRORS = (DatasetError, CameraError, PoseError, ResultsFileError, FileExistsError, OSError)
+
+
+def _add_dataset(sub) -> None:
+    from .synthetic.generate import SIZES
+
+    p = sub.add_parser("dataset", help="make a dataset")
+    kinds = p.add_subparsers(dest="kind", required=True)
+    syn = kinds.add_parser("synthetic", help="render the synthetic InLoc-like building")
+    syn.add_argument("out", type=Path)
+    syn.add_argument("--size", default="default", choices=list(SIZES),
+                     help="tiny (unit tests), small, default (the demo), large (the benchmark)")
+    syn.add_argument("--seed", type=int, default=0)
+    syn.add_argument("--overwrite", action="store_true", help="replace a non-empty OUT")
+    syn.add_argument("--gl", choices=["osmesa", "egl"], default=None,
+                     help="offscreen GL platform (default: osmesa, or $TRUSTLOC_GL)")
+
+
+def _add_demo(sub) -> None:
+    p = sub.add_parser("demo", help="run the built-in synthetic default building end to end")
+    p.add_argument("--out", type=Path, default=Path("outputs/demo"))
+    p.add_argument("--size", default="default", help=argparse.SUPPRESS)
+    p.add_argument("--seed", type=int, default=0)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="trustloc", description=__doc__)
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging, tracebacks")
+    parser.add_argument("-q", "--quiet", action="store_true", help="warnings and errors only")
+    sub = parser.add_subparsers(dest="command", required=True)
+    _add_dataset(sub)
+    _add_demo(sub)
+    return parser
+
+
+def _run(args) -> None:
+    if args.command == "dataset":
+        from .synthetic import generate
+
+        generate.main(args.out, size=args.size, seed=args.seed, overwrite=args.overwrite,
+                      platform=args.gl)
+    elif args.command == "demo":
+        from . import demo
+
+        demo.main(args.out, size=args.size, seed=args.seed)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    level = logging.DEBUG if args.verbose else logging.WARNING if args.quiet else logging.INFO
+    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
+    logging.getLogger("OpenGL").setLevel(logging.WARNING)
+    try:
+        _run(args)
+    except ValueError as err:
+        if args.verbose:
+            raise
+        bad_data = isinstance(err, DATA_ERRORS)
+        print(f"trustloc: error: {err}", file=sys.stderr)
+        return 1 if bad_data else 2
+    except DATA_ERRORS as err:
+        if args.verbose:
+            raise
+        print(f"trustloc: error: {err}", file=sys.stderr)
+        return 1
+    except RuntimeError as err:  # RenderError and failed runs
+        if args.verbose:
+            raise
+        print(f"trustloc: error: {err}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

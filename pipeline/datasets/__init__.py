@@ -1,0 +1,28 @@
+"""Datasets behind one interface, so the localizer never knows which one it runs on."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from .base import Dataset, DatasetError, depth_to_world, read_image
+from .layout import LayoutDataset
+
+FORMATS = ("synthetic", "trustloc")
+
+
+def load_dataset(path: str | Path, format: str | None = None) -> Dataset:  # noqa: A002
+    """Open a dataset folder; its format is detected unless `format` names it."""
+    path = Path(path)
+    if not path.is_dir():
+        raise DatasetError(f"{path}: dataset folder does not exist")
+    if format is None and (path / "dataset.json").is_file():
+        format = "trustloc"  # noqa: A001
+    if format in ("synthetic", "trustloc"):
+        return LayoutDataset(path)
+    raise DatasetError(
+        f"{path}: cannot tell the dataset format (no dataset.json); "
+        f"supported formats: {', '.join(FORMATS)}")
+
+
+__all__ = ["Dataset", "DatasetError", "LayoutDataset", "depth_to_world", "load_dataset",
+           "read_image"]

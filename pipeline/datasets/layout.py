@@ -1,0 +1,162 @@
+"""trustloc's on-disk dataset layout, which the synthetic building writes and real-dataset
+loaders map into.
+
+```
+ROOT/
+  dataset.json                       format, version, seed, size, unmapped queries, ...
+  database/images/<name>             RGB images (any format OpenCV reads)
+  database/depth/<name>.png          16-bit z-depth, millimetres (DEPTH_SCALE), 0 = no surface
+  database/cameras.txt               `name MODEL w h params` per database image
+  database/poses.txt                 `name qw qx qy qz tx ty tz` (cam_from_world)
+  queries/images/<name>
+  queries/queries_with_intrinsics.txt  `name MODEL w h params`
+  queries/poses_gt.txt               optional ground truth, same format as database/poses.txt
+  model/mesh.glb                     optional dense model (textured mesh) for pose verification
+```
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Mapping
+from functools import cached_property
+from pathlib import Path, PurePosixPath
+
+import cv2
+import numpy as np
+
+from localizer.camera import Camera, CameraError
+from localizer.pose import ResultsFileError, atomic_write_text, read_poses
+
+from .base import Dataset, DatasetError, depth_to_world, read_image
+
+FORMAT = "trustloc"
+LAYOUT_VERSION = 1
+INFO = Path("dataset.json")
+DB_IMAGES = Path("database/images")
+DB_DEPTH = Path("database/depth")
+DB_CAMERAS = Path("database/cameras.txt")
+DB_POSES = Path("database/poses.txt")
+QUERY_IMAGES = Path("queries/images")
+QUERY_CAMERAS = Path("queries/queries_with_intrinsics.txt")
+QUERY_POSES = Path("queries/poses_gt.txt")
+DENSE_MODEL = Path("model/mesh.glb")
+BUILDING = Path("model/building.json")
+DEPTH_SCALE = 0.001  # metres per depth unit
+
+
+def depth_name(image_name: str) -> str:
+    return str(PurePosixPath(image_name).with_suffix(".png"))
+
+
+def read_cameras(path: Path) -> dict[str, Camera]:
+    """Parse `name MODEL w h params` lines; errors name the file and line."""
+    if not path.is_file():
+        raise DatasetError(f"{path}: camera list is missing (expected 'name MODEL w h params')")
+    cameras = {}
+    for number, line in enumerate(path.read_text().splitlines(), start=1):
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        tokens = line.split()
+        try:
+            cameras[tokens[0]] = Camera.from_tokens(tokens[1:])
+        except CameraError as err:
+            raise DatasetError(f"{path}:{number}: {err}") from None
+    return cameras
+
+
+def write_cameras(path: Path, cameras: Mapping[str, Camera]) -> None:
+    atomic_write_text(path, "".join(cameras[n].to_line(n) + "\n" for n in sorted(cameras)))
+
+
+def _read_poses(path: Path):
+    if not path.is_file():
+        raise DatasetError(f"{path}: pose file is missing")
+    try:
+        return read_poses(path)
+    except ResultsFileError as err:
+        raise DatasetError(str(err)) from None
+
+
+class LayoutDataset(Dataset):
+    """A dataset in trustloc's layout."""
+
+    def __init__(self, root: str | Path) -> None:
+        self.root = Path(root)
+        info_path = self.root / INFO
+        if not info_path.is_file():
+            raise DatasetError(f"{info_path}: missing; {self.root} is not a trustloc dataset")
+        try:
+            self.info = json.loads(info_path.read_text())
+        except json.JSONDecodeError as err:
+            raise DatasetError(f"{info_path}: not valid JSON: {err}") from None
+        if self.info.get("format") != FORMAT or self.info.get("layout_version") != LAYOUT_VERSION:
+            raise DatasetError(
+                f"{info_path}: format {self.info.get('format')!r} version "
+                f"{self.info.get('layout_version')!r}; expected {FORMAT!r} {LAYOUT_VERSION}")
+        self.name = self.info.get("name", self.root.name)
+        self._db_cameras = read_cameras(self.root / DB_CAMERAS)
+        self._db_poses = _read_poses(self.root / DB_POSES)
+        missing = sorted(set(self._db_cameras) - set(self._db_poses))
+        if missing:
+            raise DatasetError(f"{self.root / DB_POSES}: no pose for {missing[0]} "
+                               f"(and {len(missing) - 1} more)")
+        if not self._db_cameras:
+            raise DatasetError(f"{self.root / DB_CAMERAS}: the database is empty")
+        self._query_cameras = read_cameras(self.root / QUERY_CAMERAS)
+        gt = self.root / QUERY_POSES
+        self._query_poses = _read_poses(gt) if gt.exists() else {}
+        self.depth_scale = float(self.info.get("depth_scale", DEPTH_SCALE))
+
+    def database_names(self) -> list[str]:
+        return sorted(self._db_cameras)
+
+    def database_camera(self, name: str) -> Camera:
+        return self._db_cameras[name]
+
+    def database_pose(self, name: str):
+        return self._db_poses[name]
+
+    def database_image(self, name: str) -> np.ndarray:
+        return read_image(self.root / DB_IMAGES / name, self._db_cameras[name])
+
+    def database_depth(self, name: str) -> np.ndarray:
+        path = self.root / DB_DEPTH / depth_name(name)
+        if not path.is_file():
+            raise DatasetError(f"{path}: depth map of database image {name} is missing")
+        raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        if raw is None or raw.ndim != 2:
+            raise DatasetError(f"{path}: cannot decode a single-channel depth map")
+        camera = self._db_cameras[name]
+        if raw.shape != (camera.height, camera.width):
+            raise DatasetError(f"{path}: depth is {raw.shape[1]}x{raw.shape[0]} but the camera "
+                               f"is {camera.width}x{camera.height}")
+        depth = raw.astype(np.float32) * self.depth_scale
+        depth[raw == 0] = np.nan
+        return depth
+
+    def database_xyz(self, name: str) -> np.ndarray:
+        return depth_to_world(self.database_depth(name), self._db_cameras[name],
+                              self._db_poses[name])
+
+    def query_names(self) -> list[str]:
+        return sorted(self._query_cameras)
+
+    def query_camera(self, name: str) -> Camera:
+        return self._query_cameras[name]
+
+    def query_image(self, name: str) -> np.ndarray:
+        return read_image(self.root / QUERY_IMAGES / name, self._query_cameras[name])
+
+    def query_pose(self, name: str):
+        return self._query_poses.get(name)
+
+    @property
+    def dense_model(self) -> Path | None:
+        path = self.root / self.info.get("dense_model", str(DENSE_MODEL))
+        return path if path.is_file() else None
+
+    @cached_property
+    def unmapped_queries(self) -> frozenset[str]:
+        return frozenset(self.info.get("unmapped_queries", []))

@@ -1,0 +1,263 @@
+"""`trustloc dataset synthetic OUT --size S --seed N`: render the synthetic building to disk.
+
+The layout written here is trustloc's own dataset layout (see `pipeline.datasets.layout`).
+Everything is drawn from `seed`: the same seed and size give the same bytes.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import shutil
+import tempfile
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import trimesh
+from scipy.spatial.transform import Rotation
+from tqdm import tqdm
+
+from localizer.camera import Camera
+from localizer.pose import Pose, write_poses
+from verification.render import Lighting, Renderer
+
+from ..datasets import layout
+from .building import Building, Space, furniture_meshes, structure_builder
+from .plan import PlanSettings, make_plan
+
+logger = logging.getLogger("pipeline")
+
+GENERATOR_VERSION = "1"
+
+
+@dataclass(frozen=True)
+class SizePreset:
+    rooms_per_side: int
+    yaws: int
+    pitches: tuple[float, ...]
+    scan_spacing: float
+    num_queries: int
+    width: int = 640
+    height: int = 480
+
+
+SIZES: dict[str, SizePreset] = {
+    "tiny": SizePreset(1, 8, (0.0,), 3.0, 16, 320, 240),
+    "small": SizePreset(2, 12, (0.0,), 3.2, 80),
+    "default": SizePreset(3, 12, (-20.0, 10.0), 3.2, 200),
+    "large": SizePreset(4, 12, (-25.0, 0.0, 25.0), 3.0, 360),
+}
+
+DB_HFOV_DEG = 60.0  # InLoc's cutouts: 60° horizontal field of view
+QUERY_HFOV_DEG = 68.0
+SCAN_HEIGHT = 1.5
+UNMAPPED_SHARE = 0.1
+
+
+class DatasetExistsError(FileExistsError):
+    pass
+
+
+def camera_for_fov(width: int, height: int, hfov_deg: float) -> Camera:
+    f = width / 2 / math.tan(math.radians(hfov_deg) / 2)
+    return Camera.pinhole(width, height, f)
+
+
+def pose_from_angles(center, yaw_deg: float, pitch_deg: float, roll_deg: float = 0.0) -> Pose:
+    """cam_from_world of a camera at `center` looking along yaw (from +x, ccw), pitch (up +)."""
+    base = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])  # world_from_cam
+    world_from_cam = (
+        Rotation.from_euler("z", yaw_deg, degrees=True).as_matrix()
+        @ Rotation.from_euler("y", -pitch_deg, degrees=True).as_matrix()
+        @ base
+        @ Rotation.from_euler("z", roll_deg, degrees=True).as_matrix()
+    )
+    return Pose.from_center(world_from_cam.T, np.asarray(center, dtype=np.float64))
+
+
+def _free(space: Space, boxes, x: float, y: float, margin: float) -> bool:
+    return space.contains(x, y, margin) and not any(
+        b.space == space.name and b.footprint_overlaps(x, y, margin) for b in boxes)
+
+
+def scan_positions(building: Building, spacing: float) -> list[tuple[Space, np.ndarray]]:
+    """Scanner positions on a grid through the free space of every mapped space."""
+    scans = []
+    for space in building.spaces:
+        if not space.mapped:
+            continue
+        nx = max(1, round((space.x1 - space.x0) / spacing))
+        ny = max(1, round((space.y1 - space.y0) / spacing))
+        for i in range(nx):
+            for j in range(ny):
+                x = space.x0 + (i + 0.5) * (space.x1 - space.x0) / nx
+                y = space.y0 + (j + 0.5) * (space.y1 - space.y0) / ny
+                for dx, dy in ((0, 0), (0.5, 0), (-0.5, 0), (0, 0.5), (0, -0.5)):
+                    if _free(space, building.map_furniture, x + dx, y + dy, 0.4):
+                        scans.append((space, np.array([x + dx, y + dy, space.z0 + SCAN_HEIGHT])))
+                        break
+    return scans
+
+
+def sample_query_positions(building: Building, rng: np.random.Generator, count: int):
+    """(space, centre) for each query; about a tenth in spaces that no database image sees."""
+    mapped = [s for s in building.spaces if s.mapped]
+    unmapped = [s for s in building.spaces if not s.mapped]
+    num_unmapped = round(count * UNMAPPED_SHARE) if unmapped else 0
+    out = []
+    for k in range(count):
+        pool = unmapped if k < num_unmapped else mapped
+        weights = np.array([s.area for s in pool])
+        for _ in range(1000):
+            space = pool[int(rng.choice(len(pool), p=weights / weights.sum()))]
+            x = rng.uniform(space.x0, space.x1)
+            y = rng.uniform(space.y0, space.y1)
+            if _free(space, building.query_furniture, x, y, 0.45):
+                out.append((space, np.array([x, y, space.z0 + rng.uniform(1.2, 1.8)])))
+                break
+        else:
+            raise RuntimeError("could not place a query in the building's free space")
+    order = rng.permutation(count)
+    return [out[i] for i in order]
+
+
+def query_conditions(rng: np.random.Generator) -> dict:
+    """Lighting and sensor conditions of one query, different from the database's."""
+    warm = rng.uniform(-0.15, 0.15)
+    ambient = rng.uniform(0.2, 0.7)
+    return {
+        "lighting": Lighting(
+            ambient=(ambient * (1 + warm), ambient, ambient * (1 - warm)),
+            sun_direction=tuple(rng.normal(size=3) * [1, 1, 0.5] + [0, 0, -1]),
+            sun_color=(1.0, 1.0 - abs(warm) / 2, 1.0 - abs(warm)),
+            sun_intensity=float(rng.uniform(0.8, 3.0)),
+            headlight_intensity=float(rng.uniform(0.5, 2.0)),
+        ),
+        "noise_sigma": float(rng.uniform(1.0, 6.0)),
+        "blur_px": float(rng.choice([0.0, 0.0, rng.uniform(2.0, 9.0)])),
+        "blur_angle_deg": float(rng.uniform(0, 180)),
+        "gain": float(rng.uniform(0.8, 1.2)),
+    }
+
+
+def apply_sensor(image: np.ndarray, cond: dict, rng: np.random.Generator) -> np.ndarray:
+    """Motion blur, exposure gain and sensor noise on a rendered RGB image."""
+    img = image.astype(np.float32)
+    length = cond["blur_px"]
+    if length >= 1.0:
+        size = int(math.ceil(length)) | 1
+        kernel = np.zeros((size, size), np.float32)
+        kernel[size // 2, :] = 1.0
+        rot = cv2.getRotationMatrix2D((size / 2 - 0.5, size / 2 - 0.5), cond["blur_angle_deg"], 1)
+        kernel = cv2.warpAffine(kernel, rot, (size, size))
+        img = cv2.filter2D(img, -1, kernel / max(kernel.sum(), 1e-6))
+    img = img * cond["gain"] + rng.normal(0.0, cond["noise_sigma"], size=img.shape)
+    return np.clip(np.rint(img), 0, 255).astype(np.uint8)
+
+
+def _write_jpeg(path: Path, rgb: np.ndarray) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if not cv2.imwrite(str(path), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR),
+                       [cv2.IMWRITE_JPEG_QUALITY, 95]):
+        raise OSError(f"cannot write {path}")
+
+
+def _write_depth(path: Path, depth: np.ndarray) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    mm = np.clip(np.rint(depth * 1000.0), 0, 65534).astype(np.uint16)
+    if not cv2.imwrite(str(path), mm):
+        raise OSError(f"cannot write {path}")
+
+
+def _prepare_output(out: Path, overwrite: bool) -> Path:
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        if not overwrite:
+            raise DatasetExistsError(
+                f"{out} already exists and is not empty; pass --overwrite to replace it")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    return Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
+
+
+def main(out: str | Path, size: str = "default", seed: int = 0, overwrite: bool = False,
+         platform: str | None = None) -> Path:
+    """Render the synthetic building `size` from `seed` into `out`; returns `out`."""
+    if size not in SIZES:
+        raise ValueError(f"unknown size {size!r}; valid sizes: {', '.join(SIZES)}")
+    preset = SIZES[size]
+    out = Path(out)
+    tmp = _prepare_output(out, overwrite)
+    try:
+        _generate(tmp, size, preset, seed, platform)
+        if out.exists():
+            shutil.rmtree(out)
+        tmp.rename(out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    logger.info("wrote the synthetic building %s (seed %d) to %s", size, seed, out)
+    return out
+
+
+def _generate(root: Path, size: str, preset: SizePreset, seed: int, platform: str | None) -> None:
+    rng = np.random.default_rng(seed)
+    settings = PlanSettings(rooms_per_side=preset.rooms_per_side)
+    building, doors = make_plan(int(rng.integers(2**31)), settings)
+    structure = structure_builder(building, doors).meshes(building.textures)
+    map_furniture = furniture_meshes(building, building.map_furniture)
+    query_furniture = furniture_meshes(building, building.query_furniture)
+
+    db_camera = camera_for_fov(preset.width, preset.height, DB_HFOV_DEG)
+    query_camera = camera_for_fov(preset.width, preset.height, QUERY_HFOV_DEG)
+    scans = scan_positions(building, preset.scan_spacing)
+    queries = sample_query_positions(building, rng, preset.num_queries)
+
+    db_poses: dict[str, Pose] = {}
+    with Renderer(structure, platform=platform) as renderer:
+        renderer.add_meshes(map_furniture)
+        views = [(k, space, c, yaw, pitch) for k, (space, c) in enumerate(scans)
+                 for yaw in np.arange(preset.yaws) * 360.0 / preset.yaws
+                 for pitch in preset.pitches]
+        for k, space, center, yaw, pitch in tqdm(views, desc="database cutouts", unit="img"):
+            name = f"F{space.floor}/{k:03d}/cutout_{k:03d}_{yaw:g}_{pitch:g}.jpg"
+            pose = pose_from_angles(center, yaw, pitch)
+            color, depth = renderer.render(db_camera, pose)
+            _write_jpeg(root / layout.DB_IMAGES / name, color)
+            _write_depth(root / layout.DB_DEPTH / layout.depth_name(name), depth)
+            db_poses[name] = pose
+        renderer.clear_extra()
+        renderer.add_meshes(query_furniture)
+        query_poses: dict[str, Pose] = {}
+        query_meta: dict[str, dict] = {}
+        for k, (space, center) in enumerate(tqdm(queries, desc="queries", unit="img")):
+            name = f"query_{k:04d}.jpg"
+            pose = pose_from_angles(center, rng.uniform(0, 360), rng.uniform(-20, 20),
+                                    rng.uniform(-5, 5))
+            cond = query_conditions(rng)
+            color, _ = renderer.render(query_camera, pose, cond["lighting"])
+            _write_jpeg(root / layout.QUERY_IMAGES / name, apply_sensor(color, cond, rng))
+            query_poses[name] = pose
+            query_meta[name] = {"space": space.name, "mapped": space.mapped,
+                                **{k2: v for k2, v in cond.items() if k2 != "lighting"},
+                                "lighting": asdict(cond["lighting"])}
+
+    layout.write_cameras(root / layout.DB_CAMERAS, {n: db_camera for n in db_poses})
+    write_poses(root / layout.DB_POSES, db_poses)
+    layout.write_cameras(root / layout.QUERY_CAMERAS, {n: query_camera for n in query_poses})
+    write_poses(root / layout.QUERY_POSES, query_poses)
+    model = root / layout.DENSE_MODEL
+    model.parent.mkdir(parents=True, exist_ok=True)
+    model.write_bytes(trimesh.Scene(structure + map_furniture).export(file_type="glb"))
+    (root / layout.BUILDING).write_text(json.dumps(building.summary(), indent=1, sort_keys=True))
+    info = {
+        "format": layout.FORMAT, "layout_version": layout.LAYOUT_VERSION,
+        "generator": "trustloc.synthetic", "generator_version": GENERATOR_VERSION,
+        "seed": seed, "size": size, "preset": asdict(preset), "plan": asdict(settings),
+        "num_database": len(db_poses), "num_queries": len(query_poses),
+        "unmapped_queries": sorted(n for n, m in query_meta.items() if not m["mapped"]),
+        "queries": query_meta, "depth_scale": layout.DEPTH_SCALE,
+        "dense_model": str(layout.DENSE_MODEL),
+    }
+    (root / layout.INFO).write_text(json.dumps(info, indent=1, sort_keys=True))

@@ -1,0 +1,196 @@
+"""Offscreen rendering of a textured mesh with pyrender (OSMesa by default, EGL selectable).
+
+pyrender reads `PYOPENGL_PLATFORM` when it is first imported, so the platform is fixed by the
+first `Renderer` a process creates; asking for another one later is an error.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from localizer.camera import Camera
+from localizer.pose import Pose
+
+logger = logging.getLogger("verification")
+
+PLATFORMS = ("osmesa", "egl")
+_DEBIAN_PACKAGES = {"osmesa": "libosmesa6 libgl1-mesa-dri", "egl": "libegl1 libgl1-mesa-dri"}
+
+
+class RenderError(RuntimeError):
+    """The offscreen renderer cannot run on this machine."""
+
+
+def import_pyrender(platform: str | None = None):
+    """Import pyrender for `platform`, with errors that name the Debian package to install."""
+    platform = platform or os.environ.get("TRUSTLOC_GL", "osmesa")
+    if platform not in PLATFORMS:
+        raise RenderError(f"unknown GL platform {platform!r}; choose one of {', '.join(PLATFORMS)}")
+    current = os.environ.get("PYOPENGL_PLATFORM")
+    import sys
+
+    if "pyrender" in sys.modules and current != platform:
+        raise RenderError(
+            f"pyrender was already imported for {current!r} in this process; "
+            f"cannot switch to {platform!r}"
+        )
+    os.environ["PYOPENGL_PLATFORM"] = platform
+    if not hasattr(np, "infty"):  # pyrender still uses np.infty, removed in numpy 2
+        setattr(np, "infty", np.inf)  # noqa: B010
+    try:
+        import pyrender
+    except ImportError as err:
+        raise RenderError(
+            f"cannot load pyrender with {platform}: {err}. Install the Debian packages "
+            f"'{_DEBIAN_PACKAGES[platform]}' (apt-get install {_DEBIAN_PACKAGES[platform]}) "
+            "and PyOpenGL>=3.1.10"
+        ) from None
+    _fix_program_cache(pyrender)
+    return pyrender
+
+
+def _fix_program_cache(pyrender) -> None:
+    """pyrender keys its shader cache by the GL context object; under OSMesa each lookup
+    returns a new pointer object that compares unequal, so every primitive recompiled its
+    shaders on every frame (~6x slower). Key the cache by the context's address instead."""
+    import ctypes
+    import types
+
+    import OpenGL.contextdata
+
+    module = pyrender.shader_program
+    if getattr(module, "_trustloc_patched", False):
+        return
+
+    def context_id():
+        context = OpenGL.contextdata.getContext()
+        try:
+            return ctypes.cast(context, ctypes.c_void_p).value
+        except (TypeError, ctypes.ArgumentError):
+            return context
+
+    module.OpenGL = types.SimpleNamespace(contextdata=types.SimpleNamespace(getContext=context_id))
+    module._trustloc_patched = True
+
+
+@dataclass(frozen=True)
+class Lighting:
+    """Scene lighting: an ambient term, a directional light and a light carried by the camera."""
+
+    ambient: tuple[float, float, float] = (0.45, 0.45, 0.45)
+    sun_direction: tuple[float, float, float] = (0.3, 0.2, -1.0)
+    sun_color: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    sun_intensity: float = 2.0
+    headlight_intensity: float = 1.5
+    headlight_color: tuple[float, float, float] = (1.0, 1.0, 1.0)
+
+
+def _look_along(direction: Sequence[float]) -> np.ndarray:
+    """A pose (object-to-world) whose −Z axis points along `direction`."""
+    z = -np.asarray(direction, dtype=np.float64)
+    z /= np.linalg.norm(z)
+    up = np.array([0.0, 1.0, 0.0]) if abs(z[2]) > 0.9 else np.array([0.0, 0.0, 1.0])
+    x = np.cross(up, z)
+    x /= np.linalg.norm(x)
+    pose = np.eye(4)
+    pose[:3, :3] = np.stack([x, np.cross(z, x), z], axis=1)
+    return pose
+
+
+class Renderer:
+    """Renders colour and depth of a pyrender scene built from trimesh meshes.
+
+    One renderer and one scene are meant to be reused for every frame of a run: creating the
+    GL context is the slow part.
+    """
+
+    def __init__(self, meshes: Sequence, platform: str | None = None) -> None:
+        self._pyrender = import_pyrender(platform)
+        pr = self._pyrender
+        self.scene = pr.Scene(bg_color=np.zeros(4), ambient_light=np.array(Lighting().ambient))
+        for mesh in meshes:
+            self.scene.add(mesh if isinstance(mesh, pr.Mesh) else pr.Mesh.from_trimesh(mesh))
+        self._camera_node = None
+        self._sun = self.scene.add(pr.DirectionalLight(), pose=np.eye(4))
+        self._headlight = self.scene.add(pr.DirectionalLight(), pose=np.eye(4))
+        self._extra_nodes: list = []
+        self._size: tuple[int, int] | None = None
+        self._renderer = None
+
+    def add_meshes(self, meshes: Sequence) -> None:
+        """Add meshes that `clear_extra()` removes again (e.g. query-time furniture)."""
+        pr = self._pyrender
+        for mesh in meshes:
+            pm = mesh if isinstance(mesh, pr.Mesh) else pr.Mesh.from_trimesh(mesh)
+            self._extra_nodes.append(self.scene.add(pm))
+
+    def clear_extra(self) -> None:
+        for node in self._extra_nodes:
+            self.scene.remove_node(node)
+        self._extra_nodes = []
+
+    def _ensure_renderer(self, width: int, height: int) -> None:
+        if self._renderer is not None and self._size == (width, height):
+            return
+        if self._renderer is not None:
+            self._renderer.delete()
+        try:
+            self._renderer = self._pyrender.OffscreenRenderer(width, height)
+        except Exception as err:  # pyrender raises plain Exceptions from the GL layer
+            platform = os.environ.get("PYOPENGL_PLATFORM", "osmesa")
+            raise RenderError(
+                f"cannot create an offscreen {platform} context: {err}. Install the Debian "
+                f"packages '{_DEBIAN_PACKAGES.get(platform, '')}'"
+            ) from None
+        self._size = (width, height)
+
+    def set_lighting(self, lighting: Lighting, camera_pose_gl: np.ndarray) -> None:
+        self.scene.ambient_light = np.asarray(lighting.ambient, dtype=np.float64)
+        sun = self._sun.light
+        sun.color, sun.intensity = np.asarray(lighting.sun_color), lighting.sun_intensity
+        self.scene.set_pose(self._sun, _look_along(lighting.sun_direction))
+        head = self._headlight.light
+        head.color = np.asarray(lighting.headlight_color)
+        head.intensity = lighting.headlight_intensity
+        self.scene.set_pose(self._headlight, camera_pose_gl)
+
+    def render(self, camera: Camera, pose: Pose, lighting: Lighting | None = None,
+               depth_only: bool = False, flat: bool = False):
+        """Colour (H×W×3 uint8, RGB) and z-depth (H×W float32 metres, 0 = nothing) at `pose`.
+
+        `camera` follows COLMAP's pixel convention, which is also pyrender's (pixel centres at
+        i + 0.5), so its principal point is passed on unchanged. Lens distortion is ignored.
+        """
+        pr = self._pyrender
+        (fx, fy), (cx, cy) = camera.focal_lengths, camera.principal_point
+        intrinsics = pr.IntrinsicsCamera(fx, fy, cx, cy, znear=0.05, zfar=200.0)
+        gl_pose = pose.gl_pose()
+        if self._camera_node is not None:
+            self.scene.remove_node(self._camera_node)
+        self._camera_node = self.scene.add(intrinsics, pose=gl_pose)
+        self.set_lighting(lighting or Lighting(), gl_pose)
+        self._ensure_renderer(camera.width, camera.height)
+        flags = pr.RenderFlags.DEPTH_ONLY if depth_only else pr.RenderFlags.NONE
+        if flat:
+            flags |= pr.RenderFlags.FLAT
+        if depth_only:
+            depth = self._renderer.render(self.scene, flags=flags)
+            return None, depth.astype(np.float32)
+        color, depth = self._renderer.render(self.scene, flags=flags)
+        return np.ascontiguousarray(color[..., :3]), depth.astype(np.float32)
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.delete()
+            self._renderer = None
+
+    def __enter__(self) -> Renderer:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
