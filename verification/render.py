@@ -50,14 +50,21 @@ def import_pyrender(platform: str | None = None):
             f"'{_DEBIAN_PACKAGES[platform]}' (apt-get install {_DEBIAN_PACKAGES[platform]}) "
             "and PyOpenGL>=3.1.10"
         ) from None
-    _fix_program_cache(pyrender)
+    _patch_pyrender(pyrender)
     return pyrender
 
 
-def _fix_program_cache(pyrender) -> None:
-    """pyrender keys its shader cache by the GL context object; under OSMesa each lookup
+def _patch_pyrender(pyrender) -> None:
+    """Two fixes to pyrender 0.1.45, applied once per process.
+
+    Speed: pyrender keys its shader cache by the GL context object; under OSMesa each lookup
     returns a new pointer object that compares unequal, so every primitive recompiled its
-    shaders on every frame (~6x slower). Key the cache by the context's address instead."""
+    shaders on every frame (~7x slower). The cache is keyed by the context's address instead.
+
+    Determinism: pyrender draws meshes and sums lights in the order of Python sets, i.e. of
+    memory addresses, so pixels where two surfaces tie in depth changed between runs. Meshes
+    and lights are drawn in the order of their node names instead.
+    """
     import ctypes
     import types
 
@@ -66,6 +73,16 @@ def _fix_program_cache(pyrender) -> None:
     module = pyrender.shader_program
     if getattr(module, "_trustloc_patched", False):
         return
+
+    def sorted_mesh_nodes(self, scene):
+        nodes = sorted(scene.mesh_nodes, key=lambda n: n.name or "")
+        solid = [n for n in nodes if not n.mesh.is_transparent]
+        return solid + [n for n in nodes if n.mesh.is_transparent]
+
+    pyrender.renderer.Renderer._sorted_mesh_nodes = sorted_mesh_nodes
+    pyrender.Scene.light_nodes = property(lambda self: sorted(
+        self.point_light_nodes | self.spot_light_nodes | self.directional_light_nodes,
+        key=lambda n: n.name or ""))
 
     def context_id():
         context = OpenGL.contextdata.getContext()
@@ -113,21 +130,41 @@ class Renderer:
         self._pyrender = import_pyrender(platform)
         pr = self._pyrender
         self.scene = pr.Scene(bg_color=np.zeros(4), ambient_light=np.array(Lighting().ambient))
-        for mesh in meshes:
-            self.scene.add(mesh if isinstance(mesh, pr.Mesh) else pr.Mesh.from_trimesh(mesh))
+        for index, mesh in enumerate(meshes):
+            self.scene.add(self._to_pyrender(mesh), name=f"map_{index:05d}")
         self._camera_node = None
-        self._sun = self.scene.add(pr.DirectionalLight(), pose=np.eye(4))
-        self._headlight = self.scene.add(pr.DirectionalLight(), pose=np.eye(4))
+        self._sun = self.scene.add(pr.DirectionalLight(), name="light_0_sun", pose=np.eye(4))
+        self._headlight = self.scene.add(pr.DirectionalLight(), name="light_1_head",
+                                         pose=np.eye(4))
         self._extra_nodes: list = []
         self._size: tuple[int, int] | None = None
         self._renderer = None
 
     def add_meshes(self, meshes: Sequence) -> None:
         """Add meshes that `clear_extra()` removes again (e.g. query-time furniture)."""
-        pr = self._pyrender
         for mesh in meshes:
-            pm = mesh if isinstance(mesh, pr.Mesh) else pr.Mesh.from_trimesh(mesh)
-            self._extra_nodes.append(self.scene.add(pm))
+            name = f"extra_{len(self._extra_nodes):05d}"
+            self._extra_nodes.append(self.scene.add(self._to_pyrender(mesh), name=name))
+
+    def _to_pyrender(self, mesh):
+        """A pyrender mesh with an opaque, double-sided, diffuse material.
+
+        pyrender turns a trimesh PBR material into an alpha-blended one, which breaks depth
+        ordering; the building's surfaces are opaque.
+        """
+        pr = self._pyrender
+        if isinstance(mesh, pr.Mesh):
+            return mesh
+        material = getattr(mesh.visual, "material", None)
+        texture = getattr(material, "baseColorTexture", None)
+        if texture is None:
+            texture = getattr(material, "image", None)
+        if texture is None:
+            return pr.Mesh.from_trimesh(mesh, smooth=False)
+        opaque = pr.MetallicRoughnessMaterial(
+            baseColorTexture=texture, metallicFactor=0.0, roughnessFactor=1.0,
+            doubleSided=True, alphaMode="OPAQUE")
+        return pr.Mesh.from_trimesh(mesh, material=opaque, smooth=False)
 
     def clear_extra(self) -> None:
         for node in self._extra_nodes:

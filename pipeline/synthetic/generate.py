@@ -45,10 +45,14 @@ class SizePreset:
 
 
 SIZES: dict[str, SizePreset] = {
-    "tiny": SizePreset(1, 8, (0.0,), 3.0, 16, 320, 240),
-    "small": SizePreset(2, 12, (0.0,), 3.2, 80),
-    "default": SizePreset(3, 12, (-20.0, 10.0), 3.2, 200),
-    "large": SizePreset(4, 12, (-25.0, 0.0, 25.0), 3.0, 360),
+    # ~96 database images at 320x240, 16 queries: renders in seconds, for unit tests
+    "tiny": SizePreset(1, 8, (0.0,), 3.5, 16, 320, 240),
+    # ~190 database images, 80 queries: quick end-to-end checks
+    "small": SizePreset(2, 12, (0.0,), 4.0, 80),
+    # ~400 database images, 200 queries: the demo
+    "default": SizePreset(3, 12, (0.0,), 4.0, 200),
+    # ~1500 database images (InLoc's 12 yaws x 3 pitches), 360 queries: the benchmark
+    "large": SizePreset(4, 12, (-25.0, 0.0, 25.0), 4.0, 360),
 }
 
 DB_HFOV_DEG = 60.0  # InLoc's cutouts: 60° horizontal field of view

@@ -69,6 +69,7 @@ class _PlanMaker:
         self.boxes: list[Box] = []
         self.posters: list[Poster] = []
         self.textures: dict[str, np.ndarray] = {}
+        self.poster_widths: dict[str, float] = {}
 
     # -- rooms and corridors ------------------------------------------------------------------
     def floor0_layout(self) -> None:
@@ -200,6 +201,7 @@ class _PlanMaker:
                 if any(b0 < s + width / 2 and s - width / 2 < b1 for b0, b1 in blocked):
                     continue
                 key = self.poster_texture(repeated)
+                width = self.poster_widths.setdefault(key, width)  # copies share their size
                 img = self.textures[key]
                 height = width * img.shape[0] / img.shape[1]
                 z = space.z0 + float(rng.uniform(1.3, 1.8))
@@ -251,10 +253,11 @@ class _PlanMaker:
             if rng.random() > s.same_poster_across_floors:
                 key = self.poster_texture(repeated)
             c = poster.center
+            width = self.poster_widths.setdefault(key, poster.width)
+            height = width * self.textures[key].shape[0] / self.textures[key].shape[1]
             self.posters.append(Poster(poster.name.replace("F0_", "F1_", 1), renames[poster.space],
                                        key, (c[0], c[1], c[2] + FLOOR_HEIGHT), poster.normal,
-                                       poster.width, poster.width * self.textures[key].shape[0]
-                                       / self.textures[key].shape[1]))
+                                       width, height))
         for space in self.spaces:
             if space.floor == 1 and space.kind == "room" and not any(
                     b.space == space.name for b in self.boxes):

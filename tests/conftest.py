@@ -1,0 +1,40 @@
+"""Shared fixtures: one `tiny` synthetic building per test session."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
+
+SHARED = Path(__file__).resolve().parents[1].parent / "shared"
+SEVEN_SCENES = SHARED / "data" / "7scenes_redkitchen_0-499"
+
+
+@pytest.fixture(scope="session")
+def tiny_building(tmp_path_factory) -> Path:
+    from pipeline.synthetic import generate
+
+    out = tmp_path_factory.mktemp("tiny") / "building"
+    generate.main(out, size="tiny", seed=7)
+    return out
+
+
+@pytest.fixture(scope="session")
+def tiny_dataset(tiny_building):
+    from pipeline.datasets import load_dataset
+
+    return load_dataset(tiny_building)
+
+
+@pytest.fixture(scope="session")
+def mesh_renderer(tiny_dataset):
+    """A renderer of the tiny building's dense model (what pose verification will render)."""
+    from verification.model import load_mesh
+    from verification.render import Renderer
+
+    renderer = Renderer(load_mesh(tiny_dataset.dense_model))
+    yield renderer
+    renderer.close()

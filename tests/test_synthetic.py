@@ -1,0 +1,196 @@
+"""The synthetic building: geometry that agrees with its renders, aliasing, determinism."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+
+import numpy as np
+import open3d as o3d
+import pytest
+
+from localizer.pose import Pose
+from pipeline.datasets import load_dataset
+from pipeline.synthetic import generate
+from verification.model import load_mesh, triangle_soup
+
+
+def _raycaster(dataset):
+    vertices, faces = triangle_soup(load_mesh(dataset.dense_model))
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(vertices), o3d.core.Tensor(faces))
+    return scene
+
+
+def _raycast_depth(scene, camera, pose: Pose) -> np.ndarray:
+    """z-depth through every pixel centre (COLMAP convention), by open3d, not pyrender."""
+    cols, rows = np.meshgrid(np.arange(camera.width) + 0.5, np.arange(camera.height) + 0.5)
+    rays_cam = np.concatenate([camera.unproject(np.stack([cols.ravel(), rows.ravel()], 1)),
+                               np.ones((cols.size, 1))], axis=1)
+    dirs = rays_cam @ pose.R  # world directions (R^T d)
+    origins = np.broadcast_to(pose.center, dirs.shape)
+    rays = o3d.core.Tensor(np.concatenate([origins, dirs], 1).astype(np.float32))
+    t_hit = scene.cast_rays(rays)["t_hit"].numpy()  # in units of |dir|, and dir has z = 1
+    return t_hit.reshape(camera.height, camera.width)
+
+
+def test_tiny_has_the_promised_contents(tiny_building, tiny_dataset):
+    info = json.loads((tiny_building / "dataset.json").read_text())
+    names = tiny_dataset.database_names()
+    assert info["num_database"] == len(names) >= 60
+    assert info["num_queries"] == len(tiny_dataset.query_names()) == 16
+    assert tiny_dataset.dense_model is not None
+    # about a tenth of the queries are in the unmapped wing, and listed
+    unmapped = tiny_dataset.unmapped_queries
+    assert len(unmapped) == round(0.1 * 16)
+    for name in unmapped:
+        assert not info["queries"][name]["mapped"]
+        assert "wing" in info["queries"][name]["space"]
+    # the queries use another focal length than the database
+    assert (tiny_dataset.query_camera(tiny_dataset.query_names()[0]).focal_lengths
+            != tiny_dataset.database_camera(names[0]).focal_lengths)
+    # every database image reads at its camera's size
+    image = tiny_dataset.database_image(names[0])
+    assert image.shape == (240, 320, 3) and image.dtype == np.uint8
+
+
+def test_building_has_real_metric_scale(tiny_building):
+    plan = json.loads((tiny_building / "model" / "building.json").read_text())
+    rooms = [s for s in plan["spaces"] if s["kind"] == "room"]
+    for room in rooms:
+        extent = max(room["x1"] - room["x0"], room["y1"] - room["y0"])
+        assert 4.0 <= extent <= 10.0
+    floors = {s["floor"] for s in plan["spaces"]}
+    assert floors == {0, 1}
+    assert any(not s["mapped"] for s in plan["spaces"])
+
+
+def test_database_depth_lands_on_the_mesh(tiny_dataset):
+    scene = _raycaster(tiny_dataset)
+    rng = np.random.default_rng(0)
+    names = tiny_dataset.database_names()
+    for name in rng.choice(names, size=6, replace=False):
+        xyz = tiny_dataset.database_xyz(name).reshape(-1, 3)
+        valid = np.isfinite(xyz).all(axis=1)
+        assert valid.mean() > 0.95  # indoor views see surfaces almost everywhere
+        points = xyz[valid][rng.choice(valid.sum(), size=2000, replace=False)]
+        dist = scene.compute_distance(o3d.core.Tensor(points.astype(np.float32))).numpy()
+        # depth is stored in millimetres: distances are sub-millimetre but for edge pixels
+        assert np.median(dist) < 0.002
+        assert np.quantile(dist, 0.95) < 0.01, name
+
+
+def test_mesh_projects_where_the_renderer_drew_it(tiny_dataset, mesh_renderer):
+    """open3d's ray cast through COLMAP pixel centres agrees with pyrender's depth."""
+    scene = _raycaster(tiny_dataset)
+    for name in tiny_dataset.query_names()[:4]:
+        camera, pose = tiny_dataset.query_camera(name), tiny_dataset.query_pose(name)
+        _, rendered = mesh_renderer.render(camera, pose, depth_only=True)
+        cast = _raycast_depth(scene, camera, pose)
+        both = (rendered > 0) & np.isfinite(cast)
+        assert both.mean() > 0.9
+        close = np.abs(rendered[both] - cast[both]) < 0.01
+        assert close.mean() > 0.97, name
+
+
+def test_mesh_points_project_onto_rendered_depth(tiny_dataset, mesh_renderer):
+    """Points on the mesh, projected with a camera's pose, land where the renderer drew them."""
+    vertices, faces = triangle_soup(load_mesh(tiny_dataset.dense_model))
+    rng = np.random.default_rng(1)
+    tri = vertices[faces[rng.integers(len(faces), size=20000)]].astype(np.float64)
+    bary = rng.dirichlet(np.ones(3), size=len(tri))
+    points = np.einsum("nk,nkd->nd", bary, tri)
+    normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    for name in tiny_dataset.query_names()[:3]:
+        camera, pose = tiny_dataset.query_camera(name), tiny_dataset.query_pose(name)
+        _, depth = mesh_renderer.render(camera, pose, depth_only=True)
+        cam = pose.transform(points)
+        uv = camera.project(cam)
+        rays = points - pose.center
+        facing = np.abs(np.sum(rays * normals, 1)) > 0.3 * np.linalg.norm(rays, axis=1)
+        # (a surface seen edge-on covers less than a pixel: the pixel shows what lies behind)
+        inside = facing & np.isfinite(uv).all(1) & (uv[:, 0] >= 0) & (uv[:, 1] >= 0) & (
+            uv[:, 0] < camera.width) & (uv[:, 1] < camera.height)
+        cols, rows = np.floor(uv[inside]).astype(int).T
+        z, drawn = cam[inside, 2], depth[rows, cols]
+        visible = np.abs(drawn - z) < 0.01 * z
+        # a point may hide behind something nearer, but nothing may be drawn behind it
+        drawn_behind = (drawn == 0) | (drawn > 1.01 * z)
+        assert visible.sum() > 50, name
+        assert drawn_behind.mean() < 0.01, name
+
+
+def test_repeated_posters_are_the_same_pixels_in_different_places(tiny_building,
+                                                                   mesh_renderer):
+    from localizer.camera import Camera
+
+    plan = json.loads((tiny_building / "model" / "building.json").read_text())
+    by_texture: dict[str, list[dict]] = {}
+    for poster in plan["posters"]:
+        by_texture.setdefault(poster["texture"], []).append(poster)
+    repeated = [p for p in by_texture.values() if len(p) > 1]
+    assert repeated, "no poster appears twice"
+    camera = Camera.pinhole(200, 200, 300.0)
+    for posters in repeated[:3]:
+        views = []
+        for poster in posters[:2]:
+            center, normal = np.array(poster["center"]), np.array(poster["normal"])
+            forward = -normal
+            right = np.cross(forward, [0.0, 0.0, 1.0])
+            world_from_cam = np.stack([right, [0.0, 0.0, -1.0], forward], axis=1)
+            pose = Pose.from_center(world_from_cam.T, center + normal * 1.2)
+            color, _ = mesh_renderer.render(camera, pose, flat=True)
+            views.append(color[60:140, 60:140].astype(float))
+        assert np.linalg.norm(np.subtract(posters[0]["center"], posters[1]["center"])) > 1.0
+        assert np.abs(views[0] - views[1]).mean() < 3.0
+        assert views[0].std() > 10  # and they are posters, not plain wall
+
+
+def test_same_seed_same_bytes(tmp_path, tiny_building):
+    def digest(root):
+        return {p.relative_to(root).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
+                for p in sorted(root.rglob("*")) if p.is_file()}
+
+    start = time.perf_counter()
+    again = generate.main(tmp_path / "again", size="tiny", seed=7)
+    elapsed = time.perf_counter() - start
+    assert digest(again) == digest(tiny_building)
+    other = generate.main(tmp_path / "other", size="tiny", seed=8)
+    assert digest(other) != digest(tiny_building)
+    # "tiny is made in seconds": a loose bound that catches pathologies (e.g. shaders
+    # recompiled every frame, which made it 15x slower); speed itself is in bench_render.py
+    assert elapsed < 120
+
+
+def test_refuses_to_overwrite_unless_asked(tmp_path):
+    out = tmp_path / "busy"
+    out.mkdir()
+    (out / "keep.txt").write_text("mine")
+    with pytest.raises(FileExistsError, match="--overwrite"):
+        generate.main(out, size="tiny", seed=1)
+    assert (out / "keep.txt").read_text() == "mine"
+    with pytest.raises(ValueError, match="tiny, small, default, large"):
+        generate.main(tmp_path / "x", size="huge")
+
+
+def test_loader_reports_bad_files(tiny_building, tmp_path):
+    import shutil
+
+    from pipeline.datasets import DatasetError
+
+    broken = tmp_path / "broken"
+    shutil.copytree(tiny_building, broken)
+    dataset = load_dataset(broken)
+    name = dataset.database_names()[0]
+    (broken / "database" / "images" / name).write_bytes(b"not a jpeg")
+    with pytest.raises(DatasetError, match="cannot decode"):
+        dataset.database_image(name)
+    (broken / "database" / "depth" / name.replace(".jpg", ".png")).unlink()
+    with pytest.raises(DatasetError, match="depth map .* is missing"):
+        dataset.database_xyz(name)
+    with open(broken / "database" / "cameras.txt", "a") as handle:
+        handle.write("extra.jpg PINHOLE 320 two 1 1 1 1\n")
+    with pytest.raises(DatasetError, match=r"cameras.txt:\d+: not a number"):
+        load_dataset(broken)
