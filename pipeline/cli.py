@@ -15,6 +15,10 @@ from .datasets import DatasetError
 
 logger = logging.getLogger("pipeline")
 
+class UsageError(ValueError):
+    """A bad argument (exit code 2)."""
+
+
 DATA_ERRORS = (DatasetError, CameraError, PoseError, ResultsFileError, FileExistsError, OSError)
 
 
@@ -40,12 +44,24 @@ def _add_demo(sub) -> None:
     p.add_argument("--seed", type=int, default=0)
 
 
+def _add_localize(sub) -> None:
+    from localizer.localize import confs
+
+    p = sub.add_parser("localize", help="top-k candidate poses of every query")
+    p.add_argument("dataset", type=Path)
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--top-k", type=int, default=10)
+    p.add_argument("--conf", default="default", choices=list(confs))
+    p.add_argument("--format", default=None, help="dataset format (detected by default)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="trustloc", description=__doc__)
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging, tracebacks")
     parser.add_argument("-q", "--quiet", action="store_true", help="warnings and errors only")
     sub = parser.add_subparsers(dest="command", required=True)
     _add_dataset(sub)
+    _add_localize(sub)
     _add_demo(sub)
     return parser
 
@@ -56,6 +72,13 @@ def _run(args) -> None:
 
         generate.main(args.out, size=args.size, seed=args.seed, overwrite=args.overwrite,
                       platform=args.gl)
+    elif args.command == "localize":
+        from . import localize
+
+        if args.top_k < 1:
+            raise UsageError(f"--top-k must be at least 1, got {args.top_k}")
+        localize.main(args.dataset, args.out, top_k=args.top_k, conf=args.conf,
+                      format=args.format)
     elif args.command == "demo":
         from . import demo
 

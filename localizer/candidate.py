@@ -1,0 +1,77 @@
+"""The `Candidate` record: one query × one retrieved database image, and its HDF5 form."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import h5py
+import numpy as np
+
+from .pose import Pose
+
+
+@dataclass
+class Candidate:
+    """A pose hypothesis from one PnP on the matches between a query and a database image."""
+
+    query: str
+    db_name: str
+    rank: int
+    retrieval_score: float
+    num_matches: int  # 2D–2D matches
+    num_correspondences: int  # matches whose database keypoint has 3D
+    num_inliers: int
+    pose: Pose | None
+    inliers_query: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.float32))
+    inliers_db: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.float32))
+    inliers_points3d: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.float32))
+
+    def write(self, group: h5py.Group) -> None:
+        group.attrs.update({
+            "db_name": self.db_name, "rank": self.rank,
+            "retrieval_score": float(self.retrieval_score), "num_matches": self.num_matches,
+            "num_correspondences": self.num_correspondences, "num_inliers": self.num_inliers,
+            "has_pose": self.pose is not None,
+        })
+        if self.pose is not None:
+            group.attrs["qvec"] = self.pose.qvec
+            group.attrs["tvec"] = self.pose.t
+        group.create_dataset("inliers_query", data=np.asarray(self.inliers_query, np.float32))
+        group.create_dataset("inliers_db", data=np.asarray(self.inliers_db, np.float32))
+        group.create_dataset("inliers_points3d",
+                             data=np.asarray(self.inliers_points3d, np.float32))
+
+    @classmethod
+    def read(cls, query: str, group: h5py.Group) -> Candidate:
+        a = group.attrs
+        pose = Pose.from_qt(a["qvec"], a["tvec"]) if a["has_pose"] else None
+        return cls(query, str(a["db_name"]), int(a["rank"]), float(a["retrieval_score"]),
+                   int(a["num_matches"]), int(a["num_correspondences"]), int(a["num_inliers"]),
+                   pose, group["inliers_query"][()], group["inliers_db"][()],
+                   group["inliers_points3d"][()])
+
+
+def write_candidates(handle: h5py.File, query: str, candidates: list[Candidate],
+                     timings: dict[str, float]) -> None:
+    """Write one query's candidates; the `complete` flag, set last, marks it finished."""
+    if query in handle:
+        del handle[query]
+    group = handle.create_group(query)
+    for candidate in candidates:
+        candidate.write(group.create_group(str(candidate.rank)))
+    for stage, seconds in timings.items():
+        group.attrs[f"time_{stage}"] = seconds
+    group.attrs["complete"] = True
+
+
+def is_complete(handle: h5py.File, query: str) -> bool:
+    return query in handle and bool(handle[query].attrs.get("complete", False))
+
+
+def read_candidates(handle: h5py.File, query: str) -> list[Candidate]:
+    group = handle[query]
+    return [Candidate.read(query, group[k]) for k in sorted(group, key=int)]
+
+
+def read_timings(handle: h5py.File, query: str) -> dict[str, float]:
+    return {k[5:]: float(v) for k, v in handle[query].attrs.items() if k.startswith("time_")}

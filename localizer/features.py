@@ -1,0 +1,62 @@
+"""Local features: OpenCV SIFT made RootSIFT, keypoints in COLMAP's pixel convention."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+confs = {
+    "sift": {"max_keypoints": 2048, "contrast_threshold": 0.02, "edge_threshold": 10},
+    "sift-1k": {"max_keypoints": 1024, "contrast_threshold": 0.04, "edge_threshold": 10},
+}
+
+
+def root_sift(descriptors: np.ndarray) -> np.ndarray:
+    """RootSIFT (Arandjelović & Zisserman 2012): L1-normalise, square root; unit L2 norm."""
+    d = np.asarray(descriptors, dtype=np.float32)
+    d = d / np.maximum(np.abs(d).sum(axis=1, keepdims=True), 1e-12)
+    return np.sqrt(d)
+
+
+def to_gray(image: np.ndarray) -> np.ndarray:
+    return cv2.cvtColor(image, cv2.COLOR_RGB2GRAY) if image.ndim == 3 else image
+
+
+class SiftExtractor:
+    """SIFT keypoints (strongest first, at most `max_keypoints`) with RootSIFT descriptors."""
+
+    def __init__(self, max_keypoints: int = 2048, contrast_threshold: float = 0.02,
+                 edge_threshold: float = 10) -> None:
+        self.max_keypoints = int(max_keypoints)
+        self._sift = cv2.SIFT_create(nfeatures=self.max_keypoints,
+                                     contrastThreshold=contrast_threshold,
+                                     edgeThreshold=edge_threshold)
+
+    def __call__(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(keypoints N×2 in COLMAP pixels, RootSIFT N×128 float32, responses N)."""
+        keypoints, descriptors = self._sift.detectAndCompute(to_gray(image), None)
+        if descriptors is None or not keypoints:
+            return np.zeros((0, 2), np.float32), np.zeros((0, 128), np.float32), np.zeros(0)
+        xy = np.array([k.pt for k in keypoints], dtype=np.float32) + 0.5  # OpenCV → COLMAP
+        response = np.array([k.response for k in keypoints], dtype=np.float32)
+        order = np.argsort(-response, kind="stable")[: self.max_keypoints]
+        return xy[order], root_sift(descriptors[order]), response[order]
+
+
+def dense_root_sift(image: np.ndarray, step: int = 8, sizes: tuple[int, ...] = (12, 24)) -> np.ndarray:
+    """RootSIFT on a regular grid at several scales (DenseVLAD's descriptors)."""
+    gray = to_gray(image)
+    h, w = gray.shape
+    sift = cv2.SIFT_create()
+    out = []
+    for size in sizes:
+        margin = size // 2
+        keypoints = [cv2.KeyPoint(float(x), float(y), float(size))
+                     for y in range(margin, h - margin, step)
+                     for x in range(margin, w - margin, step)]
+        _, descriptors = sift.compute(gray, keypoints)
+        if descriptors is not None:
+            out.append(descriptors)
+    if not out:
+        return np.zeros((0, 128), np.float32)
+    return root_sift(np.concatenate(out))

@@ -1,0 +1,44 @@
+"""Absolute pose from 2D–3D correspondences: pycolmap's LO-RANSAC with refinement."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pycolmap
+
+from .camera import Camera
+from .pose import Pose, PoseError
+
+MIN_CORRESPONDENCES = 4  # P3P needs three, and one more to choose among its solutions
+
+
+@dataclass(frozen=True)
+class PnPResult:
+    pose: Pose | None
+    inlier_mask: np.ndarray  # bool per correspondence
+
+
+def estimate_pose(points2d: np.ndarray, points3d: np.ndarray, camera: Camera,
+                  max_error: float = 8.0, seed: int = 0, max_iterations: int = 10000,
+                  confidence: float = 0.9999) -> PnPResult:
+    """LO-RANSAC PnP; a pose of None (and no inliers) when it cannot be estimated."""
+    points2d = np.asarray(points2d, dtype=np.float64).reshape(-1, 2)
+    points3d = np.asarray(points3d, dtype=np.float64).reshape(-1, 3)
+    none = PnPResult(None, np.zeros(len(points2d), dtype=bool))
+    if len(points2d) < MIN_CORRESPONDENCES:
+        return none
+    options = pycolmap.AbsolutePoseEstimationOptions()
+    options.ransac.max_error = float(max_error)
+    options.ransac.random_seed = int(seed)
+    options.ransac.max_num_trials = int(max_iterations)
+    options.ransac.confidence = float(confidence)
+    result = pycolmap.estimate_and_refine_absolute_pose(points2d, points3d, camera.to_pycolmap(),
+                                                        options)
+    if result is None:
+        return none
+    try:
+        pose = Pose.from_rigid3d(result["cam_from_world"])
+    except PoseError:
+        return none
+    return PnPResult(pose, np.asarray(result["inlier_mask"], dtype=bool))
