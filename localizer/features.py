@@ -43,7 +43,8 @@ class SiftExtractor:
         return xy[order], root_sift(descriptors[order]), response[order]
 
 
-def dense_root_sift(image: np.ndarray, step: int = 8, sizes: tuple[int, ...] = (12, 24)) -> np.ndarray:
+def dense_root_sift(image: np.ndarray, step: int = 8,
+                    sizes: tuple[int, ...] = (12, 24)) -> np.ndarray:
     """RootSIFT on a regular grid at several scales (DenseVLAD's descriptors)."""
     gray = to_gray(image)
     h, w = gray.shape

@@ -38,3 +38,21 @@ def test_unknown_gl_platform_is_named():
 
     with pytest.raises(RenderError, match="osmesa, egl"):
         import_pyrender("vulkan")
+
+
+def test_missing_osmesa_names_the_debian_package():
+    """Simulate a machine without libOSMesa: the error says what to install."""
+    code = """
+import ctypes
+original = ctypes.CDLL.__init__
+def refuse(self, name, *args, **kwargs):
+    if name and "OSMesa" in str(name):
+        raise OSError(f"{name}: cannot open shared object file")
+    original(self, name, *args, **kwargs)
+ctypes.CDLL.__init__ = refuse
+from verification.render import import_pyrender
+import_pyrender("osmesa")
+"""
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert result.returncode != 0
+    assert "RenderError" in result.stderr and "apt-get install libosmesa6" in result.stderr

@@ -44,7 +44,8 @@ def import_pyrender(platform: str | None = None):
         setattr(np, "infty", np.inf)  # noqa: B010
     try:
         import pyrender
-    except ImportError as err:
+    except (ImportError, OSError, AttributeError) as err:
+        # a missing libOSMesa/libEGL surfaces as an AttributeError deep inside PyOpenGL
         raise RenderError(
             f"cannot load pyrender with {platform}: {err}. Install the Debian packages "
             f"'{_DEBIAN_PACKAGES[platform]}' (apt-get install {_DEBIAN_PACKAGES[platform]}) "

@@ -1,0 +1,262 @@
+"""The localizer on real renders: retrieval, matching, 2D–3D lifting, PnP, candidates."""
+
+from __future__ import annotations
+
+import h5py
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra.numpy import arrays
+from scipy.spatial.transform import Rotation
+
+from localizer import localize
+from localizer.camera import Camera
+from localizer.candidate import read_candidates
+from localizer.features import SiftExtractor
+from localizer.lifting import lift_keypoints
+from localizer.matching import mutual_nn_ratio
+from localizer.pnp import estimate_pose
+from localizer.pose import Pose, pose_error
+from localizer.retrieval import top_k
+from pipeline.datasets import Dataset, DatasetError
+
+
+class WithQueries(Dataset):
+    """The tiny building's database with queries made by the test."""
+
+    def __init__(self, base, queries: dict[str, tuple[np.ndarray, Camera, Pose | None]]):
+        self.base, self.queries, self.root = base, queries, base.root
+
+    def database_names(self):
+        return self.base.database_names()
+
+    def database_camera(self, name):
+        return self.base.database_camera(name)
+
+    def database_pose(self, name):
+        return self.base.database_pose(name)
+
+    def database_image(self, name):
+        return self.base.database_image(name)
+
+    def database_xyz(self, name):
+        return self.base.database_xyz(name)
+
+    def query_names(self):
+        return sorted(self.queries)
+
+    def query_camera(self, name):
+        return self.queries[name][1]
+
+    def query_image(self, name):
+        return self.queries[name][0]
+
+    def query_pose(self, name):
+        return self.queries[name][2]
+
+
+def _near_pose(db_pose: Pose, offset, yaw_deg: float) -> Pose:
+    turn = Rotation.from_euler("y", yaw_deg, degrees=True).as_matrix()  # about camera's up
+    return Pose(turn @ db_pose.R, turn @ db_pose.t + np.asarray(offset))
+
+
+@pytest.fixture(scope="module")
+def near_run(tiny_dataset, mesh_renderer, tmp_path_factory):
+    rng = np.random.default_rng(3)
+    camera = tiny_dataset.query_camera(tiny_dataset.query_names()[0])
+    queries = {}
+    names = tiny_dataset.database_names()
+    # the most textured view of four scanner positions (a blank wall cannot be localized)
+    extractor = SiftExtractor(512)
+    picks = []
+    for scan in sorted({n.rsplit("/", 1)[0] for n in names})[:8:2]:
+        views = [n for n in names if n.startswith(scan + "/")]
+        picks.append(max(views, key=lambda n: len(extractor(tiny_dataset.database_image(n))[0])))
+    for k, db_name in enumerate(picks):
+        pose = _near_pose(tiny_dataset.database_pose(db_name), rng.uniform(-0.15, 0.15, 3), 8.0)
+        color, _ = mesh_renderer.render(camera, pose)
+        queries[f"near_{k}.png"] = (color, camera, pose)
+    blank = np.full((camera.height, camera.width, 3), 128, np.uint8)
+    queries["blank.png"] = (blank, camera, None)
+    dataset = WithQueries(tiny_dataset, queries)
+    out = tmp_path_factory.mktemp("run")
+    path = localize.main(dataset, out)
+    with h5py.File(path, "r") as h5:
+        candidates = {q: read_candidates(h5, q) for q in dataset.query_names()}
+    return dataset, candidates, picks
+
+
+def test_query_near_a_database_view_localizes_within_5cm_1deg(near_run):
+    dataset, candidates, picks = near_run
+    for k, db_name in enumerate(picks):
+        query = f"near_{k}.png"
+        cands = candidates[query]
+        assert len(cands) == 10
+        # retrieval puts the database view it was taken beside in the top 10 ...
+        beside = [c for c in cands if c.db_name == db_name]
+        assert beside, f"{db_name} not retrieved for {query}"
+        # ... and PnP on that pair is right. (The most-inliers candidate may be the same view
+        # on the other floor: the building's floors alias on purpose; choosing is confidence's
+        # job.)
+        t_err, r_err = pose_error(beside[0].pose, dataset.query_pose(query))
+        assert t_err < 0.05 and r_err < 1.0, (query, t_err, r_err)
+        assert beside[0].num_inliers >= 20
+
+
+def test_stored_inliers_agree_with_the_pose(near_run):
+    dataset, candidates, _ = near_run
+    checked = 0
+    for query, cands in candidates.items():
+        camera = dataset.query_camera(query)
+        for c in cands:
+            assert len(c.inliers_query) == len(c.inliers_db) == len(c.inliers_points3d)
+            assert len(c.inliers_query) == c.num_inliers <= c.num_correspondences <= c.num_matches
+            if c.pose is None or c.num_inliers == 0:
+                continue
+            reproj = camera.project(c.pose.transform(c.inliers_points3d))
+            residual = np.linalg.norm(reproj - c.inliers_query, axis=1)
+            # the mask is RANSAC's (at 8 px); the refined pose may push a few a little past it
+            assert residual.max() < 16.0
+            lifted = lift_keypoints(c.inliers_db, dataset.database_xyz(c.db_name))
+            np.testing.assert_allclose(lifted, c.inliers_points3d, atol=1e-4)
+            checked += 1
+    assert checked >= 4
+
+
+def test_query_that_sees_nothing_gives_candidates_without_pose(near_run):
+    _, candidates, _ = near_run
+    cands = candidates["blank.png"]
+    assert len(cands) == 10
+    assert all(c.pose is None and c.num_inliers == 0 for c in cands)
+
+
+def test_rerun_skips_finished_queries(near_run, tmp_path, tiny_dataset, monkeypatch):
+    dataset, _, _ = near_run
+    out = tmp_path / "resume"
+    localize.main(dataset, out, queries=["blank.png"])
+    calls = []
+    original = localize._Localizer.__call__
+
+    def spy(self, query):
+        calls.append(query)
+        return original(self, query)
+
+    monkeypatch.setattr(localize._Localizer, "__call__", spy)
+    localize.main(dataset, out)
+    assert sorted(calls) == [q for q in dataset.query_names() if q != "blank.png"]
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.floats(0.0, 0.5))
+def test_pnp_recovers_the_pose_with_half_outliers(seed, outlier_share):
+    rng = np.random.default_rng(seed)
+    camera = Camera.pinhole(640, 480, 500.0)
+    truth = Pose(Rotation.random(random_state=seed).as_matrix(), rng.uniform(-1, 1, 3))
+    cam_points = np.column_stack([rng.uniform(-2, 2, (200, 2)), rng.uniform(2, 8, 200)])
+    points3d = truth.inverse().transform(cam_points)
+    points2d = camera.project(cam_points)
+    outliers = rng.random(200) < outlier_share
+    points2d[outliers] = rng.uniform([0, 0], [640, 480], (outliers.sum(), 2))
+    result = estimate_pose(points2d, points3d, camera, max_error=4.0, seed=seed)
+    t_err, r_err = pose_error(result.pose, truth)
+    assert t_err < 1e-3 and r_err < 1e-2
+    assert not np.any(result.inlier_mask & outliers & (
+        np.linalg.norm(camera.project(cam_points) - points2d, axis=1) > 4.0))
+
+
+def test_pnp_with_too_few_points_gives_no_pose():
+    camera = Camera.pinhole(64, 48, 50.0)
+    result = estimate_pose(np.zeros((2, 2)), np.ones((2, 3)), camera)
+    assert result.pose is None and result.inlier_mask.shape == (2,)
+
+
+def _unit_rows(n, d=8):
+    return arrays(np.float32, (n, d), elements=st.floats(-1, 1, width=32)).filter(
+        lambda a: np.all(np.linalg.norm(a, axis=1) > 0.1)).map(
+        lambda a: a / np.linalg.norm(a, axis=1, keepdims=True))
+
+
+@settings(max_examples=50, deadline=None)
+@given(st.data())
+def test_mutual_nn_ratio_matches_brute_force(data):
+    a = data.draw(_unit_rows(data.draw(st.integers(1, 12))))
+    b = data.draw(_unit_rows(data.draw(st.integers(1, 12))))
+    ratio = data.draw(st.floats(0.5, 1.0))
+    dist = np.linalg.norm(a[:, None, :].astype(np.float64) - b[None, :, :], axis=2)
+    expected = set()
+    for i in range(len(a)):
+        order = np.argsort(dist[i], kind="stable")
+        j = order[0]
+        if np.argmin(dist[:, j]) != i:
+            continue
+        if len(b) > 1 and not dist[i, j] < ratio * dist[i, order[1]]:
+            continue
+        expected.add((i, int(j)))
+    got = {tuple(m) for m in mutual_nn_ratio(a, b, ratio).tolist()}
+    # near-ties can flip between float32 and float64; allow only those
+    def near_tie(values):
+        values = np.sort(values)
+        return len(values) > 1 and np.isclose(values[0], values[1], atol=1e-4)
+
+    for i, j in got ^ expected:
+        second = np.sort(dist[i])[1] if len(b) > 1 else np.inf
+        assert near_tie(dist[i]) or near_tie(dist[:, j]) or np.isclose(
+            dist[i, j], ratio * second, atol=1e-4), (i, j)
+
+
+@settings(max_examples=50, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.integers(1, 40), st.integers(1, 12))
+def test_chunked_top_k_equals_a_full_sort(seed, n, chunk):
+    rng = np.random.default_rng(seed)
+    db = rng.normal(size=(n, 6)).astype(np.float32)
+    q = rng.normal(size=6).astype(np.float32)
+    idx, scores = top_k(q, (db[s:s + chunk] for s in range(0, n, chunk)), 5)
+    full = db @ q
+    expected = np.lexsort((np.arange(n), -full))[:5]
+    np.testing.assert_array_equal(idx, expected)
+    np.testing.assert_allclose(scores, full[expected], rtol=1e-6)
+
+
+@settings(max_examples=50, deadline=None)
+@given(st.integers(0, 2**31 - 1))
+def test_lifting_is_bilinear_on_planes_and_nearest_across_edges(seed):
+    rng = np.random.default_rng(seed)
+    h, w = 20, 30
+    rows, cols = np.mgrid[0:h, 0:w] + 0.5
+    plane = np.stack([cols * 0.01, rows * 0.02, np.full((h, w), 3.0)], axis=-1)
+    kp = rng.uniform([1.0, 1.0], [w - 1.0, h - 1.0], size=(50, 2))
+    lifted = lift_keypoints(kp, plane)
+    np.testing.assert_allclose(lifted[:, 0], kp[:, 0] * 0.01, atol=1e-9)
+    np.testing.assert_allclose(lifted[:, 1], kp[:, 1] * 0.02, atol=1e-9)
+    # a depth edge: the left half is a metre nearer; near the edge take the nearest pixel
+    edged = plane.copy()
+    edged[:, : w // 2, 2] = 2.0
+    edge_kp = np.array([[w // 2 - 0.2, 5.3], [w // 2 + 0.2, 5.3]])
+    z = lift_keypoints(edge_kp, edged)[:, 2]
+    np.testing.assert_allclose(z, [2.0, 3.0])
+    holes = plane.copy()
+    holes[4, 7] = np.nan
+    assert np.isnan(lift_keypoints(np.array([[7.5, 4.5]]), holes)).all()
+
+
+def test_missing_query_image_and_wrong_intrinsics_are_named(tiny_building, tmp_path):
+    import shutil
+
+    from pipeline.datasets import load_dataset
+
+    root = tmp_path / "bad"
+    shutil.copytree(tiny_building, root)
+    dataset = load_dataset(root)
+    name = dataset.query_names()[0]
+    (root / "queries" / "images" / name).unlink()
+    with pytest.raises(DatasetError, match=f"{name}: image file is missing"):
+        localize.main(dataset, tmp_path / "run1", queries=[name])
+    intrinsics = root / "queries" / "queries_with_intrinsics.txt"
+    lines = intrinsics.read_text().splitlines()
+    other = lines[1].split()
+    other[2], other[3] = "640", "480"
+    intrinsics.write_text("\n".join([lines[0], " ".join(other), *lines[2:]]) + "\n")
+    dataset = load_dataset(root)
+    with pytest.raises(DatasetError, match=r"image is 320x240 but its camera is 640x480"):
+        localize.main(dataset, tmp_path / "run2", queries=[other[0]])
