@@ -1,13 +1,14 @@
 """`trustloc demo`: the built-in synthetic default building, end to end as far as the
-pipeline exists. Today that is the building itself: the localizer, confidence and pose
-verification stages are not built yet, and the demo says so rather than pretending."""
+pipeline exists: make the building, localize every query (top-10 candidates, InLoc's
+most-inliers choice) and print the accuracy. The confidence and pose-verification stages are
+not built yet, and the demo says so rather than pretending."""
 
 from __future__ import annotations
 
-import json
 import logging
 from pathlib import Path
 
+from . import localize
 from .datasets import load_dataset
 from .synthetic import generate
 
@@ -22,17 +23,19 @@ def main(out: str | Path = "outputs/demo", size: str = "default", seed: int = 0)
     else:
         generate.main(data_dir, size=size, seed=seed, overwrite=True)
     dataset = load_dataset(data_dir)
-    info = json.loads((data_dir / "dataset.json").read_text())
-    summary = {
-        "dataset": str(data_dir),
-        "database_images": len(dataset.database_names()),
-        "queries": len(dataset.query_names()),
-        "unmapped_queries": len(dataset.unmapped_queries),
-        "dense_model": str(dataset.dense_model),
-        "size": info["size"], "seed": info["seed"],
-    }
-    print("trustloc demo: the synthetic building")
-    for key, value in summary.items():
-        print(f"  {key:18s} {value}")
-    print("  (localization, confidence and pose verification are not implemented yet)")
-    return summary
+    run = out / "run"
+    metrics = localize.main(data_dir, run)
+    print(f"trustloc demo: synthetic {size} building (seed {seed}) in {data_dir}")
+    print(f"  {len(dataset.database_names())} database images, {len(dataset.query_names())} "
+          f"queries, {len(dataset.unmapped_queries)} of them in the unmapped wing")
+    print("  retrieval recall@1/5/10: " + " / ".join(
+        f"{100 * metrics['retrieval_recall'][k]:.0f}%" for k in ("1", "5", "10")))
+    print(f"  {'accuracy (10°)':16s} {'0.25 m':>7s} {'0.5 m':>7s} {'1.0 m':>7s} {'1.5 m':>7s}")
+    for ranking in ("oracle", "inliers"):
+        row = metrics["accuracy"][ranking]
+        print(f"  {ranking:16s} " + " ".join(f"{100 * v:6.1f}%" for v in row.values()))
+    total = sum(metrics["timing_s_per_query"].values())
+    print(f"  time per query: {1000 * total:.0f} ms")
+    print(f"  candidates, results_inliers.txt and metrics.json are in {run}")
+    print("  (confidence and pose verification are not implemented yet)")
+    return metrics

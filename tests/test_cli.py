@@ -56,3 +56,35 @@ import_pyrender("osmesa")
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert result.returncode != 0
     assert "RenderError" in result.stderr and "apt-get install libosmesa6" in result.stderr
+
+
+def test_localize_writes_results_and_metrics(tiny_building, tmp_path):
+    from localizer.pose import read_poses
+
+    run = tmp_path / "run"
+    assert main(["-q", "localize", str(tiny_building), "--out", str(run), "--top-k", "5"]) == 0
+    metrics = json.loads((run / "metrics.json").read_text())
+    assert metrics["num_queries"] == 16
+    assert set(metrics["accuracy"]) == {"oracle", "inliers"}
+    oracle, inliers = metrics["accuracy"]["oracle"], metrics["accuracy"]["inliers"]
+    assert all(oracle[k] >= inliers[k] for k in oracle)  # the oracle bounds any choice
+    assert oracle["1.0m_10deg"] > 0.3  # tiny is tiny, but most mapped queries have a view
+    assert set(metrics["timing_s_per_query"]) == {"features", "retrieval", "matching", "pnp"}
+    results = read_poses(run / "results_inliers.txt")
+    assert 0 < len(results) <= 16
+
+
+def test_localize_bad_arguments(tiny_building, tmp_path, capsys):
+    assert main(["localize", str(tiny_building), "--out", str(tmp_path), "--top-k", "0"]) == 2
+    assert main(["localize", str(tmp_path / "nowhere"), "--out", str(tmp_path)]) == 1
+    assert "dataset folder does not exist" in capsys.readouterr().err
+
+
+def test_demo_runs_end_to_end_on_tiny(tmp_path, capsys):
+    from pipeline import demo
+
+    metrics = demo.main(tmp_path, size="tiny", seed=7)
+    text = capsys.readouterr().out
+    assert "oracle" in text and "inliers" in text and "not implemented yet" in text
+    assert (tmp_path / "run" / "metrics.json").is_file()
+    assert metrics["num_queries"] == 16
