@@ -8,6 +8,7 @@ import logging
 import sys
 from pathlib import Path
 
+from confidence.model import ModelFileError
 from localizer.camera import CameraError
 from localizer.pose import PoseError, ResultsFileError
 
@@ -19,7 +20,8 @@ class UsageError(ValueError):
     """A bad argument (exit code 2)."""
 
 
-DATA_ERRORS = (DatasetError, CameraError, PoseError, ResultsFileError, FileExistsError, OSError)
+DATA_ERRORS = (DatasetError, ModelFileError, CameraError, PoseError, ResultsFileError,
+               FileExistsError, OSError)
 
 
 def _add_dataset(sub) -> None:
@@ -55,6 +57,25 @@ def _add_localize(sub) -> None:
     p.add_argument("--format", default=None, help="dataset format (detected by default)")
 
 
+def _add_confidence(sub) -> None:
+    from confidence.features import FEATURE_SETS
+
+    p = sub.add_parser("train", help="fit the confidence model on a run's training split")
+    p.add_argument("run", type=Path)
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--features", default="full", choices=list(FEATURE_SETS))
+    p.add_argument("--threshold", type=float, nargs=2, default=(1.0, 10.0),
+                   metavar=("T_M", "R_DEG"), help="correct at T_M metres and R_DEG degrees")
+    p.add_argument("--split-seed", type=int, default=0)
+    p = sub.add_parser("evaluate", help="confidence vs inlier count on a run")
+    p.add_argument("run", type=Path)
+    p.add_argument("--model", type=Path, required=True)
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--split", default="test", choices=["test", "all"])
+    p.add_argument("--threshold", type=float, nargs=2, default=None, metavar=("T_M", "R_DEG"))
+    p.add_argument("--target-precision", type=float, default=0.95)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="trustloc", description=__doc__)
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging, tracebacks")
@@ -62,6 +83,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
     _add_dataset(sub)
     _add_localize(sub)
+    _add_confidence(sub)
     _add_demo(sub)
     return parser
 
@@ -79,6 +101,18 @@ def _run(args) -> None:
             raise UsageError(f"--top-k must be at least 1, got {args.top_k}")
         localize.main(args.dataset, args.out, top_k=args.top_k, conf=args.conf,
                       format=args.format)
+    elif args.command == "train":
+        from . import train
+
+        train.main(args.run, args.out, features=args.features,
+                   threshold=tuple(args.threshold), split_seed=args.split_seed)
+    elif args.command == "evaluate":
+        from . import assess
+
+        if not 0 < args.target_precision <= 1:
+            raise UsageError(f"--target-precision must be in (0, 1], got {args.target_precision}")
+        assess.main(args.run, args.model, args.out, split=args.split,
+                    threshold=args.threshold, target_precision=args.target_precision)
     elif args.command == "demo":
         from . import demo
 

@@ -18,6 +18,8 @@ from .evaluate import localization_metrics, pick_by_inliers
 
 logger = logging.getLogger("pipeline")
 
+RUN_INFO = "run.json"
+
 
 def main(dataset: str | Path, out: str | Path, top_k: int = 10, conf: str = "default",
          format: str | None = None) -> dict:  # noqa: A002
@@ -28,6 +30,9 @@ def main(dataset: str | Path, out: str | Path, top_k: int = 10, conf: str = "def
     data = load_dataset(dataset, format)
     out = Path(out)
     path = localizer_stage.main(data, out, conf=conf, top_k=top_k)
+    run_info = {"dataset": str(Path(dataset).resolve()), "format": format, "conf": conf,
+                "top_k": top_k}
+    atomic_write_text(out / RUN_INFO, json.dumps(run_info, indent=1))
     with h5py.File(path, "r") as h5:
         names = data.query_names()
         candidates = {q: read_candidates(h5, q) for q in names}

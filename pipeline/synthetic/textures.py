@@ -74,15 +74,17 @@ def carpet(rng: np.random.Generator, color: np.ndarray, period_m: float = 1.0) -
     return _to_u8(_colorize(np.clip(base, 0, 1.3) * 255, color))
 
 
-def floor_tiles(rng: np.random.Generator, color: np.ndarray, tile_m: float = 0.5) -> np.ndarray:
-    """Linoleum tiles for corridors: a period of 2×2 tiles with a speckle."""
+def floor_tiles(rng: np.random.Generator, color: np.ndarray, tile_m: float = 0.5,
+                period_tiles: int = 8) -> np.ndarray:
+    """Linoleum tiles for corridors: a period of 8×8 tiles, each with its own shade and
+    speckle, so the floor repeats its grid every tile but its pixels only every 4 m."""
     tile = int(tile_m * PX_PER_M)
-    size = 2 * tile
+    size = period_tiles * tile
     img = 0.8 + _noise(rng, size, size, 0.8, 0.06)
+    shades = rng.uniform(0.88, 1.0, size=(period_tiles, period_tiles)).astype(np.float32)
+    img *= np.kron(shades, np.ones((tile, tile), np.float32))
     img[::tile, :] = 0.5
     img[:, ::tile] = 0.5
-    img[tile:, :tile] *= 0.92
-    img[:tile, tile:] *= 0.92
     return _to_u8(_colorize(img * 255, color))
 
 
@@ -93,7 +95,8 @@ def plain_wall(rng: np.random.Generator, color: np.ndarray, width_m: float = 2.0
     return _to_u8(_colorize(img * 255, color))
 
 
-def brick_wall(rng: np.random.Generator, color: np.ndarray, width_m: float = 1.2) -> np.ndarray:
+def brick_wall(rng: np.random.Generator, color: np.ndarray, width_m: float = 6.0) -> np.ndarray:
+    """Bricks with their own shades: the bond repeats, the pixels only every 6 m."""
     w, h = int(width_m * PX_PER_M), int(3.0 * PX_PER_M)
     bw, bh = int(0.24 * PX_PER_M), int(0.075 * PX_PER_M)
     img = np.zeros((h, w), np.float32) + 0.55  # mortar
@@ -108,12 +111,14 @@ def brick_wall(rng: np.random.Generator, color: np.ndarray, width_m: float = 1.2
     return _to_u8(_colorize(np.clip(img, 0, 1.2) * 255, color))
 
 
-def wood_panels(rng: np.random.Generator, color: np.ndarray, width_m: float = 2.4) -> np.ndarray:
+def wood_panels(rng: np.random.Generator, color: np.ndarray, width_m: float = 4.8) -> np.ndarray:
     w, h = int(width_m * PX_PER_M), int(3.0 * PX_PER_M)
     xx = np.arange(w, dtype=np.float32)[None, :]
     yy = np.arange(h, dtype=np.float32)[:, None]
-    grain = 0.85 + 0.08 * np.sin(xx / 3.0 + 4 * np.sin(yy / 40.0)) + _noise(rng, h, w, 1.5, 0.04)
     panel = int(0.6 * PX_PER_M)
+    phase = np.repeat(rng.uniform(0, 40, size=w // panel + 1), panel)[None, :w]  # per board
+    grain = (0.85 + 0.08 * np.sin(xx / 3.0 + 4 * np.sin((yy + phase) / 40.0))
+             + _noise(rng, h, w, 1.5, 0.04) + _noise(rng, h, w, 12.0, 0.05))
     grain[:, ::panel] = 0.45
     grain[int(0.9 * PX_PER_M)::int(1.2 * PX_PER_M), :] *= 0.7  # a rail at chair height
     return _to_u8(_colorize(np.clip(grain, 0, 1.2) * 255, color))

@@ -1,0 +1,125 @@
+"""The confidence model: γ = logsig(b + Σ wᵢ xᵢ) on standardised features (paper, Eq. 1),
+in scikit-learn style, persisted as JSON."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+from sklearn.linear_model import LogisticRegression
+from sklearn.preprocessing import StandardScaler
+
+from .features import resolve_features
+
+SCHEMA_VERSION = 1
+
+
+class ModelFileError(ValueError):
+    """A model file that cannot be used; the message names the file."""
+
+
+class ConfidenceModel:
+    """Standardisation + logistic regression over named candidate features.
+
+    `fit(X, y)` and `predict_proba(X)` take an N×F matrix whose columns are `features`, in
+    order. Rows without a pose or with no inliers get γ = 0 (pass `valid`).
+    """
+
+    def __init__(self, features: str | tuple[str, ...] = "full", C: float = 1.0,  # noqa: N803
+                 seed: int = 0) -> None:
+        self.features = resolve_features(features)
+        self.C = C
+        self.seed = seed
+        self.mean_: np.ndarray | None = None
+        self.scale_: np.ndarray | None = None
+        self.coef_: np.ndarray | None = None
+        self.intercept_: float | None = None
+        self.threshold_: tuple[float, float] | None = None
+        self.training_: dict = {}
+
+    def _check(self, X) -> np.ndarray:  # noqa: N803
+        X = np.asarray(X, dtype=np.float64)  # noqa: N806
+        if X.ndim != 2 or X.shape[1] != len(self.features):
+            raise ValueError(f"expected an N×{len(self.features)} matrix of "
+                             f"{', '.join(self.features)}, got shape {X.shape}")
+        if not np.all(np.isfinite(X)):
+            raise ValueError("features contain NaN or inf")
+        return X
+
+    def fit(self, X, y, threshold: tuple[float, float] = (1.0, 10.0)) -> ConfidenceModel:  # noqa: N803
+        X, y = self._check(X), np.asarray(y, dtype=bool)  # noqa: N806
+        if len(np.unique(y)) < 2:
+            raise ValueError("training needs both correct and incorrect candidates")
+        scaler = StandardScaler().fit(X)
+        logistic = LogisticRegression(C=self.C, random_state=self.seed, max_iter=1000)
+        logistic.fit(scaler.transform(X), y)
+        self.mean_ = scaler.mean_.copy()
+        self.scale_ = scaler.scale_.copy()
+        self.coef_ = logistic.coef_[0].copy()
+        self.intercept_ = float(logistic.intercept_[0])
+        self.threshold_ = (float(threshold[0]), float(threshold[1]))
+        self.training_ = {"num_candidates": int(len(y)), "num_correct": int(y.sum()),
+                          "feature_mean": self.mean_.tolist(),
+                          "feature_std": self.scale_.tolist()}
+        return self
+
+    def decision_function(self, X) -> np.ndarray:  # noqa: N803
+        if self.coef_ is None:
+            raise ValueError("the model is not fitted")
+        X = self._check(X)  # noqa: N806
+        return ((X - self.mean_) / self.scale_) @ self.coef_ + self.intercept_
+
+    def predict_proba(self, X, valid: np.ndarray | None = None) -> np.ndarray:  # noqa: N803
+        """γ per row, in [0, 1]; rows with `valid` False get 0."""
+        z = self.decision_function(X)
+        gamma = np.exp(-np.logaddexp(0.0, -z))  # logsig, stable for large |z|
+        if valid is not None:
+            gamma = np.where(np.asarray(valid, dtype=bool), gamma, 0.0)
+        return gamma
+
+    def to_dict(self) -> dict:
+        if self.coef_ is None:
+            raise ValueError("the model is not fitted")
+        return {"schema_version": SCHEMA_VERSION, "kind": "trustloc.confidence.logistic",
+                "features": list(self.features), "C": self.C,
+                "scaler": {"mean": self.mean_.tolist(), "scale": self.scale_.tolist()},
+                "weights": self.coef_.tolist(), "bias": self.intercept_,
+                "training_threshold": {"t_m": self.threshold_[0], "R_deg": self.threshold_[1]},
+                "training": self.training_}
+
+    def save(self, path: str | Path) -> None:
+        from localizer.pose import atomic_write_text
+
+        atomic_write_text(path, json.dumps(self.to_dict(), indent=1))
+
+    @classmethod
+    def load(cls, path: str | Path, features: tuple[str, ...] | None = None) -> ConfidenceModel:
+        """Load a model; with `features`, refuse one whose features differ."""
+        path = Path(path)
+        try:
+            data = json.loads(path.read_text())
+        except (OSError, json.JSONDecodeError) as err:
+            raise ModelFileError(f"{path}: cannot read the model: {err}") from None
+        if not isinstance(data, dict) or data.get("schema_version") != SCHEMA_VERSION:
+            version = data.get("schema_version") if isinstance(data, dict) else None
+            raise ModelFileError(f"{path}: schema version {version!r}, expected "
+                                 f"{SCHEMA_VERSION}")
+        try:
+            model = cls(tuple(data["features"]), data.get("C", 1.0))
+            n = len(model.features)
+            model.mean_ = np.asarray(data["scaler"]["mean"], np.float64)
+            model.scale_ = np.asarray(data["scaler"]["scale"], np.float64)
+            model.coef_ = np.asarray(data["weights"], np.float64)
+            model.intercept_ = float(data["bias"])
+            thr = data["training_threshold"]
+            model.threshold_ = (float(thr["t_m"]), float(thr["R_deg"]))
+            model.training_ = data.get("training", {})
+        except (KeyError, TypeError, ValueError) as err:
+            raise ModelFileError(f"{path}: malformed model: {err}") from None
+        if not (model.mean_.shape == model.scale_.shape == model.coef_.shape == (n,)):
+            raise ModelFileError(f"{path}: scaler and weights do not match {n} features")
+        if features is not None and tuple(features) != model.features:
+            raise ModelFileError(f"{path}: the model uses features {list(model.features)}, "
+                                 f"not {list(features)}")
+        return model

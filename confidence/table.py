@@ -1,0 +1,80 @@
+"""The candidate table: one row per (query, candidate), with features and, for evaluation,
+pose errors. The extended dataset, its split and the best-candidate subset (paper, Sec. 5)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+MIN_CORRESPONDENCES = 3  # the paper drops pairs with fewer: trivially failed estimates
+
+
+@dataclass
+class CandidateTable:
+    query: np.ndarray  # str per row
+    db_name: np.ndarray
+    rank: np.ndarray  # retrieval rank
+    num_correspondences: np.ndarray
+    has_pose: np.ndarray  # bool
+    features: dict[str, np.ndarray]
+    t_err: np.ndarray | None = None  # metres (inf without pose); None without ground truth
+    r_err: np.ndarray | None = None  # degrees
+    extra: dict[str, np.ndarray] = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return len(self.query)
+
+    def subset(self, mask: np.ndarray) -> CandidateTable:
+        mask = np.asarray(mask)
+
+        def take(a):
+            return None if a is None else a[mask]
+
+        return CandidateTable(self.query[mask], self.db_name[mask], self.rank[mask],
+                              self.num_correspondences[mask], self.has_pose[mask],
+                              {k: v[mask] for k, v in self.features.items()},
+                              take(self.t_err), take(self.r_err),
+                              {k: v[mask] for k, v in self.extra.items()})
+
+    def matrix(self, names: tuple[str, ...]) -> np.ndarray:
+        missing = [n for n in names if n not in self.features]
+        if missing:
+            raise ValueError(f"the candidates lack the feature(s) {', '.join(missing)}; they "
+                             f"have {', '.join(sorted(self.features))}"
+                             + (" (run localize with --pv for 'pv')" if "pv" in missing else ""))
+        return np.column_stack([np.asarray(self.features[n], np.float64) for n in names])
+
+    def labels(self, max_t_m: float = 1.0, max_r_deg: float = 10.0) -> np.ndarray:
+        if self.t_err is None or self.r_err is None:
+            raise ValueError("these candidates have no ground truth to label them")
+        return (self.t_err <= max_t_m) & (self.r_err <= max_r_deg)
+
+    @property
+    def queries(self) -> np.ndarray:
+        return np.unique(self.query)
+
+
+def extended(table: CandidateTable) -> CandidateTable:
+    """Every candidate with at least 3 correspondences (the paper's extended dataset)."""
+    return table.subset(table.num_correspondences >= MIN_CORRESPONDENCES)
+
+
+def split_by_query(table: CandidateTable, test_share: float = 0.25,
+                   seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Boolean train/test masks; all candidates of one query fall on the same side."""
+    queries = np.unique(table.query)  # sorted, so the split depends only on names and seed
+    rng = np.random.default_rng(seed)
+    shuffled = queries[rng.permutation(len(queries))]
+    num_test = int(round(test_share * len(queries)))
+    test_queries = set(shuffled[:num_test].tolist())
+    test = np.array([q in test_queries for q in table.query], dtype=bool)
+    return ~test, test
+
+
+def best_per_query(table: CandidateTable, score: np.ndarray) -> np.ndarray:
+    """Row indices of each query's highest-scoring candidate (ties: better retrieval rank)."""
+    order = np.lexsort((table.rank, -np.asarray(score, np.float64), table.query))
+    first = np.ones(len(order), dtype=bool)
+    first[1:] = table.query[order][1:] != table.query[order][:-1]
+    return np.sort(order[first])

@@ -1,0 +1,140 @@
+"""`trustloc evaluate RUN --model MODEL.json --out EVAL`: the confidence model against the
+inlier count on a run's held-out split (or all of it): PR-AUC and average precision on the
+extended and best-candidate sets, AUC by threshold, the ablation, accuracy after reranking,
+calibration and the gate. Writes EVAL/metrics.json and PNG plots."""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+
+import numpy as np
+
+from confidence import metrics as cm
+from confidence.features import FEATURE_SETS
+from confidence.model import ConfidenceModel
+from confidence.table import CandidateTable, best_per_query, extended, split_by_query
+from localizer.pose import atomic_write_text, threshold_key
+
+from .runs import candidate_table, open_run, read_run_candidates
+from .train import fit_on
+
+logger = logging.getLogger("pipeline")
+
+AUC_THRESHOLDS = ((1.5, 10.0), (1.0, 10.0), (0.5, 10.0), (0.25, 10.0))
+
+
+def _valid(table: CandidateTable) -> np.ndarray:
+    return table.has_pose & (table.features["inliers"] > 0)
+
+
+def gamma_of(model: ConfidenceModel, table: CandidateTable) -> np.ndarray:
+    return model.predict_proba(table.matrix(model.features), valid=_valid(table))
+
+
+def _scores(model, table) -> dict[str, np.ndarray]:
+    return {"inliers": table.features["inliers"], "confidence": gamma_of(model, table)}
+
+
+def _aucs(scores: dict[str, np.ndarray], labels: np.ndarray, metric) -> dict:
+    return {name: metric(s, labels) for name, s in scores.items()}
+
+
+def _chosen(table: CandidateTable, score: np.ndarray) -> np.ndarray:
+    """Each query's pick by `score` among candidates with a pose."""
+    masked = np.where(_valid(table), score, -np.inf)
+    return best_per_query(table, masked)
+
+
+def accuracy_after_ranking(table, scores: dict, labels, queries) -> dict:
+    out = {}
+    for name, score in scores.items():
+        rows = _chosen(table, score)
+        rows = rows[_valid(table)[rows]]
+        out[name] = float(labels[rows].sum() / len(queries)) if len(queries) else None
+    correct_queries = set(table.query[labels & _valid(table)])
+    out["oracle"] = float(len(correct_queries) / len(queries)) if len(queries) else None
+    return out
+
+
+def main(run: str | Path, model_path: str | Path, out: str | Path, split: str = "test",
+         threshold: tuple[float, float] | None = None, target_precision: float = 0.95,
+         plots: bool = True) -> dict:
+    if split not in ("test", "all"):
+        raise ValueError(f"--split must be 'test' or 'all', not {split!r}")
+    model = ConfidenceModel.load(model_path)
+    dataset, _ = open_run(run)
+    full = candidate_table(dataset, read_run_candidates(run, dataset.query_names()))
+    if full.t_err is None:
+        raise ValueError(f"{run}: the run's dataset has no ground truth to evaluate against")
+    threshold = tuple(threshold) if threshold is not None else model.threshold_
+    seed = int(model.training_.get("split_seed", 0))
+    share = float(model.training_.get("test_share", 0.25))
+    ext = extended(full)
+    if split == "test":
+        train_q = set(ext.query[split_by_query(ext, share, seed)[0]])
+    else:
+        train_q = set()
+    test_q = np.array(sorted(set(full.query) - train_q))
+    in_test = np.isin(full.query, test_q)
+    test_full = full.subset(in_test)
+    test = ext.subset(np.isin(ext.query, test_q))
+    labels = test.labels(*threshold)
+    scores = _scores(model, test)
+
+    best_rows = _chosen(test, test.features["inliers"])
+    best = test.subset(best_rows)
+    best_scores = {k: v[best_rows] for k, v in scores.items()}
+    best_labels = labels[best_rows]
+    result: dict = {
+        "split": split, "threshold": threshold_key(*threshold),
+        "num_test_queries": int(len(test_q)), "num_test_candidates": int(len(test)),
+        "auc": {"extended": _aucs(scores, labels, cm.pr_auc),
+                "best": _aucs(best_scores, best_labels, cm.pr_auc)},
+        "average_precision": {"extended": _aucs(scores, labels, cm.average_precision),
+                              "best": _aucs(best_scores, best_labels, cm.average_precision)},
+        "roc_auc": {"extended": _aucs(scores, labels, cm.roc_auc),
+                    "best": _aucs(best_scores, best_labels, cm.roc_auc)},
+        "auc_by_threshold": {
+            threshold_key(t, r): _aucs(best_scores, best.labels(t, r), cm.pr_auc)
+            for t, r in AUC_THRESHOLDS},
+    }
+    if split == "test":
+        train = ext.subset(~np.isin(ext.query, test_q))
+        result["ablation"] = {
+            name: cm.pr_auc(gamma_of(fit_on(train, feats, threshold), test), labels)
+            for name, feats in FEATURE_SETS.items() if "pv" not in feats}
+    full_labels = test_full.labels(*threshold)
+    result["accuracy_test"] = {"no_pv": accuracy_after_ranking(
+        test_full, _scores(model, test_full), full_labels, test_q)}
+    rel = cm.reliability(scores["confidence"], labels)
+    result["calibration"] = {"ece": rel["ece"], "brier": rel["brier"]}
+    result["gate"] = _gate(model, full, test_full, train_q, threshold, target_precision)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out / "metrics.json", json.dumps(result, indent=1))
+    if plots:
+        from . import plots as plot_mod
+
+        plot_mod.confidence_report(out, dataset, test, scores, labels, best_rows, rel)
+    return result
+
+
+def _gate(model, full, test_full, train_q, threshold, target) -> dict:
+    """γ0 for a target precision of the final (reranked) poses, chosen on the training
+    queries when there are any (else on the evaluated ones, and said so)."""
+    def finals(table):
+        gamma = gamma_of(model, table)
+        rows = _chosen(table, gamma)
+        return gamma[rows], table.labels(*threshold)[rows] & _valid(table)[rows], \
+            table.extra["unmapped"][rows]
+
+    source = full.subset(np.isin(full.query, list(train_q))) if train_q else test_full
+    g_train, y_train, _ = finals(source)
+    gamma0 = cm.threshold_for_precision(g_train, y_train, target)
+    g, y, unmapped = finals(test_full)
+    report = cm.gate_report(g, y, gamma0, unmapped)
+    report["target_precision"] = target
+    report["chosen_on"] = "train" if train_q else "evaluated queries"
+    return report

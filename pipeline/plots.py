@@ -1,0 +1,90 @@
+"""PNG figures of a confidence evaluation (the paper's Figs. 3–5 and a reliability diagram)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from confidence import metrics as cm  # noqa: E402
+from confidence.coverage import coverage_map  # noqa: E402
+
+LABELS = {"inliers": "inlier count", "confidence": "confidence γ"}
+
+
+def pr_figure(path: Path, scores: dict, labels: np.ndarray, title: str) -> None:
+    fig, ax = plt.subplots(figsize=(4.5, 4))
+    for name, score in scores.items():
+        if labels.any():
+            precision, recall = cm.pr_curve(score, labels)
+            ax.plot(recall, precision, label=f"{LABELS.get(name, name)} "
+                    f"(AUC {100 * cm.pr_auc(score, labels):.1f}%)")
+    ax.set(xlabel="recall", ylabel="precision", xlim=(0, 1), ylim=(0, 1.02), title=title)
+    ax.legend(loc="lower left")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def histograms(path: Path, features: dict, labels: np.ndarray) -> None:
+    fig, axes = plt.subplots(1, len(features), figsize=(4 * len(features), 3.2))
+    for ax, (name, values) in zip(np.atleast_1d(axes), features.items(), strict=True):
+        bins = np.linspace(values.min(), values.max() + 1e-9, 30)
+        ax.hist(values[labels], bins, alpha=0.6, density=True, label="correct")
+        ax.hist(values[~labels], bins, alpha=0.6, density=True, label="incorrect")
+        ax.set(title=name, xlabel=name)
+        ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def reliability_figure(path: Path, rel: dict) -> None:
+    fig, ax = plt.subplots(figsize=(4.5, 4))
+    edges = np.array(rel["edges"])
+    centers = (edges[1:] + edges[:-1]) / 2
+    count = np.array(rel["count"])
+    ax.bar(centers[count > 0], np.array(rel["accuracy"])[count > 0], width=0.09,
+           alpha=0.7, label="observed share correct")
+    ax.plot([0, 1], [0, 1], "k--", label="perfect calibration")
+    ax.set(xlabel="γ", ylabel="share correct", xlim=(0, 1), ylim=(0, 1),
+           title=f"reliability (ECE {rel['ece']:.3f}, Brier {rel['brier']:.3f})")
+    ax.legend(loc="upper left")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def coverage_figure(path: Path, image: np.ndarray, points: np.ndarray, title: str) -> None:
+    h, w = image.shape[:2]
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.6))
+    axes[0].imshow(image)
+    axes[0].scatter(points[:, 0] - 0.5, points[:, 1] - 0.5, s=6, c="lime")
+    axes[0].set_title(f"{len(points)} inliers")
+    cov = coverage_map(points, w, h)
+    axes[1].imshow(cov, cmap="gray")
+    axes[1].set_title(f"coverage {100 * cov.mean():.1f}%")
+    for ax in axes:
+        ax.axis("off")
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def confidence_report(out: Path, dataset, test, scores, labels, best_rows, rel) -> None:
+    pr_figure(out / "pr_extended.png", scores, labels, "extended test set")
+    pr_figure(out / "pr_best.png", {k: v[best_rows] for k, v in scores.items()},
+              labels[best_rows], "best candidates")
+    histograms(out / "feature_histograms.png", test.features, labels)
+    reliability_figure(out / "reliability.png", rel)
+    if len(best_rows):
+        row = int(best_rows[np.argmax(test.features["inliers"][best_rows])])
+        query = str(test.query[row])
+        points = test.extra["inliers_query"][row]
+        coverage_figure(out / "coverage_example.png", dataset.query_image(query), points,
+                        f"{query} ↔ {test.db_name[row]}")

@@ -1,0 +1,82 @@
+"""Reading a localization run back: its dataset, its candidates as a confidence table."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from confidence.features import candidate_features
+from confidence.table import CandidateTable
+from localizer.candidate import Candidate, read_candidates
+from localizer.localize import CANDIDATES
+from localizer.pose import pose_error
+
+from .datasets import Dataset, DatasetError, load_dataset
+from .localize import RUN_INFO
+
+
+class RunError(DatasetError):
+    """A run folder that is missing files or was made from another dataset."""
+
+
+def open_run(run: str | Path) -> tuple[Dataset, dict]:
+    run = Path(run)
+    info_path = run / RUN_INFO
+    if not info_path.is_file():
+        raise RunError(f"{info_path}: missing; {run} is not a finished `trustloc localize` run")
+    info = json.loads(info_path.read_text())
+    return load_dataset(info["dataset"], info.get("format")), info
+
+
+def read_run_candidates(run: str | Path, queries: list[str]) -> dict[str, list[Candidate]]:
+    path = Path(run) / CANDIDATES
+    if not path.is_file():
+        raise RunError(f"{path}: missing; run `trustloc localize` first")
+    with h5py.File(path, "r") as h5:
+        missing = [q for q in queries if q not in h5]
+        if missing:
+            raise RunError(f"{path}: query {missing[0]} (and {len(missing) - 1} more) not "
+                           "localized; rerun `trustloc localize` to finish the run")
+        return {q: read_candidates(h5, q) for q in queries}
+
+
+def candidate_table(dataset: Dataset, candidates: dict[str, list[Candidate]],
+                    fraction: float | None = None) -> CandidateTable:
+    """Features of every candidate and, where ground truth exists, its pose errors."""
+    rows, feats = [], {"inliers": [], "query_coverage": [], "db_coverage": []}
+    inliers_query = []
+    t_err, r_err = [], []
+    kwargs = {} if fraction is None else {"fraction": fraction}
+    for query in sorted(candidates):
+        camera = dataset.query_camera(query)
+        truth = dataset.query_pose(query)
+        for c in candidates[query]:
+            db_camera = dataset.database_camera(c.db_name)
+            f = candidate_features(c.inliers_query, c.inliers_db, (camera.width, camera.height),
+                                   (db_camera.width, db_camera.height), **kwargs)
+            for key in feats:
+                feats[key].append(f[key])
+            rows.append((query, c.db_name, c.rank, c.num_correspondences, c.pose is not None))
+            inliers_query.append(c.inliers_query)
+            if truth is not None:
+                t, r = pose_error(c.pose, truth)
+                t_err.append(t)
+                r_err.append(r)
+    query, db_name, rank, corr, has_pose = (np.array(col) for col in zip(*rows, strict=True))
+    has_truth = len(t_err) == len(rows)
+    unmapped = np.array([q in dataset.unmapped_queries for q in query], dtype=bool)
+    return CandidateTable(query.astype(str), db_name.astype(str), rank.astype(int),
+                          corr.astype(int), has_pose.astype(bool),
+                          {k: np.array(v, np.float64) for k, v in feats.items()},
+                          np.array(t_err) if has_truth else None,
+                          np.array(r_err) if has_truth else None,
+                          {"unmapped": unmapped, "inliers_query": _objects(inliers_query)})
+
+
+def _objects(arrays: list[np.ndarray]) -> np.ndarray:
+    out = np.empty(len(arrays), dtype=object)
+    out[:] = arrays
+    return out

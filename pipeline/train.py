@@ -1,0 +1,43 @@
+"""`trustloc train RUN --out MODEL.json`: fit the confidence model on a run's training split
+of the extended dataset (paper, Section 5)."""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+from confidence.model import ConfidenceModel
+from confidence.table import extended, split_by_query
+
+from .runs import candidate_table, open_run, read_run_candidates
+
+logger = logging.getLogger("pipeline")
+
+
+def load_extended(run: str | Path):
+    dataset, _ = open_run(run)
+    table = candidate_table(dataset, read_run_candidates(run, dataset.query_names()))
+    if table.t_err is None:
+        raise ValueError(f"{run}: the run's dataset has no ground truth to train on")
+    return dataset, extended(table)
+
+
+def main(run: str | Path, out: str | Path, features: str = "full",
+         threshold: tuple[float, float] = (1.0, 10.0), split_seed: int = 0,
+         test_share: float = 0.25) -> ConfidenceModel:
+    _, table = load_extended(run)
+    train, _ = split_by_query(table, test_share, split_seed)
+    model = fit_on(table.subset(train), features, threshold)
+    model.training_ |= {"run": str(Path(run).resolve()), "split_seed": split_seed,
+                        "test_share": test_share,
+                        "num_queries": int(len(table.subset(train).queries))}
+    model.save(out)
+    logger.info("trained %s on %d candidates of %d queries (%d correct); wrote %s",
+                "+".join(model.features), model.training_["num_candidates"],
+                model.training_["num_queries"], model.training_["num_correct"], out)
+    return model
+
+
+def fit_on(table, features: str | tuple[str, ...], threshold) -> ConfidenceModel:
+    model = ConfidenceModel(features)
+    return model.fit(table.matrix(model.features), table.labels(*threshold), threshold)

@@ -1,0 +1,189 @@
+"""The confidence module: coverage against brute force, the model, splits, metrics, CLI."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from confidence import metrics as cm
+from confidence.coverage import coverage_map, coverage_score, rectangle_sides
+from confidence.model import ConfidenceModel, ModelFileError
+from confidence.table import CandidateTable, best_per_query, extended, split_by_query
+from pipeline.cli import main as cli
+
+
+def brute_force_coverage(points, width, height, fraction):
+    side_w, side_h = rectangle_sides(width, height, fraction)
+    pix = np.floor(np.asarray(points, float)).astype(int)
+    covered = np.zeros((height, width), bool)
+    for r in range(height):
+        for c in range(width):
+            for pc, pr in pix:
+                if c - (side_w - 1) // 2 <= pc <= c + side_w // 2 and (
+                        r - (side_h - 1) // 2 <= pr <= r + side_h // 2):
+                    covered[r, c] = True
+                    break
+    return covered
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(1, 40), st.integers(1, 30), st.floats(0.01, 1.0),
+       st.lists(st.tuples(st.floats(0, 1, exclude_max=True), st.floats(0, 1, exclude_max=True)),
+                max_size=12))
+def test_coverage_matches_brute_force(width, height, fraction, unit_points):
+    points = np.array([(x * width, y * height) for x, y in unit_points]).reshape(-1, 2)
+    expected = brute_force_coverage(points, width, height, fraction)
+    np.testing.assert_array_equal(coverage_map(points, width, height, fraction), expected)
+    assert coverage_score(points, width, height, fraction) == pytest.approx(expected.mean())
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.integers(1, 400))
+def test_compressed_score_equals_full_map(seed, n):
+    rng = np.random.default_rng(seed)
+    points = rng.uniform([0, 0], [640, 480], size=(n, 2))
+    assert coverage_score(points, 640, 480) == pytest.approx(
+        coverage_map(points, 640, 480).mean(), abs=1e-12)
+
+
+def test_one_inlier_covers_the_rectangle_and_is_clipped_at_borders():
+    width, height = 640, 480
+    side_w, side_h = rectangle_sides(width, height)
+    assert (side_w, side_h) == (43, 32)  # 42.67 -> 43, 32 -> 32
+    assert coverage_score(np.array([[320.3, 240.7]]), width, height) == pytest.approx(
+        side_w * side_h / (width * height))
+    # in the top-left pixel: only the quarter of the rectangle inside the image remains
+    corner = coverage_map(np.array([[0.5, 0.5]]), width, height)
+    assert corner.sum() == ((side_w - 1) // 2 + 1) * ((side_h - 1) // 2 + 1)  # 22 x 16
+    assert corner[0, 0] and not corner[side_h, side_w]
+    assert coverage_score(np.zeros((0, 2)), width, height) == 0.0
+    assert coverage_score(np.array([[-5.0, 10.0], [np.nan, 1.0]]), width, height) == 0.0
+
+
+def _toy(n_queries=40, per_query=5, seed=0, separable=True):
+    rng = np.random.default_rng(seed)
+    query = np.repeat([f"q{i:03d}" for i in range(n_queries)], per_query)
+    n = len(query)
+    good = rng.random(n) < 0.3
+    inliers = np.where(good, rng.uniform(50, 100, n), rng.uniform(0, 40, n))
+    if not separable:
+        inliers = rng.uniform(0, 100, n)
+    cov = np.where(good, rng.uniform(0.3, 0.6, n), rng.uniform(0.0, 0.25, n))
+    table = CandidateTable(query, np.array([f"db{i}" for i in range(n)]),
+                           np.tile(np.arange(per_query), n_queries),
+                           np.full(n, 10), np.ones(n, bool),
+                           {"inliers": inliers, "query_coverage": cov, "db_coverage": cov * 0.9},
+                           np.where(good, 0.1, 5.0), np.where(good, 1.0, 20.0))
+    return table, good
+
+
+def test_model_ranks_a_separable_set_perfectly():
+    table, good = _toy()
+    model = ConfidenceModel("full").fit(table.matrix(("inliers", "query_coverage",
+                                                      "db_coverage")), good)
+    gamma = model.predict_proba(table.matrix(model.features))
+    assert cm.pr_auc(gamma, good) == pytest.approx(1.0)
+    assert cm.average_precision(gamma, good) == pytest.approx(1.0)
+    assert gamma[good].min() > gamma[~good].max()
+
+
+def test_json_round_trip_gives_identical_gamma(tmp_path):
+    table, good = _toy(separable=False)
+    model = ConfidenceModel("inliers+query").fit(table.matrix(("inliers", "query_coverage")),
+                                                 good)
+    path = tmp_path / "model.json"
+    model.save(path)
+    again = ConfidenceModel.load(path)
+    x = table.matrix(model.features)
+    np.testing.assert_array_equal(again.predict_proba(x), model.predict_proba(x))
+    data = json.loads(path.read_text())
+    assert data["features"] == ["inliers", "query_coverage"]
+    assert data["training_threshold"] == {"t_m": 1.0, "R_deg": 10.0}
+    with pytest.raises(ModelFileError, match="uses features"):
+        ConfidenceModel.load(path, features=("inliers", "query_coverage", "db_coverage"))
+    data["schema_version"] = 99
+    path.write_text(json.dumps(data))
+    with pytest.raises(ModelFileError, match="schema version 99"):
+        ConfidenceModel.load(path)
+    path.write_text("{not json")
+    with pytest.raises(ModelFileError, match="model.json"):
+        ConfidenceModel.load(path)
+
+
+def test_candidates_without_pose_or_inliers_get_zero_never_nan():
+    table, good = _toy()
+    model = ConfidenceModel("full").fit(table.matrix(("inliers", "query_coverage",
+                                                      "db_coverage")), good)
+    x = np.array([[0.0, 0.0, 0.0], [1e6, 1.0, 1.0], [-1e6, 0.0, 0.0]])
+    gamma = model.predict_proba(x, valid=np.array([False, True, True]))
+    assert gamma[0] == 0.0 and np.all(np.isfinite(gamma)) and 0 <= gamma.min() <= gamma.max() <= 1
+    with pytest.raises(ValueError, match="NaN"):
+        model.predict_proba(np.array([[np.nan, 0.0, 0.0]]))
+    with pytest.raises(ValueError, match="both correct and incorrect"):
+        ConfidenceModel("inliers").fit(np.ones((5, 1)), np.zeros(5, bool))
+
+
+@given(st.integers(0, 1000), st.integers(4, 60))
+def test_split_keeps_each_query_on_one_side(seed, n_queries):
+    table, _ = _toy(n_queries=n_queries)
+    train, test = split_by_query(table, 0.25, seed)
+    assert not set(table.query[train]) & set(table.query[test])
+    assert np.all(train ^ test)
+    assert len(set(table.query[test])) == round(0.25 * n_queries)
+    again_train, _ = split_by_query(table, 0.25, seed)
+    np.testing.assert_array_equal(train, again_train)
+
+
+def test_extended_drops_fewer_than_three_correspondences_and_best_picks_per_query():
+    table, _ = _toy(n_queries=3, per_query=4)
+    table.num_correspondences[:] = [0, 2, 3, 9] * 3
+    assert len(extended(table)) == 6
+    score = np.array([1, 5, 5, 2, 0, 0, 0, 0, 9, 1, 1, 1], float)
+    np.testing.assert_array_equal(best_per_query(table, score), [1, 4, 8])
+
+
+@settings(max_examples=50)
+@given(st.lists(st.tuples(st.floats(0, 1), st.booleans()), min_size=1, max_size=30),
+       st.floats(0.1, 1.0))
+def test_threshold_for_precision_against_brute_force(pairs, target):
+    scores = np.array([p[0] for p in pairs])
+    labels = np.array([p[1] for p in pairs])
+    got = cm.threshold_for_precision(scores, labels, target)
+    feasible = [t for t in np.unique(scores) if labels[scores >= t].mean() >= target]
+    assert got == (min(feasible) if feasible else np.inf)
+
+
+def test_reliability_of_a_calibrated_and_a_wrong_predictor():
+    rng = np.random.default_rng(0)
+    gamma = rng.random(20000)
+    labels = rng.random(20000) < gamma
+    assert cm.reliability(gamma, labels)["ece"] < 0.02
+    assert cm.reliability(1 - gamma, labels)["ece"] > 0.3
+
+
+def test_train_and_evaluate_on_a_tiny_run(tiny_building, tmp_path):
+    run = tmp_path / "run"
+    assert cli(["-q", "localize", str(tiny_building), "--out", str(run)]) == 0
+    model = tmp_path / "model.json"
+    assert cli(["-q", "train", str(run), "--out", str(model)]) == 0
+    assert json.loads(model.read_text())["features"] == ["inliers", "query_coverage",
+                                                         "db_coverage"]
+    out = tmp_path / "eval"
+    assert cli(["-q", "evaluate", str(run), "--model", str(model), "--out", str(out),
+                "--split", "all"]) == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    for key in ("auc", "average_precision", "auc_by_threshold", "accuracy_test",
+                "calibration", "gate"):
+        assert key in metrics
+    acc = metrics["accuracy_test"]["no_pv"]
+    assert acc["oracle"] >= max(acc["inliers"], acc["confidence"])
+    for png in ("pr_extended.png", "pr_best.png", "feature_histograms.png", "reliability.png",
+                "coverage_example.png"):
+        assert (out / png).stat().st_size > 1000
+    bad = tmp_path / "bad.json"
+    bad.write_text("[]")
+    assert cli(["evaluate", str(run), "--model", str(bad), "--out", str(out)]) == 1
