@@ -1,0 +1,91 @@
+"""Confidence speed: features (inlier count, query and database coverage) and γ for one
+query's 10 candidates, beside the inlier count alone in the same run. Candidates are drawn
+with realistic inlier counts (or read from a run). Prints a table and writes JSON.
+
+    python scripts/bench_confidence.py [--run RUN] [--repeats 200]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from confidence.features import candidate_features  # noqa: E402
+from confidence.model import ConfidenceModel  # noqa: E402
+
+
+def synthetic_queries(num: int, seed: int = 0) -> list[list[tuple[np.ndarray, np.ndarray]]]:
+    """Queries of 10 candidates with inlier counts spread like a real run's (0 to ~800)."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(num):
+        counts = np.minimum(rng.geometric(1 / 60, size=10) - 1, 800)
+        out.append([(rng.uniform([0, 0], [640, 480], (n, 2)),
+                     rng.uniform([0, 0], [640, 480], (n, 2))) for n in counts])
+    return out
+
+
+def run_queries(run: Path, limit: int) -> list[list[tuple[np.ndarray, np.ndarray]]]:
+    import h5py
+
+    from localizer.candidate import read_candidates
+
+    with h5py.File(run / "candidates.h5", "r") as h5:
+        names = sorted(h5)[:limit]
+        return [[(c.inliers_query, c.inliers_db) for c in read_candidates(h5, q)]
+                for q in names]
+
+
+def time_per_query(queries, fn, repeats: int) -> float:
+    start = time.perf_counter()
+    for _ in range(repeats):
+        for cands in queries:
+            fn(cands)
+    return (time.perf_counter() - start) / (repeats * len(queries))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--run", type=Path, default=None)
+    parser.add_argument("--queries", type=int, default=50)
+    parser.add_argument("--repeats", type=int, default=20)
+    parser.add_argument("--out", type=Path, default=Path("bench_confidence.json"))
+    args = parser.parse_args()
+    queries = run_queries(args.run, args.queries) if args.run else synthetic_queries(
+        args.queries)
+    rng = np.random.default_rng(1)
+    model = ConfidenceModel("full").fit(rng.random((200, 3)) * [300, 1, 1],
+                                        rng.random(200) < 0.3)
+
+    def inliers_only(cands):
+        return np.array([len(q) for q, _ in cands], dtype=float)
+
+    def full(cands):
+        rows = [candidate_features(q, d, (640, 480), (640, 480)) for q, d in cands]
+        x = np.array([[r["inliers"], r["query_coverage"], r["db_coverage"]] for r in rows])
+        return model.predict_proba(x, valid=x[:, 0] > 0)
+
+    results = {"source": str(args.run) if args.run else "synthetic inlier counts",
+               "inliers_ms_per_query": 1000 * time_per_query(queries, inliers_only,
+                                                             args.repeats),
+               "features_and_gamma_ms_per_query": 1000 * time_per_query(queries, full,
+                                                                        args.repeats),
+               "mean_inliers": float(np.mean([len(q) for c in queries for q, _ in c]))}
+    print(f"{'score':22s} {'ms per query (10 candidates)':>30s}")
+    print(f"{'inlier count':22s} {results['inliers_ms_per_query']:30.4f}")
+    print(f"{'features + γ':22s} {results['features_and_gamma_ms_per_query']:30.4f}")
+    print(f"(mean inliers per candidate: {results['mean_inliers']:.0f})")
+    args.out.write_text(json.dumps(results, indent=1))
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
