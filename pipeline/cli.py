@@ -5,12 +5,14 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 from pathlib import Path
 
 from confidence.model import ModelFileError
 from localizer.camera import CameraError
 from localizer.pose import PoseError, ResultsFileError
+from verification.model import DenseModelError
 
 from .datasets import DatasetError
 
@@ -20,8 +22,8 @@ class UsageError(ValueError):
     """A bad argument (exit code 2)."""
 
 
-DATA_ERRORS = (DatasetError, ModelFileError, CameraError, PoseError, ResultsFileError,
-               FileExistsError, OSError)
+DATA_ERRORS = (DatasetError, ModelFileError, DenseModelError, CameraError, PoseError,
+               ResultsFileError, FileExistsError, OSError)
 
 
 def _add_dataset(sub) -> None:
@@ -55,6 +57,9 @@ def _add_localize(sub) -> None:
     p.add_argument("--top-k", type=int, default=10)
     p.add_argument("--conf", default="default", choices=list(confs))
     p.add_argument("--format", default=None, help="dataset format (detected by default)")
+    p.add_argument("--pv", action="store_true",
+                   help="pose verification (DensePV) of every candidate; needs a dense model")
+    p.add_argument("--pv-conf", default="default", choices=["default", "fast", "inloc"])
 
 
 def _add_confidence(sub) -> None:
@@ -100,7 +105,7 @@ def _run(args) -> None:
         if args.top_k < 1:
             raise UsageError(f"--top-k must be at least 1, got {args.top_k}")
         localize.main(args.dataset, args.out, top_k=args.top_k, conf=args.conf,
-                      format=args.format)
+                      format=args.format, pv=args.pv, pv_conf=args.pv_conf)
     elif args.command == "train":
         from . import train
 
@@ -123,6 +128,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     level = logging.DEBUG if args.verbose else logging.WARNING if args.quiet else logging.INFO
+    if args.quiet:
+        os.environ["TQDM_DISABLE"] = "1"  # tqdm reads it when a bar is created
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
     logging.getLogger("OpenGL").setLevel(logging.WARNING)
     try:

@@ -22,6 +22,12 @@ def pick_by_inliers(candidates: Sequence[Candidate]) -> Candidate | None:
     return max(posed, key=lambda c: (c.num_inliers, -c.rank)) if posed else None
 
 
+def pick_by_score(candidates: Sequence[Candidate], scores: Mapping[int, float]):
+    """InLoc with PV: the highest PV score (rank → score); ties go to the better rank."""
+    posed = [c for c in candidates if c.pose is not None and scores.get(c.rank, 0.0) > 0]
+    return max(posed, key=lambda c: (scores[c.rank], -c.rank)) if posed else None
+
+
 def accuracy(chosen: Mapping[str, Pose | None], truth: Mapping[str, Pose],
              thresholds=THRESHOLDS) -> dict[str, float]:
     names = sorted(truth)
@@ -61,12 +67,13 @@ def retrieval_recall(candidates: Mapping[str, Sequence[Candidate]], truth: Mappi
 
 def localization_metrics(candidates: Mapping[str, Sequence[Candidate]],
                          truth: Mapping[str, Pose], db_pose: Callable[[str], Pose],
-                         timings: Mapping[str, Mapping[str, float]]) -> dict:
+                         timings: Mapping[str, Mapping[str, float]],
+                         by_pv: Mapping[str, Pose] | None = None) -> dict:
     """RUN/metrics.json of `trustloc localize` (DESIGN.md's keys)."""
     by_inliers = {q: (c.pose if (c := pick_by_inliers(cs)) else None)
                   for q, cs in candidates.items()}
     stages = sorted({s for t in timings.values() for s in t})
-    return {
+    out = {
         "num_queries": len(truth),
         "retrieval_recall": retrieval_recall(candidates, truth, db_pose),
         "accuracy": {"oracle": oracle_accuracy(candidates, truth),
@@ -75,3 +82,7 @@ def localization_metrics(candidates: Mapping[str, Sequence[Candidate]],
         "timing_s_per_query": {s: float(np.mean([t.get(s, 0.0) for t in timings.values()]))
                                for s in stages},
     }
+    if by_pv is not None:
+        out["accuracy"]["pv"] = accuracy(by_pv, truth)
+        out["median_error"]["pv"] = median_error(by_pv, truth)
+    return out

@@ -1,0 +1,92 @@
+"""Pose verification: DensePV on renders of the tiny building, and its failure modes."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from localizer.pose import Pose
+from pipeline.cli import main as cli
+from verification.densepv import DensePV, dense_sift
+from verification.model import DenseModelError, load_mesh
+
+
+@pytest.fixture(scope="module")
+def densepv(mesh_renderer):
+    return DensePV(mesh_renderer, width=320)
+
+
+def test_ground_truth_beats_perturbed_poses(tiny_dataset, densepv):
+    wins = 0
+    names = [q for q in tiny_dataset.query_names() if q not in tiny_dataset.unmapped_queries]
+    for name in names[:6]:
+        image, camera, truth = (tiny_dataset.query_image(name), tiny_dataset.query_camera(name),
+                                tiny_dataset.query_pose(name))
+        at_truth = densepv.score(image, camera, truth)
+        assert at_truth.score > 0 and at_truth.error_map is not None
+        perturbed = [Pose(truth.R, truth.t + d) for d in np.eye(3) * 0.5] + [
+            Pose(Rotation.from_euler(axis, 10, degrees=True).as_matrix() @ truth.R, truth.t)
+            for axis in "xyz"]
+        scores = [densepv.score(image, camera, p).score for p in perturbed]
+        wins += at_truth.score > max(scores)
+    assert wins == 6
+
+
+def test_render_at_a_database_pose_reproduces_the_image(tiny_dataset, mesh_renderer):
+    for name in tiny_dataset.database_names()[:5]:
+        camera, pose = tiny_dataset.database_camera(name), tiny_dataset.database_pose(name)
+        color, depth = mesh_renderer.render(camera, pose)
+        image = tiny_dataset.database_image(name).astype(float)
+        valid = depth > 0
+        assert valid.mean() > 0.95
+        # the database image is a JPEG of the same render: only compression differs
+        assert np.abs(color.astype(float) - image)[valid].mean() < 3.0
+
+
+def test_no_pose_and_nothing_in_view_score_zero_with_a_reason(tiny_dataset, densepv):
+    name = tiny_dataset.query_names()[0]
+    image, camera = tiny_dataset.query_image(name), tiny_dataset.query_camera(name)
+    none = densepv.score(image, camera, None)
+    assert none.score == 0.0 and "pose" in none.reason
+    away = Pose.from_center(np.diag([1.0, -1.0, -1.0]), [500.0, 500.0, 500.0])  # looks up
+    nothing = densepv.score(image, camera, away)
+    assert nothing.score == 0.0 and "not in view" in nothing.reason
+
+
+def test_dense_sift_is_rootsift_and_shift_equivariant():
+    rng = np.random.default_rng(0)
+    gray = rng.normal(size=(80, 100)).astype(np.float32)
+    grid = np.array([[30, 30], [40, 36]])
+    desc = dense_sift(gray, grid)
+    assert desc.shape == (2, 128) and np.allclose(np.linalg.norm(desc, axis=1), 1.0)
+    shifted = np.roll(gray, (4, 8), axis=(0, 1))
+    np.testing.assert_allclose(dense_sift(shifted, grid + [8, 4]), desc, atol=1e-5)
+
+
+def test_missing_dense_model_is_named_with_how_to_build_it(tmp_path, tiny_building, capsys):
+    with pytest.raises(DenseModelError, match="missing.*trustloc dataset synthetic"):
+        load_mesh(tmp_path / "mesh.glb")
+    (tmp_path / "broken.glb").write_bytes(b"glTF nonsense")
+    with pytest.raises(DenseModelError, match="broken.glb"):
+        load_mesh(tmp_path / "broken.glb")
+    no_model = tmp_path / "no_model"
+    shutil.copytree(tiny_building, no_model)
+    (no_model / "model" / "mesh.glb").unlink()
+    run = tmp_path / "run"
+    assert cli(["localize", str(no_model), "--out", str(run), "--pv"]) == 1
+    assert "no dense model" in capsys.readouterr().err
+    assert not run.exists()  # refused before any work
+
+
+def test_localize_with_pv_writes_pv_results(tiny_building, tmp_path):
+    run = tmp_path / "run"
+    assert cli(["-q", "localize", str(tiny_building), "--out", str(run), "--pv",
+                "--pv-conf", "fast"]) == 0
+    metrics = json.loads((run / "metrics.json").read_text())
+    assert "pv" in metrics["accuracy"] and "pv" in metrics["timing_s_per_query"]
+    assert metrics["accuracy"]["oracle"]["1.0m_10deg"] >= metrics["accuracy"]["pv"]["1.0m_10deg"]
+    assert (run / "results_pv.txt").read_text().strip()

@@ -1,0 +1,115 @@
+"""InLoc's dense pose verification (DensePV, `parfor_densePV.m`), fast.
+
+Render the dense model at the candidate pose at a reduced resolution; compare grey images:
+invalid rendered pixels inpainted, both normalised to zero mean and unit std over the valid
+pixels, dense SIFT (bin size 8 px, step 4 px) made RootSIFT, the L2 distance per grid point
+whose rendered pixel is valid; score = 1 / median distance. The score is 0 when the pose is
+not finite, when nothing is rendered, or when under 5% of the grid is valid.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from localizer.camera import Camera
+from localizer.features import root_sift
+from localizer.pose import Pose
+
+from .render import Renderer
+
+confs = {
+    "default": {"width": 320, "bin_size": 8, "step": 4, "min_valid": 0.05},
+    "fast": {"width": 160, "bin_size": 8, "step": 4, "min_valid": 0.05},
+    "inloc": {"width": 504, "bin_size": 8, "step": 4, "min_valid": 0.05},
+}
+
+
+@dataclass
+class PVResult:
+    score: float
+    valid_fraction: float
+    error_map: np.ndarray | None  # distances on the descriptor grid, NaN where invalid
+    reason: str = ""
+
+
+def _normalised(gray: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """Zero mean, unit std over the valid pixels."""
+    values = gray[valid]
+    return (gray - float(values.mean())) / max(float(values.std()), 1e-6)
+
+
+def dense_sift(gray: np.ndarray, grid: np.ndarray, bin_size: int = 8) -> np.ndarray:
+    """SIFT descriptors (4×4 spatial bins of `bin_size` px, 8 orientations) at integer grid
+    points, computed densely as vl_dsift does: orientation channels with linear binning,
+    a separable triangular spatial filter, then sampling. Returns RootSIFT, N×128."""
+    g = cv2.GaussianBlur(gray.astype(np.float32), (0, 0), bin_size / 6.0)
+    gx = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=1)
+    gy = cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=1)
+    magnitude = np.sqrt(gx * gx + gy * gy)
+    orientation = (np.arctan2(gy, gx) % (2 * np.pi)) * (8 / (2 * np.pi))
+    low = np.floor(orientation).astype(np.int32) % 8
+    frac = orientation - np.floor(orientation)
+    kernel = (1.0 - np.abs(np.arange(-bin_size + 1, bin_size)) / bin_size).astype(np.float32)
+    offsets = ((np.arange(4) - 1.5) * bin_size).astype(np.int32)
+    xs = grid[:, 0][:, None] + offsets[None, :]  # N×4
+    ys = grid[:, 1][:, None] + offsets[None, :]
+    desc = np.empty((len(grid), 4, 4, 8), np.float32)
+    for k in range(8):
+        channel = magnitude * ((low == k) * (1 - frac) + (((low + 1) % 8) == k) * frac)
+        smooth = cv2.sepFilter2D(channel.astype(np.float32), -1, kernel, kernel,
+                                 borderType=cv2.BORDER_REPLICATE)
+        desc[..., k] = smooth[ys[:, :, None], xs[:, None, :]]
+    desc = desc.reshape(len(grid), 128)
+    desc /= np.maximum(np.linalg.norm(desc, axis=1, keepdims=True), 1e-12)
+    np.minimum(desc, 0.2, out=desc)  # SIFT's clamp against large gradient magnitudes
+    return root_sift(desc)
+
+
+class DensePV:
+    """Scores candidate poses of queries against renders of one dense model."""
+
+    def __init__(self, renderer: Renderer, width: int = 320, bin_size: int = 8, step: int = 4,
+                 min_valid: float = 0.05) -> None:
+        self.renderer = renderer
+        self.width, self.bin_size, self.step, self.min_valid = width, bin_size, step, min_valid
+        self._grids: dict[tuple[int, int], np.ndarray] = {}
+
+    def _grid(self, width: int, height: int) -> np.ndarray:
+        """Descriptor centres every `step` px, far enough from the border for 4 bins."""
+        key = (width, height)
+        if key not in self._grids:
+            half = 2 * self.bin_size
+            xs = np.arange(half, width - half + 1, self.step)
+            ys = np.arange(half, height - half + 1, self.step)
+            self._grids[key] = np.stack(np.meshgrid(xs, ys), -1).reshape(-1, 2)
+        return self._grids[key]
+
+    def score(self, query_image: np.ndarray, camera: Camera, pose: Pose | None) -> PVResult:
+        if pose is None or not (np.all(np.isfinite(pose.R)) and np.all(np.isfinite(pose.t))):
+            return PVResult(0.0, 0.0, None, "no finite pose")
+        scale = self.width / camera.width
+        small = camera.scaled(scale)
+        color, depth = self.renderer.render(small, pose, flat=True)
+        valid = depth > 0
+        if valid.mean() < self.min_valid:
+            return PVResult(0.0, float(valid.mean()), None, "the model is not in view")
+        query = cv2.resize(query_image, (small.width, small.height), interpolation=cv2.INTER_AREA)
+        q_gray = cv2.cvtColor(query, cv2.COLOR_RGB2GRAY).astype(np.float32)
+        r_gray = cv2.cvtColor(color, cv2.COLOR_RGB2GRAY).astype(np.float32)
+        r_gray = cv2.inpaint(r_gray.astype(np.uint8), (~valid).astype(np.uint8), 3,
+                             cv2.INPAINT_TELEA).astype(np.float32)
+        grid = self._grid(small.width, small.height)
+        grid_valid = valid[grid[:, 1], grid[:, 0]]
+        if grid_valid.mean() < self.min_valid:
+            return PVResult(0.0, float(grid_valid.mean()), None, "too few valid grid points")
+        d_query = dense_sift(_normalised(q_gray, np.ones_like(valid)), grid, self.bin_size)
+        d_render = dense_sift(_normalised(r_gray, valid), grid, self.bin_size)
+        dist = np.linalg.norm(d_query - d_render, axis=1)
+        dist[~grid_valid] = np.nan
+        median = float(np.nanmedian(dist))
+        rows = len(np.unique(grid[:, 1]))
+        return PVResult(1.0 / max(median, 1e-9), float(grid_valid.mean()),
+                        dist.reshape(rows, -1))
