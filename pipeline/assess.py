@@ -17,7 +17,7 @@ from confidence.model import ConfidenceModel
 from confidence.table import CandidateTable, best_per_query, extended, split_by_query
 from localizer.pose import atomic_write_text, threshold_key
 
-from .runs import candidate_table, open_run, read_run_candidates
+from .runs import run_table
 from .train import fit_on
 
 logger = logging.getLogger("pipeline")
@@ -64,8 +64,7 @@ def main(run: str | Path, model_path: str | Path, out: str | Path, split: str = 
     if split not in ("test", "all"):
         raise ValueError(f"--split must be 'test' or 'all', not {split!r}")
     model = ConfidenceModel.load(model_path)
-    dataset, _ = open_run(run)
-    full = candidate_table(dataset, read_run_candidates(run, dataset.query_names()))
+    dataset, full = run_table(run)
     if full.t_err is None:
         raise ValueError(f"{run}: the run's dataset has no ground truth to evaluate against")
     threshold = tuple(threshold) if threshold is not None else model.threshold_
@@ -106,8 +105,25 @@ def main(run: str | Path, model_path: str | Path, out: str | Path, split: str = 
             name: cm.pr_auc(gamma_of(fit_on(train, feats, threshold), test), labels)
             for name, feats in FEATURE_SETS.items() if "pv" not in feats}
     full_labels = test_full.labels(*threshold)
-    result["accuracy_test"] = {"no_pv": accuracy_after_ranking(
-        test_full, _scores(model, test_full), full_labels, test_q)}
+    no_pv_model = model if "pv" not in model.features else None
+    result["accuracy_test"] = {}
+    if no_pv_model is not None:
+        result["accuracy_test"]["no_pv"] = accuracy_after_ranking(
+            test_full, _scores(model, test_full), full_labels, test_q)
+    if "pv" in full.features and split == "test":
+        train = ext.subset(~np.isin(ext.query, test_q))
+        models = {name: fit_on(train, name, threshold)
+                  for name in ("inliers", "full", "full+pv")}
+        result["pv_feature"] = {
+            "extended": {n: cm.pr_auc(gamma_of(m, test), labels) for n, m in models.items()},
+            "best": {n: cm.pr_auc(gamma_of(m, test)[best_rows], best_labels)
+                     for n, m in models.items()}}
+        pv_acc = accuracy_after_ranking(
+            test_full, {"pv": test_full.features["pv"],
+                        "confidence+pv": gamma_of(models["full+pv"], test_full)},
+            full_labels, test_q)
+        result["accuracy_test"]["pv"] = {k: pv_acc[k] for k in ("pv", "confidence+pv")}
+        result["accuracy_test"].setdefault("oracle", pv_acc["oracle"])
     rel = cm.reliability(scores["confidence"], labels)
     result["calibration"] = {"ece": rel["ece"], "brier": rel["brier"]}
     result["gate"] = _gate(model, full, test_full, train_q, threshold, target_precision)

@@ -24,7 +24,8 @@ def pr_figure(path: Path, scores: dict, labels: np.ndarray, title: str) -> None:
             ax.plot(recall, precision, label=f"{LABELS.get(name, name)} "
                     f"(AUC {100 * cm.pr_auc(score, labels):.1f}%)")
     ax.set(xlabel="recall", ylabel="precision", xlim=(0, 1), ylim=(0, 1.02), title=title)
-    ax.legend(loc="lower left")
+    if ax.lines:
+        ax.legend(loc="lower left")
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)

@@ -13,6 +13,7 @@ from confidence.table import CandidateTable
 from localizer.candidate import Candidate, read_candidates
 from localizer.localize import CANDIDATES
 from localizer.pose import pose_error
+from verification.verify import PV_FILE
 
 from .datasets import Dataset, DatasetError, load_dataset
 from .localize import RUN_INFO
@@ -43,8 +44,29 @@ def read_run_candidates(run: str | Path, queries: list[str]) -> dict[str, list[C
         return {q: read_candidates(h5, q) for q in queries}
 
 
+def pv_scores(run: str | Path, queries) -> dict[str, dict[int, float]] | None:
+    """rank → PV score per query when the run was verified (RUN/pv.h5), else None."""
+    path = Path(run) / PV_FILE
+    if not path.is_file():
+        return None
+    with h5py.File(path, "r") as h5:
+        if not all(q in h5 for q in queries):
+            return None
+        return {q: dict(zip(h5[q]["rank"][()].tolist(), h5[q]["score"][()].tolist(),
+                            strict=True)) for q in queries}
+
+
+def run_table(run: str | Path) -> tuple[Dataset, CandidateTable]:
+    """A run's dataset and its candidate table, with the PV feature when the run has it."""
+    dataset, _ = open_run(run)
+    queries = dataset.query_names()
+    return dataset, candidate_table(dataset, read_run_candidates(run, queries),
+                                    pv=pv_scores(run, queries))
+
+
 def candidate_table(dataset: Dataset, candidates: dict[str, list[Candidate]],
-                    fraction: float | None = None) -> CandidateTable:
+                    fraction: float | None = None,
+                    pv: dict[str, dict[int, float]] | None = None) -> CandidateTable:
     """Features of every candidate and, where ground truth exists, its pose errors."""
     rows, feats = [], {"inliers": [], "query_coverage": [], "db_coverage": []}
     inliers_query = []
@@ -57,6 +79,9 @@ def candidate_table(dataset: Dataset, candidates: dict[str, list[Candidate]],
             db_camera = dataset.database_camera(c.db_name)
             f = candidate_features(c.inliers_query, c.inliers_db, (camera.width, camera.height),
                                    (db_camera.width, db_camera.height), **kwargs)
+            if pv is not None:
+                f["pv"] = float(pv[query].get(c.rank, 0.0))
+                feats.setdefault("pv", [])
             for key in feats:
                 feats[key].append(f[key])
             rows.append((query, c.db_name, c.rank, c.num_correspondences, c.pose is not None))

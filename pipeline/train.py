@@ -9,14 +9,13 @@ from pathlib import Path
 from confidence.model import ConfidenceModel
 from confidence.table import extended, split_by_query
 
-from .runs import candidate_table, open_run, read_run_candidates
+from .runs import run_table
 
 logger = logging.getLogger("pipeline")
 
 
 def load_extended(run: str | Path):
-    dataset, _ = open_run(run)
-    table = candidate_table(dataset, read_run_candidates(run, dataset.query_names()))
+    dataset, table = run_table(run)
     if table.t_err is None:
         raise ValueError(f"{run}: the run's dataset has no ground truth to train on")
     return dataset, extended(table)
