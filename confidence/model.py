@@ -64,6 +64,23 @@ class ConfidenceModel:
                           "feature_std": self.scale_.tolist()}
         return self
 
+    def set_gate_curve(self, gamma: np.ndarray, correct: np.ndarray) -> ConfidenceModel:
+        """Remember the training queries' final γ and correctness, to pick γ0 later."""
+        self.training_["gate_curve"] = {"gamma": np.asarray(gamma, float).tolist(),
+                                        "correct": np.asarray(correct, bool).tolist()}
+        return self
+
+    def gate_for_precision(self, target: float) -> float:
+        """The smallest γ0 whose accepted training queries reach `target` precision."""
+        from .metrics import threshold_for_precision
+
+        curve = self.training_.get("gate_curve")
+        if not curve:
+            raise ValueError("this model has no gate curve; train it with `trustloc train`, "
+                             "or give --gate")
+        return threshold_for_precision(np.array(curve["gamma"]), np.array(curve["correct"]),
+                                       target)
+
     def decision_function(self, X) -> np.ndarray:  # noqa: N803
         if self.coef_ is None:
             raise ValueError("the model is not fitted")

@@ -45,7 +45,7 @@ def extract_database(dataset, out: Path, conf: dict) -> None:
     with h5py.File(out / FEATURES, "a") as h5:
         db = h5.require_group("db")
         todo = [n for n in dataset.database_names() if n not in db]
-        for name in tqdm(todo, desc="database features", unit="img", disable=not todo):
+        for name in tqdm(todo, desc="database features", unit="img"):
             kp, desc, _ = extractor(dataset.database_image(name))
             xyz = lift_keypoints(kp, dataset.database_xyz(name))
             group = db.create_group(name)
@@ -140,9 +140,54 @@ class _Localizer:
         return candidates, timings
 
 
+def _localize_batch(dataset, out: Path, conf: dict, queries: list[str]):
+    """Localize a batch of queries in one worker (a process of joblib or Dask)."""
+    localizer = _Localizer(dataset, Path(out), conf)
+    try:
+        return [(q, *localizer(q)) for q in queries]
+    finally:
+        localizer.close()
+
+
+def _batches(queries: list[str], size: int) -> list[list[str]]:
+    return [queries[i:i + size] for i in range(0, len(queries), size)]
+
+
+def _run_batches(dataset, out: Path, conf: dict, todo: list[str], jobs: int,
+                 client=None):
+    """Yield (query, candidates, timings) as batches finish: serially, with joblib
+    processes, or on a Dask cluster. Results do not depend on which (PnP is seeded)."""
+    if client is not None:
+        from dask.distributed import as_completed
+
+        futures = [client.submit(_localize_batch, dataset, out, conf, b, pure=False)
+                   for b in _batches(todo, 4)]
+        for future in as_completed(futures):
+            yield from future.result()
+    elif jobs > 1:
+        from joblib import Parallel, delayed
+
+        parallel = Parallel(n_jobs=jobs, backend="loky", return_as="generator_unordered")
+        for batch in parallel(delayed(_localize_batch)(dataset, out, conf, b)
+                              for b in _batches(todo, 4)):
+            yield from batch
+    else:
+        localizer = _Localizer(dataset, out, conf)
+        try:
+            for query in todo:
+                yield (query, *localizer(query))
+        finally:
+            localizer.close()
+
+
 def main(dataset, out: str | Path, conf: dict | str = "default", top_k: int | None = None,
-         queries: list[str] | None = None) -> Path:
-    """Localize every query (or `queries`) of `dataset`; returns the candidates file."""
+         queries: list[str] | None = None, jobs: int = 1, client=None) -> Path:
+    """Localize every query (or `queries`) of `dataset`; returns the candidates file.
+
+    `jobs` > 1 runs the per-query work in that many processes (joblib); `client`, a
+    `dask.distributed.Client`, runs it on a cluster whose workers see the same paths.
+    Finished queries are written as they arrive, so an interrupted run loses none.
+    """
     conf = dict(confs[conf] if isinstance(conf, str) else conf)
     if top_k is not None:
         conf["top_k"] = int(top_k)
@@ -151,17 +196,14 @@ def main(dataset, out: str | Path, conf: dict | str = "default", top_k: int | No
     extract_database(dataset, out, conf)
     build_index(dataset, out, conf)
     queries = dataset.query_names() if queries is None else queries
-    localizer = _Localizer(dataset, out, conf)
-    try:
-        with h5py.File(out / CANDIDATES, "a") as h5:
-            todo = [q for q in queries if not is_complete(h5, q)]
-            if len(todo) < len(queries):
-                logger.info("%d of %d queries already localized", len(queries) - len(todo),
-                            len(queries))
-            for query in tqdm(todo, desc="localize", unit="query", disable=not todo):
-                candidates, timings = localizer(query)
-                write_candidates(h5, query, candidates, timings)
-                h5.flush()
-    finally:
-        localizer.close()
+    with h5py.File(out / CANDIDATES, "a") as h5:
+        todo = [q for q in queries if not is_complete(h5, q)]
+        if len(todo) < len(queries):
+            logger.info("%d of %d queries already localized", len(queries) - len(todo),
+                        len(queries))
+        results = _run_batches(dataset, out, conf, todo, jobs, client)
+        for query, candidates, timings in tqdm(results, total=len(todo), desc="localize",
+                                               unit="query"):
+            write_candidates(h5, query, candidates, timings)
+            h5.flush()
     return out / CANDIDATES

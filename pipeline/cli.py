@@ -60,6 +60,15 @@ def _add_localize(sub) -> None:
     p.add_argument("--pv", action="store_true",
                    help="pose verification (DensePV) of every candidate; needs a dense model")
     p.add_argument("--pv-conf", default="default", choices=["default", "fast", "inloc"])
+    p.add_argument("--model", type=Path, default=None,
+                   help="confidence model: rerank by γ and gate the final pose")
+    gate = p.add_mutually_exclusive_group()
+    gate.add_argument("--gate", type=float, default=None, help="accept when γ ≥ G (0.5)")
+    gate.add_argument("--target-precision", type=float, default=None,
+                      help="γ0 reaching this precision on the model's training queries")
+    p.add_argument("--jobs", type=int, default=1, help="processes for per-query work")
+    p.add_argument("--dask-scheduler", default=None, metavar="ADDR",
+                   help="run per-query work on this Dask cluster (shared paths)")
 
 
 def _add_confidence(sub) -> None:
@@ -104,8 +113,13 @@ def _run(args) -> None:
 
         if args.top_k < 1:
             raise UsageError(f"--top-k must be at least 1, got {args.top_k}")
+        if args.jobs < 1:
+            raise UsageError(f"--jobs must be at least 1, got {args.jobs}")
         localize.main(args.dataset, args.out, top_k=args.top_k, conf=args.conf,
-                      format=args.format, pv=args.pv, pv_conf=args.pv_conf)
+                      format=args.format, pv=args.pv, pv_conf=args.pv_conf,
+                      model=args.model, gate=args.gate,
+                      target_precision=args.target_precision, jobs=args.jobs,
+                      dask_scheduler=args.dask_scheduler)
     elif args.command == "train":
         from . import train
 

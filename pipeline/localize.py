@@ -1,72 +1,182 @@
 """`trustloc localize DATASET --out RUN`: the top-k candidates of every query, InLoc's
-inlier-count choice, and (with ground truth) RUN/metrics.json."""
+inlier-count choice, optionally pose verification (`--pv`), and with `--model` the final pose
+of every query after reranking by γ, its γ, and whether it is accepted.
+
+Writes RUN/candidates.h5, RUN/results_inliers.txt, RUN/results_pv.txt (with --pv), and with
+a model RUN/results.txt (accepted poses), RUN/results_all.txt (every final pose) and
+RUN/queries.jsonl; RUN/metrics.json where ground truth exists."""
 
 from __future__ import annotations
 
 import json
 import logging
+import time
 from pathlib import Path
 
 import h5py
+import numpy as np
 
+from confidence.model import ConfidenceModel
+from confidence.table import best_per_query
 from localizer import localize as localizer_stage
-from localizer.candidate import read_candidates, read_timings
+from localizer.candidate import Candidate, read_candidates, read_timings
 from localizer.pose import atomic_write_text, write_poses
 from verification import verify
 
 from .datasets import load_dataset
-from .evaluate import localization_metrics, pick_by_inliers, pick_by_score
+from .evaluate import accuracy, localization_metrics, median_error, pick_by_inliers, pick_by_score
 
 logger = logging.getLogger("pipeline")
 
 RUN_INFO = "run.json"
+DEFAULT_GATE = 0.5
+
+
+def _check_arguments(conf, model, pv, gate, target_precision):
+    if conf not in localizer_stage.confs:
+        raise ValueError(f"unknown localizer conf {conf!r}; choose one of "
+                         f"{', '.join(localizer_stage.confs)}")
+    if gate is not None and target_precision is not None:
+        raise ValueError("give --gate or --target-precision, not both")
+    if (gate is not None or target_precision is not None) and model is None:
+        raise ValueError("--gate and --target-precision need --model")
+    loaded = ConfidenceModel.load(model) if model is not None else None
+    if loaded is not None and "pv" in loaded.features and not pv:
+        raise ValueError(f"{model}: the model uses the PV score; run with --pv")
+    return loaded
 
 
 def main(dataset: str | Path, out: str | Path, top_k: int = 10, conf: str = "default",
          format: str | None = None, pv: bool = False,  # noqa: A002
-         pv_conf: str = "default") -> dict:
-    """Localize all queries of `dataset` into `out` (and verify every candidate with `pv`);
-    returns the metrics (empty without ground truth)."""
-    if conf not in localizer_stage.confs:
-        raise ValueError(f"unknown localizer conf {conf!r}; choose one of "
-                         f"{', '.join(localizer_stage.confs)}")
+         pv_conf: str = "default", model: str | Path | None = None,
+         gate: float | None = None, target_precision: float | None = None,
+         jobs: int = 1, dask_scheduler: str | None = None) -> dict:
+    """Localize all queries of `dataset` into `out`; returns the metrics (empty without
+    ground truth)."""
+    confidence_model = _check_arguments(conf, model, pv, gate, target_precision)
     data = load_dataset(dataset, format)
     if pv:
         verify.check_dense_model(data)  # fail before any work
     out = Path(out)
-    path = localizer_stage.main(data, out, conf=conf, top_k=top_k)
+    client = _dask_client(dask_scheduler)
+    try:
+        path = localizer_stage.main(data, out, conf=conf, top_k=top_k, jobs=jobs,
+                                    client=client)
+    finally:
+        if client is not None:
+            client.close()
     run_info = {"dataset": str(Path(dataset).resolve()), "format": format, "conf": conf,
                 "top_k": top_k, "pv": pv}
     atomic_write_text(out / RUN_INFO, json.dumps(run_info, indent=1))
+    names = data.query_names()
     with h5py.File(path, "r") as h5:
-        names = data.query_names()
         candidates = {q: read_candidates(h5, q) for q in names}
         timings = {q: read_timings(h5, q) for q in names}
-    chosen = {q: c.pose for q in names if (c := pick_by_inliers(candidates[q]))}
-    write_poses(out / "results_inliers.txt", chosen)
-    by_pv = None
-    if pv:
-        pv_path = verify.main(data, candidates, out, conf=pv_conf)
-        by_pv = {}
-        for q in names:
-            scores = verify.read_scores(pv_path, q)
-            timings[q]["pv"] = read_pv_time(pv_path, q)
-            if (c := pick_by_score(candidates[q], scores)) is not None:
-                by_pv[q] = c.pose
-        write_poses(out / "results_pv.txt", by_pv)
+    write_poses(out / "results_inliers.txt",
+                {q: c.pose for q in names if (c := pick_by_inliers(candidates[q]))})
+    pv_scores = _verify(data, candidates, out, pv_conf, timings) if pv else None
+    final = None
+    if confidence_model is not None:
+        final = _confidence_stage(data, candidates, pv_scores, confidence_model, gate,
+                                  target_precision, out, timings)
     truth = {q: p for q in names if (p := data.query_pose(q)) is not None}
     if not truth:
         logger.info("no ground truth: wrote candidates and results only")
         return {}
+    by_pv = None
+    if pv_scores is not None:
+        by_pv = {q: c.pose for q in names if (c := pick_by_score(candidates[q], pv_scores[q]))}
     metrics = localization_metrics({q: candidates[q] for q in truth}, truth,
                                    data.database_pose, timings, by_pv)
+    if final is not None:
+        chosen = {q: f["pose"] for q, f in final.items()}
+        metrics["accuracy"]["confidence"] = accuracy(chosen, truth)
+        metrics["median_error"]["confidence"] = median_error(chosen, truth)
     atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=1))
     acc = metrics["accuracy"]
-    logger.info("accuracy at 1 m, 10°: oracle %.1f%%, most inliers %.1f%%",
-                100 * acc["oracle"]["1.0m_10deg"], 100 * acc["inliers"]["1.0m_10deg"])
+    logger.info("accuracy at 1 m, 10°: " + ", ".join(
+        f"{k} {100 * v['1.0m_10deg']:.1f}%" for k, v in acc.items()))
     return metrics
 
 
-def read_pv_time(path: Path, query: str) -> float:
-    with h5py.File(path, "r") as h5:
-        return float(h5[query].attrs["time_pv"])
+def _dask_client(address: str | None):
+    if address is None:
+        return None
+    from dask.distributed import Client
+
+    return Client(address)
+
+
+def _verify(data, candidates, out, pv_conf, timings) -> dict[str, dict[int, float]]:
+    pv_path = verify.main(data, candidates, out, conf=pv_conf)
+    scores = {}
+    with h5py.File(pv_path, "r") as h5:
+        for q in candidates:
+            scores[q] = dict(zip(h5[q]["rank"][()].tolist(), h5[q]["score"][()].tolist(),
+                                 strict=True))
+            timings[q]["pv"] = float(h5[q].attrs["time_pv"])
+    write_poses(out / "results_pv.txt",
+                {q: c.pose for q in candidates if (c := pick_by_score(candidates[q], scores[q]))})
+    return scores
+
+
+def _confidence_stage(data, candidates: dict[str, list[Candidate]], pv_scores, model,
+                      gate, target_precision, out: Path, timings) -> dict:
+    """Rerank every query's candidates by γ, gate the final pose, write the results."""
+    from .runs import candidate_table
+
+    start = time.perf_counter()
+    table = candidate_table(data, candidates, pv=pv_scores)
+    valid = table.has_pose & (table.features["inliers"] > 0)
+    gamma = model.predict_proba(table.matrix(model.features), valid=valid)
+    chosen_rows = best_per_query(table, np.where(valid, gamma, -np.inf))
+    threshold = _gate_threshold(model, gate, target_precision)
+    per_query = (time.perf_counter() - start) / max(len(candidates), 1)
+    final = {}
+    for row in chosen_rows:
+        query = str(table.query[row])
+        cands = candidates[query]
+        pick = next(c for c in cands if c.rank == table.rank[row]) if valid[row] else None
+        final[query] = {"pose": pick.pose if pick else None,
+                        "gamma": float(gamma[row]) if pick else 0.0,
+                        "accepted": bool(pick is not None and gamma[row] >= threshold),
+                        "rank": int(table.rank[row]) if pick else None}
+    for query in candidates:
+        final.setdefault(query, {"pose": None, "gamma": 0.0, "accepted": False, "rank": None})
+        timings[query]["confidence"] = per_query
+    write_poses(out / "results_all.txt", {q: f["pose"] for q, f in final.items() if f["pose"]})
+    write_poses(out / "results.txt",
+                {q: f["pose"] for q, f in final.items() if f["accepted"]})
+    _write_jsonl(out / "queries.jsonl", table, gamma, final, timings, threshold)
+    accepted = sum(f["accepted"] for f in final.values())
+    logger.info("γ0 = %.3f: accepted %d of %d queries", threshold, accepted, len(final))
+    return final
+
+
+def _gate_threshold(model: ConfidenceModel, gate, target_precision) -> float:
+    if gate is not None:
+        return float(gate)
+    if target_precision is not None:
+        return model.gate_for_precision(target_precision)
+    return DEFAULT_GATE
+
+
+def _write_jsonl(path: Path, table, gamma, final, timings, threshold) -> None:
+    rows_of: dict[str, list[int]] = {}
+    for i, q in enumerate(table.query):
+        rows_of.setdefault(str(q), []).append(i)
+    lines = []
+    for query in sorted(final):
+        f = final[query]
+        cands = [{"db_name": str(table.db_name[i]), "rank": int(table.rank[i]),
+                  "has_pose": bool(table.has_pose[i]),
+                  **{k: float(v[i]) for k, v in table.features.items()},
+                  "gamma": float(gamma[i])} for i in rows_of.get(query, [])]
+        pose = f["pose"]
+        lines.append(json.dumps({
+            "query": query, "chosen_rank": f["rank"], "gamma": f["gamma"],
+            "accepted": f["accepted"], "gamma0": threshold,
+            "qvec": pose.qvec.tolist() if pose else None,
+            "tvec": pose.t.tolist() if pose else None,
+            "candidates": cands, "timing_s": timings.get(query, {})}))
+    atomic_write_text(path, "".join(line + "\n" for line in lines))

@@ -6,8 +6,10 @@ from __future__ import annotations
 import logging
 from pathlib import Path
 
+import numpy as np
+
 from confidence.model import ConfidenceModel
-from confidence.table import extended, split_by_query
+from confidence.table import best_per_query, extended, split_by_query
 
 from .runs import run_table
 
@@ -27,6 +29,7 @@ def main(run: str | Path, out: str | Path, features: str = "full",
     _, table = load_extended(run)
     train, _ = split_by_query(table, test_share, split_seed)
     model = fit_on(table.subset(train), features, threshold)
+    _gate_curve(model, table.subset(train), threshold)
     model.training_ |= {"run": str(Path(run).resolve()), "split_seed": split_seed,
                         "test_share": test_share,
                         "num_queries": int(len(table.subset(train).queries))}
@@ -40,3 +43,11 @@ def main(run: str | Path, out: str | Path, features: str = "full",
 def fit_on(table, features: str | tuple[str, ...], threshold) -> ConfidenceModel:
     model = ConfidenceModel(features)
     return model.fit(table.matrix(model.features), table.labels(*threshold), threshold)
+
+
+def _gate_curve(model: ConfidenceModel, train, threshold) -> None:
+    """Each training query's reranked choice: its γ and whether it is correct."""
+    valid = train.has_pose & (train.features["inliers"] > 0)
+    gamma = model.predict_proba(train.matrix(model.features), valid=valid)
+    rows = best_per_query(train, np.where(valid, gamma, -np.inf))
+    model.set_gate_curve(gamma[rows], train.labels(*threshold)[rows] & valid[rows])
