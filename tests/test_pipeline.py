@@ -1,0 +1,84 @@
+"""The end-to-end pipeline: rerank and gate with a model, parallel and distributed runs."""
+
+from __future__ import annotations
+
+import json
+
+import h5py
+import numpy as np
+import pytest
+
+from localizer.candidate import read_candidates
+from localizer.pose import read_poses
+from pipeline import localize
+from pipeline.cli import main as cli
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tiny_building, tmp_path_factory):
+    run = tmp_path_factory.mktemp("e2e") / "run"
+    localize.main(tiny_building, run)
+    model = run.parent / "model.json"
+    assert cli(["-q", "train", str(run), "--out", str(model)]) == 0
+    return run, model
+
+
+def _candidates(run):
+    with h5py.File(run / "candidates.h5", "r") as h5:
+        return {q: read_candidates(h5, q) for q in h5}
+
+
+def test_model_reranks_and_gates(tiny_building, tiny_run, tmp_path):
+    run, model = tiny_run
+    out = tmp_path / "gated"
+    assert cli(["-q", "localize", str(tiny_building), "--out", str(out), "--model", str(model),
+                "--gate", "0.3"]) == 0
+    lines = [json.loads(line) for line in (out / "queries.jsonl").read_text().splitlines()]
+    assert len(lines) == 16
+    accepted = read_poses(out / "results.txt")
+    every = read_poses(out / "results_all.txt")
+    assert set(accepted) <= set(every)
+    for entry in lines:
+        gammas = [c["gamma"] for c in entry["candidates"]]
+        assert all(0.0 <= g <= 1.0 and np.isfinite(g) for g in gammas)
+        assert entry["accepted"] == (entry["gamma"] >= 0.3 and entry["chosen_rank"] is not None)
+        assert (entry["query"] in accepted) == entry["accepted"]
+        if entry["chosen_rank"] is not None:  # the chosen candidate has the highest γ
+            assert entry["gamma"] == pytest.approx(max(gammas))
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert "confidence" in metrics["accuracy"] and "confidence" in metrics["timing_s_per_query"]
+
+
+def test_gate_arguments_are_checked(tiny_building, tiny_run, tmp_path, capsys):
+    run, model = tiny_run
+    assert cli(["localize", str(tiny_building), "--out", str(tmp_path), "--gate", "0.5"]) == 2
+    assert "need --model" in capsys.readouterr().err
+    assert cli(["localize", str(tiny_building), "--out", str(tmp_path), "--jobs", "0"]) == 2
+
+
+def _same(a, b):
+    assert sorted(a) == sorted(b)
+    for q in a:
+        for x, y in zip(a[q], b[q], strict=True):
+            assert (x.db_name, x.num_matches, x.num_inliers) == (y.db_name, y.num_matches,
+                                                                 y.num_inliers)
+            assert (x.pose is None) == (y.pose is None)
+            if x.pose is not None:
+                np.testing.assert_array_equal(x.pose.matrix, y.pose.matrix)
+
+
+def test_jobs_2_gives_results_identical_to_serial(tiny_building, tiny_run, tmp_path):
+    run, _ = tiny_run
+    localize.main(tiny_building, tmp_path / "par", jobs=2)
+    _same(_candidates(run), _candidates(tmp_path / "par"))
+
+
+def test_dask_local_cluster_gives_results_identical_to_serial(tiny_building, tiny_run,
+                                                              tmp_path):
+    from dask.distributed import LocalCluster
+
+    run, _ = tiny_run
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                      dashboard_address=None) as cluster:
+        localize.main(tiny_building, tmp_path / "dask", dask_scheduler=cluster.scheduler_address)
+    _same(_candidates(run), _candidates(tmp_path / "dask"))
