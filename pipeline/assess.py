@@ -23,6 +23,7 @@ from .train import fit_on
 logger = logging.getLogger("pipeline")
 
 AUC_THRESHOLDS = ((1.5, 10.0), (1.0, 10.0), (0.5, 10.0), (0.25, 10.0))
+ACCURACY_THRESHOLDS = (0.1, 0.25, 0.5, 0.75, 1.0, 1.5, 2.0)  # the paper's Fig. 7, at 10°
 
 
 def _valid(table: CandidateTable) -> np.ndarray:
@@ -124,6 +125,10 @@ def main(run: str | Path, model_path: str | Path, out: str | Path, split: str = 
             full_labels, test_q)
         result["accuracy_test"]["pv"] = {k: pv_acc[k] for k in ("pv", "confidence+pv")}
         result["accuracy_test"].setdefault("oracle", pv_acc["oracle"])
+    result["accuracy_by_threshold"] = {
+        f"{t}m_10deg": accuracy_after_ranking(
+            test_full, _scores(model, test_full), test_full.labels(t, 10.0), test_q)
+        for t in ACCURACY_THRESHOLDS}
     rel = cm.reliability(scores["confidence"], labels)
     result["calibration"] = {"ece": rel["ece"], "brier": rel["brier"]}
     result["gate"] = _gate(model, full, test_full, train_q, threshold, target_precision)
@@ -134,6 +139,12 @@ def main(run: str | Path, model_path: str | Path, out: str | Path, split: str = 
         from . import plots as plot_mod
 
         plot_mod.confidence_report(out, dataset, test, scores, labels, best_rows, rel)
+        plot_mod.accuracy_figure(out / "accuracy_vs_threshold.png",
+                                 result["accuracy_by_threshold"])
+        finals = _chosen(test_full, gamma_of(model, test_full))
+        plot_mod.risk_coverage_figure(
+            out / "risk_coverage.png", gamma_of(model, test_full)[finals],
+            (full_labels & _valid(test_full))[finals])
     return result
 
 

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import os
 import sys
 from pathlib import Path
 
@@ -90,6 +89,18 @@ def _add_confidence(sub) -> None:
     p.add_argument("--target-precision", type=float, default=0.95)
 
 
+def _add_benchmark(sub) -> None:
+    p = sub.add_parser("benchmark", help="the paper's experiments on one dataset")
+    p.add_argument("dataset", type=Path)
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--pv", action="store_true")
+    p.add_argument("--jobs", type=int, default=1)
+    p.add_argument("--format", default=None)
+    p.add_argument("--generalize", nargs=3, action="append", default=None,
+                   metavar=("NAME", "DATASET", "CONF"),
+                   help="also evaluate the trained model on DATASET localized with CONF")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="trustloc", description=__doc__)
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging, tracebacks")
@@ -98,6 +109,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_dataset(sub)
     _add_localize(sub)
     _add_confidence(sub)
+    _add_benchmark(sub)
     _add_demo(sub)
     return parser
 
@@ -132,10 +144,25 @@ def _run(args) -> None:
             raise UsageError(f"--target-precision must be in (0, 1], got {args.target_precision}")
         assess.main(args.run, args.model, args.out, split=args.split,
                     threshold=args.threshold, target_precision=args.target_precision)
+    elif args.command == "benchmark":
+        from . import benchmark
+
+        generalize = [(n, Path(d), c) for n, d, c in (args.generalize or [])]
+        benchmark.main(args.dataset, args.out, pv=args.pv, jobs=args.jobs,
+                       generalize=generalize, format=args.format)
     elif args.command == "demo":
         from . import demo
 
         demo.main(args.out, size=args.size, seed=args.seed)
+
+
+def _silence_progress_bars() -> None:
+    """`-q`: tqdm reads TQDM_DISABLE only when imported, so set the default directly."""
+    from functools import partialmethod
+
+    import tqdm
+
+    tqdm.tqdm.__init__ = partialmethod(tqdm.tqdm.__init__, disable=True)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -143,7 +170,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     level = logging.DEBUG if args.verbose else logging.WARNING if args.quiet else logging.INFO
     if args.quiet:
-        os.environ["TQDM_DISABLE"] = "1"  # tqdm reads it when a bar is created
+        _silence_progress_bars()
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
     logging.getLogger("OpenGL").setLevel(logging.WARNING)
     try:

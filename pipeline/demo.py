@@ -1,14 +1,14 @@
-"""`trustloc demo`: the built-in synthetic default building, end to end as far as the
-pipeline exists: make the building, localize every query (top-10 candidates, InLoc's
-most-inliers choice) and print the accuracy. The confidence and pose-verification stages are
-not built yet, and the demo says so rather than pretending."""
+"""`trustloc demo`: the built-in synthetic default building end to end — make the building,
+localize every query with pose verification, train the confidence model on the training
+split, evaluate it on the held-out split, and print the inlier count against γ, with and
+without PV. The full report (report.md, metrics.json, figures) is written under OUT."""
 
 from __future__ import annotations
 
 import logging
 from pathlib import Path
 
-from . import localize
+from . import benchmark
 from .datasets import load_dataset
 from .synthetic import generate
 
@@ -23,19 +23,35 @@ def main(out: str | Path = "outputs/demo", size: str = "default", seed: int = 0)
     else:
         generate.main(data_dir, size=size, seed=seed, overwrite=True)
     dataset = load_dataset(data_dir)
-    run = out / "run"
-    metrics = localize.main(data_dir, run)
-    print(f"trustloc demo: synthetic {size} building (seed {seed}) in {data_dir}")
+    m = benchmark.main(data_dir, out, pv=True)
+    loc = m["localization"]
+
+    def pct(v):
+        return "   —  " if v is None else f"{100 * v:5.1f}%"
+
+    print(f"\ntrustloc demo: synthetic {size} building (seed {seed}) in {data_dir}")
     print(f"  {len(dataset.database_names())} database images, {len(dataset.query_names())} "
-          f"queries, {len(dataset.unmapped_queries)} of them in the unmapped wing")
-    print("  retrieval recall@1/5/10: " + " / ".join(
-        f"{100 * metrics['retrieval_recall'][k]:.0f}%" for k in ("1", "5", "10")))
-    print(f"  {'accuracy (10°)':16s} {'0.25 m':>7s} {'0.5 m':>7s} {'1.0 m':>7s} {'1.5 m':>7s}")
-    for ranking in ("oracle", "inliers"):
-        row = metrics["accuracy"][ranking]
-        print(f"  {ranking:16s} " + " ".join(f"{100 * v:6.1f}%" for v in row.values()))
-    total = sum(metrics["timing_s_per_query"].values())
-    print(f"  time per query: {1000 * total:.0f} ms")
-    print(f"  candidates, results_inliers.txt and metrics.json are in {run}")
-    print("  (confidence and pose verification are not implemented yet)")
-    return metrics
+          f"queries ({len(dataset.unmapped_queries)} in the unmapped wing); "
+          f"{m['num_test_queries']} held out for testing")
+    at_1m = {k: pct(v["1.0m_10deg"]) for k, v in loc["accuracy"].items()}
+    print(f"  all queries, accuracy at 1 m, 10°: oracle {at_1m['oracle']}, most inliers "
+          f"{at_1m['inliers']}, best PV {at_1m['pv']}")
+    print(f"\n  {'held-out queries':28s} {'inlier count':>12s} {'γ':>8s}")
+    print(f"  {'PR-AUC, extended set':28s} {pct(m['auc']['extended']['inliers']):>12s} "
+          f"{pct(m['auc']['extended']['confidence']):>8s}")
+    print(f"  {'PR-AUC, best candidates':28s} {pct(m['auc']['best']['inliers']):>12s} "
+          f"{pct(m['auc']['best']['confidence']):>8s}")
+    acc = m["accuracy_test"]
+    print(f"  {'accuracy without PV':28s} {pct(acc['no_pv']['inliers']):>12s} "
+          f"{pct(acc['no_pv']['confidence']):>8s}")
+    print(f"  {'accuracy with PV (PV vs γ+PV)':28s} {pct(acc['pv']['pv']):>12s} "
+          f"{pct(acc['pv']['confidence+pv']):>8s}")
+    gate = m["gate"]
+    print(f"  gate at precision {gate['target_precision']}: accepts "
+          f"{pct(gate['accepted_fraction'])} of queries, {pct(gate['precision'])} of them "
+          "correct")
+    total = sum(v for k, v in m["timing_s_per_query"].items() if k != "pv")
+    print(f"  time per query: localization {1000 * total:.0f} ms, PV "
+          f"{1000 * m['timing_s_per_query'].get('pv', 0):.0f} ms")
+    print(f"\n  report: {out / 'report.md'}")
+    return m

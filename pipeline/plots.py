@@ -89,3 +89,29 @@ def confidence_report(out: Path, dataset, test, scores, labels, best_rows, rel) 
         points = test.extra["inliers_query"][row]
         coverage_figure(out / "coverage_example.png", dataset.query_image(query), points,
                         f"{query} ↔ {test.db_name[row]}")
+
+
+def accuracy_figure(path: Path, by_threshold: dict) -> None:
+    """Accuracy against the translation threshold at 10° (the paper's Fig. 7)."""
+    thresholds = [float(k.split("m_")[0]) for k in by_threshold]
+    fig, ax = plt.subplots(figsize=(4.5, 4))
+    for name in ("oracle", "inliers", "confidence"):
+        ax.plot(thresholds, [100 * by_threshold[k][name] for k in by_threshold], marker="o",
+                label=LABELS.get(name, name))
+    ax.set(xlabel="translation threshold (m), 10°", ylabel="accuracy (%)", ylim=(0, 100))
+    ax.legend(loc="lower right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def risk_coverage_figure(path: Path, gamma: np.ndarray, correct: np.ndarray) -> None:
+    """Precision of the accepted final poses against the share accepted, as γ0 falls."""
+    share, precision = cm.risk_coverage(gamma, correct)
+    fig, ax = plt.subplots(figsize=(4.5, 4))
+    ax.plot(share, precision)
+    ax.set(xlabel="share of queries accepted", ylabel="precision of accepted poses",
+           xlim=(0, 1), ylim=(0, 1.02), title="gate: precision vs coverage")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)

@@ -85,6 +85,6 @@ def test_demo_runs_end_to_end_on_tiny(tmp_path, capsys):
 
     metrics = demo.main(tmp_path, size="tiny", seed=7)
     text = capsys.readouterr().out
-    assert "oracle" in text and "inliers" in text and "not implemented yet" in text
-    assert (tmp_path / "run" / "metrics.json").is_file()
-    assert metrics["num_queries"] == 16
+    assert "oracle" in text and "PR-AUC" in text and "accuracy with PV" in text
+    assert (tmp_path / "report.md").is_file() and (tmp_path / "run" / "metrics.json").is_file()
+    assert metrics["localization"]["num_queries"] == 16

@@ -1,0 +1,136 @@
+"""`trustloc benchmark DATASET --out REPORT [--pv]`: the paper's experiments on one dataset.
+
+Localize (with pose verification under --pv), train the confidence model at (1 m, 10°) on
+the training split, evaluate it on the held-out split, and optionally evaluate the same model
+unchanged on other datasets (generalization). Writes REPORT/report.md with the paper's numbers
+beside ours, REPORT/metrics.json (DESIGN.md's keys) and the figures of `trustloc evaluate`.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+
+from localizer.pose import atomic_write_text
+
+from . import assess, localize, train
+
+logger = logging.getLogger("pipeline")
+
+PAPER = {  # Ferranti et al. 2020 on InLoc (DESIGN.md): inliers, ours
+    "auc_extended": (0.698, 0.750), "auc_best": (0.869, 0.912),
+    "auc_by_threshold": {"1.5m_10deg": (0.871, 0.918), "1.0m_10deg": (0.869, 0.911),
+                         "0.5m_10deg": (0.687, 0.768), "0.25m_10deg": (0.518, 0.568)},
+    "ablation": {"full": 0.750, "inliers": 0.698, "inliers+db": 0.694,
+                 "inliers+query": 0.740, "query+db": 0.723},
+    "accuracy_no_pv": (0.495, 0.606), "accuracy_pv": (0.647, 0.667),
+}
+
+
+def main(dataset: str | Path, out: str | Path, pv: bool = False, jobs: int = 1,
+         conf: str = "default", generalize: list[tuple[str, Path, str]] | None = None,
+         format: str | None = None) -> dict:  # noqa: A002
+    """`generalize`: (name, dataset, localizer conf) to evaluate the trained model on."""
+    out = Path(out)
+    run = out / "run"
+    loc = localize.main(dataset, run, conf=conf, pv=pv, jobs=jobs, format=format)
+    model_path = out / "model.json"
+    train.main(run, model_path, features="full")
+    metrics = assess.main(run, model_path, out / "eval")
+    metrics["localization"] = loc
+    metrics["timing_s_per_query"] = loc.get("timing_s_per_query", {})
+    if generalize:
+        metrics["generalization"] = {}
+        for name, other, other_conf in generalize:
+            other_run = out / "generalization" / name / "run"
+            localize.main(other, other_run, conf=other_conf, jobs=jobs)
+            result = assess.main(other_run, model_path, out / "generalization" / name / "eval",
+                                 split="all")
+            metrics["generalization"][name] = {
+                "auc_best": result["auc"]["best"], "auc_extended": result["auc"]["extended"],
+                "accuracy": result["accuracy_test"]["no_pv"]}
+    atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=1))
+    atomic_write_text(out / "report.md", report(metrics, dataset))
+    logger.info("wrote %s", out / "report.md")
+    return metrics
+
+
+def _pct(value) -> str:
+    return "—" if value is None else f"{100 * value:.1f}%"
+
+
+def report(m: dict, dataset) -> str:
+    lines = [f"# trustloc benchmark: {dataset}", "",
+             f"{m['num_test_queries']} held-out queries, {m['num_test_candidates']} candidates "
+             "in their extended set; the model is trained at (1 m, 10°) on the other 75% of "
+             "the queries. The paper's numbers are on InLoc; ours are on this dataset.", "",
+             "## PR-AUC (the paper's Fig. 5, Section 6.1)", "",
+             "| set | paper: inliers | paper: ours | inliers | γ | AP (inliers / γ) |",
+             "| --- | --- | --- | --- | --- | --- |"]
+    for key in ("extended", "best"):
+        p_in, p_ours = PAPER[f"auc_{key}"]
+        auc, ap = m["auc"][key], m["average_precision"][key]
+        lines.append(f"| {key} | {_pct(p_in)} | {_pct(p_ours)} | {_pct(auc['inliers'])} | "
+                     f"{_pct(auc['confidence'])} | {_pct(ap['inliers'])} / "
+                     f"{_pct(ap['confidence'])} |")
+    lines += ["", "## AUC by threshold, best candidates, trained at 1 m (Table II)", "",
+              "| threshold | paper: inliers | paper: ours | inliers | γ |",
+              "| --- | --- | --- | --- | --- |"]
+    for key, (p_in, p_ours) in PAPER["auc_by_threshold"].items():
+        row = m["auc_by_threshold"][key]
+        lines.append(f"| {key} | {_pct(p_in)} | {_pct(p_ours)} | {_pct(row['inliers'])} | "
+                     f"{_pct(row['confidence'])} |")
+    lines += ["", "## Ablation, extended test set (Table III)", "",
+              "| features | paper | ours |", "| --- | --- | --- |"]
+    for key, paper in PAPER["ablation"].items():
+        lines.append(f"| {key} | {_pct(paper)} | {_pct(m['ablation'].get(key))} |")
+    acc = m["accuracy_test"]
+    lines += ["", "## Accuracy at (1 m, 10°) on the held-out queries (Table IV)", "",
+              "| ranking | paper: InLoc | paper: ours | InLoc-style | γ | oracle |",
+              "| --- | --- | --- | --- | --- | --- |"]
+    if "no_pv" in acc:
+        a = acc["no_pv"]
+        lines.append(f"| without PV (inliers vs γ) | {_pct(PAPER['accuracy_no_pv'][0])} | "
+                     f"{_pct(PAPER['accuracy_no_pv'][1])} | {_pct(a['inliers'])} | "
+                     f"{_pct(a['confidence'])} | {_pct(a['oracle'])} |")
+    if "pv" in acc:
+        a = acc["pv"]
+        lines.append(f"| with PV (PV vs γ with PV) | {_pct(PAPER['accuracy_pv'][0])} | "
+                     f"{_pct(PAPER['accuracy_pv'][1])} | {_pct(a['pv'])} | "
+                     f"{_pct(a['confidence+pv'])} | {_pct(acc.get('oracle'))} |")
+    if "pv_feature" in m:
+        lines += ["", "## PV score as a fourth feature (Fig. 6)", "",
+                  "| set | inliers | full | full+pv |", "| --- | --- | --- | --- |"]
+        for key, row in m["pv_feature"].items():
+            lines.append(f"| {key} | {_pct(row['inliers'])} | {_pct(row['full'])} | "
+                         f"{_pct(row['full+pv'])} |")
+    cal, gate = m["calibration"], m["gate"]
+    lines += ["", "## Beyond the paper: calibration and the gate", "",
+              f"Expected calibration error {cal['ece']:.3f}, Brier score {cal['brier']:.3f} "
+              "(reliability.png).", "",
+              f"Gate for a target precision of {gate['target_precision']}: γ0 = "
+              f"{gate['gamma0'] if gate['gamma0'] is None else round(gate['gamma0'], 3)} "
+              f"(chosen on the {gate['chosen_on']} queries); on the held-out queries the "
+              f"accepted poses are {_pct(gate['precision'])} correct and "
+              f"{_pct(gate['accepted_fraction'])} of the queries are accepted; "
+              f"{_pct(gate.get('unmapped_accepted_fraction'))} of the unmapped queries are "
+              "accepted (risk_coverage.png)."]
+    if m.get("generalization"):
+        lines += ["", "## Generalization: the same model, unchanged (Section 6.6)", "",
+                  "| dataset | AUC best: inliers | AUC best: γ | accuracy: inliers | "
+                  "accuracy: γ |", "| --- | --- | --- | --- | --- |"]
+        for name, g in m["generalization"].items():
+            lines.append(f"| {name} | {_pct(g['auc_best']['inliers'])} | "
+                         f"{_pct(g['auc_best']['confidence'])} | "
+                         f"{_pct(g['accuracy']['inliers'])} | "
+                         f"{_pct(g['accuracy']['confidence'])} |")
+    timing = m.get("timing_s_per_query", {})
+    if timing:
+        lines += ["", "## Time per query (the paper: PV 47 s, confidence milliseconds)", "",
+                  "| stage | ms |", "| --- | --- |"]
+        lines += [f"| {k} | {1000 * v:.1f} |" for k, v in timing.items()]
+    lines += ["", "Figures (in eval/): pr_extended.png, pr_best.png, accuracy_vs_threshold.png, "
+              "feature_histograms.png, coverage_example.png, reliability.png, "
+              "risk_coverage.png.", ""]
+    return "\n".join(lines)
