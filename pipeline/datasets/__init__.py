@@ -6,8 +6,9 @@ from pathlib import Path
 
 from .base import Dataset, DatasetError, depth_to_world, read_image
 from .layout import LayoutDataset
+from .sevenscenes import SevenScenes, is_sevenscenes
 
-FORMATS = ("synthetic", "trustloc")
+FORMATS = ("synthetic", "trustloc", "7scenes")
 
 
 def load_dataset(path: str | Path, format: str | None = None) -> Dataset:  # noqa: A002
@@ -17,12 +18,16 @@ def load_dataset(path: str | Path, format: str | None = None) -> Dataset:  # noq
         raise DatasetError(f"{path}: dataset folder does not exist")
     if format is None and (path / "dataset.json").is_file():
         format = "trustloc"  # noqa: A001
+    elif format is None and is_sevenscenes(path):
+        format = "7scenes"  # noqa: A001
     if format in ("synthetic", "trustloc"):
         return LayoutDataset(path)
+    if format == "7scenes":
+        return SevenScenes(path)
     raise DatasetError(
-        f"{path}: cannot tell the dataset format (no dataset.json); "
+        f"{path}: cannot tell the dataset format (no dataset.json, no 7-Scenes split files); "
         f"supported formats: {', '.join(FORMATS)}")
 
 
-__all__ = ["Dataset", "DatasetError", "LayoutDataset", "depth_to_world", "load_dataset",
-           "read_image"]
+__all__ = ["Dataset", "DatasetError", "LayoutDataset", "SevenScenes", "depth_to_world",
+           "load_dataset", "read_image"]
