@@ -51,21 +51,13 @@ class Candidate:
                    group["inliers_points3d"][()])
 
 
-def write_candidates(handle: h5py.File, query: str, candidates: list[Candidate],
-                     timings: dict[str, float]) -> None:
-    """Write one query's candidates; the `complete` flag, set last, marks it finished."""
-    if query in handle:
-        del handle[query]
-    group = handle.create_group(query)
+def write_query(group: h5py.Group, candidates: list[Candidate],
+                timings: dict[str, float]) -> None:
+    """Fill one query's group: a subgroup per candidate, timings as attributes."""
     for candidate in candidates:
         candidate.write(group.create_group(str(candidate.rank)))
     for stage, seconds in timings.items():
         group.attrs[f"time_{stage}"] = seconds
-    group.attrs["complete"] = True
-
-
-def is_complete(handle: h5py.File, query: str) -> bool:
-    return query in handle and bool(handle[query].attrs.get("complete", False))
 
 
 def read_candidates(handle: h5py.File, query: str) -> list[Candidate]:

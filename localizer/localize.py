@@ -1,14 +1,17 @@
 """Localize queries against a database: features → retrieval → matching → 2D–3D → PnP.
 
 Each stage caches its output in HDF5 keyed by image name, as hloc does, and skips work already
-on disk: `features.h5` (keypoints, RootSIFT, and for database images the keypoints' 3D points),
-`retrieval.h5` (codebook and database descriptors), `candidates.h5` (the top-k candidates of
-every finished query). The dataset is any object with the `pipeline.datasets.Dataset` methods.
+on disk: `features/` (database keypoints, RootSIFT and the keypoints' 3D points, in atomic
+shards), `retrieval.h5` (codebook and database descriptors), `candidates.journal/` (one atomic
+shard per finished query) merged into `candidates.h5` at the end of every run.
+The dataset is any object with the `pipeline.datasets.Dataset` methods.
 """
 
 from __future__ import annotations
 
+import functools
 import logging
+import os
 import time
 from pathlib import Path
 
@@ -18,10 +21,11 @@ from tqdm import tqdm
 
 from . import features as features_mod
 from . import retrieval as retrieval_mod
-from .candidate import Candidate, is_complete, write_candidates
+from .candidate import Candidate, write_query
 from .lifting import lift_keypoints
 from .matching import mutual_nn_ratio
 from .pnp import estimate_pose
+from .store import ShardedH5, batches, clean_temporaries, merge, write_shard
 
 logger = logging.getLogger("localizer")
 
@@ -32,50 +36,77 @@ confs = {
              "top_k": 10, "seed": 0},
 }
 
-FEATURES, RETRIEVAL, CANDIDATES = "features.h5", "retrieval.h5", "candidates.h5"
+FEATURES, RETRIEVAL, CANDIDATES = "features", "retrieval.h5", "candidates.h5"
+JOURNAL = "candidates.journal"  # one atomic shard per finished query; candidates.h5 is merged
+MAX_CODEBOOK_SAMPLES = 200_000
 
 
 def _extractor(conf: dict) -> features_mod.SiftExtractor:
     return features_mod.SiftExtractor(**features_mod.confs[conf["features"]])
 
 
-def extract_database(dataset, out: Path, conf: dict) -> None:
-    """Features and 3D points of every database image not yet in features.h5."""
+def _write_db_features(group: h5py.Group, kp, desc, xyz) -> None:
+    group.create_dataset("keypoints", data=kp)
+    group.create_dataset("descriptors", data=desc.astype(np.float16))
+    group.create_dataset("points3d", data=xyz.astype(np.float32))
+
+
+def extract_database(dataset, out: Path, conf: dict, shard_size: int = 16) -> None:
+    """Features and 3D points of every database image not yet in the features store,
+    written in atomic shards (a kill loses at most the shard being computed)."""
     extractor = _extractor(conf)
-    with h5py.File(out / FEATURES, "a") as h5:
-        db = h5.require_group("db")
-        todo = [n for n in dataset.database_names() if n not in db]
-        for name in tqdm(todo, desc="database features", unit="img"):
+    folder = out / FEATURES
+    clean_temporaries(folder)
+    with ShardedH5(folder) as store:
+        todo = [n for n in dataset.database_names() if n not in store]
+    if not todo:
+        return
+    bar = tqdm(total=len(todo), desc="database features", unit="img")
+    for batch in batches(todo, shard_size):
+        items = {}
+        for name in batch:
             kp, desc, _ = extractor(dataset.database_image(name))
             xyz = lift_keypoints(kp, dataset.database_xyz(name))
-            group = db.create_group(name)
-            group.create_dataset("keypoints", data=kp)
-            group.create_dataset("descriptors", data=desc.astype(np.float16))
-            group.create_dataset("points3d", data=xyz.astype(np.float32))
+            items[name] = functools.partial(_write_db_features, kp=kp, desc=desc, xyz=xyz)
+            bar.update()
+        write_shard(folder, items)
+    bar.close()
+
+
+def _sample_size(rconf: dict, num_images: int) -> int:
+    """Descriptors per image for the codebook, capped so the sample stays ~200k rows."""
+    return max(10, min(rconf["sample_per_image"], MAX_CODEBOOK_SAMPLES // max(num_images, 1)))
 
 
 def build_index(dataset, out: Path, conf: dict) -> None:
-    """The VLAD codebook and the database's global descriptors, once per database."""
+    """The VLAD codebook and the database's global descriptors, once per database; written
+    to a temporary file and renamed, so retrieval.h5 is either complete or absent."""
     names = dataset.database_names()
     rconf = retrieval_mod.confs[conf["retrieval"]]
-    with h5py.File(out / RETRIEVAL, "a") as h5:
-        if "names" in h5 and [n.decode() for n in h5["names"][()]] == names:
-            return
-        for key in list(h5):
-            del h5[key]
-        index = retrieval_mod.VladIndex(rconf["num_words"], rconf["pca_dim"], rconf["seed"])
-        rng = np.random.default_rng(rconf["seed"])
-        with h5py.File(out / FEATURES, "r") as feats:
-            samples = []
-            for name in names:
-                desc = feats["db"][name]["descriptors"]
-                take = np.sort(rng.permutation(len(desc))[: rconf["sample_per_image"]])
-                samples.append(np.asarray(desc[()][take], np.float32))
-            index.fit_codebook(np.concatenate(samples))
-            vlads = h5.create_dataset("vlad", shape=(len(names), index.centroids.size),
-                                      dtype=np.float32)
-            for i, name in enumerate(tqdm(names, desc="database VLAD", unit="img")):
-                vlads[i] = index.vlad(feats["db"][name]["descriptors"][()])
+    path = out / RETRIEVAL
+    if path.is_file():
+        try:
+            with h5py.File(path, "r") as h5:
+                if [n.decode() for n in h5["names"][()]] == names:
+                    return
+        except (OSError, KeyError):
+            logger.warning("%s is unreadable: rebuilding it", path)
+    index = retrieval_mod.VladIndex(rconf["num_words"], rconf["pca_dim"], rconf["seed"])
+    rng = np.random.default_rng(rconf["seed"])
+    per_image = _sample_size(rconf, len(names))
+    tmp = out / f".{RETRIEVAL}.tmp"
+    with ShardedH5(out / FEATURES) as feats, h5py.File(tmp, "w") as h5:
+        samples = []
+        for name in names:
+            desc = feats[name]["descriptors"]
+            take = np.sort(rng.permutation(len(desc))[:per_image])
+            samples.append(np.asarray(desc[()][take], np.float32))
+        index.fit_codebook(np.concatenate(samples))
+        del samples
+        vlads = h5.create_dataset("vlad", shape=(len(names), index.centroids.size),
+                                  dtype=np.float32)
+        for i, name in enumerate(tqdm(names, desc="database VLAD", unit="img")):
+            vlads[i] = index.vlad(feats[name]["descriptors"][()])
         index.fit_pca(vlads[()] if rconf["pca_dim"] else None)
         final = h5.create_dataset("descriptors", shape=(len(names),
                                   index.project(vlads[0:1]).shape[1]), dtype=np.float32)
@@ -84,6 +115,7 @@ def build_index(dataset, out: Path, conf: dict) -> None:
         for key, value in index.state().items():
             h5.create_dataset(f"index/{key}", data=value)
         h5.create_dataset("names", data=np.array(names, dtype="S"))
+    os.replace(tmp, path)
 
 
 class _Localizer:
@@ -92,7 +124,7 @@ class _Localizer:
     def __init__(self, dataset, out: Path, conf: dict) -> None:
         self.dataset, self.conf = dataset, conf
         self.extractor = _extractor(conf)
-        self.features = h5py.File(out / FEATURES, "r")
+        self.features = ShardedH5(out / FEATURES)
         self.retrieval = h5py.File(out / RETRIEVAL, "r")
         rconf = retrieval_mod.confs[conf["retrieval"]]
         self.index = retrieval_mod.VladIndex(rconf["num_words"], rconf["pca_dim"]).load_state(
@@ -122,7 +154,7 @@ class _Localizer:
         for rank, (i, score) in enumerate(zip(idx, scores, strict=True)):
             db_name = self.db_names[int(i)]
             t = time.perf_counter()
-            group = self.features["db"][db_name]
+            group = self.features[db_name]
             db_kp, db_xyz = group["keypoints"][()], group["points3d"][()]
             matches = mutual_nn_ratio(desc, group["descriptors"][()].astype(np.float32),
                                       self.conf["ratio"])
@@ -149,10 +181,6 @@ def _localize_batch(dataset, out: Path, conf: dict, queries: list[str]):
         localizer.close()
 
 
-def _batches(queries: list[str], size: int) -> list[list[str]]:
-    return [queries[i:i + size] for i in range(0, len(queries), size)]
-
-
 def _run_batches(dataset, out: Path, conf: dict, todo: list[str], jobs: int,
                  client=None):
     """Yield (query, candidates, timings) as batches finish: serially, with joblib
@@ -161,7 +189,7 @@ def _run_batches(dataset, out: Path, conf: dict, todo: list[str], jobs: int,
         from dask.distributed import as_completed
 
         futures = [client.submit(_localize_batch, dataset, out, conf, b, pure=False)
-                   for b in _batches(todo, 4)]
+                   for b in batches(todo, 4)]
         for future in as_completed(futures):
             yield from future.result()
     elif jobs > 1:
@@ -169,7 +197,7 @@ def _run_batches(dataset, out: Path, conf: dict, todo: list[str], jobs: int,
 
         parallel = Parallel(n_jobs=jobs, backend="loky", return_as="generator_unordered")
         for batch in parallel(delayed(_localize_batch)(dataset, out, conf, b)
-                              for b in _batches(todo, 4)):
+                              for b in batches(todo, 4)):
             yield from batch
     else:
         localizer = _Localizer(dataset, out, conf)
@@ -196,14 +224,17 @@ def main(dataset, out: str | Path, conf: dict | str = "default", top_k: int | No
     extract_database(dataset, out, conf)
     build_index(dataset, out, conf)
     queries = dataset.query_names() if queries is None else queries
-    with h5py.File(out / CANDIDATES, "a") as h5:
-        todo = [q for q in queries if not is_complete(h5, q)]
-        if len(todo) < len(queries):
-            logger.info("%d of %d queries already localized", len(queries) - len(todo),
-                        len(queries))
-        results = _run_batches(dataset, out, conf, todo, jobs, client)
-        for query, candidates, timings in tqdm(results, total=len(todo), desc="localize",
-                                               unit="query"):
-            write_candidates(h5, query, candidates, timings)
-            h5.flush()
+    journal = out / JOURNAL
+    clean_temporaries(journal)
+    with ShardedH5(journal) as done:
+        todo = [q for q in queries if q not in done]
+    if len(todo) < len(queries):
+        logger.info("%d of %d queries already localized", len(queries) - len(todo),
+                    len(queries))
+    results = _run_batches(dataset, out, conf, todo, jobs, client)
+    for query, candidates, timings in tqdm(results, total=len(todo), desc="localize",
+                                           unit="query"):
+        write_shard(journal, {query: functools.partial(write_query, candidates=candidates,
+                                                       timings=timings)})
+    merge(journal, out / CANDIDATES)
     return out / CANDIDATES

@@ -10,7 +10,7 @@ import numpy as np
 from localizer.candidate import Candidate
 from localizer.pose import Pose, is_correct, pose_error, threshold_key
 
-THRESHOLDS = ((0.25, 10.0), (0.5, 10.0), (1.0, 10.0), (1.5, 10.0))
+THRESHOLDS = ((0.05, 5.0), (0.25, 10.0), (0.5, 10.0), (1.0, 10.0), (1.5, 10.0))
 RELEVANT_DB = (3.0, 30.0)
 """A database image is relevant to a query when its camera is within 3 m and 30° of the
 query's: retrieval recall@k is the share of queries with a relevant image in the top k."""

@@ -3,6 +3,7 @@ RUN/pv.h5 keyed by query name (a rerun skips finished queries)."""
 
 from __future__ import annotations
 
+import functools
 import logging
 import time
 from pathlib import Path
@@ -18,6 +19,7 @@ from .render import Renderer
 logger = logging.getLogger("verification")
 
 PV_FILE = "pv.h5"
+PV_JOURNAL = "pv.journal"
 
 
 def check_dense_model(dataset) -> Path:
@@ -30,35 +32,44 @@ def check_dense_model(dataset) -> Path:
     return Path(path)
 
 
+def _write_scores(group, scores, valid, ranks, seconds) -> None:
+    group.create_dataset("score", data=np.asarray(scores, np.float64))
+    group.create_dataset("valid_fraction", data=np.asarray(valid, np.float64))
+    group.create_dataset("rank", data=np.asarray(ranks, np.int64))
+    group.attrs["time_pv"] = seconds
+
+
 def main(dataset, candidates: dict, out: str | Path, conf: str = "default",
          platform: str | None = None) -> Path:
-    """Score `candidates` ({query: [Candidate]}) into out/pv.h5; returns its path."""
+    """Score `candidates` ({query: [Candidate]}) into out/pv.h5; returns its path.
+
+    Each finished query is journalled in an atomic shard (out/pv.journal), so an interrupted
+    run loses no finished query; pv.h5 is merged from the journal at the end.
+    """
+    from localizer.store import ShardedH5, clean_temporaries, merge, write_shard
+
     if conf not in confs:
         raise ValueError(f"unknown PV conf {conf!r}; choose one of {', '.join(confs)}")
-    path = Path(out) / PV_FILE
-    meshes = load_mesh(check_dense_model(dataset))
-    with h5py.File(path, "a") as h5:
-        todo = [q for q in sorted(candidates)
-                if not (q in h5 and h5[q].attrs.get("complete", False))]
-        if not todo:
-            return path
+    out = Path(out)
+    journal = out / PV_JOURNAL
+    clean_temporaries(journal)
+    with ShardedH5(journal) as done:
+        todo = [q for q in sorted(candidates) if q not in done]
+    if todo:
+        meshes = load_mesh(check_dense_model(dataset))
         with Renderer(meshes, platform=platform) as renderer:
             pv = DensePV(renderer, **confs[conf])
             for query in tqdm(todo, desc="pose verification", unit="query"):
                 start = time.perf_counter()
                 image, camera = dataset.query_image(query), dataset.query_camera(query)
                 results = [pv.score(image, camera, c.pose) for c in candidates[query]]
-                if query in h5:
-                    del h5[query]
-                group = h5.create_group(query)
-                group.create_dataset("score", data=np.array([r.score for r in results]))
-                group.create_dataset("valid_fraction",
-                                     data=np.array([r.valid_fraction for r in results]))
-                group.create_dataset("rank", data=np.array([c.rank for c in candidates[query]]))
-                group.attrs["time_pv"] = time.perf_counter() - start
-                group.attrs["complete"] = True
-                h5.flush()
-    return path
+                write_shard(journal, {query: functools.partial(
+                    _write_scores, scores=[r.score for r in results],
+                    valid=[r.valid_fraction for r in results],
+                    ranks=[c.rank for c in candidates[query]],
+                    seconds=time.perf_counter() - start)})
+    merge(journal, out / PV_FILE)
+    return out / PV_FILE
 
 
 def read_scores(path: str | Path, query: str) -> dict[int, float]:

@@ -18,6 +18,7 @@ from __future__ import annotations
 import hashlib
 import logging
 import os
+import warnings
 from functools import cached_property
 from pathlib import Path
 
@@ -66,7 +67,9 @@ def register_depth(depth_mm: np.ndarray) -> np.ndarray:
 def read_pose(path: Path) -> Pose:
     """`frame-XXXXXX.pose.txt` (camera-to-world) → cam_from_world."""
     try:
-        matrix = np.loadtxt(path)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # an empty file: reported below, not warned
+            matrix = np.loadtxt(path, ndmin=2)
     except (OSError, ValueError) as err:
         raise DatasetError(f"{path}: cannot read a 4x4 pose: {err}") from None
     if matrix.shape != (4, 4) or not np.all(np.isfinite(matrix)):

@@ -1,0 +1,168 @@
+"""Faults: runs killed at random moments, fuzzed parsers, degenerate inputs."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from localizer.camera import Camera, CameraError
+from localizer.candidate import read_candidates
+from localizer.pnp import estimate_pose
+from localizer.pose import ResultsFileError, read_poses
+from localizer.store import ShardedH5
+from pipeline import localize
+from pipeline.datasets import DatasetError
+from pipeline.datasets.layout import read_cameras
+from pipeline.datasets.sevenscenes import read_pose
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _kill_and_resume(args: list[str], seed: int, kills: int = 3,
+                     before_final=lambda: None) -> list[str]:
+    """Start the command, SIGKILL it at random moments `kills` times, then let it finish.
+    Returns the log of the final, uninterrupted run."""
+    rng = np.random.default_rng(seed)
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    for _ in range(kills):
+        proc = subprocess.Popen([sys.executable, "-m", "pipeline.cli", *args], cwd=ROOT,
+                                env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                                start_new_session=True)
+        time.sleep(float(rng.uniform(2.0, 7.0)))
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+    before_final()
+    final = subprocess.run([sys.executable, "-m", "pipeline.cli", *args], cwd=ROOT, env=env,
+                           capture_output=True, text=True)
+    assert final.returncode == 0, final.stderr[-2000:]
+    return final.stderr.splitlines()
+
+
+def _same_candidates(a: Path, b: Path) -> None:
+    with h5py.File(a, "r") as ha, h5py.File(b, "r") as hb:
+        assert sorted(ha) == sorted(hb)
+        for q in ha:
+            for x, y in zip(read_candidates(ha, q), read_candidates(hb, q), strict=True):
+                assert (x.db_name, x.num_inliers) == (y.db_name, y.num_inliers)
+                assert (x.pose is None) == (y.pose is None)
+                if x.pose is not None:
+                    np.testing.assert_array_equal(x.pose.matrix, y.pose.matrix)
+
+
+def test_killed_localize_resumes_and_matches_an_uninterrupted_run(tiny_building, tmp_path):
+    reference = tmp_path / "reference"
+    localize.main(tiny_building, reference)
+    run = tmp_path / "killed"
+    finished = {}
+
+    def count_finished():
+        with ShardedH5(run / "candidates.journal") as journal, ShardedH5(
+                run / "features") as features:
+            finished["queries"], finished["images"] = len(journal), len(features)
+
+    log = _kill_and_resume(["localize", str(tiny_building), "--out", str(run)], seed=1,
+                           before_final=count_finished)
+    _same_candidates(reference / "candidates.h5", run / "candidates.h5")
+    assert finished["queries"] + finished["images"] > 0, "no kill landed mid-run"
+    if finished["queries"]:  # the rerun skipped exactly the queries finished before it
+        assert any(f"{finished['queries']} of 16 queries already localized" in line
+                   for line in log), log[-5:]
+    for folder in (run / "features", run / "candidates.journal"):  # every shard is whole
+        with ShardedH5(folder) as store:
+            for name in store.names():
+                assert len(store[name].keys()) >= 0
+        assert not list(folder.glob(".tmp-*"))
+
+
+def test_killed_benchmark_resumes_with_the_same_results(tiny_building, tmp_path):
+    reference = tmp_path / "reference"
+    assert subprocess.run([sys.executable, "-m", "pipeline.cli", "-q", "benchmark",
+                           str(tiny_building), "--out", str(reference)], cwd=ROOT).returncode == 0
+    run = tmp_path / "killed"
+    _kill_and_resume(["-q", "benchmark", str(tiny_building), "--out", str(run)], seed=2,
+                     kills=2)
+    a = json.loads((reference / "metrics.json").read_text())
+    b = json.loads((run / "metrics.json").read_text())
+    for key in ("auc", "average_precision", "ablation", "accuracy_test", "calibration"):
+        assert a[key] == b[key], key
+
+
+text_lines = st.lists(st.text(alphabet=st.characters(blacklist_categories=("Cs",)),
+                              max_size=60), max_size=6)
+
+
+@settings(max_examples=150, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(text_lines)
+def test_results_parser_parses_or_fails_cleanly(tmp_path, lines):
+    path = tmp_path / "results.txt"
+    path.write_text("\n".join(lines), encoding="utf-8")
+    try:
+        poses = read_poses(path)
+    except ResultsFileError as err:
+        assert "results.txt" in str(err)
+    else:
+        for pose in poses.values():
+            assert np.all(np.isfinite(pose.matrix))
+
+
+@settings(max_examples=150, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(text_lines)
+def test_cameras_parser_parses_or_fails_cleanly(tmp_path, lines):
+    path = tmp_path / "cameras.txt"
+    path.write_text("\n".join(lines), encoding="utf-8")
+    try:
+        cameras = read_cameras(path)
+    except DatasetError as err:
+        assert "cameras.txt" in str(err)
+    else:
+        assert all(isinstance(c, Camera) for c in cameras.values())
+
+
+@settings(max_examples=100)
+@given(st.lists(st.one_of(st.text(max_size=8), st.floats(allow_nan=True).map(str),
+                          st.integers(-5, 5000).map(str)), max_size=8))
+def test_camera_tokens_parse_or_fail_cleanly(tokens):
+    try:
+        Camera.from_tokens(tokens)
+    except CameraError:
+        pass
+
+
+@settings(max_examples=100, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(st.lists(st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.just(1.0)),
+                min_size=0, max_size=20))
+def test_sevenscenes_pose_parser_parses_or_fails_cleanly(tmp_path, values):
+    path = tmp_path / "frame-000000.pose.txt"
+    path.write_text(" ".join(map(str, values)))
+    try:
+        pose = read_pose(path)
+    except DatasetError as err:
+        assert "pose.txt" in str(err)
+    else:
+        assert np.all(np.isfinite(pose.matrix))
+
+
+@pytest.mark.parametrize("layout", ["collinear", "one point", "two"])
+def test_degenerate_correspondences_give_no_pose_or_a_finite_one(layout):
+    camera = Camera.pinhole(640, 480, 500.0)
+    if layout == "collinear":
+        points3d = np.column_stack([np.linspace(-1, 1, 20), np.zeros(20), np.full(20, 5.0)])
+    elif layout == "one point":
+        points3d = np.tile([0.1, 0.2, 4.0], (20, 1))
+    else:
+        points3d = np.array([[0.0, 0.0, 4.0], [1.0, 0.0, 4.0]])
+    points2d = camera.project(points3d)
+    result = estimate_pose(points2d, points3d, camera)
+    assert result.pose is None or np.all(np.isfinite(result.pose.matrix))
+    assert result.inlier_mask.shape == (len(points3d),)
