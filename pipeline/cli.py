@@ -68,6 +68,8 @@ def _add_localize(sub) -> None:
     p.add_argument("--jobs", type=int, default=1, help="processes for per-query work")
     p.add_argument("--dask-scheduler", default=None, metavar="ADDR",
                    help="run per-query work on this Dask cluster (shared paths)")
+    p.add_argument("--queries", type=Path, default=None, metavar="DIR",
+                   help="localize the images of DIR instead of the dataset's queries")
 
 
 def _add_confidence(sub) -> None:
@@ -131,7 +133,7 @@ def _run(args) -> None:
                       format=args.format, pv=args.pv, pv_conf=args.pv_conf,
                       model=args.model, gate=args.gate,
                       target_precision=args.target_precision, jobs=args.jobs,
-                      dask_scheduler=args.dask_scheduler)
+                      dask_scheduler=args.dask_scheduler, queries=args.queries)
     elif args.command == "train":
         from . import train
 

@@ -24,6 +24,7 @@ from localizer.pose import atomic_write_text, write_poses
 from verification import verify
 
 from .datasets import load_dataset
+from .datasets.queryfolder import QueryFolder
 from .evaluate import accuracy, localization_metrics, median_error, pick_by_inliers, pick_by_score
 
 logger = logging.getLogger("pipeline")
@@ -50,11 +51,14 @@ def main(dataset: str | Path, out: str | Path, top_k: int = 10, conf: str = "def
          format: str | None = None, pv: bool = False,  # noqa: A002
          pv_conf: str = "default", model: str | Path | None = None,
          gate: float | None = None, target_precision: float | None = None,
-         jobs: int = 1, dask_scheduler: str | None = None) -> dict:
-    """Localize all queries of `dataset` into `out`; returns the metrics (empty without
-    ground truth)."""
+         jobs: int = 1, dask_scheduler: str | None = None,
+         queries: str | Path | None = None) -> dict:
+    """Localize all queries of `dataset` (or the images of the folder `queries`) into `out`;
+    returns the metrics (empty without ground truth)."""
     confidence_model = _check_arguments(conf, model, pv, gate, target_precision)
     data = load_dataset(dataset, format)
+    if queries is not None:
+        data = QueryFolder(data, queries)
     if pv:
         verify.check_dense_model(data)  # fail before any work
     out = Path(out)
@@ -66,7 +70,8 @@ def main(dataset: str | Path, out: str | Path, top_k: int = 10, conf: str = "def
         if client is not None:
             client.close()
     run_info = {"dataset": str(Path(dataset).resolve()), "format": format, "conf": conf,
-                "top_k": top_k, "pv": pv}
+                "top_k": top_k, "pv": pv,
+                "queries": str(Path(queries).resolve()) if queries is not None else None}
     atomic_write_text(out / RUN_INFO, json.dumps(run_info, indent=1))
     names = data.query_names()
     with h5py.File(path, "r") as h5:

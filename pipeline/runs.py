@@ -29,7 +29,12 @@ def open_run(run: str | Path) -> tuple[Dataset, dict]:
     if not info_path.is_file():
         raise RunError(f"{info_path}: missing; {run} is not a finished `trustloc localize` run")
     info = json.loads(info_path.read_text())
-    return load_dataset(info["dataset"], info.get("format")), info
+    dataset = load_dataset(info["dataset"], info.get("format"))
+    if info.get("queries"):
+        from .datasets.queryfolder import QueryFolder
+
+        dataset = QueryFolder(dataset, info["queries"])
+    return dataset, info
 
 
 def read_run_candidates(run: str | Path, queries: list[str]) -> dict[str, list[Candidate]]:

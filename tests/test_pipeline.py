@@ -12,6 +12,7 @@ from localizer.candidate import read_candidates
 from localizer.pose import read_poses
 from pipeline import localize
 from pipeline.cli import main as cli
+from pipeline.datasets import DatasetError
 
 
 @pytest.fixture(scope="module")
@@ -82,3 +83,34 @@ def test_dask_local_cluster_gives_results_identical_to_serial(tiny_building, tin
                       dashboard_address=None) as cluster:
         localize.main(tiny_building, tmp_path / "dask", dask_scheduler=cluster.scheduler_address)
     _same(_candidates(run), _candidates(tmp_path / "dask"))
+
+
+def test_a_folder_of_query_images_without_ground_truth(tiny_building, tiny_dataset, tiny_run,
+                                                       tmp_path, caplog):
+    import shutil
+
+    from PIL import Image
+
+    run, model = tiny_run
+    folder = tmp_path / "photos"
+    folder.mkdir()
+    names = tiny_dataset.query_names()[:2]
+    for name in names:
+        shutil.copy(tiny_building / "queries" / "images" / name, folder / name)
+    camera = tiny_dataset.query_camera(names[0])
+    (folder / "queries_with_intrinsics.txt").write_text(camera.to_line(names[0]) + "\n")
+    # the second image has only an EXIF focal length (35 mm equivalent)
+    image = Image.open(folder / names[1])
+    exif = image.getexif()
+    exif.get_ifd(0x8769)[41989] = 30
+    image.save(folder / names[1], exif=exif)
+    out = tmp_path / "out"
+    assert cli(["localize", str(tiny_building), "--out", str(out), "--queries", str(folder),
+                "--model", str(model)]) == 0
+    assert "EXIF focal length" in caplog.text
+    assert not (out / "metrics.json").exists()  # no ground truth, no metrics
+    lines = [json.loads(line) for line in (out / "queries.jsonl").read_text().splitlines()]
+    assert [entry["query"] for entry in lines] == sorted(names)
+    Image.new("RGB", (32, 24)).save(folder / "extra.png")  # no intrinsics, no EXIF
+    with pytest.raises(DatasetError, match="extra.png: no intrinsics"):
+        localize.main(tiny_building, tmp_path / "o2", queries=folder)

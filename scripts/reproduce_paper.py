@@ -1,0 +1,60 @@
+"""Reproduce the paper's experiments on the synthetic `large` building, as one command:
+
+    python scripts/reproduce_paper.py [--out outputs/paper] [--jobs 2] [--no-pv]
+
+It makes the building (seed 0), runs `trustloc benchmark` on it with pose verification, and
+evaluates the trained model unchanged (Section 6.6) on a building of another seed, on the
+same building localized with a second localizer configuration (1k keypoints), and on the real
+7-Scenes frames (the dev-hard split) when ../shared/data holds them. The report is
+OUT/report.md, with OUT/metrics.json and the figures in OUT/eval/.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+SEVEN_SCENES = ROOT.parent / "shared" / "data" / "7scenes_redkitchen_0-499"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--out", type=Path, default=Path("outputs/paper"))
+    parser.add_argument("--size", default="large")
+    parser.add_argument("--jobs", type=int, default=1)
+    parser.add_argument("--no-pv", action="store_true")
+    args = parser.parse_args()
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    from pipeline import benchmark
+    from pipeline.synthetic import generate
+
+    def building(seed: int) -> Path:
+        path = args.out / f"synthetic_{args.size}_seed{seed}"
+        if not (path / "dataset.json").is_file():
+            generate.main(path, size=args.size, seed=seed, overwrite=True)
+        return path
+
+    main_building = building(0)
+    generalize = [("seed1", building(1), "default"),
+                  ("fast-localizer", main_building, "fast")]
+    if SEVEN_SCENES.is_dir():
+        import importlib.util
+
+        spec = importlib.util.spec_from_file_location(
+            "make_7scenes_split", ROOT / "scripts" / "make_7scenes_split.py")
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+        split = module.main(SEVEN_SCENES, args.out / "7scenes_dev-hard", "dev-hard", 1, 2)
+        generalize.append(("7scenes-redkitchen", split, "default"))
+    benchmark.main(main_building, args.out, pv=not args.no_pv, jobs=args.jobs,
+                   generalize=generalize)
+    print(f"report: {args.out / 'report.md'}")
+
+
+if __name__ == "__main__":
+    main()
