@@ -23,8 +23,8 @@ def lift_keypoints(keypoints: np.ndarray, xyz: np.ndarray, max_spread: float = 0
     p00, p01 = xyz[y0, x0], xyz[y0, x0 + 1]
     p10, p11 = xyz[y0 + 1, x0], xyz[y0 + 1, x0 + 1]
     corners = np.stack([p00, p01, p10, p11], axis=1)  # N×4×3
-    spread = np.nanmax(corners, axis=1) - np.nanmin(corners, axis=1) if len(kp) else np.zeros(
-        (0, 3))
+    # fmax/fmin skip NaN without warning; `agree` below rejects any NaN corner anyway
+    spread = np.fmax.reduce(corners, axis=1) - np.fmin.reduce(corners, axis=1)
     agree = np.all(np.isfinite(corners), axis=(1, 2))
     with np.errstate(invalid="ignore"):
         agree &= np.all(spread <= max_spread, axis=1)
