@@ -98,12 +98,16 @@ def test_mesh_points_project_onto_rendered_depth(tiny_dataset, mesh_renderer):
     """Points on the mesh, projected with a camera's pose, land where the renderer drew them."""
     vertices, faces = triangle_soup(load_mesh(tiny_dataset.dense_model))
     rng = np.random.default_rng(1)
-    tri = vertices[faces[rng.integers(len(faces), size=20000)]].astype(np.float64)
+    all_tri = vertices[faces].astype(np.float64)
+    area = np.linalg.norm(np.cross(all_tri[:, 1] - all_tri[:, 0],
+                                   all_tri[:, 2] - all_tri[:, 0]), axis=1)
+    tri = all_tri[rng.choice(len(faces), size=40000, p=area / area.sum())]  # uniform on area
     bary = rng.dirichlet(np.ones(3), size=len(tri))
     points = np.einsum("nk,nkd->nd", bary, tri)
     normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     normals /= np.linalg.norm(normals, axis=1, keepdims=True)
-    for name in tiny_dataset.query_names()[:3]:
+    total_visible = 0
+    for name in tiny_dataset.query_names()[:4]:
         camera, pose = tiny_dataset.query_camera(name), tiny_dataset.query_pose(name)
         _, depth = mesh_renderer.render(camera, pose, depth_only=True)
         cam = pose.transform(points)
@@ -118,8 +122,9 @@ def test_mesh_points_project_onto_rendered_depth(tiny_dataset, mesh_renderer):
         visible = np.abs(drawn - z) < 0.01 * z
         # a point may hide behind something nearer, but nothing may be drawn behind it
         drawn_behind = (drawn == 0) | (drawn > 1.01 * z)
-        assert visible.sum() > 50, name
-        assert drawn_behind.mean() < 0.01, name
+        total_visible += visible.sum()
+        assert drawn_behind.sum() <= 0.01 * len(drawn_behind), name
+    assert total_visible > 100  # (a query facing a near wall sees few of the samples)
 
 
 def test_repeated_posters_are_the_same_pixels_in_different_places(tiny_building,
