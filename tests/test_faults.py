@@ -102,31 +102,25 @@ text_lines = st.lists(st.text(alphabet=st.characters(blacklist_categories=("Cs",
                               max_size=60), max_size=6)
 
 
-@settings(max_examples=150, suppress_health_check=[HealthCheck.function_scoped_fixture])
-@given(text_lines)
-def test_results_parser_parses_or_fails_cleanly(tmp_path, lines):
-    path = tmp_path / "results.txt"
-    path.write_text("\n".join(lines), encoding="utf-8")
-    try:
-        poses = read_poses(path)
-    except ResultsFileError as err:
-        assert "results.txt" in str(err)
-    else:
-        for pose in poses.values():
-            assert np.all(np.isfinite(pose.matrix))
+PARSERS = {"results.txt": (read_poses, ResultsFileError),
+           "cameras.txt": (read_cameras, DatasetError)}
 
 
+@pytest.mark.parametrize("filename", sorted(PARSERS))
 @settings(max_examples=150, suppress_health_check=[HealthCheck.function_scoped_fixture])
-@given(text_lines)
-def test_cameras_parser_parses_or_fails_cleanly(tmp_path, lines):
-    path = tmp_path / "cameras.txt"
+@given(lines=text_lines)
+def test_text_parsers_parse_or_fail_cleanly(tmp_path, filename, lines):
+    """Fuzzed lines: a clean parse (finite poses, valid cameras) or an error naming the file."""
+    parse, error = PARSERS[filename]
+    path = tmp_path / filename
     path.write_text("\n".join(lines), encoding="utf-8")
     try:
-        cameras = read_cameras(path)
-    except DatasetError as err:
-        assert "cameras.txt" in str(err)
+        parsed = parse(path)
+    except error as err:
+        assert filename in str(err)
     else:
-        assert all(isinstance(c, Camera) for c in cameras.values())
+        for value in parsed.values():
+            assert isinstance(value, Camera) or np.all(np.isfinite(value.matrix))
 
 
 @settings(max_examples=100)

@@ -19,29 +19,16 @@ from localizer.matching import mutual_nn_ratio
 from localizer.pnp import estimate_pose
 from localizer.pose import Pose, pose_error
 from localizer.retrieval import top_k
-from pipeline.datasets import Dataset, DatasetError
+from pipeline.datasets import DatasetError
+from pipeline.datasets.base import MapWithQueries
 
 
-class WithQueries(Dataset):
+class WithQueries(MapWithQueries):
     """The tiny building's database with queries made by the test."""
 
     def __init__(self, base, queries: dict[str, tuple[np.ndarray, Camera, Pose | None]]):
-        self.base, self.queries, self.root = base, queries, base.root
-
-    def database_names(self):
-        return self.base.database_names()
-
-    def database_camera(self, name):
-        return self.base.database_camera(name)
-
-    def database_pose(self, name):
-        return self.base.database_pose(name)
-
-    def database_image(self, name):
-        return self.base.database_image(name)
-
-    def database_xyz(self, name):
-        return self.base.database_xyz(name)
+        super().__init__(base)
+        self.queries = queries
 
     def query_names(self):
         return sorted(self.queries)

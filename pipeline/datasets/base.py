@@ -88,3 +88,30 @@ class Dataset(ABC):
     def unmapped_queries(self) -> frozenset[str]:
         """Queries known to be taken where the map has no images (may be empty)."""
         return frozenset()
+
+
+class MapWithQueries(Dataset):
+    """Another dataset's map (database and dense model) with queries supplied by a subclass."""
+
+    def __init__(self, map_dataset: Dataset) -> None:
+        self.map = map_dataset
+        self.root = map_dataset.root
+
+    def database_names(self) -> list[str]:
+        return self.map.database_names()
+
+    def database_camera(self, name: str) -> Camera:
+        return self.map.database_camera(name)
+
+    def database_pose(self, name: str) -> Pose:
+        return self.map.database_pose(name)
+
+    def database_image(self, name: str) -> np.ndarray:
+        return self.map.database_image(name)
+
+    def database_xyz(self, name: str) -> np.ndarray:
+        return self.map.database_xyz(name)
+
+    @property
+    def dense_model(self) -> Path | None:
+        return self.map.dense_model

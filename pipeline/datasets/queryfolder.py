@@ -15,7 +15,7 @@ from PIL import Image
 
 from localizer.camera import Camera
 
-from .base import Dataset, DatasetError, read_image
+from .base import Dataset, DatasetError, MapWithQueries, read_image
 from .layout import read_cameras
 
 logger = logging.getLogger("pipeline")
@@ -40,12 +40,12 @@ def exif_camera(path: Path) -> Camera | None:
     return Camera("SIMPLE_PINHOLE", width, height, (focal, width / 2, height / 2))
 
 
-class QueryFolder(Dataset):
+class QueryFolder(MapWithQueries):
     """`map`'s database with the images of `folder` as queries."""
 
     def __init__(self, map_dataset: Dataset, folder: str | Path) -> None:
-        self.map, self.folder = map_dataset, Path(folder)
-        self.root = self.map.root
+        super().__init__(map_dataset)
+        self.folder = Path(folder)
         self.name = f"{self.map.name}+{self.folder.name}"
         if not self.folder.is_dir():
             raise DatasetError(f"{self.folder}: query folder does not exist")
@@ -72,25 +72,6 @@ class QueryFolder(Dataset):
                            + (" ..." if len(fallback) > 5 else ""))
         self.exif_fallback = fallback
         self._names = images
-
-    def database_names(self):
-        return self.map.database_names()
-
-    def database_camera(self, name):
-        return self.map.database_camera(name)
-
-    def database_pose(self, name):
-        return self.map.database_pose(name)
-
-    def database_image(self, name):
-        return self.map.database_image(name)
-
-    def database_xyz(self, name):
-        return self.map.database_xyz(name)
-
-    @property
-    def dense_model(self):
-        return self.map.dense_model
 
     def query_names(self) -> list[str]:
         return list(self._names)
