@@ -202,7 +202,7 @@ def test_chunked_top_k_equals_a_full_sort(seed, n, chunk):
     full = db @ q
     expected = np.lexsort((np.arange(n), -full))[:5]
     np.testing.assert_array_equal(idx, expected)
-    np.testing.assert_allclose(scores, full[expected], rtol=1e-6)
+    np.testing.assert_allclose(scores, full[expected], rtol=1e-5, atol=1e-6)  # BLAS blocking
 
 
 @settings(max_examples=50, deadline=None)
