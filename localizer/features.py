@@ -41,23 +41,3 @@ class SiftExtractor:
         response = np.array([k.response for k in keypoints], dtype=np.float32)
         order = np.argsort(-response, kind="stable")[: self.max_keypoints]
         return xy[order], root_sift(descriptors[order]), response[order]
-
-
-def dense_root_sift(image: np.ndarray, step: int = 8,
-                    sizes: tuple[int, ...] = (12, 24)) -> np.ndarray:
-    """RootSIFT on a regular grid at several scales (DenseVLAD's descriptors)."""
-    gray = to_gray(image)
-    h, w = gray.shape
-    sift = cv2.SIFT_create()
-    out = []
-    for size in sizes:
-        margin = size // 2
-        keypoints = [cv2.KeyPoint(float(x), float(y), float(size))
-                     for y in range(margin, h - margin, step)
-                     for x in range(margin, w - margin, step)]
-        _, descriptors = sift.compute(gray, keypoints)
-        if descriptors is not None:
-            out.append(descriptors)
-    if not out:
-        return np.zeros((0, 128), np.float32)
-    return root_sift(np.concatenate(out))

@@ -141,6 +141,8 @@ def main(run: str | Path, model_path: str | Path, out: str | Path, split: str = 
         plot_mod.confidence_report(out, dataset, test, scores, labels, best_rows, rel)
         plot_mod.accuracy_figure(out / "accuracy_vs_threshold.png",
                                  result["accuracy_by_threshold"])
+        if "pv_feature" in result:
+            plot_mod.pv_feature_figure(out / "pv_feature.png", result["pv_feature"])
         finals = _chosen(test_full, gamma_of(model, test_full))
         plot_mod.risk_coverage_figure(
             out / "risk_coverage.png", gamma_of(model, test_full)[finals],

@@ -132,5 +132,6 @@ def report(m: dict, dataset) -> str:
         lines += [f"| {k} | {1000 * v:.1f} |" for k, v in timing.items()]
     lines += ["", "Figures (in eval/): pr_extended.png, pr_best.png, accuracy_vs_threshold.png, "
               "feature_histograms.png, coverage_example.png, reliability.png, "
-              "risk_coverage.png.", ""]
+              "risk_coverage.png" + (", pv_feature.png" if "pv_feature" in m else "") + ".",
+              ""]
     return "\n".join(lines)

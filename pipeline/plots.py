@@ -115,3 +115,20 @@ def risk_coverage_figure(path: Path, gamma: np.ndarray, correct: np.ndarray) -> 
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
+
+
+def pv_feature_figure(path: Path, pv_feature: dict) -> None:
+    """PR-AUC with and without the PV score as a fourth feature (the paper's Fig. 6)."""
+    sets = list(pv_feature)
+    models = ["inliers", "full", "full+pv"]
+    fig, ax = plt.subplots(figsize=(5, 3.6))
+    width = 0.25
+    for k, model in enumerate(models):
+        values = [100 * (pv_feature[s][model] or 0.0) for s in sets]
+        ax.bar(np.arange(len(sets)) + (k - 1) * width, values, width, label=model)
+    ax.set_xticks(np.arange(len(sets)), sets)
+    ax.set(ylabel="PR-AUC (%)", ylim=(0, 100), title="PV score as a feature")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)

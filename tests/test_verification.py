@@ -90,3 +90,11 @@ def test_localize_with_pv_writes_pv_results(tiny_building, tmp_path):
     assert "pv" in metrics["accuracy"] and "pv" in metrics["timing_s_per_query"]
     assert metrics["accuracy"]["oracle"]["1.0m_10deg"] >= metrics["accuracy"]["pv"]["1.0m_10deg"]
     assert (run / "results_pv.txt").read_text().strip()
+    model = tmp_path / "model.json"
+    assert cli(["-q", "train", str(run), "--out", str(model), "--features", "full+pv"]) == 0
+    assert cli(["-q", "evaluate", str(run), "--model", str(model), "--out",
+                str(tmp_path / "eval")]) == 0
+    evaluation = json.loads((tmp_path / "eval" / "metrics.json").read_text())
+    assert set(evaluation["pv_feature"]["extended"]) == {"inliers", "full", "full+pv"}
+    assert set(evaluation["accuracy_test"]["pv"]) == {"pv", "confidence+pv"}
+    assert (tmp_path / "eval" / "pv_feature.png").stat().st_size > 1000
