@@ -4,6 +4,12 @@ keypoints, is the baseline). Each conf runs in its own process so peak memory is
 Prints a table and writes JSON.
 
     python scripts/bench_localize.py [--dataset DIR | --size small] [--queries 40]
+    python scripts/bench_localize.py --scale 500 1000 2000 5000
+
+`--scale` measures the retrieval index alone against the database size: a features store of
+N images (1024 random unit RootSIFT-like descriptors each: the index's cost does not depend
+on what the descriptors show) is indexed in a fresh process, and its peak memory and time are
+reported beside the size of all the descriptors, which the index never holds at once.
 """
 
 from __future__ import annotations
@@ -46,6 +52,64 @@ print(json.dumps({"database_images": len(dataset.database_names()),
 """
 
 
+SCALE_CHILD = """
+import json, resource, sys, time
+from pathlib import Path
+from localizer import localize
+
+class Names:  # build_index needs only the database's names
+    def __init__(self, names):
+        self._names = names
+    def database_names(self):
+        return self._names
+
+out, n = Path(sys.argv[1]), int(sys.argv[2])
+start = time.perf_counter()
+localize.build_index(Names([f"img{i:05d}" for i in range(n)]), out, localize.confs["default"])
+print(json.dumps({"seconds": time.perf_counter() - start,
+                  "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
+"""
+
+
+def make_store(folder: Path, n: int, per_image: int = 1024, seed: int = 0) -> None:
+    import numpy as np
+
+    from localizer.store import ShardedH5, write_shard
+
+    rng = np.random.default_rng(seed)
+    with ShardedH5(folder) as store:
+        start = len(store)
+    for first in range(start, n, 64):
+        items = {}
+        for i in range(first, min(first + 64, n)):
+            desc = np.abs(rng.normal(size=(per_image, 128))).astype(np.float32)
+            desc /= np.linalg.norm(desc, axis=1, keepdims=True)
+
+            def fill(group, desc=desc):
+                group.create_dataset("descriptors", data=desc.astype(np.float16))
+            items[f"img{i:05d}"] = fill
+        write_shard(folder, items)
+
+
+def scale(sizes: list[int]) -> dict:
+    results = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for n in sorted(sizes):
+            make_store(Path(tmp) / "features", n)
+            (Path(tmp) / "retrieval.h5").unlink(missing_ok=True)
+            child = subprocess.run([sys.executable, "-c", SCALE_CHILD, tmp, str(n)],
+                                   capture_output=True, text=True, cwd=ROOT)
+            if child.returncode != 0:
+                raise RuntimeError(child.stderr.strip().splitlines()[-1])
+            r = json.loads(child.stdout.strip().splitlines()[-1])
+            r["all_descriptors_mb"] = n * 1024 * 128 * 4 / 2**20
+            results[n] = r
+    print(f"{'images':>7s} {'index s':>8s} {'peak MB':>8s} {'all descriptors MB':>19s}")
+    for n, r in results.items():
+        print(f"{n:7d} {r['seconds']:8.1f} {r['peak_rss_mb']:8.0f} {r['all_descriptors_mb']:19.0f}")
+    return results
+
+
 def run_conf(dataset: Path, conf: str, queries: int) -> dict:
     with tempfile.TemporaryDirectory() as out:
         result = subprocess.run([sys.executable, "-c", CHILD, str(dataset), out, conf,
@@ -62,7 +126,13 @@ def main() -> None:
     parser.add_argument("--queries", type=int, default=40)
     parser.add_argument("--confs", nargs="*", default=["fast", "default"])
     parser.add_argument("--out", type=Path, default=Path("bench_localize.json"))
+    parser.add_argument("--scale", type=int, nargs="*", default=None,
+                        help="database sizes for the index memory benchmark")
     args = parser.parse_args()
+    if args.scale:
+        args.out.write_text(json.dumps({"scale": scale(args.scale)}, indent=1))
+        print(f"wrote {args.out}")
+        return
     with tempfile.TemporaryDirectory() as tmp:
         dataset = args.dataset
         if dataset is None:
