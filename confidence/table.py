@@ -60,15 +60,20 @@ def extended(table: CandidateTable) -> CandidateTable:
     return table.subset(table.num_correspondences >= MIN_CORRESPONDENCES)
 
 
-def split_by_query(table: CandidateTable, test_share: float = 0.25,
-                   seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
-    """Boolean train/test masks; all candidates of one query fall on the same side."""
-    queries = np.unique(table.query)  # sorted, so the split depends only on names and seed
-    rng = np.random.default_rng(seed)
-    shuffled = queries[rng.permutation(len(queries))]
-    num_test = int(round(test_share * len(queries)))
-    test_queries = set(shuffled[:num_test].tolist())
-    test = np.array([q in test_queries for q in table.query], dtype=bool)
+def test_queries(queries, test_share: float = 0.25, seed: int = 0) -> set[str]:
+    """The held-out share of `queries` (names), drawn with `seed` from their sorted list, so
+    the split depends only on the names and the seed — not on how localization went."""
+    names = np.unique(np.asarray(list(queries), dtype=str))
+    shuffled = names[np.random.default_rng(seed).permutation(len(names))]
+    return set(shuffled[: int(round(test_share * len(names)))].tolist())
+
+
+def split_by_query(table: CandidateTable, test_share: float = 0.25, seed: int = 0,
+                   queries=None) -> tuple[np.ndarray, np.ndarray]:
+    """Boolean train/test masks; all candidates of one query fall on the same side. The split
+    is drawn over `queries` (default: the table's own queries)."""
+    held_out = test_queries(table.queries if queries is None else queries, test_share, seed)
+    test = np.array([q in held_out for q in table.query], dtype=bool)
     return ~test, test
 
 

@@ -14,7 +14,7 @@ import numpy as np
 from confidence import metrics as cm
 from confidence.features import FEATURE_SETS
 from confidence.model import ConfidenceModel
-from confidence.table import CandidateTable, best_per_query, extended, split_by_query
+from confidence.table import CandidateTable, best_per_query, extended, test_queries
 from localizer.pose import atomic_write_text, threshold_key
 
 from .runs import run_table
@@ -73,7 +73,8 @@ def main(run: str | Path, model_path: str | Path, out: str | Path, split: str = 
     share = float(model.training_.get("test_share", 0.25))
     ext = extended(full)
     if split == "test":
-        train_q = set(ext.query[split_by_query(ext, share, seed)[0]])
+        held_out = test_queries(dataset.query_names(), share, seed)
+        train_q = set(dataset.query_names()) - held_out
     else:
         train_q = set()
     test_q = np.array(sorted(set(full.query) - train_q))

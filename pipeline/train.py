@@ -26,8 +26,8 @@ def load_extended(run: str | Path):
 def main(run: str | Path, out: str | Path, features: str = "full",
          threshold: tuple[float, float] = (1.0, 10.0), split_seed: int = 0,
          test_share: float = 0.25) -> ConfidenceModel:
-    _, table = load_extended(run)
-    train, _ = split_by_query(table, test_share, split_seed)
+    dataset, table = load_extended(run)
+    train, _ = split_by_query(table, test_share, split_seed, queries=dataset.query_names())
     model = fit_on(table.subset(train), features, threshold)
     _gate_curve(model, table.subset(train), threshold)
     model.training_ |= {"run": str(Path(run).resolve()), "split_seed": split_seed,
