@@ -113,13 +113,10 @@ def _dask_client(address: str | None):
 
 
 def _verify(data, candidates, out, pv_conf, timings) -> dict[str, dict[int, float]]:
-    pv_path = verify.main(data, candidates, out, conf=pv_conf)
-    scores = {}
-    with h5py.File(pv_path, "r") as h5:
-        for q in candidates:
-            scores[q] = dict(zip(h5[q]["rank"][()].tolist(), h5[q]["score"][()].tolist(),
-                                 strict=True))
-            timings[q]["pv"] = float(h5[q].attrs["time_pv"])
+    scores, seconds = verify.read_scores(verify.main(data, candidates, out, conf=pv_conf),
+                                         list(candidates))
+    for q, t in seconds.items():
+        timings[q]["pv"] = t
     write_poses(out / "results_pv.txt",
                 {q: c.pose for q in candidates if (c := pick_by_score(candidates[q], scores[q]))})
     return scores

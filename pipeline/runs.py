@@ -13,7 +13,7 @@ from confidence.table import CandidateTable
 from localizer.candidate import Candidate, read_candidates
 from localizer.localize import CANDIDATES
 from localizer.pose import pose_error
-from verification.verify import PV_FILE
+from verification.verify import PV_FILE, read_scores
 
 from .datasets import Dataset, DatasetError, load_dataset
 from .localize import RUN_INFO
@@ -52,13 +52,8 @@ def read_run_candidates(run: str | Path, queries: list[str]) -> dict[str, list[C
 def pv_scores(run: str | Path, queries) -> dict[str, dict[int, float]] | None:
     """rank → PV score per query when the run was verified (RUN/pv.h5), else None."""
     path = Path(run) / PV_FILE
-    if not path.is_file():
-        return None
-    with h5py.File(path, "r") as h5:
-        if not all(q in h5 for q in queries):
-            return None
-        return {q: dict(zip(h5[q]["rank"][()].tolist(), h5[q]["score"][()].tolist(),
-                            strict=True)) for q in queries}
+    found = read_scores(path, queries) if path.is_file() else None
+    return found[0] if found else None
 
 
 def run_table(run: str | Path) -> tuple[Dataset, CandidateTable]:

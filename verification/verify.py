@@ -72,8 +72,12 @@ def main(dataset, candidates: dict, out: str | Path, conf: str = "default",
     return out / PV_FILE
 
 
-def read_scores(path: str | Path, query: str) -> dict[int, float]:
-    """rank → PV score of one query's candidates."""
+def read_scores(path: str | Path, queries) -> tuple[dict[str, dict[int, float]],
+                                                   dict[str, float]] | None:
+    """Per query, rank → PV score, and the seconds PV took; None if a query is missing."""
     with h5py.File(path, "r") as h5:
-        group = h5[query]
-        return dict(zip(group["rank"][()].tolist(), group["score"][()].tolist(), strict=True))
+        if not all(q in h5 for q in queries):
+            return None
+        scores = {q: dict(zip(h5[q]["rank"][()].tolist(), h5[q]["score"][()].tolist(),
+                              strict=True)) for q in queries}
+        return scores, {q: float(h5[q].attrs["time_pv"]) for q in queries}
