@@ -51,26 +51,40 @@ def _write_db_features(group: h5py.Group, kp, desc, xyz) -> None:
     group.create_dataset("points3d", data=xyz.astype(np.float32))
 
 
-def extract_database(dataset, out: Path, conf: dict, shard_size: int = 16) -> None:
-    """Features and 3D points of every database image not yet in the features store,
-    written in atomic shards (a kill loses at most the shard being computed)."""
+def _extract_batch(dataset, conf: dict, names: list[str]) -> list[tuple]:
+    """(name, keypoints, RootSIFT, 3D points) of a batch of database images (any process)."""
     extractor = _extractor(conf)
+    out = []
+    for name in names:
+        kp, desc, _ = extractor(dataset.database_image(name))
+        out.append((name, kp, desc, lift_keypoints(kp, dataset.database_xyz(name))))
+    return out
+
+
+def extract_database(dataset, out: Path, conf: dict, shard_size: int = 16,
+                     jobs: int = 1) -> None:
+    """Features and 3D points of every database image not yet in the features store,
+    written in atomic shards (a kill loses at most the shards being computed). With
+    `jobs` > 1 the images are processed by that many processes; this process writes."""
     folder = out / FEATURES
     clean_temporaries(folder)
     with ShardedH5(folder) as store:
         todo = [n for n in dataset.database_names() if n not in store]
     if not todo:
         return
-    bar = tqdm(total=len(todo), desc="database features", unit="img")
-    for batch in batches(todo, shard_size):
-        items = {}
-        for name in batch:
-            kp, desc, _ = extractor(dataset.database_image(name))
-            xyz = lift_keypoints(kp, dataset.database_xyz(name))
-            items[name] = functools.partial(_write_db_features, kp=kp, desc=desc, xyz=xyz)
-            bar.update()
-        write_shard(folder, items)
-    bar.close()
+    if jobs > 1:
+        from joblib import Parallel, delayed
+
+        results = Parallel(n_jobs=jobs, backend="loky", return_as="generator")(
+            delayed(_extract_batch)(dataset, conf, b) for b in batches(todo, shard_size))
+    else:
+        results = (_extract_batch(dataset, conf, b) for b in batches(todo, shard_size))
+    with tqdm(total=len(todo), desc="database features", unit="img") as bar:
+        for batch in results:
+            write_shard(folder, {name: functools.partial(_write_db_features, kp=kp, desc=desc,
+                                                         xyz=xyz)
+                                 for name, kp, desc, xyz in batch})
+            bar.update(len(batch))
 
 
 def _sample_size(rconf: dict, num_images: int) -> int:
@@ -221,7 +235,7 @@ def main(dataset, out: str | Path, conf: dict | str = "default", top_k: int | No
         conf["top_k"] = int(top_k)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    extract_database(dataset, out, conf)
+    extract_database(dataset, out, conf, jobs=jobs)
     build_index(dataset, out, conf)
     queries = dataset.query_names() if queries is None else queries
     journal = out / JOURNAL
