@@ -160,3 +160,21 @@ def test_degenerate_correspondences_give_no_pose_or_a_finite_one(layout):
     result = estimate_pose(points2d, points3d, camera)
     assert result.pose is None or np.all(np.isfinite(result.pose.matrix))
     assert result.inlier_mask.shape == (len(points3d),)
+
+
+@settings(max_examples=100, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(st.lists(st.one_of(text_lines.map(" ".join),
+                          st.lists(st.floats(allow_nan=True, allow_infinity=True), min_size=3,
+                                   max_size=5).map(lambda v: " ".join(map(str, v)))),
+                max_size=14))
+def test_inloc_alignment_parser_parses_or_fails_cleanly(tmp_path, lines):
+    from pipeline.datasets.inloc import read_alignment
+
+    path = tmp_path / "DUC_trans_000.txt"
+    path.write_text("\n".join(lines), encoding="utf-8")
+    try:
+        matrix = read_alignment(path)
+    except DatasetError as err:
+        assert "DUC_trans_000.txt" in str(err)
+    else:
+        assert matrix.shape == (4, 4) and np.all(np.isfinite(matrix))

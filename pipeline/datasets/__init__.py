@@ -5,10 +5,11 @@ from __future__ import annotations
 from pathlib import Path
 
 from .base import Dataset, DatasetError, depth_to_world, read_image
+from .inloc import InLoc, is_inloc
 from .layout import LayoutDataset
 from .sevenscenes import SevenScenes, is_sevenscenes
 
-FORMATS = ("synthetic", "trustloc", "7scenes")
+FORMATS = ("synthetic", "trustloc", "7scenes", "inloc")
 
 
 def load_dataset(path: str | Path, format: str | None = None) -> Dataset:  # noqa: A002
@@ -20,14 +21,19 @@ def load_dataset(path: str | Path, format: str | None = None) -> Dataset:  # noq
         format = "trustloc"  # noqa: A001
     elif format is None and is_sevenscenes(path):
         format = "7scenes"  # noqa: A001
+    elif format is None and is_inloc(path):
+        format = "inloc"  # noqa: A001
     if format in ("synthetic", "trustloc"):
         return LayoutDataset(path)
     if format == "7scenes":
         return SevenScenes(path)
+    if format == "inloc":
+        return InLoc(path)
     raise DatasetError(
-        f"{path}: cannot tell the dataset format (no dataset.json, no 7-Scenes split files); "
+        f"{path}: cannot tell the dataset format (no dataset.json, no 7-Scenes split files, "
+        "no InLoc database/cutouts and query/iphone7); "
         f"supported formats: {', '.join(FORMATS)}")
 
 
-__all__ = ["Dataset", "DatasetError", "LayoutDataset", "SevenScenes", "depth_to_world",
+__all__ = ["Dataset", "DatasetError", "InLoc", "LayoutDataset", "SevenScenes", "depth_to_world",
            "load_dataset", "read_image"]
