@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import logging
+import time
 from pathlib import Path
 
 import numpy as np
@@ -17,7 +18,7 @@ from confidence.model import ConfidenceModel
 from confidence.table import CandidateTable, best_per_query, extended, test_queries
 from localizer.pose import atomic_write_text, threshold_key
 
-from .runs import run_table
+from .runs import candidate_table, open_run, pv_scores, read_run_candidates
 from .train import fit_on
 
 logger = logging.getLogger("pipeline")
@@ -65,7 +66,13 @@ def main(run: str | Path, model_path: str | Path, out: str | Path, split: str = 
     if split not in ("test", "all"):
         raise ValueError(f"--split must be 'test' or 'all', not {split!r}")
     model = ConfidenceModel.load(model_path)
-    dataset, full = run_table(run)
+    dataset, _ = open_run(run)
+    queries = dataset.query_names()
+    candidates = read_run_candidates(run, queries)
+    start = time.perf_counter()  # the confidence stage: features and γ of every candidate
+    full = candidate_table(dataset, candidates, pv=pv_scores(run, queries))
+    gamma_of(model, full)
+    confidence_s = (time.perf_counter() - start) / max(len(queries), 1)
     if full.t_err is None:
         raise ValueError(f"{run}: the run's dataset has no ground truth to evaluate against")
     threshold = tuple(threshold) if threshold is not None else model.threshold_
@@ -133,6 +140,7 @@ def main(run: str | Path, model_path: str | Path, out: str | Path, split: str = 
     rel = cm.reliability(scores["confidence"], labels)
     result["calibration"] = {"ece": rel["ece"], "brier": rel["brier"]}
     result["gate"] = _gate(model, full, test_full, train_q, threshold, target_precision)
+    result["timing_s_per_query"] = {"confidence": confidence_s}
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out / "metrics.json", json.dumps(result, indent=1))

@@ -39,7 +39,8 @@ def main(dataset: str | Path, out: str | Path, pv: bool = False, jobs: int = 1,
     train.main(run, model_path, features="full")
     metrics = assess.main(run, model_path, out / "eval")
     metrics["localization"] = loc
-    metrics["timing_s_per_query"] = loc.get("timing_s_per_query", {})
+    metrics["timing_s_per_query"] = {**loc.get("timing_s_per_query", {}),
+                                     **metrics.get("timing_s_per_query", {})}
     if generalize:
         metrics["generalization"] = {}
         for name, other, other_conf in generalize:

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import h5py
 import numpy as np
+from tqdm import tqdm
 
 from confidence.features import candidate_features
 from confidence.table import CandidateTable
@@ -72,7 +73,7 @@ def candidate_table(dataset: Dataset, candidates: dict[str, list[Candidate]],
     inliers_query = []
     t_err, r_err = [], []
     kwargs = {} if fraction is None else {"fraction": fraction}
-    for query in sorted(candidates):
+    for query in tqdm(sorted(candidates), desc="confidence features", unit="query"):
         camera = dataset.query_camera(query)
         truth = dataset.query_pose(query)
         for c in candidates[query]:
