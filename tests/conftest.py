@@ -6,8 +6,14 @@ import os
 from pathlib import Path
 
 import pytest
+from hypothesis import settings
 
 os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
+
+# Property tests draw from a fixed seed (the same examples on every run and in CI) and have no
+# per-example deadline (a loaded 2-core machine must not turn slowness into failures).
+settings.register_profile("trustloc", deadline=None, derandomize=True, print_blob=True)
+settings.load_profile("trustloc")
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 SEVEN_SCENES = SHARED / "data" / "7scenes_redkitchen_0-499"
