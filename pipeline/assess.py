@@ -35,8 +35,10 @@ def gamma_of(model: ConfidenceModel, table: CandidateTable) -> np.ndarray:
     return model.predict_proba(table.matrix(model.features), valid=_valid(table))
 
 
-def _scores(model, table) -> dict[str, np.ndarray]:
-    return {"inliers": table.features["inliers"], "confidence": gamma_of(model, table)}
+def _scores(table: CandidateTable) -> dict[str, np.ndarray]:
+    """The two rankings compared: the inlier count and the evaluated model's γ, which is
+    computed once on the whole run and carried by every subset in `extra["gamma"]`."""
+    return {"inliers": table.features["inliers"], "confidence": table.extra["gamma"]}
 
 
 def _aucs(scores: dict[str, np.ndarray], labels: np.ndarray, metric) -> dict:
@@ -71,7 +73,7 @@ def main(run: str | Path, model_path: str | Path, out: str | Path, split: str = 
     candidates = read_run_candidates(run, queries)
     start = time.perf_counter()  # the confidence stage: features and γ of every candidate
     full = candidate_table(dataset, candidates, pv=pv_scores(run, queries))
-    gamma_of(model, full)
+    full.extra["gamma"] = gamma_of(model, full)
     confidence_s = (time.perf_counter() - start) / max(len(queries), 1)
     if full.t_err is None:
         raise ValueError(f"{run}: the run's dataset has no ground truth to evaluate against")
@@ -89,7 +91,7 @@ def main(run: str | Path, model_path: str | Path, out: str | Path, split: str = 
     test_full = full.subset(in_test)
     test = ext.subset(np.isin(ext.query, test_q))
     labels = test.labels(*threshold)
-    scores = _scores(model, test)
+    scores = _scores(test)
 
     best_rows = _chosen(test, test.features["inliers"])
     best = test.subset(best_rows)
@@ -108,25 +110,23 @@ def main(run: str | Path, model_path: str | Path, out: str | Path, split: str = 
             threshold_key(t, r): _aucs(best_scores, best.labels(t, r), cm.pr_auc)
             for t, r in AUC_THRESHOLDS},
     }
+    train = ext.subset(~np.isin(ext.query, test_q))
     if split == "test":
-        train = ext.subset(~np.isin(ext.query, test_q))
         result["ablation"] = {
             name: cm.pr_auc(gamma_of(fit_on(train, feats, threshold), test), labels)
             for name, feats in FEATURE_SETS.items() if "pv" not in feats}
     full_labels = test_full.labels(*threshold)
-    no_pv_model = model if "pv" not in model.features else None
     result["accuracy_test"] = {}
-    if no_pv_model is not None:
+    if "pv" not in model.features:
         result["accuracy_test"]["no_pv"] = accuracy_after_ranking(
-            test_full, _scores(model, test_full), full_labels, test_q)
+            test_full, _scores(test_full), full_labels, test_q)
     if "pv" in full.features and split == "test":
-        train = ext.subset(~np.isin(ext.query, test_q))
         models = {name: fit_on(train, name, threshold)
                   for name in ("inliers", "full", "full+pv")}
+        gammas = {name: gamma_of(m, test) for name, m in models.items()}
         result["pv_feature"] = {
-            "extended": {n: cm.pr_auc(gamma_of(m, test), labels) for n, m in models.items()},
-            "best": {n: cm.pr_auc(gamma_of(m, test)[best_rows], best_labels)
-                     for n, m in models.items()}}
+            "extended": {n: cm.pr_auc(g, labels) for n, g in gammas.items()},
+            "best": {n: cm.pr_auc(g[best_rows], best_labels) for n, g in gammas.items()}}
         pv_acc = accuracy_after_ranking(
             test_full, {"pv": test_full.features["pv"],
                         "confidence+pv": gamma_of(models["full+pv"], test_full)},
@@ -135,11 +135,11 @@ def main(run: str | Path, model_path: str | Path, out: str | Path, split: str = 
         result["accuracy_test"].setdefault("oracle", pv_acc["oracle"])
     result["accuracy_by_threshold"] = {
         f"{t}m_10deg": accuracy_after_ranking(
-            test_full, _scores(model, test_full), test_full.labels(t, 10.0), test_q)
+            test_full, _scores(test_full), test_full.labels(t, 10.0), test_q)
         for t in ACCURACY_THRESHOLDS}
     rel = cm.reliability(scores["confidence"], labels)
     result["calibration"] = {"ece": rel["ece"], "brier": rel["brier"]}
-    result["gate"] = _gate(model, full, test_full, train_q, threshold, target_precision)
+    result["gate"] = _gate(full, test_full, train_q, threshold, target_precision)
     result["timing_s_per_query"] = {"confidence": confidence_s}
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -152,26 +152,26 @@ def main(run: str | Path, model_path: str | Path, out: str | Path, split: str = 
                                  result["accuracy_by_threshold"])
         if "pv_feature" in result:
             plot_mod.pv_feature_figure(out / "pv_feature.png", result["pv_feature"])
-        finals = _chosen(test_full, gamma_of(model, test_full))
-        plot_mod.risk_coverage_figure(
-            out / "risk_coverage.png", gamma_of(model, test_full)[finals],
-            (full_labels & _valid(test_full))[finals])
+        gamma, correct, _ = _finals(test_full, threshold)
+        plot_mod.risk_coverage_figure(out / "risk_coverage.png", gamma, correct)
     return result
 
 
-def _gate(model, full, test_full, train_q, threshold, target) -> dict:
+def _finals(table: CandidateTable, threshold) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Each query's reranked choice: its γ, whether it is correct, whether it is unmapped."""
+    gamma = table.extra["gamma"]
+    rows = _chosen(table, gamma)
+    correct = table.labels(*threshold)[rows] & _valid(table)[rows]
+    return gamma[rows], correct, table.extra["unmapped"][rows]
+
+
+def _gate(full, test_full, train_q, threshold, target) -> dict:
     """γ0 for a target precision of the final (reranked) poses, chosen on the training
     queries when there are any (else on the evaluated ones, and said so)."""
-    def finals(table):
-        gamma = gamma_of(model, table)
-        rows = _chosen(table, gamma)
-        return gamma[rows], table.labels(*threshold)[rows] & _valid(table)[rows], \
-            table.extra["unmapped"][rows]
-
     source = full.subset(np.isin(full.query, list(train_q))) if train_q else test_full
-    g_train, y_train, _ = finals(source)
+    g_train, y_train, _ = _finals(source, threshold)
     gamma0 = cm.threshold_for_precision(g_train, y_train, target)
-    g, y, unmapped = finals(test_full)
+    g, y, unmapped = _finals(test_full, threshold)
     report = cm.gate_report(g, y, gamma0, unmapped)
     report["target_precision"] = target
     report["chosen_on"] = "train" if train_q else "evaluated queries"
