@@ -79,7 +79,7 @@ def main(dataset: str | Path, out: str | Path, top_k: int = 10, conf: str = "def
         timings = {q: read_timings(h5, q) for q in names}
     write_poses(out / "results_inliers.txt",
                 {q: c.pose for q in names if (c := pick_by_inliers(candidates[q]))})
-    pv_scores = _verify(data, candidates, out, pv_conf, timings) if pv else None
+    pv_scores, by_pv = _verify(data, candidates, out, pv_conf, timings) if pv else (None, None)
     final = None
     if confidence_model is not None:
         final = _confidence_stage(data, candidates, pv_scores, confidence_model, gate,
@@ -88,9 +88,6 @@ def main(dataset: str | Path, out: str | Path, top_k: int = 10, conf: str = "def
     if not truth:
         logger.info("no ground truth: wrote candidates and results only")
         return {}
-    by_pv = None
-    if pv_scores is not None:
-        by_pv = {q: c.pose for q in names if (c := pick_by_score(candidates[q], pv_scores[q]))}
     metrics = localization_metrics({q: candidates[q] for q in truth}, truth,
                                    data.database_pose, timings, by_pv)
     if final is not None:
@@ -112,14 +109,16 @@ def _dask_client(address: str | None):
     return Client(address)
 
 
-def _verify(data, candidates, out, pv_conf, timings) -> dict[str, dict[int, float]]:
+def _verify(data, candidates, out, pv_conf, timings):
+    """PV scores (query → rank → score) and InLoc's PV choice (query → pose), written to
+    results_pv.txt."""
     scores, seconds = verify.read_scores(verify.main(data, candidates, out, conf=pv_conf),
                                          list(candidates))
     for q, t in seconds.items():
         timings[q]["pv"] = t
-    write_poses(out / "results_pv.txt",
-                {q: c.pose for q in candidates if (c := pick_by_score(candidates[q], scores[q]))})
-    return scores
+    by_pv = {q: c.pose for q in candidates if (c := pick_by_score(candidates[q], scores[q]))}
+    write_poses(out / "results_pv.txt", by_pv)
+    return scores, by_pv
 
 
 def _confidence_stage(data, candidates: dict[str, list[Candidate]], pv_scores, model,
