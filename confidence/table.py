@@ -54,6 +54,11 @@ class CandidateTable:
     def queries(self) -> np.ndarray:
         return np.unique(self.query)
 
+    @property
+    def valid(self) -> np.ndarray:
+        """Candidates that can be chosen: a pose and at least one inlier (others get γ = 0)."""
+        return self.has_pose & (self.features["inliers"] > 0)
+
 
 def extended(table: CandidateTable) -> CandidateTable:
     """Every candidate with at least 3 correspondences (the paper's extended dataset)."""
@@ -75,6 +80,17 @@ def split_by_query(table: CandidateTable, test_share: float = 0.25, seed: int = 
     held_out = test_queries(table.queries if queries is None else queries, test_share, seed)
     test = np.array([q in held_out for q in table.query], dtype=bool)
     return ~test, test
+
+
+def gamma_of(model, table: CandidateTable) -> np.ndarray:
+    """γ of every candidate of the table under a `ConfidenceModel` (0 where not valid)."""
+    return model.predict_proba(table.matrix(model.features), valid=table.valid)
+
+
+def rerank(table: CandidateTable, score: np.ndarray) -> np.ndarray:
+    """Each query's pick by `score` among its valid candidates (a row per query; a query
+    with no valid candidate gets one of its invalid rows — check `table.valid`)."""
+    return best_per_query(table, np.where(table.valid, score, -np.inf))
 
 
 def best_per_query(table: CandidateTable, score: np.ndarray) -> np.ndarray:

@@ -15,7 +15,7 @@ import numpy as np
 from confidence import metrics as cm
 from confidence.features import FEATURE_SETS
 from confidence.model import ConfidenceModel
-from confidence.table import CandidateTable, best_per_query, extended, test_queries
+from confidence.table import CandidateTable, extended, gamma_of, rerank, test_queries
 from localizer.pose import atomic_write_text, threshold_key
 
 from .runs import candidate_table, open_run, pv_scores, read_run_candidates
@@ -25,14 +25,6 @@ logger = logging.getLogger("pipeline")
 
 AUC_THRESHOLDS = ((1.5, 10.0), (1.0, 10.0), (0.5, 10.0), (0.25, 10.0))
 ACCURACY_THRESHOLDS = (0.1, 0.25, 0.5, 0.75, 1.0, 1.5, 2.0)  # the paper's Fig. 7, at 10°
-
-
-def _valid(table: CandidateTable) -> np.ndarray:
-    return table.has_pose & (table.features["inliers"] > 0)
-
-
-def gamma_of(model: ConfidenceModel, table: CandidateTable) -> np.ndarray:
-    return model.predict_proba(table.matrix(model.features), valid=_valid(table))
 
 
 def _scores(table: CandidateTable) -> dict[str, np.ndarray]:
@@ -45,19 +37,13 @@ def _aucs(scores: dict[str, np.ndarray], labels: np.ndarray, metric) -> dict:
     return {name: metric(s, labels) for name, s in scores.items()}
 
 
-def _chosen(table: CandidateTable, score: np.ndarray) -> np.ndarray:
-    """Each query's pick by `score` among candidates with a pose."""
-    masked = np.where(_valid(table), score, -np.inf)
-    return best_per_query(table, masked)
-
-
 def accuracy_after_ranking(table, scores: dict, labels, queries) -> dict:
     out = {}
     for name, score in scores.items():
-        rows = _chosen(table, score)
-        rows = rows[_valid(table)[rows]]
+        rows = rerank(table, score)
+        rows = rows[table.valid[rows]]
         out[name] = float(labels[rows].sum() / len(queries)) if len(queries) else None
-    correct_queries = set(table.query[labels & _valid(table)])
+    correct_queries = set(table.query[labels & table.valid])
     out["oracle"] = float(len(correct_queries) / len(queries)) if len(queries) else None
     return out
 
@@ -93,7 +79,7 @@ def main(run: str | Path, model_path: str | Path, out: str | Path, split: str = 
     labels = test.labels(*threshold)
     scores = _scores(test)
 
-    best_rows = _chosen(test, test.features["inliers"])
+    best_rows = rerank(test, test.features["inliers"])
     best = test.subset(best_rows)
     best_scores = {k: v[best_rows] for k, v in scores.items()}
     best_labels = labels[best_rows]
@@ -160,8 +146,8 @@ def main(run: str | Path, model_path: str | Path, out: str | Path, split: str = 
 def _finals(table: CandidateTable, threshold) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Each query's reranked choice: its γ, whether it is correct, whether it is unmapped."""
     gamma = table.extra["gamma"]
-    rows = _chosen(table, gamma)
-    correct = table.labels(*threshold)[rows] & _valid(table)[rows]
+    rows = rerank(table, gamma)
+    correct = table.labels(*threshold)[rows] & table.valid[rows]
     return gamma[rows], correct, table.extra["unmapped"][rows]
 
 

@@ -14,10 +14,9 @@ import time
 from pathlib import Path
 
 import h5py
-import numpy as np
 
 from confidence.model import ConfidenceModel
-from confidence.table import best_per_query
+from confidence.table import gamma_of, rerank
 from localizer import localize as localizer_stage
 from localizer.candidate import Candidate, read_candidates, read_timings
 from localizer.pose import atomic_write_text, write_poses
@@ -128,9 +127,9 @@ def _confidence_stage(data, candidates: dict[str, list[Candidate]], pv_scores, m
 
     start = time.perf_counter()
     table = candidate_table(data, candidates, pv=pv_scores)
-    valid = table.has_pose & (table.features["inliers"] > 0)
-    gamma = model.predict_proba(table.matrix(model.features), valid=valid)
-    chosen_rows = best_per_query(table, np.where(valid, gamma, -np.inf))
+    valid = table.valid
+    gamma = gamma_of(model, table)
+    chosen_rows = rerank(table, gamma)
     threshold = _gate_threshold(model, gate, target_precision)
     per_query = (time.perf_counter() - start) / max(len(candidates), 1)
     final = {}

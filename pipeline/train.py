@@ -6,10 +6,8 @@ from __future__ import annotations
 import logging
 from pathlib import Path
 
-import numpy as np
-
 from confidence.model import ConfidenceModel
-from confidence.table import best_per_query, extended, split_by_query
+from confidence.table import extended, gamma_of, rerank, split_by_query
 
 from .runs import run_table
 
@@ -47,7 +45,6 @@ def fit_on(table, features: str | tuple[str, ...], threshold) -> ConfidenceModel
 
 def _gate_curve(model: ConfidenceModel, train, threshold) -> None:
     """Each training query's reranked choice: its γ and whether it is correct."""
-    valid = train.has_pose & (train.features["inliers"] > 0)
-    gamma = model.predict_proba(train.matrix(model.features), valid=valid)
-    rows = best_per_query(train, np.where(valid, gamma, -np.inf))
-    model.set_gate_curve(gamma[rows], train.labels(*threshold)[rows] & valid[rows])
+    gamma = gamma_of(model, train)
+    rows = rerank(train, gamma)
+    model.set_gate_curve(gamma[rows], train.labels(*threshold)[rows] & train.valid[rows])
