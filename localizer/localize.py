@@ -4,7 +4,9 @@ Each stage caches its output in HDF5 keyed by image name, as hloc does, and skip
 on disk: `features/` (database keypoints, RootSIFT and the keypoints' 3D points, in atomic
 shards), `retrieval.h5` (codebook and database descriptors), `candidates.journal/` (one atomic
 shard per finished query) merged into `candidates.h5` at the end of every run.
-The dataset is any object with the `pipeline.datasets.Dataset` methods.
+The dataset is any object with the `pipeline.datasets.Dataset` methods. A dataset whose
+`has_depth` is False (no per-pixel 3D, e.g. Cambridge Landmarks) gets the SfM-map variant:
+the database keypoints' 3D comes from `triangulation` at the known database poses.
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ from tqdm import tqdm
 
 from . import features as features_mod
 from . import retrieval as retrieval_mod
+from . import triangulation
 from .candidate import Candidate, write_query
 from .lifting import lift_keypoints
 from .matching import mutual_nn_ratio
@@ -31,14 +34,19 @@ logger = logging.getLogger("localizer")
 
 confs = {
     "default": {"features": "sift", "retrieval": "vlad64", "ratio": 0.8, "max_error": 8.0,
-                "top_k": 10, "seed": 0},
+                "top_k": 10, "seed": 0, "triangulation": "default"},
     "fast": {"features": "sift-1k", "retrieval": "vlad64", "ratio": 0.8, "max_error": 8.0,
-             "top_k": 10, "seed": 0},
+             "top_k": 10, "seed": 0, "triangulation": "default"},
 }
 
 FEATURES, RETRIEVAL, CANDIDATES = "features", "retrieval.h5", "candidates.h5"
 JOURNAL = "candidates.journal"  # one atomic shard per finished query; candidates.h5 is merged
 MAX_CODEBOOK_SAMPLES = 200_000
+
+
+def has_depth(dataset) -> bool:
+    """Whether the database has per-pixel 3D; if not, keypoints are triangulated."""
+    return bool(getattr(dataset, "has_depth", True))
 
 
 def _extractor(conf: dict) -> features_mod.SiftExtractor:
@@ -57,7 +65,9 @@ def _extract_batch(dataset, conf: dict, names: list[str]) -> list[tuple]:
     out = []
     for name in names:
         kp, desc, _ = extractor(dataset.database_image(name))
-        out.append((name, kp, desc, lift_keypoints(kp, dataset.database_xyz(name))))
+        xyz = (lift_keypoints(kp, dataset.database_xyz(name)) if has_depth(dataset)
+               else np.full((len(kp), 3), np.nan))  # filled by triangulation
+        out.append((name, kp, desc, xyz))
     return out
 
 
@@ -144,10 +154,20 @@ class _Localizer:
         self.index = retrieval_mod.VladIndex(rconf["num_words"], rconf["pca_dim"]).load_state(
             {k: v[()] for k, v in self.retrieval["index"].items()})
         self.db_names = [n.decode() for n in self.retrieval["names"][()]]
+        self.sfm = (None if has_depth(dataset)
+                    else h5py.File(out / triangulation.TRIANGULATION, "r"))
 
     def close(self) -> None:
         self.features.close()
         self.retrieval.close()
+        if self.sfm is not None:
+            self.sfm.close()
+
+    def points3d(self, db_name: str, group: h5py.Group) -> np.ndarray:
+        """The database keypoints' 3D: lifted from depth, or triangulated (SfM map)."""
+        if self.sfm is None:
+            return group["points3d"][()]
+        return self.sfm["points3d"][db_name][()]
 
     def __call__(self, query: str) -> tuple[list[Candidate], dict[str, float]]:
         timings = {}
@@ -169,7 +189,7 @@ class _Localizer:
             db_name = self.db_names[int(i)]
             t = time.perf_counter()
             group = self.features[db_name]
-            db_kp, db_xyz = group["keypoints"][()], group["points3d"][()]
+            db_kp, db_xyz = group["keypoints"][()], self.points3d(db_name, group)
             matches = mutual_nn_ratio(desc, group["descriptors"][()].astype(np.float32),
                                       self.conf["ratio"])
             valid = np.isfinite(db_xyz[matches[:, 1]]).all(axis=1)
@@ -236,6 +256,8 @@ def main(dataset, out: str | Path, conf: dict | str = "default", top_k: int | No
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     extract_database(dataset, out, conf, jobs=jobs)
+    if not has_depth(dataset):
+        triangulation.main(dataset, out, out / FEATURES, conf.get("triangulation", "default"))
     build_index(dataset, out, conf)
     queries = dataset.query_names() if queries is None else queries
     journal = out / JOURNAL

@@ -32,6 +32,19 @@ def read_image(path: Path, camera: Camera | None = None) -> np.ndarray:
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 
+def image_size(path: Path) -> tuple[int, int]:
+    """(width, height) from the file's header, without decoding the pixels."""
+    from PIL import Image
+
+    if not path.is_file():
+        raise DatasetError(f"{path}: image file is missing")
+    try:
+        with Image.open(path) as img:
+            return img.size
+    except OSError as err:
+        raise DatasetError(f"{path}: cannot read the image: {err}") from None
+
+
 def depth_to_world(depth: np.ndarray, camera: Camera, pose: Pose) -> np.ndarray:
     """Back-project a z-depth map (metres, 0/NaN invalid) to an H×W×3 map of world points."""
     h, w = depth.shape
@@ -50,6 +63,7 @@ class Dataset(ABC):
 
     name: str = "dataset"
     root: Path
+    has_depth: bool = True  # per-pixel 3D for database images; False: an SfM map is built
 
     @abstractmethod
     def database_names(self) -> list[str]: ...
@@ -96,6 +110,7 @@ class MapWithQueries(Dataset):
     def __init__(self, map_dataset: Dataset) -> None:
         self.map = map_dataset
         self.root = map_dataset.root
+        self.has_depth = map_dataset.has_depth
 
     def database_names(self) -> list[str]:
         return self.map.database_names()

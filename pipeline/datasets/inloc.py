@@ -19,13 +19,12 @@ import math
 from pathlib import Path
 
 import numpy as np
-from PIL import Image
 
 from localizer.camera import Camera
 from localizer.pnp import estimate_pose
 from localizer.pose import Pose
 
-from .base import Dataset, DatasetError, read_image
+from .base import Dataset, DatasetError, image_size, read_image
 
 CUTOUT_HFOV_DEG = 60.0
 IPHONE7_FOCAL_35MM = 28.0
@@ -56,16 +55,6 @@ def read_alignment(path: Path) -> np.ndarray:
     if not np.allclose(matrix[3], [0, 0, 0, 1]):
         raise DatasetError(f"{path}:11: the last row of P_after must be 0 0 0 1")
     return matrix
-
-
-def image_size(path: Path) -> tuple[int, int]:
-    if not path.is_file():
-        raise DatasetError(f"{path}: image file is missing")
-    try:
-        with Image.open(path) as img:
-            return img.size
-    except OSError as err:
-        raise DatasetError(f"{path}: cannot read the image: {err}") from None
 
 
 def query_camera_for(width: int, height: int) -> Camera:

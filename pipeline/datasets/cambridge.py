@@ -1,0 +1,182 @@
+"""Cambridge Landmarks (Kendall et al. 2015) in its own layout, behind the `Dataset` interface.
+
+```
+ROOT/dataset_train.txt   three header lines, then `seqN/frameXXXXX.png X Y Z W P Q R`
+ROOT/dataset_test.txt    the same for the queries
+ROOT/reconstruction.nvm  NVM_V3: `name focal qw qx qy qz cx cy cz k 0` per camera
+ROOT/seqN/frameXXXXX.png
+```
+
+A line of the split files holds the camera centre X Y Z and the world-to-camera rotation as a
+quaternion W P Q R, so cam_from_world = (R, −R·C). The NVM names `.jpg` files where the
+dataset ships `.png`; it gives each image's focal length and radial distortion. Cameras are
+SIMPLE_RADIAL with the principal point at the image centre and k = −k_NVM, as COLMAP's NVM
+import does; the size is read from the image file (the NVM stores none, so its focal is taken
+to be at the files' resolution). There is no per-pixel depth: the localizer builds its own
+SfM map by triangulating its features at the training poses (`has_depth = False`).
+"""
+
+from __future__ import annotations
+
+from functools import cached_property
+from pathlib import Path, PurePosixPath
+
+import numpy as np
+
+from localizer.camera import Camera, CameraError
+from localizer.pose import Pose, PoseError
+
+from .base import Dataset, DatasetError, image_size, read_image
+
+TRAIN, TEST, NVM = "dataset_train.txt", "dataset_test.txt", "reconstruction.nvm"
+HEADER_LINES = 3
+QUATERNION_NORM_TOLERANCE = 1e-3
+
+
+def is_cambridge(root: Path) -> bool:
+    return (root / TRAIN).is_file() and (root / TEST).is_file()
+
+
+def _floats(tokens: list[str], where: str, what: str) -> np.ndarray:
+    try:
+        values = np.array([float(v) for v in tokens])
+    except ValueError:
+        raise DatasetError(f"{where}: {what} must be numbers, got {' '.join(tokens)!r}") from None
+    if not np.all(np.isfinite(values)):
+        raise DatasetError(f"{where}: {what} must be finite, got {' '.join(tokens)!r}")
+    return values
+
+
+def pose_from_center_quaternion(center: np.ndarray, qvec_wxyz: np.ndarray, where: str) -> Pose:
+    """cam_from_world from a camera centre and a world-to-camera quaternion (Cambridge, NVM)."""
+    norm = float(np.linalg.norm(qvec_wxyz))
+    if abs(norm - 1.0) > QUATERNION_NORM_TOLERANCE:
+        raise DatasetError(f"{where}: the quaternion has norm {norm:.6g}, expected 1 (within "
+                           f"{QUATERNION_NORM_TOLERANCE})")
+    try:
+        rotation = Pose.from_qt(qvec_wxyz, np.zeros(3)).R
+        return Pose.from_center(rotation, center)
+    except PoseError as err:
+        raise DatasetError(f"{where}: {err}") from None
+
+
+def read_split(path: Path) -> dict[str, Pose]:
+    """A `dataset_train.txt` / `dataset_test.txt`: image name → cam_from_world."""
+    if not path.is_file():
+        raise DatasetError(f"{path}: missing; a Cambridge scene has dataset_train.txt and "
+                           "dataset_test.txt (three header lines, then "
+                           "`seqN/frameXXXXX.png X Y Z W P Q R`)")
+    poses: dict[str, Pose] = {}
+    lines = path.read_text(errors="replace").splitlines()
+    for number, line in enumerate(lines[HEADER_LINES:], start=HEADER_LINES + 1):
+        tokens = line.split()
+        if not tokens:
+            continue
+        where = f"{path}:{number}"
+        if len(tokens) != 8:
+            raise DatasetError(f"{where}: expected `name X Y Z W P Q R`, got {len(tokens)} "
+                               "fields")
+        values = _floats(tokens[1:], where, "the centre and quaternion")
+        name = PurePosixPath(tokens[0]).as_posix()
+        if name in poses:
+            raise DatasetError(f"{where}: {name} is listed twice")
+        poses[name] = pose_from_center_quaternion(values[:3], values[3:], where)
+    return poses
+
+
+def _nvm_name(name: str) -> str:
+    """The image file an NVM entry means: the dataset ships .png where the NVM says .jpg."""
+    path = PurePosixPath(name.replace("\\", "/"))
+    return path.with_suffix(".png").as_posix() if path.suffix.lower() == ".jpg" else path.as_posix()
+
+
+def read_nvm_cameras(path: Path) -> dict[str, tuple[float, float]]:
+    """The cameras of an NVM_V3 file: image name (as .png) → (focal, NVM radial distortion)."""
+    if not path.is_file():
+        raise DatasetError(f"{path}: missing; it gives the focal lengths of the Cambridge "
+                           "images (NVM_V3, `name focal qw qx qy qz cx cy cz k 0` per camera)")
+    lines = path.read_text(errors="replace").splitlines()
+    if not lines or not lines[0].startswith("NVM_V3"):
+        raise DatasetError(f"{path}:1: expected the NVM_V3 header")
+    number = 1
+    while number < len(lines) and not lines[number].strip():
+        number += 1
+    if number >= len(lines):
+        raise DatasetError(f"{path}: the camera count is missing")
+    try:
+        count = int(lines[number].split()[0])
+    except (ValueError, IndexError):
+        raise DatasetError(f"{path}:{number + 1}: expected the number of cameras") from None
+    available = len(lines) - number - 1
+    if not 0 <= count <= available:
+        raise DatasetError(f"{path}:{number + 1}: {count} cameras announced but the file has "
+                           f"{available} more lines")
+    cameras = {}
+    for offset in range(1, count + 1):
+        where = f"{path}:{number + offset + 1}"
+        tokens = lines[number + offset].split()
+        if len(tokens) < 10:
+            raise DatasetError(f"{where}: expected `name focal qw qx qy qz cx cy cz k 0`")
+        focal, k = _floats([tokens[1], tokens[9]], where, "focal and distortion")
+        if focal <= 0:
+            raise DatasetError(f"{where}: the focal length must be positive, got {focal}")
+        cameras[_nvm_name(tokens[0])] = (float(focal), float(k))
+    return cameras
+
+
+class Cambridge(Dataset):
+    """One Cambridge Landmarks scene: training images as database, test images as queries."""
+
+    has_depth = False
+
+    def __init__(self, root: str | Path) -> None:
+        self.root = Path(root)
+        self.name = f"cambridge-{self.root.name}"
+        self._db_poses = read_split(self.root / TRAIN)
+        self._query_poses = read_split(self.root / TEST)
+        if not self._db_poses:
+            raise DatasetError(f"{self.root / TRAIN}: the database is empty")
+        self._db = sorted(self._db_poses)
+        self._queries = sorted(self._query_poses)
+
+    @cached_property
+    def _nvm(self) -> dict[str, tuple[float, float]]:
+        return read_nvm_cameras(self.root / NVM)
+
+    def _camera(self, name: str) -> Camera:
+        if name not in self._nvm:
+            raise DatasetError(f"{self.root / NVM}: has no camera for {name}")
+        focal, k = self._nvm[name]
+        width, height = image_size(self.root / name)
+        try:
+            return Camera("SIMPLE_RADIAL", width, height, (focal, width / 2, height / 2, -k))
+        except CameraError as err:
+            raise DatasetError(f"{self.root / NVM}: camera of {name}: {err}") from None
+
+    def database_names(self) -> list[str]:
+        return list(self._db)
+
+    def database_camera(self, name: str) -> Camera:
+        return self._camera(name)
+
+    def database_pose(self, name: str) -> Pose:
+        return self._db_poses[name]
+
+    def database_image(self, name: str) -> np.ndarray:
+        return read_image(self.root / name, self._camera(name))
+
+    def database_xyz(self, name: str) -> np.ndarray:
+        raise DatasetError(f"{self.root}: Cambridge has no per-pixel 3D; the localizer "
+                           "triangulates its own features at the training poses")
+
+    def query_names(self) -> list[str]:
+        return list(self._queries)
+
+    def query_camera(self, name: str) -> Camera:
+        return self._camera(name)
+
+    def query_image(self, name: str) -> np.ndarray:
+        return read_image(self.root / name, self._camera(name))
+
+    def query_pose(self, name: str) -> Pose | None:
+        return self._query_poses.get(name)
