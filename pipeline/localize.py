@@ -4,7 +4,8 @@ of every query after reranking by γ, its γ, and whether it is accepted.
 
 Writes RUN/candidates.h5, RUN/results_inliers.txt, RUN/results_pv.txt (with --pv), and with
 a model RUN/results.txt (accepted poses), RUN/results_all.txt (every final pose) and
-RUN/queries.jsonl; RUN/metrics.json where ground truth exists."""
+RUN/queries.jsonl; RUN/metrics.json where ground truth exists; RUN/submission.txt for the
+benchmarks that withhold it (InLoc, Aachen)."""
 
 from __future__ import annotations
 
@@ -83,6 +84,7 @@ def main(dataset: str | Path, out: str | Path, top_k: int = 10, conf: str = "def
     if confidence_model is not None:
         final = _confidence_stage(data, candidates, pv_scores, confidence_model, gate,
                                   target_precision, out, timings)
+    _write_submission(data, out, final, by_pv, candidates)
     truth = {q: p for q in names if (p := data.query_pose(q)) is not None}
     if not truth:
         logger.info("no ground truth: wrote candidates and results only")
@@ -98,6 +100,22 @@ def main(dataset: str | Path, out: str | Path, top_k: int = 10, conf: str = "def
     logger.info("accuracy at 1 m, 10°: " + ", ".join(
         f"{k} {100 * v['1.0m_10deg']:.1f}%" for k, v in acc.items()))
     return metrics
+
+
+def _write_submission(data, out: Path, final, by_pv, candidates) -> None:
+    """RUN/submission.txt for benchmarks that withhold the ground truth (InLoc, Aachen): the
+    final pose of every query (γ's choice with a model, else PV's, else the most inliers)
+    under the name the benchmark expects."""
+    names = {q: n for q in candidates if (n := data.submission_name(q)) is not None}
+    if not names:
+        return
+    if final is not None:
+        poses = {q: f["pose"] for q, f in final.items() if f["pose"] is not None}
+    elif by_pv is not None:
+        poses = by_pv
+    else:
+        poses = {q: c.pose for q in candidates if (c := pick_by_inliers(candidates[q]))}
+    write_poses(out / "submission.txt", {names[q]: p for q, p in poses.items() if q in names})
 
 
 def _dask_client(address: str | None):

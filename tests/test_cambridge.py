@@ -20,7 +20,7 @@ from pipeline.cli import main as cli
 from pipeline.datasets import DatasetError, load_dataset
 from pipeline.datasets.cambridge import read_nvm_cameras, read_split
 
-from .cambridge_fixture import HEADER, write_cambridge
+from .writers import HEADER, write_cambridge
 
 
 @pytest.fixture(scope="module")
@@ -78,8 +78,9 @@ def test_nvm_names_png_and_flips_the_distortion_sign(tmp_path):
     path.write_text("NVM_V3\n\n2\nseq1/frame00001.jpg 1670.5 1 0 0 0 0 0 0 0.25 0\n"
                     "seq1\\frame00002.jpg 1600 1 0 0 0 1 2 3 -0.1 0\n\n0\n")
     cameras = read_nvm_cameras(path)
-    assert cameras == {"seq1/frame00001.png": (1670.5, 0.25),
-                       "seq1/frame00002.png": (1600.0, -0.1)}
+    assert {n: (c.focal, c.k) for n, c in cameras.items()} == {
+        "seq1/frame00001.png": (1670.5, 0.25), "seq1/frame00002.png": (1600.0, -0.1)}
+    np.testing.assert_allclose(cameras["seq1/frame00002.png"].pose.center, [1, 2, 3])
     (tmp_path / "seq1").mkdir()
     from PIL import Image
 
@@ -107,7 +108,7 @@ def test_missing_nvm_and_missing_camera_are_named(cambridge, tmp_path):
     (tmp_path / "dataset_train.txt").write_text(HEADER + "seq1/frame00001.png 0 0 0 1 0 0 0\n")
     (tmp_path / "dataset_test.txt").write_text(HEADER)
     data = load_dataset(tmp_path)
-    with pytest.raises(DatasetError, match=r"reconstruction.nvm: missing"):
+    with pytest.raises(DatasetError, match=r"reconstruction.nvm: NVM model is missing"):
         data.database_camera("seq1/frame00001.png")
     (tmp_path / "reconstruction.nvm").write_text("NVM_V3\n\n0\n\n0\n")
     with pytest.raises(DatasetError, match=r"has no camera for seq1/frame00001.png"):
@@ -204,4 +205,4 @@ def test_nvm_parser_parses_or_fails_cleanly(tmp_path, body, header, count):
     except DatasetError as err:
         assert "reconstruction.nvm" in str(err)
     else:
-        assert all(f > 0 and np.isfinite(k) for f, k in cameras.values())
+        assert all(c.focal > 0 and np.isfinite(c.k) for c in cameras.values())

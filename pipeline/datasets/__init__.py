@@ -4,13 +4,19 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from .aachen import Aachen, is_aachen
 from .base import Dataset, DatasetError, depth_to_world, read_image
 from .cambridge import Cambridge, is_cambridge
+from .colmap import ColmapModel, is_colmap
 from .inloc import InLoc, is_inloc
 from .layout import LayoutDataset
 from .sevenscenes import SevenScenes, is_sevenscenes
 
-FORMATS = ("synthetic", "trustloc", "7scenes", "inloc", "cambridge")
+FORMATS = ("synthetic", "trustloc", "7scenes", "inloc", "cambridge", "aachen", "colmap")
+DETECTORS = (("7scenes", is_sevenscenes), ("inloc", is_inloc), ("cambridge", is_cambridge),
+             ("aachen", is_aachen), ("colmap", is_colmap))
+LOADERS = {"synthetic": LayoutDataset, "trustloc": LayoutDataset, "7scenes": SevenScenes,
+           "inloc": InLoc, "cambridge": Cambridge, "aachen": Aachen, "colmap": ColmapModel}
 
 
 def load_dataset(path: str | Path, format: str | None = None) -> Dataset:  # noqa: A002
@@ -18,28 +24,21 @@ def load_dataset(path: str | Path, format: str | None = None) -> Dataset:  # noq
     path = Path(path)
     if not path.is_dir():
         raise DatasetError(f"{path}: dataset folder does not exist")
+    if format is not None and format not in LOADERS:
+        raise DatasetError(f"unknown dataset format {format!r}; supported: {', '.join(FORMATS)}")
     if format is None and (path / "dataset.json").is_file():
         format = "trustloc"  # noqa: A001
-    elif format is None and is_sevenscenes(path):
-        format = "7scenes"  # noqa: A001
-    elif format is None and is_inloc(path):
-        format = "inloc"  # noqa: A001
-    elif format is None and is_cambridge(path):
-        format = "cambridge"  # noqa: A001
-    if format in ("synthetic", "trustloc"):
-        return LayoutDataset(path)
-    if format == "7scenes":
-        return SevenScenes(path)
-    if format == "inloc":
-        return InLoc(path)
-    if format == "cambridge":
-        return Cambridge(path)
+    if format is None:
+        format = next((name for name, found in DETECTORS if found(path)), None)  # noqa: A001
+    if format in LOADERS:
+        return LOADERS[format](path)
     raise DatasetError(
         f"{path}: cannot tell the dataset format (no dataset.json, no 7-Scenes split files, "
         "no InLoc database/cutouts and query/iphone7, no Cambridge dataset_train.txt and "
-        "dataset_test.txt); "
+        "dataset_test.txt, no Aachen images/images_upright, 3D-models and queries/, no COLMAP "
+        "images/, sparse/ and queries_with_intrinsics.txt); "
         f"supported formats: {', '.join(FORMATS)}")
 
 
-__all__ = ["Cambridge", "Dataset", "DatasetError", "InLoc", "LayoutDataset", "SevenScenes",
-           "depth_to_world", "load_dataset", "read_image"]
+__all__ = ["Aachen", "Cambridge", "ColmapModel", "Dataset", "DatasetError", "InLoc",
+           "LayoutDataset", "SevenScenes", "depth_to_world", "load_dataset", "read_image"]

@@ -98,6 +98,11 @@ class Dataset(ABC):
     def dense_model(self) -> Path | None:
         return None
 
+    def submission_name(self, name: str) -> str | None:
+        """How a benchmark without public ground truth names this query in its submission
+        file; None for datasets that have no such benchmark."""
+        return None
+
     @cached_property
     def unmapped_queries(self) -> frozenset[str]:
         """Queries known to be taken where the map has no images (may be empty)."""

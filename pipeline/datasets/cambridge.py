@@ -23,41 +23,18 @@ from pathlib import Path, PurePosixPath
 
 import numpy as np
 
-from localizer.camera import Camera, CameraError
-from localizer.pose import Pose, PoseError
+from localizer.camera import Camera
+from localizer.pose import Pose
 
 from .base import Dataset, DatasetError, image_size, read_image
+from .nvm import NvmCamera, nvm_camera, parse_floats, pose_from_center_quaternion, read_nvm
 
 TRAIN, TEST, NVM = "dataset_train.txt", "dataset_test.txt", "reconstruction.nvm"
 HEADER_LINES = 3
-QUATERNION_NORM_TOLERANCE = 1e-3
 
 
 def is_cambridge(root: Path) -> bool:
     return (root / TRAIN).is_file() and (root / TEST).is_file()
-
-
-def _floats(tokens: list[str], where: str, what: str) -> np.ndarray:
-    try:
-        values = np.array([float(v) for v in tokens])
-    except ValueError:
-        raise DatasetError(f"{where}: {what} must be numbers, got {' '.join(tokens)!r}") from None
-    if not np.all(np.isfinite(values)):
-        raise DatasetError(f"{where}: {what} must be finite, got {' '.join(tokens)!r}")
-    return values
-
-
-def pose_from_center_quaternion(center: np.ndarray, qvec_wxyz: np.ndarray, where: str) -> Pose:
-    """cam_from_world from a camera centre and a world-to-camera quaternion (Cambridge, NVM)."""
-    norm = float(np.linalg.norm(qvec_wxyz))
-    if abs(norm - 1.0) > QUATERNION_NORM_TOLERANCE:
-        raise DatasetError(f"{where}: the quaternion has norm {norm:.6g}, expected 1 (within "
-                           f"{QUATERNION_NORM_TOLERANCE})")
-    try:
-        rotation = Pose.from_qt(qvec_wxyz, np.zeros(3)).R
-        return Pose.from_center(rotation, center)
-    except PoseError as err:
-        raise DatasetError(f"{where}: {err}") from None
 
 
 def read_split(path: Path) -> dict[str, Pose]:
@@ -76,7 +53,7 @@ def read_split(path: Path) -> dict[str, Pose]:
         if len(tokens) != 8:
             raise DatasetError(f"{where}: expected `name X Y Z W P Q R`, got {len(tokens)} "
                                "fields")
-        values = _floats(tokens[1:], where, "the centre and quaternion")
+        values = parse_floats(tokens[1:], where, "the centre and quaternion")
         name = PurePosixPath(tokens[0]).as_posix()
         if name in poses:
             raise DatasetError(f"{where}: {name} is listed twice")
@@ -90,38 +67,9 @@ def _nvm_name(name: str) -> str:
     return path.with_suffix(".png").as_posix() if path.suffix.lower() == ".jpg" else path.as_posix()
 
 
-def read_nvm_cameras(path: Path) -> dict[str, tuple[float, float]]:
-    """The cameras of an NVM_V3 file: image name (as .png) → (focal, NVM radial distortion)."""
-    if not path.is_file():
-        raise DatasetError(f"{path}: missing; it gives the focal lengths of the Cambridge "
-                           "images (NVM_V3, `name focal qw qx qy qz cx cy cz k 0` per camera)")
-    lines = path.read_text(errors="replace").splitlines()
-    if not lines or not lines[0].startswith("NVM_V3"):
-        raise DatasetError(f"{path}:1: expected the NVM_V3 header")
-    number = 1
-    while number < len(lines) and not lines[number].strip():
-        number += 1
-    if number >= len(lines):
-        raise DatasetError(f"{path}: the camera count is missing")
-    try:
-        count = int(lines[number].split()[0])
-    except (ValueError, IndexError):
-        raise DatasetError(f"{path}:{number + 1}: expected the number of cameras") from None
-    available = len(lines) - number - 1
-    if not 0 <= count <= available:
-        raise DatasetError(f"{path}:{number + 1}: {count} cameras announced but the file has "
-                           f"{available} more lines")
-    cameras = {}
-    for offset in range(1, count + 1):
-        where = f"{path}:{number + offset + 1}"
-        tokens = lines[number + offset].split()
-        if len(tokens) < 10:
-            raise DatasetError(f"{where}: expected `name focal qw qx qy qz cx cy cz k 0`")
-        focal, k = _floats([tokens[1], tokens[9]], where, "focal and distortion")
-        if focal <= 0:
-            raise DatasetError(f"{where}: the focal length must be positive, got {focal}")
-        cameras[_nvm_name(tokens[0])] = (float(focal), float(k))
-    return cameras
+def read_nvm_cameras(path: Path) -> dict[str, NvmCamera]:
+    """The NVM's cameras by the image files they mean (.png where it says .jpg)."""
+    return {_nvm_name(name): camera for name, camera in read_nvm(path).items()}
 
 
 class Cambridge(Dataset):
@@ -140,18 +88,14 @@ class Cambridge(Dataset):
         self._queries = sorted(self._query_poses)
 
     @cached_property
-    def _nvm(self) -> dict[str, tuple[float, float]]:
+    def _nvm(self) -> dict[str, NvmCamera]:
         return read_nvm_cameras(self.root / NVM)
 
     def _camera(self, name: str) -> Camera:
         if name not in self._nvm:
             raise DatasetError(f"{self.root / NVM}: has no camera for {name}")
-        focal, k = self._nvm[name]
-        width, height = image_size(self.root / name)
-        try:
-            return Camera("SIMPLE_RADIAL", width, height, (focal, width / 2, height / 2, -k))
-        except CameraError as err:
-            raise DatasetError(f"{self.root / NVM}: camera of {name}: {err}") from None
+        return nvm_camera(self._nvm[name], *image_size(self.root / name),
+                          f"{self.root / NVM}: camera of {name}")
 
     def database_names(self) -> list[str]:
         return list(self._db)

@@ -155,3 +155,6 @@ class InLoc(Dataset):
 
     def query_image(self, name: str) -> np.ndarray:
         return read_image(self._query_dir / name, self.query_camera(name))
+
+    def submission_name(self, name: str) -> str:
+        return name  # the query's file name, as the benchmark lists it
