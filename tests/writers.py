@@ -105,3 +105,57 @@ def write_aachen(dataset, root: Path, intrinsics: bool = True) -> dict[str, str]
     (root / "queries" / "day_time_queries_with_intrinsics.txt").write_text(
         "\n".join(queries) + "\n")
     return renamed
+
+
+def write_inloc(dataset, root: Path, renderer, p_after_of) -> dict[str, object]:
+    """InLoc's layout from a synthetic building whose cutouts are InLoc's (60° field of view,
+    yaws around scan positions): cutouts with XYZcut in the scan's frame, alignments holding
+    `p_after_of(floor, scan)`, one `.ptx.mat` scan per scan position made of its cutouts'
+    coloured points, and the queries re-rendered with the iPhone 7 intrinsics InLoc assumes.
+    Returns the
+    queries' ground truth by InLoc name (InLoc itself publishes none)."""
+    import numpy as np
+    from scipy.io import savemat
+
+    from pipeline.datasets.inloc import query_camera_for
+
+    scans: dict[tuple[str, str], list] = {}
+    for name in dataset.database_names():
+        floor, scan, image = name.split("/")
+        scan_from_floor = np.linalg.inv(p_after_of(floor, scan))
+        target = root / "database" / "cutouts" / floor / scan / f"BLD_{image}"
+        rgb = dataset.database_image(name)
+        _save(target, rgb)
+        world = dataset.database_xyz(name)
+        xyz = world @ scan_from_floor[:3, :3].T + scan_from_floor[:3, 3]
+        savemat(f"{target}.mat", {"XYZcut": xyz.astype(np.float32)})
+        scans.setdefault((floor, scan), []).append((xyz.reshape(-1, 3), rgb.reshape(-1, 3)))
+    for (floor, scan), parts in scans.items():
+        xyz = np.concatenate([p[0] for p in parts])
+        rgb = np.concatenate([p[1] for p in parts])
+        keep = np.isfinite(xyz).all(axis=1)
+        keep[1::2] = False  # every second point: still several per pixel at PV's resolution
+        xyz, rgb = xyz[keep].astype(np.float32), rgb[keep]
+        cells = np.empty((1, 7), dtype=object)
+        for k in range(3):
+            cells[0, k] = xyz[:, k:k + 1]
+            cells[0, k + 4] = rgb[:, k:k + 1]
+        cells[0, 3] = np.zeros((len(xyz), 1), np.uint8)
+        path = root / "database" / "scans" / floor / f"BLD_scan_{scan}.ptx.mat"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        savemat(path, {"A": cells})
+        align = root / "database" / "alignments" / floor / "transformations" / (
+            f"BLD_trans_{scan}.txt")
+        align.parent.mkdir(parents=True, exist_ok=True)
+        header = ["scan alignment", "", "", "", "", "", "P_after ="]
+        rows = [" ".join(map(repr, r)) for r in p_after_of(floor, scan).tolist()]
+        align.write_text("\n".join(header + rows) + "\n")
+    truth = {}
+    for index, name in enumerate(dataset.query_names()):
+        source = dataset.query_camera(name)
+        camera = query_camera_for(source.width, source.height)
+        color, _ = renderer.render(camera, dataset.query_pose(name))
+        query = f"IMG_{index:04d}.JPG"
+        _save(root / "query" / "iphone7" / query, color)
+        truth[query] = dataset.query_pose(name)
+    return truth

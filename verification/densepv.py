@@ -71,8 +71,8 @@ def dense_sift(gray: np.ndarray, grid: np.ndarray, bin_size: int = 8) -> np.ndar
 class DensePV:
     """Scores candidate poses of queries against renders of one dense model."""
 
-    def __init__(self, renderer: Renderer, width: int = 320, bin_size: int = 8, step: int = 4,
-                 min_valid: float = 0.05) -> None:
+    def __init__(self, renderer: Renderer | None, width: int = 320, bin_size: int = 8,
+                 step: int = 4, min_valid: float = 0.05) -> None:
         self.renderer = renderer
         self.width, self.bin_size, self.step, self.min_valid = width, bin_size, step, min_valid
         self._grids: dict[tuple[int, int], np.ndarray] = {}
@@ -87,12 +87,15 @@ class DensePV:
             self._grids[key] = np.stack(np.meshgrid(xs, ys), -1).reshape(-1, 2)
         return self._grids[key]
 
-    def score(self, query_image: np.ndarray, camera: Camera, pose: Pose | None) -> PVResult:
+    def score(self, query_image: np.ndarray, camera: Camera, pose: Pose | None,
+              renderer=None) -> PVResult:
+        """The score of `pose`; `renderer` (anything with the renderer's `render`) overrides
+        the default one, e.g. the scan of the candidate's cutout for InLoc."""
         if pose is None or not (np.all(np.isfinite(pose.R)) and np.all(np.isfinite(pose.t))):
             return PVResult(0.0, 0.0, None, "no finite pose")
         scale = self.width / camera.width
         small = camera.scaled(scale)
-        color, depth = self.renderer.render(small, pose, flat=True)
+        color, depth = (renderer or self.renderer).render(small, pose, flat=True)
         valid = depth > 0
         if valid.mean() < self.min_valid:
             return PVResult(0.0, float(valid.mean()), None, "the model is not in view")

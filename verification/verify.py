@@ -1,5 +1,10 @@
 """The pose-verification stage: the DensePV score of every candidate with a pose, cached in
-RUN/pv.h5 keyed by query name (a rerun skips finished queries)."""
+RUN/pv.h5 keyed by query name (a rerun skips finished queries).
+
+The dense model is the dataset's mesh (`dataset.dense_model`: synthetic GLB, 7-Scenes TSDF
+PLY), rendered with one pyrender renderer for the whole run, or, for a dataset with
+`scan_for(db_name) -> (scan file, 4×4 alignment)` (InLoc), the laser scan each candidate's
+database image was cut from, projected with a z-buffer as InLoc does."""
 
 from __future__ import annotations
 
@@ -14,6 +19,7 @@ from tqdm import tqdm
 
 from .densepv import DensePV, confs
 from .model import DenseModelError, load_mesh
+from .pointcloud import PointCloudRenderer, read_ptx_mat
 from .render import Renderer
 
 logger = logging.getLogger("verification")
@@ -25,11 +31,62 @@ PV_JOURNAL = "pv.journal"
 def check_dense_model(dataset) -> Path:
     """The dataset's dense model, or a clear error before any work starts."""
     path = dataset.dense_model
+    if path is None and hasattr(dataset, "scan_for"):
+        raise DenseModelError(
+            f"{dataset.root}: the scans for pose verification are missing; InLoc ships them "
+            "as database/scans/<FLOOR>/<bldg>_scan_<scan>.ptx.mat")
     if path is None:
         raise DenseModelError(
             f"{dataset.root}: this dataset has no dense model, so --pv cannot run; "
             "synthetic buildings ship model/mesh.glb")
     return Path(path)
+
+
+class MeshModel:
+    """One renderer of the dataset's mesh for every candidate."""
+
+    def __init__(self, path: Path, platform: str | None = None) -> None:
+        self.renderer = Renderer(load_mesh(path), platform=platform)
+
+    def renderer_for(self, db_name: str) -> Renderer:
+        return self.renderer
+
+    def close(self) -> None:
+        self.renderer.close()
+
+
+class ScanModel:
+    """The scan each candidate's database image came from (InLoc); the `keep` most recently
+    used scans stay in memory, as a query's candidates often share scans."""
+
+    def __init__(self, dataset, keep: int = 2) -> None:
+        self.dataset, self.keep = dataset, keep
+        self._loaded: dict[Path, PointCloudRenderer] = {}
+
+    def renderer_for(self, db_name: str) -> PointCloudRenderer:
+        path, p_after = self.dataset.scan_for(db_name)
+        if path not in self._loaded:
+            if len(self._loaded) >= self.keep:
+                self._loaded.pop(next(iter(self._loaded)))
+            self._loaded[path] = PointCloudRenderer(*read_ptx_mat(path, p_after))
+        self._loaded[path] = self._loaded.pop(path)  # most recently used last
+        return self._loaded[path]
+
+    def close(self) -> None:
+        self._loaded = {}
+
+
+def _renderer(model, candidate):
+    """The renderer of a candidate's dense model; none is loaded for a candidate without pose
+    (its score is 0 without rendering)."""
+    return model.renderer_for(candidate.db_name) if candidate.pose is not None else None
+
+
+def open_dense_model(dataset, platform: str | None = None):
+    path = check_dense_model(dataset)
+    if hasattr(dataset, "scan_for"):
+        return ScanModel(dataset)
+    return MeshModel(path, platform)
 
 
 def _write_scores(group, scores, valid, ranks, seconds) -> None:
@@ -56,18 +113,21 @@ def main(dataset, candidates: dict, out: str | Path, conf: str = "default",
     with ShardedH5(journal) as done:
         todo = [q for q in sorted(candidates) if q not in done]
     if todo:
-        meshes = load_mesh(check_dense_model(dataset))
-        with Renderer(meshes, platform=platform) as renderer:
-            pv = DensePV(renderer, **confs[conf])
+        model = open_dense_model(dataset, platform)
+        try:
+            pv = DensePV(None, **confs[conf])
             for query in tqdm(todo, desc="pose verification", unit="query"):
                 start = time.perf_counter()
                 image, camera = dataset.query_image(query), dataset.query_camera(query)
-                results = [pv.score(image, camera, c.pose) for c in candidates[query]]
+                results = [pv.score(image, camera, c.pose, _renderer(model, c))
+                           for c in candidates[query]]
                 write_shard(journal, {query: functools.partial(
                     _write_scores, scores=[r.score for r in results],
                     valid=[r.valid_fraction for r in results],
                     ranks=[c.rank for c in candidates[query]],
                     seconds=time.perf_counter() - start)})
+        finally:
+            model.close()
     merge(journal, out / PV_FILE)
     return out / PV_FILE
 

@@ -4,13 +4,15 @@
 ROOT/database/cutouts/<FLOOR>/<scan>/<bldg>_cutout_<scan>_<yaw>_<pitch>.jpg   1600×1200, 60°
 ROOT/database/cutouts/.../<name>.jpg.mat        XYZcut: H×W×3 points in the scan's frame, NaN holes
 ROOT/database/alignments/<FLOOR>/transformations/<bldg>_trans_<scan>.txt   P_after on lines 8–11
+ROOT/database/scans/<FLOOR>/<bldg>_scan_<scan>.ptx.mat   the laser scans (dense model for PV)
 ROOT/query/iphone7/*.JPG                        focal 4032·28/36 px at full size, centred
 ```
 
 XYZcut is moved into the floor's frame with the scan's P_after (as InLoc and hloc do). A
 cutout's pose is not stored; it is recovered exactly by PnP from its own XYZcut at the 60°
 field of view the cutouts were made with. Query ground truth is not public: the output is a
-submission file (`name qw qx qy qz tx ty tz` with the query's file name).
+submission file (`name qw qx qy qz tx ty tz` with the query's file name). Pose verification
+renders each candidate from the scan its cutout was cut from, as InLoc does (`scan_for`).
 """
 
 from __future__ import annotations
@@ -85,13 +87,33 @@ class InLoc(Dataset):
             self._cache[key] = compute(name)
         return self._cache[key]
 
+    def _scan_id(self, name: str) -> tuple[str, str, str]:
+        """(floor, scan, building) of a cutout `<FLOOR>/<scan>/<bldg>_cutout_...jpg`."""
+        parts = name.split("/")
+        if len(parts) < 3:
+            raise DatasetError(f"{self._cutouts / name}: expected database/cutouts/<FLOOR>/"
+                               "<scan>/<bldg>_cutout_<scan>_<yaw>_<pitch>.jpg")
+        floor, scan, image = parts[-3:]
+        return floor, scan, image.split("_")[0]
+
     def _alignment(self, name: str) -> np.ndarray:
         def compute(name):
-            floor, scan, image = name.split("/")[-3:]
-            building = image.split("_")[0]
+            floor, scan, building = self._scan_id(name)
             return read_alignment(self.root / "database" / "alignments" / floor /
                                   "transformations" / f"{building}_trans_{scan}.txt")
         return self._cached("alignment", name, compute)
+
+    @property
+    def dense_model(self) -> Path | None:
+        """The scans folder, when the dataset has one (PV renders each cutout's scan)."""
+        scans = self.root / "database" / "scans"
+        return scans if scans.is_dir() else None
+
+    def scan_for(self, name: str) -> tuple[Path, np.ndarray]:
+        """The scan a cutout was cut from and its alignment into the floor's frame."""
+        floor, scan, building = self._scan_id(name)
+        path = self.root / "database" / "scans" / floor / f"{building}_scan_{scan}.ptx.mat"
+        return path, self._alignment(name)
 
     def _camera(self, name: str) -> Camera:
         def compute(name):
