@@ -112,8 +112,7 @@ def write_inloc(dataset, root: Path, renderer, p_after_of) -> dict[str, object]:
     yaws around scan positions): cutouts with XYZcut in the scan's frame, alignments holding
     `p_after_of(floor, scan)`, one `.ptx.mat` scan per scan position made of its cutouts'
     coloured points, and the queries re-rendered with the iPhone 7 intrinsics InLoc assumes.
-    Returns the
-    queries' ground truth by InLoc name (InLoc itself publishes none)."""
+    Returns the queries' ground truth by InLoc name (InLoc itself publishes none)."""
     import numpy as np
     from scipy.io import savemat
 
