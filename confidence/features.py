@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .coverage import DEFAULT_FRACTION, coverage_score
+from .coverage import DEFAULT_FRACTION, coverage_scores
 
 FEATURES = ("inliers", "query_coverage", "db_coverage", "pv")
 FEATURE_SETS: dict[str, tuple[str, ...]] = {
@@ -31,12 +31,25 @@ def resolve_features(features: str | tuple[str, ...] | list[str]) -> tuple[str, 
     return names
 
 
+def query_features(inliers_query: list[np.ndarray], inliers_db: list[np.ndarray],
+                   query_size: tuple[int, int], db_sizes: list[tuple[int, int]],
+                   fraction: float = DEFAULT_FRACTION) -> dict[str, np.ndarray]:
+    """x1 = inlier count, x2 = query coverage, x3 = database coverage of each of one query's
+    candidates, the coverages computed in one vectorised pass per image size."""
+    db_coverage = np.zeros(len(inliers_db))
+    for size in sorted(set(db_sizes)):
+        same = [i for i, s in enumerate(db_sizes) if s == size]
+        db_coverage[same] = coverage_scores([inliers_db[i] for i in same], *size, fraction)
+    return {
+        "inliers": np.array([len(p) for p in inliers_query], np.float64),
+        "query_coverage": coverage_scores(inliers_query, *query_size, fraction),
+        "db_coverage": db_coverage,
+    }
+
+
 def candidate_features(inliers_query: np.ndarray, inliers_db: np.ndarray,
                        query_size: tuple[int, int], db_size: tuple[int, int],
                        fraction: float = DEFAULT_FRACTION) -> dict[str, float]:
-    """x1 = inlier count, x2 = query coverage, x3 = database coverage of one candidate."""
-    return {
-        "inliers": float(len(inliers_query)),
-        "query_coverage": coverage_score(inliers_query, *query_size, fraction),
-        "db_coverage": coverage_score(inliers_db, *db_size, fraction),
-    }
+    """The three features of one candidate."""
+    features = query_features([inliers_query], [inliers_db], query_size, [db_size], fraction)
+    return {name: float(values[0]) for name, values in features.items()}

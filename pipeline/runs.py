@@ -9,7 +9,7 @@ import h5py
 import numpy as np
 from tqdm import tqdm
 
-from confidence.features import candidate_features
+from confidence.features import query_features
 from confidence.table import CandidateTable
 from localizer.candidate import Candidate, read_candidates
 from localizer.localize import CANDIDATES
@@ -76,15 +76,17 @@ def candidate_table(dataset: Dataset, candidates: dict[str, list[Candidate]],
     for query in tqdm(sorted(candidates), desc="confidence features", unit="query"):
         camera = dataset.query_camera(query)
         truth = dataset.query_pose(query)
-        for c in candidates[query]:
-            db_camera = dataset.database_camera(c.db_name)
-            f = candidate_features(c.inliers_query, c.inliers_db, (camera.width, camera.height),
-                                   (db_camera.width, db_camera.height), **kwargs)
-            if pv is not None:
-                f["pv"] = float(pv[query].get(c.rank, 0.0))
-                feats.setdefault("pv", [])
-            for key in feats:
-                feats[key].append(f[key])
+        cands = candidates[query]
+        db_cameras = [dataset.database_camera(c.db_name) for c in cands]
+        f = query_features([c.inliers_query for c in cands], [c.inliers_db for c in cands],
+                           (camera.width, camera.height),
+                           [(d.width, d.height) for d in db_cameras], **kwargs)
+        if pv is not None:
+            f["pv"] = np.array([float(pv[query].get(c.rank, 0.0)) for c in cands])
+            feats.setdefault("pv", [])
+        for key in feats:
+            feats[key].extend(f[key].tolist())
+        for c in cands:
             rows.append((query, c.db_name, c.rank, c.num_correspondences, c.pose is not None))
             inliers_query.append(c.inliers_query)
             if truth is not None:

@@ -18,7 +18,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from confidence.features import candidate_features  # noqa: E402
+from confidence.features import candidate_features, query_features  # noqa: E402
 from confidence.model import ConfidenceModel  # noqa: E402
 
 
@@ -68,20 +68,30 @@ def main() -> None:
     def inliers_only(cands):
         return np.array([len(q) for q, _ in cands], dtype=float)
 
-    def full(cands):
-        rows = [candidate_features(q, d, (640, 480), (640, 480)) for q, d in cands]
-        x = np.array([[r["inliers"], r["query_coverage"], r["db_coverage"]] for r in rows])
+    def gamma(features):
+        x = np.column_stack([features["inliers"], features["query_coverage"],
+                             features["db_coverage"]])
         return model.predict_proba(x, valid=x[:, 0] > 0)
 
+    def per_query(cands):  # one vectorised coverage pass per image size
+        return gamma(query_features([q for q, _ in cands], [d for _, d in cands], (640, 480),
+                                    [(640, 480)] * len(cands)))
+
+    def per_candidate(cands):  # the baseline: every coverage on its own
+        rows = [candidate_features(q, d, (640, 480), (640, 480)) for q, d in cands]
+        return gamma({k: np.array([r[k] for r in rows]) for k in rows[0]})
+
+    timed = {"inliers": inliers_only, "features_and_gamma": per_query,
+             "features_and_gamma_per_candidate": per_candidate}
     results = {"source": str(args.run) if args.run else "synthetic inlier counts",
-               "inliers_ms_per_query": 1000 * time_per_query(queries, inliers_only,
-                                                             args.repeats),
-               "features_and_gamma_ms_per_query": 1000 * time_per_query(queries, full,
-                                                                        args.repeats),
+               **{f"{k}_ms_per_query": 1000 * time_per_query(queries, fn, args.repeats)
+                  for k, fn in timed.items()},
                "mean_inliers": float(np.mean([len(q) for c in queries for q, _ in c]))}
-    print(f"{'score':22s} {'ms per query (10 candidates)':>30s}")
-    print(f"{'inlier count':22s} {results['inliers_ms_per_query']:30.4f}")
-    print(f"{'features + γ':22s} {results['features_and_gamma_ms_per_query']:30.4f}")
+    labels = {"inliers": "inlier count", "features_and_gamma": "features + γ",
+              "features_and_gamma_per_candidate": "  one candidate a call"}
+    print(f"{'score':24s} {'ms per query (10 candidates)':>30s}")
+    for key, label in labels.items():
+        print(f"{label:24s} {results[f'{key}_ms_per_query']:30.4f}")
     print(f"(mean inliers per candidate: {results['mean_inliers']:.0f})")
     args.out.write_text(json.dumps(results, indent=1))
     print(f"wrote {args.out}")

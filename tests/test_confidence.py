@@ -10,7 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from confidence import metrics as cm
-from confidence.coverage import coverage_map, coverage_score, rectangle_sides
+from confidence.coverage import coverage_map, coverage_score, coverage_scores, rectangle_sides
 from confidence.model import ConfidenceModel, ModelFileError
 from confidence.table import CandidateTable, best_per_query, extended, split_by_query
 from pipeline.cli import main as cli
@@ -18,7 +18,8 @@ from pipeline.cli import main as cli
 
 def brute_force_coverage(points, width, height, fraction):
     side_w, side_h = rectangle_sides(width, height, fraction)
-    pix = np.floor(np.asarray(points, float)).astype(int)
+    pix = np.floor(np.asarray(points, float)).astype(int).reshape(-1, 2)
+    pix = pix[(pix[:, 0] >= 0) & (pix[:, 0] < width) & (pix[:, 1] >= 0) & (pix[:, 1] < height)]
     covered = np.zeros((height, width), bool)
     for r in range(height):
         for c in range(width):
@@ -48,6 +49,20 @@ def test_compressed_score_equals_full_map(seed, n):
     points = rng.uniform([0, 0], [640, 480], size=(n, 2))
     assert coverage_score(points, 640, 480) == pytest.approx(
         coverage_map(points, 640, 480).mean(), abs=1e-12)
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(1, 140), st.integers(1, 60), st.floats(0.01, 1.0),
+       st.lists(st.lists(st.tuples(st.floats(-0.1, 1.1), st.floats(-0.1, 1.1)), max_size=8),
+                max_size=5))
+def test_batched_scores_equal_each_set_brute_force(width, height, fraction, sets):
+    """One pass over several inlier sets (words of 64 columns, runs crossing words, images
+    wider than one word) equals the brute-force coverage of each set."""
+    point_sets = [np.array([(x * width, y * height) for x, y in s]).reshape(-1, 2)
+                  for s in sets]
+    expected = [brute_force_coverage(p, width, height, fraction).mean() for p in point_sets]
+    np.testing.assert_allclose(coverage_scores(point_sets, width, height, fraction), expected,
+                               atol=1e-12)
 
 
 def test_one_inlier_covers_the_rectangle_and_is_clipped_at_borders():
