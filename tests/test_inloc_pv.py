@@ -6,6 +6,8 @@ coloured points and a different alignment per scan, so a wrong scan or alignment
 
 from __future__ import annotations
 
+import json
+
 import h5py
 import numpy as np
 import pytest
@@ -19,7 +21,7 @@ from verification.densepv import DensePV, confs
 from verification.model import DenseModelError
 from verification.pointcloud import PointCloudRenderer, read_ptx_mat
 
-from .writers import write_inloc
+from .writers import write_inloc, write_refposes
 
 
 def p_after_of(floor: str, scan: str) -> np.ndarray:
@@ -34,6 +36,7 @@ def p_after_of(floor: str, scan: str) -> np.ndarray:
 def inloc_scene(tiny_dataset, mesh_renderer, tmp_path_factory):
     root = tmp_path_factory.mktemp("inloc-pv") / "InLoc"
     truth = write_inloc(tiny_dataset, root, mesh_renderer, p_after_of)
+    write_refposes(root / "DUC_refposes_all.mat", truth)
     return root, truth
 
 
@@ -91,6 +94,10 @@ def test_localize_with_pv_on_inloc_renders_the_scans(inloc_scene, tmp_path):
 
     by_pv, by_inliers = correct(run / "results_pv.txt"), correct(run / "results_inliers.txt")
     assert by_pv >= len(truth) / 2 and by_pv >= by_inliers
+    # the reference poses were read as ground truth: the metrics say the same
+    accuracy = json.loads((run / "metrics.json").read_text())["accuracy"]
+    assert accuracy["pv"]["0.25m_10deg"] == pytest.approx(by_pv / len(truth))
+    assert accuracy["inliers"]["0.25m_10deg"] == pytest.approx(by_inliers / len(truth))
     assert read_poses(run / "submission.txt").keys() == read_poses(run / "results_pv.txt").keys()
 
 
@@ -155,3 +162,33 @@ def test_point_splat_keeps_the_nearest_point():
     color, depth = PointCloudRenderer(points, colors).render(camera, Pose.identity())
     assert depth[2, 2] == 1.0 and (color[2, 2] == 20).all()
     assert (depth > 0).sum() == 1  # the point behind the camera is not drawn
+
+
+@pytest.mark.parametrize("rows", [3, 4])
+def test_reference_poses_are_read(inloc_scene, tmp_path, rows):
+    from pipeline.datasets.inloc import read_refposes
+
+    _, truth = inloc_scene
+    path = tmp_path / "Refposes" / "DUC_refposes_all.mat"
+    write_refposes(path, truth, rows=rows)
+    poses = read_refposes(path)
+    assert poses.keys() == truth.keys()
+    for name, pose in poses.items():
+        np.testing.assert_allclose(pose.matrix, truth[name].matrix, atol=1e-12)
+
+
+def test_bad_reference_poses_are_named(tmp_path):
+    from pipeline.datasets import DatasetError
+    from pipeline.datasets.inloc import read_refposes
+
+    bad = np.zeros((1, 1), dtype=[("queryname", object), ("P", object)])
+    bad[0, 0] = ("IMG_0001.JPG", np.ones((2, 4)))
+    savemat(tmp_path / "a.mat", {"DUC1_RefList": bad})
+    with pytest.raises(DatasetError, match=r"a.mat: DUC1_RefList\(1\): P must be a finite"):
+        read_refposes(tmp_path / "a.mat")
+    savemat(tmp_path / "b.mat", {"something": np.ones(3)})
+    with pytest.raises(DatasetError, match=r"b.mat: no \*_RefList"):
+        read_refposes(tmp_path / "b.mat")
+    (tmp_path / "c.mat").write_bytes(b"junk")
+    with pytest.raises(DatasetError, match=r"c.mat: cannot read the reference poses"):
+        read_refposes(tmp_path / "c.mat")

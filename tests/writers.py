@@ -158,3 +158,23 @@ def write_inloc(dataset, root: Path, renderer, p_after_of) -> dict[str, object]:
         _save(root / "query" / "iphone7" / query, color)
         truth[query] = dataset.query_pose(name)
     return truth
+
+
+def write_refposes(path: Path, truth: dict, floors: tuple[str, ...] = ("DUC1", "DUC2"),
+                   rows: int = 3) -> None:
+    """InLoc's `DUC_refposes_all.mat`: struct arrays `<floor>_RefList` with fields
+    `queryname` and `P` = [R | t] (3×4, or 4×4 with `rows=4`), the queries split between
+    the floors."""
+    import numpy as np
+    from scipy.io import savemat
+
+    names = sorted(truth)
+    lists = {}
+    for k, floor in enumerate(floors):
+        mine = names[k::len(floors)]
+        records = np.zeros((1, len(mine)), dtype=[("queryname", object), ("P", object)])
+        for i, name in enumerate(mine):
+            records[0, i] = (name, truth[name].matrix[:rows])
+        lists[f"{floor}_RefList"] = records
+    path.parent.mkdir(parents=True, exist_ok=True)
+    savemat(path, lists)

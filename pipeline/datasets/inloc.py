@@ -6,25 +6,30 @@ ROOT/database/cutouts/.../<name>.jpg.mat        XYZcut: H×W×3 points in the sc
 ROOT/database/alignments/<FLOOR>/transformations/<bldg>_trans_<scan>.txt   P_after on lines 8–11
 ROOT/database/scans/<FLOOR>/<bldg>_scan_<scan>.ptx.mat   the laser scans (dense model for PV)
 ROOT/query/iphone7/*.JPG                        focal 4032·28/36 px at full size, centred
+ROOT/DUC_refposes_all.mat (or ROOT/Refposes/)   optional ground truth, for those who have it
 ```
 
 XYZcut is moved into the floor's frame with the scan's P_after (as InLoc and hloc do). A
 cutout's pose is not stored; it is recovered exactly by PnP from its own XYZcut at the 60°
 field of view the cutouts were made with. Query ground truth is not public: the output is a
-submission file (`name qw qx qy qz tx ty tz` with the query's file name). Pose verification
+submission file (`name qw qx qy qz tx ty tz` with the query's file name). A user who has the
+reference poses (`DUC_refposes_all.mat`: struct arrays `DUC1_RefList`, `DUC2_RefList` with
+fields `queryname` and `P` = [R | t], cam_from_world in the floor's frame) gets them read as
+ground truth, compared with the estimates as the benchmark does. Pose verification
 renders each candidate from the scan its cutout was cut from, as InLoc does (`scan_for`).
 """
 
 from __future__ import annotations
 
 import math
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
 
 from localizer.camera import Camera
 from localizer.pnp import estimate_pose
-from localizer.pose import Pose
+from localizer.pose import Pose, PoseError
 
 from .base import Dataset, DatasetError, image_size, read_image
 
@@ -57,6 +62,40 @@ def read_alignment(path: Path) -> np.ndarray:
     if not np.allclose(matrix[3], [0, 0, 0, 1]):
         raise DatasetError(f"{path}:11: the last row of P_after must be 0 0 0 1")
     return matrix
+
+
+REFPOSES = ("DUC_refposes_all.mat", "Refposes/DUC_refposes_all.mat")
+
+
+def read_refposes(path: Path) -> dict[str, Pose]:
+    """Query name → cam_from_world from InLoc's `DUC_refposes_all.mat`."""
+    from scipy.io import loadmat
+
+    try:
+        mat = loadmat(path, squeeze_me=True, struct_as_record=False)
+    except Exception as err:  # scipy raises many types on a corrupt file
+        raise DatasetError(f"{path}: cannot read the reference poses: {err}") from None
+    lists = [k for k in mat if k.endswith("_RefList")]
+    if not lists:
+        raise DatasetError(f"{path}: no *_RefList variable (expected DUC1_RefList, "
+                           "DUC2_RefList)")
+    poses = {}
+    for key in sorted(lists):
+        for index, entry in enumerate(np.atleast_1d(mat[key]), start=1):
+            where = f"{path}: {key}({index})"
+            try:
+                name = str(entry.queryname)
+                matrix = np.asarray(entry.P, dtype=np.float64)
+            except (AttributeError, TypeError, ValueError):
+                raise DatasetError(f"{where}: expected the fields queryname and P") from None
+            if matrix.shape not in ((3, 4), (4, 4)) or not np.all(np.isfinite(matrix)):
+                raise DatasetError(f"{where}: P must be a finite 3x4 or 4x4 matrix, got "
+                                   f"shape {matrix.shape}")
+            try:
+                poses[name] = Pose.from_matrix(matrix[:3])
+            except PoseError as err:
+                raise DatasetError(f"{where}: {err}") from None
+    return poses
 
 
 def query_camera_for(width: int, height: int) -> Camera:
@@ -177,6 +216,14 @@ class InLoc(Dataset):
 
     def query_image(self, name: str) -> np.ndarray:
         return read_image(self._query_dir / name, self.query_camera(name))
+
+    @cached_property
+    def _refposes(self) -> dict[str, Pose]:
+        path = next((self.root / p for p in REFPOSES if (self.root / p).is_file()), None)
+        return read_refposes(path) if path is not None else {}
+
+    def query_pose(self, name: str) -> Pose | None:
+        return self._refposes.get(name)
 
     def submission_name(self, name: str) -> str:
         return name  # the query's file name, as the benchmark lists it
