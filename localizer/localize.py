@@ -32,14 +32,24 @@ from .store import ShardedH5, batches, clean_temporaries, merge, write_shard
 
 logger = logging.getLogger("localizer")
 
+# `shortlist`: VLAD retrieves that many database images, which are reranked by the number of
+# mutual-NN + ratio matches among the `rerank_keypoints` strongest keypoints of both images;
+# the best `top_k` become the candidates (InLoc's shortlist-then-rerank, with cheap matching).
+# A shortlist of `top_k` (or none) keeps VLAD's order.
 confs = {
     "default": {"features": "sift", "retrieval": "vlad64", "ratio": 0.8, "max_error": 8.0,
-                "top_k": 10, "seed": 0, "triangulation": "default"},
+                "top_k": 10, "shortlist": 50, "rerank_keypoints": 512, "seed": 0,
+                "triangulation": "default"},
+    "vlad": {"features": "sift", "retrieval": "vlad64", "ratio": 0.8, "max_error": 8.0,
+             "top_k": 10, "shortlist": None, "rerank_keypoints": None, "seed": 0,
+             "triangulation": "default"},
     "fast": {"features": "sift-1k", "retrieval": "vlad64", "ratio": 0.8, "max_error": 8.0,
-             "top_k": 10, "seed": 0, "triangulation": "default"},
+             "top_k": 10, "shortlist": None, "rerank_keypoints": None, "seed": 0,
+             "triangulation": "default"},
 }
 
 FEATURES, RETRIEVAL, CANDIDATES = "features", "retrieval.h5", "candidates.h5"
+CONF_FILE = "localizer_conf.json"  # the conf the run's candidates were made with
 JOURNAL = "candidates.journal"  # one atomic shard per finished query; candidates.h5 is merged
 MAX_CODEBOOK_SAMPLES = 200_000
 
@@ -169,6 +179,16 @@ class _Localizer:
             return group["points3d"][()]
         return self.sfm["points3d"][db_name][()]
 
+    def rerank(self, desc: np.ndarray, shortlist: np.ndarray) -> np.ndarray:
+        """The shortlist's order by the number of matches among the strongest keypoints
+        (both sides store them strongest first); ties keep VLAD's order."""
+        n = int(self.conf["rerank_keypoints"])
+        query = desc[:n]
+        counts = [len(mutual_nn_ratio(query, self.features[self.db_names[int(i)]]
+                                      ["descriptors"][:n].astype(np.float32),
+                                      self.conf["ratio"])) for i in shortlist]
+        return np.argsort(-np.asarray(counts), kind="stable")
+
     def __call__(self, query: str) -> tuple[list[Candidate], dict[str, float]]:
         timings = {}
         t = time.perf_counter()
@@ -178,10 +198,17 @@ class _Localizer:
 
         t = time.perf_counter()
         global_desc = self.index.project(self.index.vlad(desc))[0]
+        top_k = self.conf["top_k"]
+        shortlist = max(top_k, self.conf.get("shortlist") or top_k)
         idx, scores = retrieval_mod.top_k(global_desc,
                                           retrieval_mod.chunks(self.retrieval["descriptors"]),
-                                          self.conf["top_k"])
+                                          shortlist)
         timings["retrieval"] = time.perf_counter() - t
+        if shortlist > top_k:
+            t = time.perf_counter()
+            keep = self.rerank(desc, idx)[:top_k]
+            idx, scores = idx[keep], scores[keep]
+            timings["rerank"] = time.perf_counter() - t
 
         timings["matching"] = timings["pnp"] = 0.0
         candidates = []
@@ -242,6 +269,23 @@ def _run_batches(dataset, out: Path, conf: dict, todo: list[str], jobs: int,
             localizer.close()
 
 
+def _check_conf(out: Path, conf: dict) -> None:
+    """A run folder holds the candidates of one localizer conf: a rerun with another would
+    mix them, so it is refused (the first run records its conf)."""
+    import json
+
+    path = out / CONF_FILE
+    recorded = json.loads(path.read_text()) if path.is_file() else None
+    if recorded is not None and recorded != conf:
+        changed = sorted(k for k in set(recorded) | set(conf) if recorded.get(k) != conf.get(k))
+        raise ValueError(f"{out}: its candidates were made with another localizer conf "
+                         f"(differs in {', '.join(changed)}); use a new output folder")
+    if recorded is None:
+        from .pose import atomic_write_text
+
+        atomic_write_text(path, json.dumps(conf, indent=1, sort_keys=True))
+
+
 def main(dataset, out: str | Path, conf: dict | str = "default", top_k: int | None = None,
          queries: list[str] | None = None, jobs: int = 1, client=None) -> Path:
     """Localize every query (or `queries`) of `dataset`; returns the candidates file.
@@ -255,6 +299,7 @@ def main(dataset, out: str | Path, conf: dict | str = "default", top_k: int | No
         conf["top_k"] = int(top_k)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    _check_conf(out, conf)
     extract_database(dataset, out, conf, jobs=jobs)
     if not has_depth(dataset):
         triangulation.main(dataset, out, out / FEATURES, conf.get("triangulation", "default"))

@@ -43,7 +43,8 @@ queries = dataset.query_names()[:n]
 localize.main(dataset, out, conf=conf, queries=queries)
 with h5py.File(Path(out) / "candidates.h5") as h5:
     timings = [read_timings(h5, q) for q in queries]
-stages = {s: sum(t[s] for t in timings) / len(timings) for s in timings[0]}
+stages = {s: sum(t.get(s, 0.0) for t in timings) / len(timings)
+          for s in sorted({s for t in timings for s in t})}
 print(json.dumps({"database_images": len(dataset.database_names()),
                   "index_images_per_s": len(dataset.database_names()) / index_s,
                   "queries": len(queries), "s_per_query": stages,
@@ -124,7 +125,7 @@ def main() -> None:
     parser.add_argument("--dataset", type=Path, default=None)
     parser.add_argument("--size", default="small", help="synthetic size when no --dataset")
     parser.add_argument("--queries", type=int, default=40)
-    parser.add_argument("--confs", nargs="*", default=["fast", "default"])
+    parser.add_argument("--confs", nargs="*", default=["fast", "vlad", "default"])
     parser.add_argument("--out", type=Path, default=Path("bench_localize.json"))
     parser.add_argument("--scale", type=int, nargs="*", default=None,
                         help="database sizes for the index memory benchmark")
@@ -143,11 +144,11 @@ def main() -> None:
 
             dataset = generate.main(Path(tmp) / args.size, size=args.size, seed=0)
         results = {conf: run_conf(dataset, conf, args.queries) for conf in args.confs}
-    stages = ["features", "retrieval", "matching", "pnp"]
+    stages = ["features", "retrieval", "rerank", "matching", "pnp"]
     print(f"{'conf':8s} {'index img/s':>11s} " + " ".join(f"{s + ' ms':>12s}" for s in stages)
           + f" {'total ms':>9s} {'peak MB':>8s}")
     for conf, r in results.items():
-        cells = " ".join(f"{1000 * r['s_per_query'][s]:12.1f}" for s in stages)
+        cells = " ".join(f"{1000 * r['s_per_query'].get(s, 0.0):12.1f}" for s in stages)
         print(f"{conf:8s} {r['index_images_per_s']:11.1f} {cells} "
               f"{1000 * r['total_s_per_query']:9.1f} {r['peak_rss_mb']:8.0f}")
     args.out.write_text(json.dumps({"dataset": str(args.dataset or args.size),

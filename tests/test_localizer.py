@@ -103,8 +103,9 @@ def test_stored_inliers_agree_with_the_pose(near_run):
                 continue
             reproj = camera.project(c.pose.transform(c.inliers_points3d))
             residual = np.linalg.norm(reproj - c.inliers_query, axis=1)
-            # the mask is RANSAC's (at 8 px); the refined pose may push a few a little past it
-            assert residual.max() < 16.0
+            # the mask is RANSAC's (at 8 px); the refinement after it (robust loss over the
+            # inliers) may push a few past it, more on wrong candidates with few inliers
+            assert np.mean(residual <= 8.0) >= 0.9 and residual.max() < 32.0
             lifted = lift_keypoints(c.inliers_db, dataset.database_xyz(c.db_name))
             np.testing.assert_allclose(lifted, c.inliers_points3d, atol=1e-4)
             checked += 1
@@ -132,6 +133,44 @@ def test_rerun_skips_finished_queries(near_run, tmp_path, tiny_dataset, monkeypa
     monkeypatch.setattr(localize._Localizer, "__call__", spy)
     localize.main(dataset, out)
     assert sorted(calls) == [q for q in dataset.query_names() if q != "blank.png"]
+
+
+def test_shortlist_rerank_orders_by_matches_and_keeps_top_k(near_run, tmp_path):
+    """The candidates are the shortlist's best `top_k` by match count among the strongest
+    keypoints, ranked 0..k−1; without a shortlist they are VLAD's top k in its order."""
+    dataset, candidates, _ = near_run
+    query = "near_0.png"
+    conf = dict(localize.confs["default"], shortlist=20, top_k=5)
+    path = localize.main(dataset, tmp_path / "short", conf=conf, queries=[query])
+    worker = localize._Localizer(dataset, tmp_path / "short", conf)
+    try:
+        _, desc, _ = worker.extractor(dataset.query_image(query))
+        idx, _ = localize.retrieval_mod.top_k(
+            worker.index.project(worker.index.vlad(desc))[0],
+            localize.retrieval_mod.chunks(worker.retrieval["descriptors"]), 20)
+        counts = [len(mutual_nn_ratio(desc[:512], worker.features[worker.db_names[int(i)]]
+                                      ["descriptors"][:512].astype(np.float32), 0.8))
+                  for i in idx]
+        expected = [worker.db_names[int(idx[j])] for j in
+                    sorted(range(20), key=lambda j: (-counts[j], j))[:5]]
+    finally:
+        worker.close()
+    with h5py.File(path, "r") as h5:
+        reranked = read_candidates(h5, query)
+    assert [c.rank for c in reranked] == list(range(5))
+    assert [c.db_name for c in reranked] == expected
+    plain = localize.main(dataset, tmp_path / "plain", conf="vlad", queries=[query])
+    with h5py.File(plain, "r") as h5:
+        by_vlad = read_candidates(h5, query)
+    scores = [c.retrieval_score for c in by_vlad]
+    assert scores == sorted(scores, reverse=True) and len(by_vlad) == 10
+
+
+def test_a_run_folder_refuses_another_conf(near_run, tmp_path):
+    dataset, _, _ = near_run
+    localize.main(dataset, tmp_path / "run", conf="fast", queries=["blank.png"])
+    with pytest.raises(ValueError, match=r"another localizer conf \(differs in features"):
+        localize.main(dataset, tmp_path / "run", conf="default", queries=["blank.png"])
 
 
 @settings(max_examples=30, deadline=None)
