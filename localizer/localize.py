@@ -38,7 +38,7 @@ logger = logging.getLogger("localizer")
 # A shortlist of `top_k` (or none) keeps VLAD's order.
 confs = {
     "default": {"features": "sift", "retrieval": "vlad64", "ratio": 0.8, "max_error": 8.0,
-                "top_k": 10, "shortlist": 50, "rerank_keypoints": 512, "seed": 0,
+                "top_k": 10, "shortlist": 100, "rerank_keypoints": 512, "seed": 0,
                 "triangulation": "default"},
     "vlad": {"features": "sift", "retrieval": "vlad64", "ratio": 0.8, "max_error": 8.0,
              "top_k": 10, "shortlist": None, "rerank_keypoints": None, "seed": 0,

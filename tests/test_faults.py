@@ -85,6 +85,26 @@ def test_killed_localize_resumes_and_matches_an_uninterrupted_run(tiny_building,
         assert not list(folder.glob(".tmp-*"))
 
 
+def test_killed_sfm_localize_resumes_and_matches_an_uninterrupted_run(tiny_dataset, tmp_path):
+    """The SfM-map variant (Cambridge): map matching shards and the triangulation survive
+    kills; the rerun ends with the candidates of an uninterrupted run."""
+    from .writers import write_cambridge
+
+    scene = tmp_path / "cambridge"
+    write_cambridge(tiny_dataset, scene)
+    reference = tmp_path / "reference"
+    localize.main(scene, reference)
+    run = tmp_path / "killed"
+    _kill_and_resume(["localize", str(scene), "--out", str(run)], seed=4, kills=2)
+    _same_candidates(reference / "candidates.h5", run / "candidates.h5")
+    with h5py.File(reference / "triangulation.h5", "r") as a, \
+            h5py.File(run / "triangulation.h5", "r") as b:
+        for name in a["names"][()]:
+            key = f"points3d/{name.decode()}"
+            np.testing.assert_array_equal(a[key][()], b[key][()])
+    assert not list((run / "sfm_matches").glob(".tmp-*"))
+
+
 def test_killed_benchmark_resumes_with_the_same_results(tiny_building, tmp_path):
     reference = tmp_path / "reference"
     assert subprocess.run([sys.executable, "-m", "pipeline.cli", "-q", "benchmark",
@@ -167,6 +187,31 @@ def test_degenerate_correspondences_give_no_pose_or_a_finite_one(layout):
                           st.lists(st.floats(allow_nan=True, allow_infinity=True), min_size=3,
                                    max_size=5).map(lambda v: " ".join(map(str, v)))),
                 max_size=14))
+def test_inf_and_nan_in_inloc_xyzcut_become_holes(tmp_path):
+    from scipy.io import savemat
+
+    from pipeline.datasets.inloc import InLoc
+
+    cutout = tmp_path / "database" / "cutouts" / "DUC1" / "000" / "DUC_cutout_000_0_0.jpg"
+    cutout.parent.mkdir(parents=True)
+    from PIL import Image
+
+    Image.new("RGB", (8, 6)).save(cutout)
+    xyz = np.ones((6, 8, 3))
+    xyz[0, 0] = np.inf
+    xyz[1, 1, 2] = -np.inf
+    xyz[2, 2] = np.nan
+    savemat(f"{cutout}.mat", {"XYZcut": xyz})
+    align = tmp_path / "database" / "alignments" / "DUC1" / "transformations" / (
+        "DUC_trans_000.txt")
+    align.parent.mkdir(parents=True)
+    align.write_text("\n" * 7 + "1 0 0 0\n0 1 0 0\n0 0 1 0\n0 0 0 1\n")
+    (tmp_path / "query" / "iphone7").mkdir(parents=True)
+    world = InLoc(tmp_path).database_xyz("DUC1/000/DUC_cutout_000_0_0.jpg")
+    holes = ~np.isfinite(world).all(axis=2)
+    assert holes.sum() == 3 and np.isnan(world[holes]).all()
+
+
 def test_inloc_alignment_parser_parses_or_fails_cleanly(tmp_path, lines):
     from pipeline.datasets.inloc import read_alignment
 

@@ -16,7 +16,6 @@ tx ty tz`, see `submission_name`). As for Cambridge, the database 3D is triangul
 
 from __future__ import annotations
 
-from functools import cached_property
 from pathlib import Path, PurePosixPath
 
 import numpy as np
@@ -27,7 +26,7 @@ from localizer.pose import Pose
 from .base import Dataset, DatasetError, image_size, read_image
 from .colmap import is_model_dir, read_model
 from .layout import read_cameras
-from .nvm import nvm_camera, read_nvm
+from .nvm import NvmCamera, nvm_camera, read_nvm
 
 IMAGES = Path("images/images_upright")
 MODELS = Path("3D-models")
@@ -51,6 +50,7 @@ class Aachen(Dataset):
         self._queries: dict[str, Camera] = {}
         for path in lists:
             self._queries.update(read_cameras(path))
+        self._nvm: dict[str, NvmCamera] = {}
         self._cameras, self._poses = self._read_database()
         self._db = sorted(self._poses)
         if not self._db:
@@ -60,20 +60,16 @@ class Aachen(Dataset):
         models = self.root / MODELS
         nvms = sorted(models.glob("*.nvm"))
         if nvms:
-            nvm = read_nvm(nvms[0])
+            self._nvm = read_nvm(nvms[0])
             intrinsics = models / DB_INTRINSICS
             cameras = read_cameras(intrinsics) if intrinsics.is_file() else {}
-            return cameras, {name: c.pose for name, c in nvm.items()}
+            return cameras, {name: c.pose for name, c in self._nvm.items()}
         folder = next((d for d in sorted(models.iterdir()) if d.is_dir() and is_model_dir(d)),
                       None)
         if folder is None:
             raise DatasetError(f"{models}: expected an NVM file or a COLMAP model folder")
         model = read_model(folder)
         return ({n: c for n, (c, _) in model.items()}, {n: p for n, (_, p) in model.items()})
-
-    @cached_property
-    def _nvm(self):
-        return read_nvm(sorted((self.root / MODELS).glob("*.nvm"))[0])
 
     def database_names(self) -> list[str]:
         return list(self._db)

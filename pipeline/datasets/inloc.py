@@ -206,7 +206,8 @@ class InLoc(Dataset):
                                f"{camera.width}x{camera.height}")
         p_after = self._alignment(name)
         world = xyz.reshape(-1, 3) @ p_after[:3, :3].T + p_after[:3, 3]
-        return world.reshape(xyz.shape)  # NaN holes stay NaN
+        world[~np.isfinite(world).all(axis=1)] = np.nan  # NaN or inf anywhere: a hole
+        return world.reshape(xyz.shape)
 
     def query_names(self) -> list[str]:
         return list(self._queries)
