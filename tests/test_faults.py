@@ -22,7 +22,7 @@ from localizer.pnp import estimate_pose
 from localizer.pose import ResultsFileError, read_poses
 from localizer.store import ShardedH5
 from pipeline import localize
-from pipeline.datasets import DatasetError
+from pipeline.datasets import DatasetError, load_dataset
 from pipeline.datasets.layout import read_cameras
 from pipeline.datasets.sevenscenes import read_pose
 
@@ -49,10 +49,10 @@ def _kill_and_resume(args: list[str], seed: int, kills: int = 3,
     return final.stderr.splitlines()
 
 
-def _same_candidates(a: Path, b: Path) -> None:
+def _same_candidates(a: Path, b: Path, queries: list[str] | None = None) -> None:
     with h5py.File(a, "r") as ha, h5py.File(b, "r") as hb:
         assert sorted(ha) == sorted(hb)
-        for q in ha:
+        for q in queries or list(ha):
             for x, y in zip(read_candidates(ha, q), read_candidates(hb, q), strict=True):
                 assert (x.db_name, x.num_inliers) == (y.db_name, y.num_inliers)
                 assert (x.pose is None) == (y.pose is None)
@@ -96,7 +96,8 @@ def test_killed_sfm_localize_resumes_and_matches_an_uninterrupted_run(tiny_datas
     localize.main(scene, reference)
     run = tmp_path / "killed"
     _kill_and_resume(["localize", str(scene), "--out", str(run)], seed=4, kills=2)
-    _same_candidates(reference / "candidates.h5", run / "candidates.h5")
+    _same_candidates(reference / "candidates.h5", run / "candidates.h5",
+                     load_dataset(scene).query_names())
     with h5py.File(reference / "triangulation.h5", "r") as a, \
             h5py.File(run / "triangulation.h5", "r") as b:
         for name in a["names"][()]:
@@ -187,6 +188,19 @@ def test_degenerate_correspondences_give_no_pose_or_a_finite_one(layout):
                           st.lists(st.floats(allow_nan=True, allow_infinity=True), min_size=3,
                                    max_size=5).map(lambda v: " ".join(map(str, v)))),
                 max_size=14))
+def test_inloc_alignment_parser_parses_or_fails_cleanly(tmp_path, lines):
+    from pipeline.datasets.inloc import read_alignment
+
+    path = tmp_path / "DUC_trans_000.txt"
+    path.write_text("\n".join(lines), encoding="utf-8")
+    try:
+        matrix = read_alignment(path)
+    except DatasetError as err:
+        assert "DUC_trans_000.txt" in str(err)
+    else:
+        assert matrix.shape == (4, 4) and np.all(np.isfinite(matrix))
+
+
 def test_inf_and_nan_in_inloc_xyzcut_become_holes(tmp_path):
     from scipy.io import savemat
 
@@ -210,16 +224,3 @@ def test_inf_and_nan_in_inloc_xyzcut_become_holes(tmp_path):
     world = InLoc(tmp_path).database_xyz("DUC1/000/DUC_cutout_000_0_0.jpg")
     holes = ~np.isfinite(world).all(axis=2)
     assert holes.sum() == 3 and np.isnan(world[holes]).all()
-
-
-def test_inloc_alignment_parser_parses_or_fails_cleanly(tmp_path, lines):
-    from pipeline.datasets.inloc import read_alignment
-
-    path = tmp_path / "DUC_trans_000.txt"
-    path.write_text("\n".join(lines), encoding="utf-8")
-    try:
-        matrix = read_alignment(path)
-    except DatasetError as err:
-        assert "DUC_trans_000.txt" in str(err)
-    else:
-        assert matrix.shape == (4, 4) and np.all(np.isfinite(matrix))

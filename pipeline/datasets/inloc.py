@@ -205,8 +205,10 @@ class InLoc(Dataset):
             raise DatasetError(f"{path}: XYZcut is {xyz.shape}, the cutout is "
                                f"{camera.width}x{camera.height}")
         p_after = self._alignment(name)
-        world = xyz.reshape(-1, 3) @ p_after[:3, :3].T + p_after[:3, 3]
-        world[~np.isfinite(world).all(axis=1)] = np.nan  # NaN or inf anywhere: a hole
+        flat = xyz.reshape(-1, 3)
+        holes = ~np.isfinite(flat).all(axis=1)  # NaN or inf anywhere: a hole
+        world = np.where(holes[:, None], 0.0, flat) @ p_after[:3, :3].T + p_after[:3, 3]
+        world[holes] = np.nan
         return world.reshape(xyz.shape)
 
     def query_names(self) -> list[str]:
