@@ -6,7 +6,9 @@ import cv2
 import numpy as np
 
 confs = {
-    "sift": {"max_keypoints": 2048, "contrast_threshold": 0.02, "edge_threshold": 10},
+    # below 200 keypoints (a blank wall from close by) detect again at a 4x lower contrast
+    "sift": {"max_keypoints": 2048, "contrast_threshold": 0.02, "edge_threshold": 10,
+             "min_keypoints": 200, "fallback_contrast_threshold": 0.005},
     "sift-1k": {"max_keypoints": 1024, "contrast_threshold": 0.04, "edge_threshold": 10},
 }
 
@@ -23,18 +25,29 @@ def to_gray(image: np.ndarray) -> np.ndarray:
 
 
 class SiftExtractor:
-    """SIFT keypoints (strongest first, at most `max_keypoints`) with RootSIFT descriptors."""
+    """SIFT keypoints (strongest first, at most `max_keypoints`) with RootSIFT descriptors.
+
+    With `min_keypoints`, an image on which fewer are found (a blank wall from close by) is
+    detected again at `fallback_contrast_threshold`, so faint texture is used only where
+    there is nothing else."""
 
     def __init__(self, max_keypoints: int = 2048, contrast_threshold: float = 0.02,
-                 edge_threshold: float = 10) -> None:
-        self.max_keypoints = int(max_keypoints)
+                 edge_threshold: float = 10, min_keypoints: int = 0,
+                 fallback_contrast_threshold: float = 0.005) -> None:
+        self.max_keypoints, self.min_keypoints = int(max_keypoints), int(min_keypoints)
         self._sift = cv2.SIFT_create(nfeatures=self.max_keypoints,
                                      contrastThreshold=contrast_threshold,
                                      edgeThreshold=edge_threshold)
+        self._fallback = cv2.SIFT_create(nfeatures=self.max_keypoints,
+                                         contrastThreshold=fallback_contrast_threshold,
+                                         edgeThreshold=edge_threshold)
 
     def __call__(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(keypoints N×2 in COLMAP pixels, RootSIFT N×128 float32, responses N)."""
-        keypoints, descriptors = self._sift.detectAndCompute(to_gray(image), None)
+        gray = to_gray(image)
+        keypoints, descriptors = self._sift.detectAndCompute(gray, None)
+        if len(keypoints) < self.min_keypoints:
+            keypoints, descriptors = self._fallback.detectAndCompute(gray, None)
         if descriptors is None or not keypoints:
             return np.zeros((0, 2), np.float32), np.zeros((0, 128), np.float32), np.zeros(0)
         xy = np.array([k.pt for k in keypoints], dtype=np.float32) + 0.5  # OpenCV → COLMAP

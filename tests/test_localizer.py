@@ -166,6 +166,21 @@ def test_shortlist_rerank_orders_by_matches_and_keeps_top_k(near_run, tmp_path):
     assert scores == sorted(scores, reverse=True) and len(by_vlad) == 10
 
 
+def test_faint_texture_falls_back_to_a_lower_contrast_threshold():
+    """A blank wall's faint texture gets keypoints from the fallback detection; a textured
+    image is left exactly as the plain detector sees it."""
+    import cv2
+
+    rng = np.random.default_rng(0)
+    noise = cv2.GaussianBlur(rng.normal(0, 1, (240, 320)).astype(np.float32), (0, 0), 2)
+    faint = np.clip(128 + noise / noise.std() * 3, 0, 255).astype(np.uint8)
+    textured = np.clip(128 + noise / noise.std() * 40, 0, 255).astype(np.uint8)
+    plain, adaptive = SiftExtractor(2048, 0.02, 10), SiftExtractor(2048, 0.02, 10, 200)
+    assert len(plain(faint)[0]) < 200 <= len(adaptive(faint)[0])
+    for a, b in zip(plain(textured), adaptive(textured), strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
 def test_a_run_folder_refuses_another_conf(near_run, tmp_path):
     dataset, _, _ = near_run
     localize.main(dataset, tmp_path / "run", conf="fast", queries=["blank.png"])
