@@ -12,6 +12,7 @@ the database keypoints' 3D comes from `triangulation` at the known database pose
 from __future__ import annotations
 
 import functools
+import json
 import logging
 import os
 import time
@@ -28,6 +29,7 @@ from .candidate import Candidate, write_query
 from .lifting import lift_keypoints
 from .matching import mutual_nn_ratio
 from .pnp import estimate_pose
+from .pose import atomic_write_text
 from .store import ShardedH5, batches, clean_temporaries, merge, write_shard
 
 logger = logging.getLogger("localizer")
@@ -269,21 +271,26 @@ def _run_batches(dataset, out: Path, conf: dict, todo: list[str], jobs: int,
             localizer.close()
 
 
+def _resolved(conf: dict) -> dict:
+    """The conf with the presets it names spelled out, so a changed preset shows too."""
+    return {**conf, "features_params": features_mod.confs[conf["features"]],
+            "retrieval_params": retrieval_mod.confs[conf["retrieval"]],
+            "triangulation_params": triangulation.confs[conf.get("triangulation", "default")]}
+
+
 def _check_conf(out: Path, conf: dict) -> None:
     """A run folder holds the candidates of one localizer conf: a rerun with another would
-    mix them, so it is refused (the first run records its conf)."""
-    import json
-
+    mix them, so it is refused (the first run records its conf, presets resolved)."""
     path = out / CONF_FILE
+    current = json.loads(json.dumps(_resolved(conf)))  # as it reads back from the file
     recorded = json.loads(path.read_text()) if path.is_file() else None
-    if recorded is not None and recorded != conf:
-        changed = sorted(k for k in set(recorded) | set(conf) if recorded.get(k) != conf.get(k))
+    if recorded is not None and recorded != current:
+        changed = sorted(k for k in set(recorded) | set(current)
+                         if recorded.get(k) != current.get(k))
         raise ValueError(f"{out}: its candidates were made with another localizer conf "
                          f"(differs in {', '.join(changed)}); use a new output folder")
     if recorded is None:
-        from .pose import atomic_write_text
-
-        atomic_write_text(path, json.dumps(conf, indent=1, sort_keys=True))
+        atomic_write_text(path, json.dumps(current, indent=1, sort_keys=True))
 
 
 def main(dataset, out: str | Path, conf: dict | str = "default", top_k: int | None = None,

@@ -181,11 +181,19 @@ def test_faint_texture_falls_back_to_a_lower_contrast_threshold():
         np.testing.assert_array_equal(a, b)
 
 
-def test_a_run_folder_refuses_another_conf(near_run, tmp_path):
+def test_a_run_folder_refuses_another_conf(near_run, tmp_path, monkeypatch):
     dataset, _, _ = near_run
     localize.main(dataset, tmp_path / "run", conf="fast", queries=["blank.png"])
+    localize.main(dataset, tmp_path / "run", conf="fast", queries=["blank.png"])  # same: fine
     with pytest.raises(ValueError, match=r"another localizer conf \(differs in features"):
         localize.main(dataset, tmp_path / "run", conf="default", queries=["blank.png"])
+    # a preset changed under the same name is caught too
+    from localizer import features
+
+    monkeypatch.setitem(features.confs, "sift-1k", {**features.confs["sift-1k"],
+                                                    "contrast_threshold": 0.01})
+    with pytest.raises(ValueError, match=r"differs in features_params"):
+        localize.main(dataset, tmp_path / "run", conf="fast", queries=["blank.png"])
 
 
 @settings(max_examples=30, deadline=None)
