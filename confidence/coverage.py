@@ -36,13 +36,14 @@ def rectangle_sides(width: int, height: int, fraction: float = DEFAULT_FRACTION)
 
 
 def _inlier_pixels(points: np.ndarray, width: int, height: int):
-    """(rows, cols) of the pixels holding the finite inliers inside the image."""
+    """(rows, cols) of the pixels holding the finite inliers inside the image, and the mask
+    of the points they come from."""
     pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
-    pts = pts[np.isfinite(pts).all(axis=1)]
-    cols = np.floor(pts[:, 0]).astype(np.int64)
-    rows = np.floor(pts[:, 1]).astype(np.int64)
-    inside = (cols >= 0) & (cols < width) & (rows >= 0) & (rows < height)
-    return rows[inside], cols[inside]
+    keep = np.isfinite(pts).all(axis=1)
+    cols = np.floor(np.where(keep, pts[:, 0], -1)).astype(np.int64)
+    rows = np.floor(np.where(keep, pts[:, 1], -1)).astype(np.int64)
+    keep &= (cols >= 0) & (cols < width) & (rows >= 0) & (rows < height)
+    return rows[keep], cols[keep], keep
 
 
 def _span(pixel: np.ndarray, side: int, size: int):
@@ -54,7 +55,7 @@ def _span(pixel: np.ndarray, side: int, size: int):
 def _rectangles(points: np.ndarray, width: int, height: int, fraction: float):
     """Half-open pixel ranges [r0, r1) × [c0, c1) that each inlier covers, clipped."""
     side_w, side_h = rectangle_sides(width, height, fraction)
-    rows, cols = _inlier_pixels(points, width, height)
+    rows, cols, _ = _inlier_pixels(points, width, height)
     return (*_span(rows, side_h, height), *_span(cols, side_w, width))
 
 
@@ -114,13 +115,8 @@ def coverage_scores(point_sets: list[np.ndarray], width: int, height: int,
     sets = [np.asarray(p, dtype=np.float64).reshape(-1, 2) for p in point_sets]
     if not sets:
         return np.zeros(0)
-    owner_set = np.repeat(np.arange(len(sets)), [len(p) for p in sets])
-    points = np.concatenate(sets)
-    keep = np.isfinite(points).all(axis=1)
-    cols = np.floor(np.where(keep, points[:, 0], -1)).astype(np.int64)
-    rows = np.floor(np.where(keep, points[:, 1], -1)).astype(np.int64)
-    keep &= (cols >= 0) & (cols < width) & (rows >= 0) & (rows < height)
-    owner_set, rows, cols = owner_set[keep], rows[keep], cols[keep]
+    rows, cols, keep = _inlier_pixels(np.concatenate(sets), width, height)
+    owner_set = np.repeat(np.arange(len(sets)), [len(p) for p in sets])[keep]
     top = (side_h - 1) // 2  # rows of centres above an inlier that it covers
     bits = np.zeros((len(sets), height + top + side_h, (width + WORD - 1) // WORD), np.uint64)
     if len(rows):
