@@ -77,14 +77,14 @@ def main(dataset: str | Path, out: str | Path, top_k: int = 10, conf: str = "def
     with h5py.File(path, "r") as h5:
         candidates = {q: read_candidates(h5, q) for q in names}
         timings = {q: read_timings(h5, q) for q in names}
-    write_poses(out / "results_inliers.txt",
-                {q: c.pose for q in names if (c := pick_by_inliers(candidates[q]))})
+    by_inliers = {q: c.pose for q in names if (c := pick_by_inliers(candidates[q]))}
+    write_poses(out / "results_inliers.txt", by_inliers)
     pv_scores, by_pv = _verify(data, candidates, out, pv_conf, timings) if pv else (None, None)
     final = None
     if confidence_model is not None:
         final = _confidence_stage(data, candidates, pv_scores, confidence_model, gate,
                                   target_precision, out, timings)
-    _write_submission(data, out, final, by_pv, candidates)
+    _write_submission(data, out, final, by_pv, by_inliers)
     truth = {q: p for q in names if (p := data.query_pose(q)) is not None}
     if not truth:
         logger.info("no ground truth: wrote candidates and results only")
@@ -102,19 +102,17 @@ def main(dataset: str | Path, out: str | Path, top_k: int = 10, conf: str = "def
     return metrics
 
 
-def _write_submission(data, out: Path, final, by_pv, candidates) -> None:
+def _write_submission(data, out: Path, final, by_pv, by_inliers) -> None:
     """RUN/submission.txt for benchmarks that withhold the ground truth (InLoc, Aachen): the
     final pose of every query (γ's choice with a model, else PV's, else the most inliers)
     under the name the benchmark expects."""
-    names = {q: n for q in candidates if (n := data.submission_name(q)) is not None}
+    names = {q: n for q in data.query_names() if (n := data.submission_name(q)) is not None}
     if not names:
         return
     if final is not None:
         poses = {q: f["pose"] for q, f in final.items() if f["pose"] is not None}
-    elif by_pv is not None:
-        poses = by_pv
     else:
-        poses = {q: c.pose for q in candidates if (c := pick_by_inliers(candidates[q]))}
+        poses = by_pv if by_pv is not None else by_inliers
     write_poses(out / "submission.txt", {names[q]: p for q, p in poses.items() if q in names})
 
 
