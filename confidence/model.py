@@ -13,10 +13,51 @@ from sklearn.preprocessing import StandardScaler
 from .features import resolve_features
 
 SCHEMA_VERSION = 1
+KIND = "trustloc.confidence.logistic"
+# Logistic regression on standardised features with L2 regularisation never fits weights near
+# this; beyond it γ is 0 or 1 for any input, i.e. the file was damaged or written by hand.
+MAX_ABS_WEIGHT = 1e6
 
 
 class ModelFileError(ValueError):
     """A model file that cannot be used; the message names the file."""
+
+
+def _validate(path: Path, data: dict, model: ConfidenceModel) -> None:
+    """Every number a loaded model computes with must be usable: a damaged file is refused
+    here, naming it, instead of giving γ = NaN or accepting everything."""
+    def bad(what: str) -> ModelFileError:
+        return ModelFileError(f"{path}: {what}")
+
+    if data.get("kind") != KIND:
+        raise bad(f"kind {data.get('kind')!r}, expected {KIND!r}")
+    for name, values in (("scaler mean", model.mean_), ("scaler scale", model.scale_),
+                         ("weights", model.coef_), ("bias", np.array([model.intercept_]))):
+        if not np.all(np.isfinite(values)):
+            raise bad(f"{name} must be finite, got {values.tolist()}")
+    if not np.all(model.scale_ > 0):
+        raise bad(f"scaler scale must be positive, got {model.scale_.tolist()}")
+    if np.max(np.abs(np.append(model.coef_, model.intercept_))) > MAX_ABS_WEIGHT:
+        raise bad(f"weights or bias beyond ±{MAX_ABS_WEIGHT:g}: not a fitted model")
+    if not (np.isfinite(model.C) and model.C > 0):
+        raise bad(f"C must be a positive number, got {model.C!r}")
+    if not all(np.isfinite(t) and t > 0 for t in model.threshold_):
+        raise bad(f"training_threshold must be positive, got {list(model.threshold_)}")
+    if not isinstance(model.training_, dict):
+        raise bad("training must be an object")
+    curve = model.training_.get("gate_curve")
+    if curve is not None:
+        try:
+            gamma = np.asarray(curve["gamma"], np.float64)
+            correct = np.asarray(curve["correct"])
+        except (KeyError, TypeError, ValueError) as err:
+            raise bad(f"malformed gate_curve: {err}") from None
+        if gamma.ndim != 1 or gamma.shape != correct.shape:
+            raise bad(f"gate_curve has {gamma.size} γ for {correct.size} correctness flags")
+        if not (np.all(np.isfinite(gamma)) and np.all((gamma >= 0) & (gamma <= 1))):
+            raise bad("gate_curve γ must lie in [0, 1]")
+        if correct.size and correct.dtype != bool:
+            raise bad("gate_curve correct must be true/false values")
 
 
 class ConfidenceModel:
@@ -98,7 +139,7 @@ class ConfidenceModel:
     def to_dict(self) -> dict:
         if self.coef_ is None:
             raise ValueError("the model is not fitted")
-        return {"schema_version": SCHEMA_VERSION, "kind": "trustloc.confidence.logistic",
+        return {"schema_version": SCHEMA_VERSION, "kind": KIND,
                 "features": list(self.features), "C": self.C,
                 "scaler": {"mean": self.mean_.tolist(), "scale": self.scale_.tolist()},
                 "weights": self.coef_.tolist(), "bias": self.intercept_,
@@ -106,24 +147,24 @@ class ConfidenceModel:
                 "training": self.training_}
 
     def save(self, path: str | Path) -> None:
-        from localizer.pose import atomic_write_text
+        from localizer.jsonfile import write_json
 
-        atomic_write_text(path, json.dumps(self.to_dict(), indent=1))
+        write_json(path, self.to_dict())
 
     @classmethod
     def load(cls, path: str | Path, features: tuple[str, ...] | None = None) -> ConfidenceModel:
         """Load a model; with `features`, refuse one whose features differ."""
         path = Path(path)
         try:
-            data = json.loads(path.read_text())
-        except (OSError, json.JSONDecodeError) as err:
+            data = json.loads(path.read_text(encoding="utf-8"))
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
             raise ModelFileError(f"{path}: cannot read the model: {err}") from None
         if not isinstance(data, dict) or data.get("schema_version") != SCHEMA_VERSION:
             version = data.get("schema_version") if isinstance(data, dict) else None
             raise ModelFileError(f"{path}: schema version {version!r}, expected "
                                  f"{SCHEMA_VERSION}")
         try:
-            model = cls(tuple(data["features"]), data.get("C", 1.0))
+            model = cls(tuple(data["features"]), float(data.get("C", 1.0)))
             n = len(model.features)
             model.mean_ = np.asarray(data["scaler"]["mean"], np.float64)
             model.scale_ = np.asarray(data["scaler"]["scale"], np.float64)
@@ -136,6 +177,7 @@ class ConfidenceModel:
             raise ModelFileError(f"{path}: malformed model: {err}") from None
         if not (model.mean_.shape == model.scale_.shape == model.coef_.shape == (n,)):
             raise ModelFileError(f"{path}: scaler and weights do not match {n} features")
+        _validate(path, data, model)
         if features is not None and tuple(features) != model.features:
             raise ModelFileError(f"{path}: the model uses features {list(model.features)}, "
                                  f"not {list(features)}")

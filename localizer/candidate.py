@@ -52,8 +52,14 @@ class Candidate:
 
 
 def write_query(group: h5py.Group, candidates: list[Candidate],
-                timings: dict[str, float]) -> None:
-    """Fill one query's group: a subgroup per candidate, timings as attributes."""
+                timings: dict[str, float], inputs: str | None = None,
+                error: str | None = None) -> None:
+    """Fill one query's group: a subgroup per candidate, timings as attributes, the digest
+    of the inputs the candidates were computed from, and why the query failed, if it did."""
+    if inputs is not None:
+        group.attrs["inputs"] = inputs
+    if error is not None:
+        group.attrs["error"] = error
     for candidate in candidates:
         candidate.write(group.create_group(str(candidate.rank)))
     for stage, seconds in timings.items():
@@ -63,6 +69,12 @@ def write_query(group: h5py.Group, candidates: list[Candidate],
 def read_candidates(handle: h5py.File, query: str) -> list[Candidate]:
     group = handle[query]
     return [Candidate.read(query, group[k]) for k in sorted(group, key=int)]
+
+
+def read_error(handle: h5py.File, query: str) -> str | None:
+    """Why a query failed (its image could not be read), or None."""
+    error = handle[query].attrs.get("error")
+    return None if error is None else str(error)
 
 
 def read_timings(handle: h5py.File, query: str) -> dict[str, float]:

@@ -23,14 +23,23 @@ import numpy as np
 from tqdm import tqdm
 
 from . import features as features_mod
+from . import inputs, triangulation
 from . import retrieval as retrieval_mod
-from . import triangulation
 from .candidate import Candidate, write_query
 from .lifting import lift_keypoints
 from .matching import mutual_nn_ratio
 from .pnp import estimate_pose
 from .pose import atomic_write_text
-from .store import ShardedH5, batches, clean_temporaries, merge, write_shard
+from .store import (
+    ShardedH5,
+    batches,
+    clean_temporaries,
+    decode_names,
+    discard,
+    encode_names,
+    merge,
+    write_shard,
+)
 
 logger = logging.getLogger("localizer")
 
@@ -123,7 +132,7 @@ def build_index(dataset, out: Path, conf: dict) -> None:
     if path.is_file():
         try:
             with h5py.File(path, "r") as h5:
-                if [n.decode() for n in h5["names"][()]] == names:
+                if decode_names(h5["names"][()]) == names:
                     return
         except (OSError, KeyError):
             logger.warning("%s is unreadable: rebuilding it", path)
@@ -150,7 +159,7 @@ def build_index(dataset, out: Path, conf: dict) -> None:
             final[start:start + 1024] = index.project(vlads[start:start + 1024])
         for key, value in index.state().items():
             h5.create_dataset(f"index/{key}", data=value)
-        h5.create_dataset("names", data=np.array(names, dtype="S"))
+        h5.create_dataset("names", data=encode_names(names))
     os.replace(tmp, path)
 
 
@@ -165,7 +174,7 @@ class _Localizer:
         rconf = retrieval_mod.confs[conf["retrieval"]]
         self.index = retrieval_mod.VladIndex(rconf["num_words"], rconf["pca_dim"]).load_state(
             {k: v[()] for k, v in self.retrieval["index"].items()})
-        self.db_names = [n.decode() for n in self.retrieval["names"][()]]
+        self.db_names = decode_names(self.retrieval["names"][()])
         self.sfm = (None if has_depth(dataset)
                     else h5py.File(out / triangulation.TRIANGULATION, "r"))
 
@@ -191,11 +200,18 @@ class _Localizer:
                                       self.conf["ratio"])) for i in shortlist]
         return np.argsort(-np.asarray(counts), kind="stable")
 
-    def __call__(self, query: str) -> tuple[list[Candidate], dict[str, float]]:
+    def __call__(self, query: str) -> tuple[list[Candidate], dict[str, float], str | None]:
+        """The query's candidates, its timings, and why it failed (None if it did not): a
+        query whose image cannot be read (truncated, corrupt) fails alone, named."""
         timings = {}
         t = time.perf_counter()
         camera = self.dataset.query_camera(query)
-        kp, desc, _ = self.extractor(self.dataset.query_image(query))
+        try:
+            image = self.dataset.query_image(query)
+        except ValueError as err:  # the dataset's error names the file
+            logger.warning("query %s failed: %s", query, err)
+            return [], {}, str(err)
+        kp, desc, _ = self.extractor(image)
         timings["features"] = time.perf_counter() - t
 
         t = time.perf_counter()
@@ -232,7 +248,7 @@ class _Localizer:
             candidates.append(Candidate(
                 query, db_name, rank, float(score), len(matches), len(corr), len(inl),
                 result.pose, kp[inl[:, 0]], db_kp[inl[:, 1]], db_xyz[inl[:, 1]]))
-        return candidates, timings
+        return candidates, timings, None
 
 
 def _localize_batch(dataset, out: Path, conf: dict, queries: list[str]):
@@ -293,13 +309,92 @@ def _check_conf(out: Path, conf: dict) -> None:
         atomic_write_text(path, json.dumps(current, indent=1, sort_keys=True))
 
 
+DATABASE_CACHES = (FEATURES, RETRIEVAL, triangulation.MATCHES, triangulation.TRIANGULATION,
+                   JOURNAL, CANDIDATES)  # everything computed from the database
+
+
+def _bind_database(dataset, out: Path, recompute: bool) -> dict | None:
+    """Check the run's caches against the database they were computed from (RUN/inputs.json);
+    refuse on a change, or with `recompute` drop what depends on the changed images."""
+    previous = inputs.read_record(out)
+    if previous is None and not inputs.is_empty_run(out, DATABASE_CACHES):
+        if not recompute:
+            raise inputs.InputsChanged(
+                f"{out}: holds caches but no {inputs.RECORD} (made by an older trustloc), so "
+                "they cannot be checked against the dataset; use a new output folder, or "
+                "--recompute")
+        inputs.remove(out / c for c in DATABASE_CACHES)
+    database, changes = inputs.database_changes(dataset, previous)
+    if previous is not None and changes:
+        if not recompute:
+            raise inputs.InputsChanged(
+                f"{out}: the dataset's database changed since this run was made: "
+                f"{inputs.describe(changes)}; use a new output folder, or --recompute to "
+                "redo what depends on it")
+        logger.warning("the database changed (%s): recomputing its features, the index and "
+                       "every query", inputs.describe(changes))
+        discard(out / FEATURES, changes)
+        inputs.remove(out / c for c in DATABASE_CACHES[1:])
+    return {"version": inputs.RECORD_VERSION, "database": database,
+            "queries": (previous or {}).get("queries", {})}
+
+
+def _bind_queries(dataset, out: Path, record: dict, queries: list[str],
+                  recompute: bool) -> tuple[dict[str, str], list[str]]:
+    """Each query's inputs digest, and the queries still to localize: those not in the
+    journal, and (with `recompute`) those whose image or camera changed since."""
+    records = inputs.query_records(dataset, queries, record)
+    digests = {q: inputs.query_digest(r) for q, r in records.items()}
+    inputs.write_record(out, {**record, "queries": {**record["queries"], **records}})
+    with ShardedH5(out / JOURNAL) as done:
+        changed = [q for q in queries if q in done and done[q].attrs.get("inputs") != digests[q]
+                   and "error" not in done[q].attrs]
+        todo = [q for q in queries if q not in done or q in changed
+                or "error" in done[q].attrs]  # a failed query is tried again
+    if changed and not recompute:
+        raise inputs.InputsChanged(
+            f"{out}: query {changed[0]}"
+            + (f" (and {len(changed) - 1} more)" if len(changed) > 1 else "")
+            + " is not the image localized into this run under that name (its image or "
+            "camera changed); use a new output folder, or --recompute")
+    return digests, todo
+
+
+def check_inputs(dataset, out: str | Path, queries: list[str]) -> None:
+    """Refuse to read a finished run back (train, evaluate) when its dataset's database or
+    queries are no longer what its candidates were computed from."""
+    out = Path(out)
+    record = inputs.read_record(out)
+    if record is None:
+        raise inputs.InputsChanged(f"{out}: no {inputs.RECORD}; its candidates cannot be "
+                                   "checked against the dataset (rerun `trustloc localize`)")
+    _, changes = inputs.database_changes(dataset, record)
+    if changes:
+        raise inputs.InputsChanged(
+            f"{out}: the dataset's database changed since this run was made: "
+            f"{inputs.describe(changes)}; rerun `trustloc localize` (with --recompute)")
+    records = inputs.query_records(dataset, queries, record)
+    with h5py.File(out / CANDIDATES, "r") as h5:
+        changed = [q for q in queries if q in h5 and
+                   h5[q].attrs.get("inputs") != inputs.query_digest(records[q])]
+    if changed:
+        raise inputs.InputsChanged(
+            f"{out}: query {changed[0]} is not the image its candidates were computed from; "
+            "rerun `trustloc localize` (with --recompute)")
+
+
 def main(dataset, out: str | Path, conf: dict | str = "default", top_k: int | None = None,
-         queries: list[str] | None = None, jobs: int = 1, client=None) -> Path:
+         queries: list[str] | None = None, jobs: int = 1, client=None,
+         recompute: bool = False, before_work=None) -> Path:
     """Localize every query (or `queries`) of `dataset`; returns the candidates file.
 
     `jobs` > 1 runs the per-query work in that many processes (joblib); `client`, a
     `dask.distributed.Client`, runs it on a cluster whose workers see the same paths.
-    Finished queries are written as they arrive, so an interrupted run loses none.
+    Finished queries are written as they arrive, so an interrupted run loses none. The
+    caches are bound to the inputs they were computed from (`inputs`): a changed database
+    image or query is refused, or with `recompute` recomputed with what depends on it.
+    `before_work`, if given, is called once the inputs are checked, before anything is
+    computed (the pipeline removes the previous run's results files there).
     """
     conf = dict(confs[conf] if isinstance(conf, str) else conf)
     if top_k is not None:
@@ -307,22 +402,25 @@ def main(dataset, out: str | Path, conf: dict | str = "default", top_k: int | No
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     _check_conf(out, conf)
+    record = _bind_database(dataset, out, recompute)
+    queries = dataset.query_names() if queries is None else queries
+    digests, todo = _bind_queries(dataset, out, record, queries, recompute)
+    if before_work is not None:
+        before_work()
     extract_database(dataset, out, conf, jobs=jobs)
     if not has_depth(dataset):
         triangulation.main(dataset, out, out / FEATURES, conf.get("triangulation", "default"))
     build_index(dataset, out, conf)
-    queries = dataset.query_names() if queries is None else queries
     journal = out / JOURNAL
     clean_temporaries(journal)
-    with ShardedH5(journal) as done:
-        todo = [q for q in queries if q not in done]
     if len(todo) < len(queries):
         logger.info("%d of %d queries already localized", len(queries) - len(todo),
                     len(queries))
     results = _run_batches(dataset, out, conf, todo, jobs, client)
-    for query, candidates, timings in tqdm(results, total=len(todo), desc="localize",
-                                           unit="query"):
+    for query, candidates, timings, error in tqdm(results, total=len(todo), desc="localize",
+                                                  unit="query"):
         write_shard(journal, {query: functools.partial(write_query, candidates=candidates,
-                                                       timings=timings)})
+                                                       timings=timings, inputs=digests[query],
+                                                       error=error)})
     merge(journal, out / CANDIDATES)
     return out / CANDIDATES

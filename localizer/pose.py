@@ -173,8 +173,9 @@ def read_poses(path: str | os.PathLike) -> dict[str, Pose]:
     """Read `name qw qx qy qz tx ty tz` lines (visuallocalization.net format)."""
     path = Path(path)
     poses: dict[str, Pose] = {}
+    first_line: dict[str, int] = {}
     try:
-        text = path.read_text()
+        text = path.read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as err:
         raise ResultsFileError(f"{path}: cannot read poses: {err}") from None
     for number, line in enumerate(text.splitlines(), start=1):
@@ -186,11 +187,15 @@ def read_poses(path: str | os.PathLike) -> dict[str, Pose]:
             raise ResultsFileError(
                 f"{path}:{number}: expected 'name qw qx qy qz tx ty tz', got {len(tokens)} fields"
             )
+        if tokens[0] in first_line:
+            raise ResultsFileError(f"{path}:{number}: {tokens[0]} is listed again (first on "
+                                   f"line {first_line[tokens[0]]})")
         try:
             values = [float(v) for v in tokens[1:]]
             poses[tokens[0]] = Pose.from_qt(values[:4], values[4:])
         except (ValueError, PoseError) as err:
             raise ResultsFileError(f"{path}:{number}: {err}") from None
+        first_line[tokens[0]] = number
     return poses
 
 
@@ -207,7 +212,7 @@ def atomic_write_text(path: str | os.PathLike, text: str) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
-        with os.fdopen(fd, "w") as handle:
+        with os.fdopen(fd, "w", encoding="utf-8") as handle:
             handle.write(text)
             handle.flush()
             os.fsync(handle.fileno())

@@ -8,6 +8,8 @@ nested groups, as in hloc's caches). A name written again in a later shard wins.
 
 from __future__ import annotations
 
+import functools
+import logging
 import os
 import tempfile
 from collections.abc import Callable, Iterator, Mapping
@@ -15,6 +17,17 @@ from pathlib import Path
 
 import h5py
 import numpy as np
+
+logger = logging.getLogger("localizer")
+
+
+def encode_names(names) -> np.ndarray:
+    """Image names as an HDF5 byte-string array, UTF-8 (any file name a user has)."""
+    return np.array([str(n).encode("utf-8") for n in names], dtype=bytes)
+
+
+def decode_names(array) -> list[str]:
+    return [bytes(n).decode("utf-8") for n in array]
 
 
 class ShardedH5:
@@ -31,9 +44,17 @@ class ShardedH5:
         if not self.folder.is_dir():
             return
         for shard in sorted(self.folder.glob("shard-*.h5")):
-            with h5py.File(shard, "r") as h5:
-                for name in h5["names"][()]:
-                    self._where[name.decode()] = shard
+            try:
+                with h5py.File(shard, "r") as h5:
+                    names = decode_names(h5["names"][()])
+            except (OSError, KeyError, UnicodeDecodeError) as err:
+                _set_aside(shard, err)
+                continue
+            for name in names:
+                self._where[name] = shard
+
+    def shard_of(self, name: str) -> Path:
+        return self._where[name]
 
     def __contains__(self, name: str) -> bool:
         return name in self._where
@@ -74,7 +95,7 @@ def write_shard(folder: str | Path, items: Mapping[str, Callable[[h5py.Group], N
         with h5py.File(tmp, "w") as h5:
             for name, fill in items.items():
                 fill(h5.create_group(name))
-            h5.create_dataset("names", data=np.array(list(items), dtype="S"))
+            h5.create_dataset("names", data=encode_names(items))
             h5.flush()
         with open(tmp, "rb") as handle:
             os.fsync(handle.fileno())
@@ -83,6 +104,38 @@ def write_shard(folder: str | Path, items: Mapping[str, Callable[[h5py.Group], N
         return target
     finally:
         Path(tmp).unlink(missing_ok=True)
+
+
+def _set_aside(shard: Path, err: Exception) -> None:
+    """A damaged shard (truncated, zero bytes, not HDF5) is renamed, never deleted, and its
+    names are recomputed."""
+    target = shard.with_name(f"damaged-{shard.name}")
+    os.replace(shard, target)
+    logger.warning("%s is damaged (%s): set aside as %s; its entries are recomputed",
+                   shard, str(err).splitlines()[0], target.name)
+
+
+def _copy_group(group: h5py.Group, source: Path, name: str) -> None:
+    with h5py.File(source, "r") as h5:
+        src = h5[name]
+        for key in src:
+            h5.copy(src[key], group, name=key)
+        group.attrs.update(src.attrs)
+
+
+def discard(folder: str | Path, names) -> None:
+    """Drop `names` from a store: each shard holding the live copy of one is rewritten
+    without it (the rest of the shard into a new shard first, then the old one removed, so
+    a kill in between loses nothing)."""
+    folder, names = Path(folder), set(names)
+    with ShardedH5(folder) as store:
+        where = {n: store.shard_of(n) for n in store.names()}
+    for shard in sorted({where[n] for n in names if n in where}):
+        keep = [n for n, s in where.items() if s == shard and n not in names]
+        if keep:
+            write_shard(folder, {n: functools.partial(_copy_group, source=shard, name=n)
+                                 for n in keep})
+        shard.unlink()
 
 
 def clean_temporaries(folder: str | Path) -> None:

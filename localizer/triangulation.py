@@ -31,7 +31,7 @@ from tqdm import tqdm
 from .camera import Camera
 from .matching import mutual_nn_ratio
 from .pose import Pose
-from .store import ShardedH5, batches, clean_temporaries, write_shard
+from .store import ShardedH5, batches, clean_temporaries, decode_names, encode_names, write_shard
 
 logger = logging.getLogger("localizer")
 
@@ -81,7 +81,7 @@ def epipolar_inliers(kp1: np.ndarray, kp2: np.ndarray, camera1: Camera, camera2:
 
 
 def _write_matches(group: h5py.Group, neighbours: list[str], matches: list[np.ndarray]) -> None:
-    group.create_dataset("neighbours", data=np.array(neighbours, dtype="S"))
+    group.create_dataset("neighbours", data=encode_names(neighbours))
     group.create_dataset("counts", data=np.array([len(m) for m in matches], np.int64))
     group.create_dataset("matches", data=np.concatenate(matches).astype(np.int32)
                          if matches else np.zeros((0, 2), np.int32))
@@ -189,7 +189,7 @@ def _read_edges(matches: ShardedH5, names: list[str], offsets: np.ndarray) -> np
     edges = []
     for i, name in enumerate(names):
         group = matches[name]
-        others = [index[n.decode()] for n in group["neighbours"][()]]
+        others = [index[n] for n in decode_names(group["neighbours"][()])]
         pairs = group["matches"][()].astype(np.int64)
         owner = np.repeat(others, group["counts"][()]).astype(np.int64)
         edges.append(np.column_stack([offsets[i] + pairs[:, 0], offsets[owner] + pairs[:, 1]]))
@@ -201,7 +201,7 @@ def _is_current(path: Path, names: list[str]) -> bool:
         return False
     try:
         with h5py.File(path, "r") as h5:
-            return [n.decode() for n in h5["names"][()]] == names
+            return decode_names(h5["names"][()]) == names
     except (OSError, KeyError):
         logger.warning("%s is unreadable: triangulating again", path)
         return False
@@ -237,7 +237,7 @@ def main(dataset, out: str | Path, features_dir: str | Path,
         for i, name in enumerate(names):
             h5.create_dataset(f"points3d/{name}",
                               data=points[offsets[i]:offsets[i + 1]].astype(np.float32))
-        h5.create_dataset("names", data=np.array(names, dtype="S"))
+        h5.create_dataset("names", data=encode_names(names))
         h5.attrs["conf"] = repr(sorted(conf.items()))
     os.replace(tmp, path)
     return path

@@ -5,7 +5,6 @@ calibration and the gate. Writes EVAL/metrics.json and PNG plots."""
 
 from __future__ import annotations
 
-import json
 import logging
 import time
 from pathlib import Path
@@ -14,10 +13,13 @@ import numpy as np
 
 from confidence import metrics as cm
 from confidence.features import FEATURE_SETS
+from confidence.gate import check_target_precision
 from confidence.model import ConfidenceModel
 from confidence.table import CandidateTable, extended, gamma_of, rerank, test_queries
-from localizer.pose import atomic_write_text, threshold_key
+from localizer.jsonfile import write_json
+from localizer.pose import threshold_key
 
+from .localize import RUN_INFO
 from .runs import candidate_table, open_run, pv_scores, read_run_candidates
 from .train import fit_on
 
@@ -48,12 +50,40 @@ def accuracy_after_ranking(table, scores: dict, labels, queries) -> dict:
     return out
 
 
+def check_output(out: Path, run: Path, overwrite: bool) -> None:
+    """An evaluation goes into its own folder: not the run (whose metrics.json it would
+    replace), nor a folder holding files it does not write, unless `overwrite`."""
+    if overwrite or not out.exists():
+        return
+    if out.resolve() == run.resolve() or (out / RUN_INFO).exists():
+        raise FileExistsError(f"{out}: is a localization run; its metrics.json would be "
+                              "replaced; give evaluate its own --out (or --overwrite)")
+    foreign = sorted(p.name for p in out.iterdir()
+                     if p.name != "metrics.json" and p.suffix != ".png")
+    if foreign:
+        raise FileExistsError(f"{out}: holds files evaluate does not write ({foreign[0]}"
+                              + (f" and {len(foreign) - 1} more" if len(foreign) > 1 else "")
+                              + "); choose an empty --out, or --overwrite")
+
+
+def _warn_if_trained_elsewhere(model: ConfidenceModel, run: Path, split: str) -> None:
+    trained_on = model.training_.get("run")
+    if split == "test" and trained_on and Path(trained_on) != run.resolve():
+        logger.warning("the model was trained on %s, not on %s: its test split here is only a "
+                       "share of this run's queries; --split all evaluates on every one",
+                       trained_on, run)
+
+
 def main(run: str | Path, model_path: str | Path, out: str | Path, split: str = "test",
          threshold: tuple[float, float] | None = None, target_precision: float = 0.95,
-         plots: bool = True) -> dict:
+         plots: bool = True, overwrite: bool = False) -> dict:
     if split not in ("test", "all"):
         raise ValueError(f"--split must be 'test' or 'all', not {split!r}")
+    check_target_precision(target_precision)
+    run, out = Path(run), Path(out)
+    check_output(out, run, overwrite)
     model = ConfidenceModel.load(model_path)
+    _warn_if_trained_elsewhere(model, run, split)
     dataset, _ = open_run(run)
     queries = dataset.query_names()
     candidates = read_run_candidates(run, queries)
@@ -127,9 +157,8 @@ def main(run: str | Path, model_path: str | Path, out: str | Path, split: str = 
     result["calibration"] = {"ece": rel["ece"], "brier": rel["brier"]}
     result["gate"] = _gate(full, test_full, train_q, threshold, target_precision)
     result["timing_s_per_query"] = {"confidence": confidence_s}
-    out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(out / "metrics.json", json.dumps(result, indent=1))
+    write_json(out / "metrics.json", result)
     if plots:
         from . import plots as plot_mod
 

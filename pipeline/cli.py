@@ -5,11 +5,14 @@ from __future__ import annotations
 
 import argparse
 import logging
+import signal
 import sys
 from pathlib import Path
 
 from confidence.model import ModelFileError
 from localizer.camera import CameraError
+from localizer.inputs import InputsChanged
+from localizer.jsonfile import JsonFileError
 from localizer.pose import PoseError, ResultsFileError
 from verification.model import DenseModelError
 
@@ -21,8 +24,8 @@ class UsageError(ValueError):
     """A bad argument (exit code 2)."""
 
 
-DATA_ERRORS = (DatasetError, ModelFileError, DenseModelError, CameraError, PoseError,
-               ResultsFileError, FileExistsError, OSError)
+DATA_ERRORS = (DatasetError, InputsChanged, JsonFileError, ModelFileError, DenseModelError,
+               CameraError, PoseError, ResultsFileError, FileExistsError, OSError)
 
 
 def _add_dataset(sub) -> None:
@@ -70,6 +73,9 @@ def _add_localize(sub) -> None:
                    help="run per-query work on this Dask cluster (shared paths)")
     p.add_argument("--queries", type=Path, default=None, metavar="DIR",
                    help="localize the images of DIR instead of the dataset's queries")
+    p.add_argument("--recompute", action="store_true",
+                   help="recompute what changed since OUT was made (database images, "
+                        "queries) instead of refusing the run folder")
 
 
 def _add_confidence(sub) -> None:
@@ -89,6 +95,8 @@ def _add_confidence(sub) -> None:
     p.add_argument("--split", default="test", choices=["test", "all"])
     p.add_argument("--threshold", type=float, nargs=2, default=None, metavar=("T_M", "R_DEG"))
     p.add_argument("--target-precision", type=float, default=0.95)
+    p.add_argument("--overwrite", action="store_true",
+                   help="write into OUT even if it is the run or holds other files")
 
 
 def _add_benchmark(sub) -> None:
@@ -133,7 +141,8 @@ def _run(args) -> None:
                       format=args.format, pv=args.pv, pv_conf=args.pv_conf,
                       model=args.model, gate=args.gate,
                       target_precision=args.target_precision, jobs=args.jobs,
-                      dask_scheduler=args.dask_scheduler, queries=args.queries)
+                      dask_scheduler=args.dask_scheduler, queries=args.queries,
+                      recompute=args.recompute)
     elif args.command == "train":
         from . import train
 
@@ -142,10 +151,9 @@ def _run(args) -> None:
     elif args.command == "evaluate":
         from . import assess
 
-        if not 0 < args.target_precision <= 1:
-            raise UsageError(f"--target-precision must be in (0, 1], got {args.target_precision}")
         assess.main(args.run, args.model, args.out, split=args.split,
-                    threshold=args.threshold, target_precision=args.target_precision)
+                    threshold=args.threshold, target_precision=args.target_precision,
+                    overwrite=args.overwrite)
     elif args.command == "benchmark":
         from . import benchmark
 
@@ -167,7 +175,28 @@ def _silence_progress_bars() -> None:
     tqdm.tqdm.__init__ = partialmethod(tqdm.tqdm.__init__, disable=True)
 
 
+class Terminated(BaseException):
+    """SIGTERM, raised in the main thread like KeyboardInterrupt is for SIGINT."""
+
+
+def _on_sigterm(signum, frame) -> None:
+    raise Terminated
+
+
+def _install_signal_handlers() -> None:
+    """One line and exit 130 (SIGINT) or 143 (SIGTERM), never a traceback or glog's native
+    stack dump: pycolmap's glog installs a failure handler for SIGTERM when imported (which
+    the imports above have done), so Python's own handler is put back over it here. Every
+    cache is an atomic shard, so the rerun resumes where the run stopped."""
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    signal.signal(signal.SIGTERM, _on_sigterm)
+
+
+INTERRUPTED = "interrupted; rerun the same command to resume"
+
+
 def main(argv: list[str] | None = None) -> int:
+    _install_signal_handlers()
     parser = build_parser()
     args = parser.parse_args(argv)
     level = logging.DEBUG if args.verbose else logging.WARNING if args.quiet else logging.INFO
@@ -177,6 +206,12 @@ def main(argv: list[str] | None = None) -> int:
     logging.getLogger("OpenGL").setLevel(logging.WARNING)
     try:
         _run(args)
+    except KeyboardInterrupt:
+        print(f"trustloc: {INTERRUPTED}", file=sys.stderr)
+        return 130
+    except Terminated:
+        print(f"trustloc: terminated; {INTERRUPTED.split('; ')[1]}", file=sys.stderr)
+        return 143
     except ValueError as err:
         if args.verbose:
             raise

@@ -9,21 +9,22 @@ benchmarks that withhold it (InLoc, Aachen)."""
 
 from __future__ import annotations
 
-import json
 import logging
 import time
 from pathlib import Path
 
 import h5py
 
+from confidence.gate import check_gate, check_target_precision
 from confidence.model import ConfidenceModel
 from confidence.table import gamma_of, rerank
 from localizer import localize as localizer_stage
-from localizer.candidate import Candidate, read_candidates, read_timings
+from localizer.candidate import Candidate, read_candidates, read_error, read_timings
+from localizer.jsonfile import dumps, write_json
 from localizer.pose import atomic_write_text, write_poses
 from verification import verify
 
-from .datasets import load_dataset
+from .datasets import DatasetError, load_dataset
 from .datasets.queryfolder import QueryFolder
 from .evaluate import accuracy, localization_metrics, median_error, pick_by_inliers, pick_by_score
 
@@ -31,9 +32,15 @@ logger = logging.getLogger("pipeline")
 
 RUN_INFO = "run.json"
 DEFAULT_GATE = 0.5
+# What a run writes beside its caches; removed when a run starts, so none outlives the run
+# that wrote it (a rerun without --pv leaves no results_pv.txt of an earlier one).
+RESULTS = (RUN_INFO, "results_inliers.txt", "results_pv.txt", "results.txt",
+           "results_all.txt", "queries.jsonl", "metrics.json", "submission.txt", verify.PV_FILE)
 
 
 def _check_arguments(conf, model, pv, gate, target_precision):
+    check_gate(gate)
+    check_target_precision(target_precision)
     if conf not in localizer_stage.confs:
         raise ValueError(f"unknown localizer conf {conf!r}; choose one of "
                          f"{', '.join(localizer_stage.confs)}")
@@ -52,31 +59,38 @@ def main(dataset: str | Path, out: str | Path, top_k: int = 10, conf: str = "def
          pv_conf: str = "default", model: str | Path | None = None,
          gate: float | None = None, target_precision: float | None = None,
          jobs: int = 1, dask_scheduler: str | None = None,
-         queries: str | Path | None = None) -> dict:
+         queries: str | Path | None = None, recompute: bool = False) -> dict:
     """Localize all queries of `dataset` (or the images of the folder `queries`) into `out`;
-    returns the metrics (empty without ground truth)."""
+    returns the metrics (empty without ground truth). The run folder is bound to its inputs:
+    a changed database image or query is refused unless `recompute`."""
     confidence_model = _check_arguments(conf, model, pv, gate, target_precision)
     data = load_dataset(dataset, format)
     if queries is not None:
         data = QueryFolder(data, queries)
+    _check_query_names(data, Path(queries) if queries is not None else Path(dataset))
     if pv:
-        verify.check_dense_model(data)  # fail before any work
+        verify.load_dense_model(data)  # fail before any work
     out = Path(out)
     client = _dask_client(dask_scheduler)
     try:
         path = localizer_stage.main(data, out, conf=conf, top_k=top_k, jobs=jobs,
-                                    client=client)
+                                    client=client, recompute=recompute,
+                                    before_work=lambda: _remove_results(out))
     finally:
         if client is not None:
             client.close()
     run_info = {"dataset": str(Path(dataset).resolve()), "format": format, "conf": conf,
                 "top_k": top_k, "pv": pv,
                 "queries": str(Path(queries).resolve()) if queries is not None else None}
-    atomic_write_text(out / RUN_INFO, json.dumps(run_info, indent=1))
+    write_json(out / RUN_INFO, run_info)
     names = data.query_names()
     with h5py.File(path, "r") as h5:
         candidates = {q: read_candidates(h5, q) for q in names}
         timings = {q: read_timings(h5, q) for q in names}
+        failed = {q: error for q in names if (error := read_error(h5, q))}
+    if failed:
+        logger.warning("%d of %d queries failed (no candidates): %s", len(failed), len(names),
+                       "; ".join(list(failed.values())[:3]) + (" ..." if len(failed) > 3 else ""))
     by_inliers = {q: c.pose for q in names if (c := pick_by_inliers(candidates[q]))}
     write_poses(out / "results_inliers.txt", by_inliers)
     pv_scores, by_pv = _verify(data, candidates, out, pv_conf, timings) if pv else (None, None)
@@ -91,15 +105,34 @@ def main(dataset: str | Path, out: str | Path, top_k: int = 10, conf: str = "def
         return {}
     metrics = localization_metrics({q: candidates[q] for q in truth}, truth,
                                    data.database_pose, timings, by_pv)
+    metrics["failed_queries"] = failed
     if final is not None:
         chosen = {q: f["pose"] for q, f in final.items()}
         metrics["accuracy"]["confidence"] = accuracy(chosen, truth)
         metrics["median_error"]["confidence"] = median_error(chosen, truth)
-    atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=1))
+    write_json(out / "metrics.json", metrics)
     acc = metrics["accuracy"]
     logger.info("accuracy at 1 m, 10°: " + ", ".join(
         f"{k} {100 * v['1.0m_10deg']:.1f}%" for k, v in acc.items()))
     return metrics
+
+
+def _check_query_names(data, where: Path) -> None:
+    """Before any work: every query name must be writable in the results format
+    (`name qw qx qy qz tx ty tz`: no white space), and there must be queries at all."""
+    names = data.query_names()
+    if not names:
+        raise DatasetError(f"{where}: no query images to localize")
+    bad = [n for n in names if not n or any(c.isspace() for c in n)]
+    if bad:
+        raise DatasetError(f"{where / bad[0]}: a query name with white space cannot be written "
+                           "in the results format ('name qw qx qy qz tx ty tz'); rename it"
+                           + (f" (and {len(bad) - 1} more)" if len(bad) > 1 else ""))
+
+
+def _remove_results(out: Path) -> None:
+    for name in RESULTS:
+        (out / name).unlink(missing_ok=True)
 
 
 def _write_submission(data, out: Path, final, by_pv, by_inliers) -> None:
@@ -189,10 +222,10 @@ def _write_jsonl(path: Path, table, gamma, final, timings, threshold) -> None:
                   **{k: float(v[i]) for k, v in table.features.items()},
                   "gamma": float(gamma[i])} for i in rows_of.get(query, [])]
         pose = f["pose"]
-        lines.append(json.dumps({
+        lines.append(dumps({
             "query": query, "chosen_rank": f["rank"], "gamma": f["gamma"],
             "accepted": f["accepted"], "gamma0": threshold,
             "qvec": pose.qvec.tolist() if pose else None,
             "tvec": pose.t.tolist() if pose else None,
-            "candidates": cands, "timing_s": timings.get(query, {})}))
+            "candidates": cands, "timing_s": timings.get(query, {})}, indent=None))
     atomic_write_text(path, "".join(line + "\n" for line in lines))

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import h5py
@@ -12,7 +11,8 @@ from tqdm import tqdm
 from confidence.features import query_features
 from confidence.table import CandidateTable
 from localizer.candidate import Candidate, read_candidates
-from localizer.localize import CANDIDATES
+from localizer.jsonfile import field, read_json_object
+from localizer.localize import CANDIDATES, check_inputs
 from localizer.pose import pose_error
 from verification.verify import PV_FILE, read_scores
 
@@ -29,12 +29,19 @@ def open_run(run: str | Path) -> tuple[Dataset, dict]:
     info_path = run / RUN_INFO
     if not info_path.is_file():
         raise RunError(f"{info_path}: missing; {run} is not a finished `trustloc localize` run")
-    info = json.loads(info_path.read_text())
-    dataset = load_dataset(info["dataset"], info.get("format"))
-    if info.get("queries"):
+    info = read_json_object(info_path, "a run's record", RunError)
+    dataset_path = field(info, "dataset", str, info_path, RunError)
+    fmt = field(info, "format", (str, type(None)), info_path, RunError, None)
+    queries = field(info, "queries", (str, type(None)), info_path, RunError, None)
+    field(info, "pv", bool, info_path, RunError, False)
+    dataset = load_dataset(dataset_path, fmt)
+    if queries:
         from .datasets.queryfolder import QueryFolder
 
-        dataset = QueryFolder(dataset, info["queries"])
+        dataset = QueryFolder(dataset, queries)
+    if not (run / CANDIDATES).is_file():
+        raise RunError(f"{run / CANDIDATES}: missing; run `trustloc localize` first")
+    check_inputs(dataset, run, dataset.query_names())
     return dataset, info
 
 

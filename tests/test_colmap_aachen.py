@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -66,7 +67,7 @@ def test_colmap_model_errors_name_the_model(tiny_dataset, tmp_path, capsys):
     cameras = tmp_path / "scene" / "sparse" / "0" / "cameras.txt"
     cameras.write_text(cameras.read_text().replace(" 320 240 ", " 320 x ", 1))
     assert cli(["-q", "localize", str(tmp_path / "scene"), "--out", str(tmp_path / "r")]) == 1
-    assert "sparse/0: cannot read the COLMAP model" in capsys.readouterr().err
+    assert re.search(r"sparse/0/cameras.txt:\d+: not a number", capsys.readouterr().err)
 
 
 def test_colmap_unsupported_camera_model_is_named(tiny_dataset, tmp_path):
@@ -76,7 +77,8 @@ def test_colmap_unsupported_camera_model_is_named(tiny_dataset, tmp_path):
     first = next(i for i, line in enumerate(lines) if not line.startswith("#"))
     lines[first] = lines[first].split()[0] + " OPENCV 320 240 277 277 160 120 0 0 0 0"
     cameras.write_text("\n".join(lines) + "\n")
-    with pytest.raises(DatasetError, match=r"sparse/0: image .*unknown camera model 'OPENCV'"):
+    with pytest.raises(DatasetError,
+                       match=r"sparse/0/cameras.txt:\d+: .*unknown camera model 'OPENCV'"):
         load_dataset(tmp_path / "scene")
 
 

@@ -42,6 +42,9 @@ class WithQueries(MapWithQueries):
     def query_pose(self, name):
         return self.queries[name][2]
 
+    def query_files(self, name):
+        return []  # held in memory: bound to the run by its pixels
+
 
 def _near_pose(db_pose: Pose, offset, yaw_deg: float) -> Pose:
     turn = Rotation.from_euler("y", yaw_deg, degrees=True).as_matrix()  # about camera's up

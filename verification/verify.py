@@ -9,6 +9,8 @@ database image was cut from, projected with a z-buffer as InLoc does."""
 from __future__ import annotations
 
 import functools
+import hashlib
+import json
 import logging
 import time
 from pathlib import Path
@@ -40,6 +42,24 @@ def check_dense_model(dataset) -> Path:
             f"{dataset.root}: this dataset has no dense model, so --pv cannot run; "
             "synthetic buildings ship model/mesh.glb")
     return Path(path)
+
+
+def load_dense_model(dataset) -> Path:
+    """Check the dense model can be used before any work: a mesh is loaded whole (a corrupt
+    GLB is refused now, not after every query was localized); scans are checked per cutout
+    when rendered."""
+    path = check_dense_model(dataset)
+    if not hasattr(dataset, "scan_for"):
+        load_mesh(path)
+    return path
+
+
+def candidates_key(candidates, conf: str) -> str:
+    """A digest of what a query's PV scores are computed from: the PV conf and each
+    candidate's database image, rank and pose. A cached score with another key is stale."""
+    parts = [conf] + [[c.db_name, c.rank, None if c.pose is None else
+                       [*map(float, c.pose.qvec), *map(float, c.pose.t)]] for c in candidates]
+    return hashlib.sha256(json.dumps(parts).encode()).hexdigest()[:20]
 
 
 class MeshModel:
@@ -89,7 +109,8 @@ def open_dense_model(dataset, platform: str | None = None):
     return MeshModel(path, platform)
 
 
-def _write_scores(group, scores, valid, ranks, seconds) -> None:
+def _write_scores(group, scores, valid, ranks, seconds, key) -> None:
+    group.attrs["key"] = key
     group.create_dataset("score", data=np.asarray(scores, np.float64))
     group.create_dataset("valid_fraction", data=np.asarray(valid, np.float64))
     group.create_dataset("rank", data=np.asarray(ranks, np.int64))
@@ -110,8 +131,10 @@ def main(dataset, candidates: dict, out: str | Path, conf: str = "default",
     out = Path(out)
     journal = out / PV_JOURNAL
     clean_temporaries(journal)
+    keys = {q: candidates_key(candidates[q], conf) for q in candidates}
     with ShardedH5(journal) as done:
-        todo = [q for q in sorted(candidates) if q not in done]
+        todo = [q for q in sorted(candidates) if q not in done or
+                done[q].attrs.get("key") != keys[q]]
     if todo:
         model = open_dense_model(dataset, platform)
         try:
@@ -125,7 +148,7 @@ def main(dataset, candidates: dict, out: str | Path, conf: str = "default",
                     _write_scores, scores=[r.score for r in results],
                     valid=[r.valid_fraction for r in results],
                     ranks=[c.rank for c in candidates[query]],
-                    seconds=time.perf_counter() - start)})
+                    seconds=time.perf_counter() - start, key=keys[query])})
         finally:
             model.close()
     merge(journal, out / PV_FILE)

@@ -90,6 +90,12 @@ class Aachen(Dataset):
         raise DatasetError(f"{self.root}: Aachen has no per-pixel 3D; the localizer "
                            "triangulates its own features at the database poses")
 
+    def database_files(self, name: str) -> list[Path]:
+        return [self.root / IMAGES / name]
+
+    def query_files(self, name: str) -> list[Path]:
+        return [self.root / IMAGES / name]
+
     def query_names(self) -> list[str]:
         return sorted(self._queries)
 

@@ -17,13 +17,48 @@ class DatasetError(ValueError):
     """Bad or missing dataset files; the message names the file and what is wrong."""
 
 
-def read_image(path: Path, camera: Camera | None = None) -> np.ndarray:
-    """An RGB uint8 image; checks it is readable and, given a camera, that the sizes agree."""
+def _jpeg_is_complete(data: bytes) -> bool:
+    """Whether a JPEG's main image reaches its end marker. The header segments are walked by
+    their lengths (an EXIF thumbnail, which has an end marker of its own, is skipped); after
+    the first scan header, entropy-coded data cannot hold FF D9 except as the real end (a
+    trailer after it, as some phones write, is allowed)."""
+    pos = 2
+    while pos + 4 <= len(data):
+        if data[pos] != 0xFF:
+            return False
+        marker = data[pos + 1]
+        if marker == 0xFF:  # fill byte
+            pos += 1
+            continue
+        if marker == 0xDA:  # start of scan
+            return data.find(b"\xff\xd9", pos) != -1
+        pos += 2 + int.from_bytes(data[pos + 2:pos + 4], "big")
+    return False
+
+
+def decode_image_file(path: Path, flags: int = cv2.IMREAD_COLOR) -> np.ndarray:
+    """The decoded pixels of an image file (OpenCV's channel order), refusing a file that is
+    missing, not an image, or truncated (libjpeg decodes a truncated JPEG with only a warning
+    on stderr: it is caught here by its missing end marker)."""
     if not path.is_file():
         raise DatasetError(f"{path}: image file is missing")
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    try:
+        data = path.read_bytes()
+    except OSError as err:
+        raise DatasetError(f"{path}: cannot read the image: {err.strerror or err}") from None
+    truncated = ((data[:2] == b"\xff\xd8" and not _jpeg_is_complete(data))
+                 or (data[:8] == b"\x89PNG\r\n\x1a\n" and b"IEND" not in data[-64:]))
+    if truncated:
+        raise DatasetError(f"{path}: the image file is truncated ({len(data)} bytes)")
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), flags) if data else None
     if img is None:
         raise DatasetError(f"{path}: cannot decode the image (corrupt or not an image)")
+    return img
+
+
+def read_image(path: Path, camera: Camera | None = None) -> np.ndarray:
+    """An RGB uint8 image; checks it is whole and, given a camera, that the sizes agree."""
+    img = decode_image_file(path)
     if camera is not None and (img.shape[1], img.shape[0]) != (camera.width, camera.height):
         raise DatasetError(
             f"{path}: image is {img.shape[1]}x{img.shape[0]} but its camera is "
@@ -82,6 +117,11 @@ class Dataset(ABC):
         """H×W×3 world coordinates of every pixel (like InLoc's XYZcut), NaN where unknown."""
 
     @abstractmethod
+    def database_files(self, name: str) -> list[Path]:
+        """The files a database image's pixels and 3D are read from (what a run is bound to,
+        with its camera and pose)."""
+
+    @abstractmethod
     def query_names(self) -> list[str]: ...
 
     @abstractmethod
@@ -89,6 +129,10 @@ class Dataset(ABC):
 
     @abstractmethod
     def query_image(self, name: str) -> np.ndarray: ...
+
+    @abstractmethod
+    def query_files(self, name: str) -> list[Path]:
+        """The files a query image is read from."""
 
     def query_pose(self, name: str) -> Pose | None:
         """Ground truth, or None where the dataset has none."""
@@ -131,6 +175,9 @@ class MapWithQueries(Dataset):
 
     def database_xyz(self, name: str) -> np.ndarray:
         return self.map.database_xyz(name)
+
+    def database_files(self, name: str) -> list[Path]:
+        return self.map.database_files(name)
 
     @property
     def dense_model(self) -> Path | None:

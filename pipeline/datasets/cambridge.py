@@ -113,6 +113,12 @@ class Cambridge(Dataset):
         raise DatasetError(f"{self.root}: Cambridge has no per-pixel 3D; the localizer "
                            "triangulates its own features at the training poses")
 
+    def database_files(self, name: str) -> list[Path]:
+        return [self.root / name]
+
+    def query_files(self, name: str) -> list[Path]:
+        return [self.root / name]
+
     def query_names(self) -> list[str]:
         return list(self._queries)
 

@@ -43,11 +43,76 @@ def is_colmap(root: Path) -> bool:
         find_model(root) is not None)
 
 
+def _text_lines(path: Path) -> list[tuple[int, str]]:
+    """(line number, line) of a COLMAP text file, comments dropped, blank lines kept (an
+    empty POINTS2D line is COLMAP's own way to write an image without observations)."""
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as err:
+        raise DatasetError(f"{path}: cannot read: {err}") from None
+    return [(n, line.strip()) for n, line in enumerate(text.splitlines(), start=1)
+            if not line.lstrip().startswith("#")]
+
+
+def read_text_cameras(path: Path) -> dict[int, Camera]:
+    cameras = {}
+    for number, line in _text_lines(path):
+        if not line:
+            continue
+        tokens = line.split()
+        try:
+            cameras[int(tokens[0])] = Camera.from_tokens(tokens[1:])
+        except (ValueError, CameraError) as err:
+            raise DatasetError(f"{path}:{number}: {err}") from None
+    return cameras
+
+
+def _pose_line(tokens: list[str]) -> tuple[int, Pose, int, str] | None:
+    """IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME, or None when the line is not one."""
+    if len(tokens) != 10:
+        return None
+    try:
+        values = [float(v) for v in tokens[1:8]]
+        return int(tokens[0]), Pose.from_qt(values[:4], values[4:]), int(tokens[8]), tokens[9]
+    except ValueError:
+        return None
+
+
+def read_text_images(path: Path, cameras: dict[int, Camera]) -> dict[str, tuple[Camera, Pose]]:
+    """images.txt as COLMAP writes it (a pose line, then a POINTS2D line, possibly empty) or
+    with the POINTS2D lines dropped (known-pose models found in the wild): a line of ten
+    fields is a pose (a POINTS2D line has a multiple of three); trustloc needs poses only."""
+    images = {}
+    for number, line in _text_lines(path):
+        tokens = line.split()
+        try:
+            parsed = _pose_line(tokens)
+        except PoseError as err:
+            raise DatasetError(f"{path}:{number}: {err}") from None
+        if parsed is None:
+            if len(tokens) % 3 == 0:
+                continue  # a POINTS2D line (X Y POINT3D_ID triples), or an empty one
+            raise DatasetError(f"{path}:{number}: expected 'IMAGE_ID QW QX QY QZ TX TY TZ "
+                               "CAMERA_ID NAME' or a POINTS2D line")
+        _, pose, camera_id, name = parsed
+        if camera_id not in cameras:
+            raise DatasetError(f"{path}:{number}: camera {camera_id} of {name} is not in "
+                               f"{path.with_name('cameras.txt')}")
+        if name in images:
+            raise DatasetError(f"{path}:{number}: image {name} is listed twice")
+        images[name] = (cameras[camera_id], pose)
+    return images
+
+
 def read_model(path: Path) -> dict[str, tuple[Camera, Pose]]:
-    """Every registered image of a COLMAP model: name → (camera, cam_from_world)."""
+    """Every registered image of a COLMAP model: name → (camera, cam_from_world). A text
+    model is parsed here (pycolmap's reader needs the POINTS2D lines and points3D.txt to
+    agree with them); a binary one by pycolmap."""
+    if (path / "images.txt").is_file() and (path / "cameras.txt").is_file():
+        return read_text_images(path / "images.txt", read_text_cameras(path / "cameras.txt"))
     try:
         reconstruction = pycolmap.Reconstruction(str(path))
-    except (ValueError, RuntimeError) as err:
+    except Exception as err:  # pycolmap's readers raise ValueError, IndexError, RuntimeError…
         raise DatasetError(f"{path}: cannot read the COLMAP model: {err}") from None
     images = {}
     for image in reconstruction.images.values():
@@ -99,6 +164,12 @@ class ColmapModel(Dataset):
     def database_xyz(self, name: str) -> np.ndarray:
         raise DatasetError(f"{self.model_dir}: a COLMAP model has no per-pixel 3D; the "
                            "localizer triangulates its own features at the model's poses")
+
+    def database_files(self, name: str) -> list[Path]:
+        return [self.images_dir / name]
+
+    def query_files(self, name: str) -> list[Path]:
+        return [self.images_dir / name]
 
     def query_names(self) -> list[str]:
         return sorted(self._queries)

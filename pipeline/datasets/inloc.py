@@ -46,7 +46,7 @@ def read_alignment(path: Path) -> np.ndarray:
     if not path.is_file():
         raise DatasetError(f"{path}: alignment is missing (expected database/alignments/"
                            "<FLOOR>/transformations/<bldg>_trans_<scan>.txt)")
-    lines = path.read_text().splitlines()
+    lines = path.read_text(encoding="utf-8").splitlines()
     rows = []
     for number in range(8, 12):
         if number > len(lines):
@@ -107,6 +107,7 @@ class InLoc(Dataset):
     def __init__(self, root: str | Path) -> None:
         self.root = Path(root)
         self.name = "inloc"
+        self.poses_from_files = True  # PnP on each XYZcut: a run is bound to the files
         cutouts = self.root / "database" / "cutouts"
         queries = self.root / "query" / "iphone7"
         if not cutouts.is_dir() or not queries.is_dir():
@@ -210,6 +211,15 @@ class InLoc(Dataset):
         world = np.where(holes[:, None], 0.0, flat) @ p_after[:3, :3].T + p_after[:3, 3]
         world[holes] = np.nan
         return world.reshape(xyz.shape)
+
+    def database_files(self, name: str) -> list[Path]:
+        floor, scan, building = self._scan_id(name)
+        return [self._cutouts / name, self._cutouts / f"{name}.mat",
+                self.root / "database" / "alignments" / floor / "transformations" /
+                f"{building}_trans_{scan}.txt"]
+
+    def query_files(self, name: str) -> list[Path]:
+        return [self._query_dir / name]
 
     def query_names(self) -> list[str]:
         return list(self._queries)

@@ -17,7 +17,7 @@ ROOT/
 
 from __future__ import annotations
 
-import json
+import math
 from collections.abc import Mapping
 from functools import cached_property
 from pathlib import Path, PurePosixPath
@@ -26,9 +26,10 @@ import cv2
 import numpy as np
 
 from localizer.camera import Camera, CameraError
+from localizer.jsonfile import field, read_json_object
 from localizer.pose import ResultsFileError, atomic_write_text, read_poses
 
-from .base import Dataset, DatasetError, depth_to_world, read_image
+from .base import Dataset, DatasetError, decode_image_file, depth_to_world, read_image
 
 FORMAT = "trustloc"
 LAYOUT_VERSION = 1
@@ -53,16 +54,24 @@ def read_cameras(path: Path) -> dict[str, Camera]:
     """Parse `name MODEL w h params` lines; errors name the file and line."""
     if not path.is_file():
         raise DatasetError(f"{path}: camera list is missing (expected 'name MODEL w h params')")
-    cameras = {}
-    for number, line in enumerate(path.read_text().splitlines(), start=1):
+    cameras, first_line = {}, {}
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as err:
+        raise DatasetError(f"{path}: cannot read the camera list: {err}") from None
+    for number, line in enumerate(text.splitlines(), start=1):
         line = line.strip()
         if not line or line.startswith("#"):
             continue
         tokens = line.split()
+        if tokens[0] in first_line:
+            raise DatasetError(f"{path}:{number}: {tokens[0]} is listed again (first on line "
+                               f"{first_line[tokens[0]]})")
         try:
             cameras[tokens[0]] = Camera.from_tokens(tokens[1:])
         except CameraError as err:
             raise DatasetError(f"{path}:{number}: {err}") from None
+        first_line[tokens[0]] = number
     return cameras
 
 
@@ -79,6 +88,23 @@ def _read_poses(path: Path):
         raise DatasetError(str(err)) from None
 
 
+def _read_info(path: Path) -> dict:
+    """dataset.json, every field the loader reads checked for its type."""
+    info = read_json_object(path, "a trustloc dataset's description", DatasetError)
+    fmt = field(info, "format", str, path, DatasetError, None)
+    version = field(info, "layout_version", int, path, DatasetError, None)
+    if fmt != FORMAT or version != LAYOUT_VERSION:
+        raise DatasetError(f"{path}: format {fmt!r} version {version!r}; expected "
+                           f"{FORMAT!r} {LAYOUT_VERSION}")
+    field(info, "name", str, path, DatasetError, None)
+    field(info, "dense_model", str, path, DatasetError, None)
+    field(info, "depth_scale", (int, float), path, DatasetError, None)
+    unmapped = field(info, "unmapped_queries", list, path, DatasetError, [])
+    if not all(isinstance(q, str) for q in unmapped):
+        raise DatasetError(f"{path}: unmapped_queries must be a list of query names")
+    return info
+
+
 class LayoutDataset(Dataset):
     """A dataset in trustloc's layout."""
 
@@ -87,14 +113,7 @@ class LayoutDataset(Dataset):
         info_path = self.root / INFO
         if not info_path.is_file():
             raise DatasetError(f"{info_path}: missing; {self.root} is not a trustloc dataset")
-        try:
-            self.info = json.loads(info_path.read_text())
-        except json.JSONDecodeError as err:
-            raise DatasetError(f"{info_path}: not valid JSON: {err}") from None
-        if self.info.get("format") != FORMAT or self.info.get("layout_version") != LAYOUT_VERSION:
-            raise DatasetError(
-                f"{info_path}: format {self.info.get('format')!r} version "
-                f"{self.info.get('layout_version')!r}; expected {FORMAT!r} {LAYOUT_VERSION}")
+        self.info = _read_info(info_path)
         self.name = self.info.get("name", self.root.name)
         self._db_cameras = read_cameras(self.root / DB_CAMERAS)
         self._db_poses = _read_poses(self.root / DB_POSES)
@@ -108,6 +127,9 @@ class LayoutDataset(Dataset):
         gt = self.root / QUERY_POSES
         self._query_poses = _read_poses(gt) if gt.exists() else {}
         self.depth_scale = float(self.info.get("depth_scale", DEPTH_SCALE))
+        if not (math.isfinite(self.depth_scale) and self.depth_scale > 0):
+            raise DatasetError(f"{info_path}: depth_scale must be a positive number of metres "
+                               f"per depth unit, got {self.depth_scale!r}")
 
     def database_names(self) -> list[str]:
         return sorted(self._db_cameras)
@@ -125,9 +147,10 @@ class LayoutDataset(Dataset):
         path = self.root / DB_DEPTH / depth_name(name)
         if not path.is_file():
             raise DatasetError(f"{path}: depth map of database image {name} is missing")
-        raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-        if raw is None or raw.ndim != 2:
-            raise DatasetError(f"{path}: cannot decode a single-channel depth map")
+        raw = decode_image_file(path, cv2.IMREAD_UNCHANGED)
+        if raw.ndim != 2 or raw.dtype != np.uint16:
+            raise DatasetError(f"{path}: expected a single-channel 16-bit depth PNG "
+                               f"(millimetres), got {raw.ndim} channel(s) of {raw.dtype}")
         camera = self._db_cameras[name]
         if raw.shape != (camera.height, camera.width):
             raise DatasetError(f"{path}: depth is {raw.shape[1]}x{raw.shape[0]} but the camera "
@@ -139,6 +162,12 @@ class LayoutDataset(Dataset):
     def database_xyz(self, name: str) -> np.ndarray:
         return depth_to_world(self.database_depth(name), self._db_cameras[name],
                               self._db_poses[name])
+
+    def database_files(self, name: str) -> list[Path]:
+        return [self.root / DB_IMAGES / name, self.root / DB_DEPTH / depth_name(name)]
+
+    def query_files(self, name: str) -> list[Path]:
+        return [self.root / QUERY_IMAGES / name]
 
     def query_names(self) -> list[str]:
         return sorted(self._query_cameras)

@@ -81,3 +81,6 @@ class QueryFolder(MapWithQueries):
 
     def query_image(self, name: str):
         return read_image(self.folder / name, self._cameras[name])
+
+    def query_files(self, name: str) -> list[Path]:
+        return [self.folder / name]

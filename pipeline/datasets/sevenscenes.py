@@ -28,7 +28,7 @@ import numpy as np
 from localizer.camera import Camera
 from localizer.pose import Pose, PoseError
 
-from .base import Dataset, DatasetError, depth_to_world, read_image
+from .base import Dataset, DatasetError, decode_image_file, depth_to_world, read_image
 
 logger = logging.getLogger("pipeline")
 
@@ -82,7 +82,7 @@ def read_pose(path: Path) -> Pose:
 
 
 def _read_list(path: Path) -> list[str]:
-    names = [line.strip() for line in path.read_text().splitlines()]
+    names = [line.strip() for line in path.read_text(encoding="utf-8").splitlines()]
     return [n for n in names if n and not n.startswith("#")]
 
 
@@ -156,13 +156,19 @@ class SevenScenes(Dataset):
         path = Path(f"{self._stem(name)}.depth.png")
         if not path.is_file():
             raise DatasetError(f"{path}: depth map is missing")
-        raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-        if raw is None or raw.dtype != np.uint16 or raw.shape != (480, 640):
+        raw = decode_image_file(path, cv2.IMREAD_UNCHANGED)
+        if raw.dtype != np.uint16 or raw.shape != (480, 640):
             raise DatasetError(f"{path}: expected a 640x480 16-bit depth PNG")
         return register_depth(raw)
 
     def database_xyz(self, name: str) -> np.ndarray:
         return depth_to_world(self.registered_depth(name), RGB_CAMERA, self._pose(name))
+
+    def database_files(self, name: str) -> list[Path]:
+        return [self.root / name, Path(f"{self._stem(name)}.depth.png")]
+
+    def query_files(self, name: str) -> list[Path]:
+        return [self.root / name]
 
     def query_names(self) -> list[str]:
         return list(self._queries)

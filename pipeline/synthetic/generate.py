@@ -254,7 +254,8 @@ def _generate(root: Path, size: str, preset: SizePreset, seed: int, platform: st
     model = root / layout.DENSE_MODEL
     model.parent.mkdir(parents=True, exist_ok=True)
     model.write_bytes(trimesh.Scene(structure + map_furniture).export(file_type="glb"))
-    (root / layout.BUILDING).write_text(json.dumps(building.summary(), indent=1, sort_keys=True))
+    (root / layout.BUILDING).write_text(
+        json.dumps(building.summary(), indent=1, sort_keys=True), encoding="utf-8")
     info = {
         "format": layout.FORMAT, "layout_version": layout.LAYOUT_VERSION,
         "generator": "trustloc.synthetic", "generator_version": GENERATOR_VERSION,
@@ -264,4 +265,4 @@ def _generate(root: Path, size: str, preset: SizePreset, seed: int, platform: st
         "queries": query_meta, "depth_scale": layout.DEPTH_SCALE,
         "dense_model": str(layout.DENSE_MODEL),
     }
-    (root / layout.INFO).write_text(json.dumps(info, indent=1, sort_keys=True))
+    (root / layout.INFO).write_text(json.dumps(info, indent=1, sort_keys=True), encoding="utf-8")
