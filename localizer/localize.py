@@ -18,6 +18,7 @@ import os
 import time
 from pathlib import Path
 
+import cv2
 import h5py
 import numpy as np
 from tqdm import tqdm
@@ -26,6 +27,7 @@ from . import features as features_mod
 from . import inputs, triangulation
 from . import retrieval as retrieval_mod
 from .candidate import Candidate, write_query
+from .jsonfile import read_json_object
 from .lifting import lift_keypoints
 from .matching import mutual_nn_ratio
 from .pnp import estimate_pose
@@ -63,6 +65,7 @@ FEATURES, RETRIEVAL, CANDIDATES = "features", "retrieval.h5", "candidates.h5"
 CONF_FILE = "localizer_conf.json"  # the conf the run's candidates were made with
 JOURNAL = "candidates.journal"  # one atomic shard per finished query; candidates.h5 is merged
 MAX_CODEBOOK_SAMPLES = 200_000
+DOWNSCALE_ABOVE = 1.5  # a query whose longer side exceeds this × the database's is downscaled
 
 
 def has_depth(dataset) -> bool:
@@ -85,7 +88,12 @@ def _extract_batch(dataset, conf: dict, names: list[str]) -> list[tuple]:
     extractor = _extractor(conf)
     out = []
     for name in names:
-        kp, desc, _ = extractor(dataset.database_image(name))
+        try:
+            image = dataset.database_image(name)
+        except ValueError as err:  # the dataset's error names the file
+            raise type(err)(f"{err}; a damaged database image can be left out with "
+                            f"--exclude-database {name}") from None
+        kp, desc, _ = extractor(image)
         xyz = (lift_keypoints(kp, dataset.database_xyz(name)) if has_depth(dataset)
                else np.full((len(kp), 3), np.nan))  # filled by triangulation
         out.append((name, kp, desc, xyz))
@@ -177,6 +185,27 @@ class _Localizer:
         self.db_names = decode_names(self.retrieval["names"][()])
         self.sfm = (None if has_depth(dataset)
                     else h5py.File(out / triangulation.TRIANGULATION, "r"))
+        self.max_side = max(max(c.width, c.height) for c in
+                            map(dataset.database_camera, self.db_names))
+        self._said_downscaled = False
+
+    def fit_to_database(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """A query much larger than the database images (a 6000×4000 photo against 1600 px
+        cutouts) is downscaled to their size for feature extraction, as matching at a
+        resolution the database lacks only costs time and memory; returns the image and the
+        (x, y) factors that map its keypoints back to the query's own pixels."""
+        h, w = image.shape[:2]
+        if max(h, w) <= DOWNSCALE_ABOVE * self.max_side:
+            return image, np.ones(2, np.float32)
+        factor = self.max_side / max(h, w)
+        size = (max(1, round(w * factor)), max(1, round(h * factor)))
+        if not self._said_downscaled:
+            logger.info("queries over %.1f× the database images' %d px are downscaled to it for "
+                        "features (%dx%d → %dx%d); poses are in the query's own pixels",
+                        DOWNSCALE_ABOVE, self.max_side, w, h, *size)
+            self._said_downscaled = True
+        small = cv2.resize(image, size, interpolation=cv2.INTER_AREA)
+        return small, np.array([size[0] / w, size[1] / h], np.float32)
 
     def close(self) -> None:
         self.features.close()
@@ -211,7 +240,9 @@ class _Localizer:
         except ValueError as err:  # the dataset's error names the file
             logger.warning("query %s failed: %s", query, err)
             return [], {}, str(err)
+        image, factors = self.fit_to_database(image)
         kp, desc, _ = self.extractor(image)
+        kp = kp / factors  # COLMAP pixels scale with the image's borders
         timings["features"] = time.perf_counter() - t
 
         t = time.perf_counter()
@@ -299,7 +330,8 @@ def _check_conf(out: Path, conf: dict) -> None:
     mix them, so it is refused (the first run records its conf, presets resolved)."""
     path = out / CONF_FILE
     current = json.loads(json.dumps(_resolved(conf)))  # as it reads back from the file
-    recorded = json.loads(path.read_text()) if path.is_file() else None
+    recorded = (read_json_object(path, "the run's localizer conf", inputs.InputsChanged)
+                if path.is_file() else None)
     if recorded is not None and recorded != current:
         changed = sorted(k for k in set(recorded) | set(current)
                          if recorded.get(k) != current.get(k))

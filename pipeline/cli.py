@@ -73,6 +73,8 @@ def _add_localize(sub) -> None:
                    help="run per-query work on this Dask cluster (shared paths)")
     p.add_argument("--queries", type=Path, default=None, metavar="DIR",
                    help="localize the images of DIR instead of the dataset's queries")
+    p.add_argument("--exclude-database", action="append", default=None, metavar="NAME",
+                   help="leave this database image out (e.g. a damaged one); repeatable")
     p.add_argument("--recompute", action="store_true",
                    help="recompute what changed since OUT was made (database images, "
                         "queries) instead of refusing the run folder")
@@ -142,7 +144,7 @@ def _run(args) -> None:
                       model=args.model, gate=args.gate,
                       target_precision=args.target_precision, jobs=args.jobs,
                       dask_scheduler=args.dask_scheduler, queries=args.queries,
-                      recompute=args.recompute)
+                      recompute=args.recompute, exclude_database=args.exclude_database)
     elif args.command == "train":
         from . import train
 

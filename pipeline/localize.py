@@ -24,8 +24,7 @@ from localizer.jsonfile import dumps, write_json
 from localizer.pose import atomic_write_text, write_poses
 from verification import verify
 
-from .datasets import DatasetError, load_dataset
-from .datasets.queryfolder import QueryFolder
+from .datasets import DatasetError, open_dataset
 from .evaluate import accuracy, localization_metrics, median_error, pick_by_inliers, pick_by_score
 
 logger = logging.getLogger("pipeline")
@@ -59,14 +58,13 @@ def main(dataset: str | Path, out: str | Path, top_k: int = 10, conf: str = "def
          pv_conf: str = "default", model: str | Path | None = None,
          gate: float | None = None, target_precision: float | None = None,
          jobs: int = 1, dask_scheduler: str | None = None,
-         queries: str | Path | None = None, recompute: bool = False) -> dict:
+         queries: str | Path | None = None, recompute: bool = False,
+         exclude_database: list[str] | None = None) -> dict:
     """Localize all queries of `dataset` (or the images of the folder `queries`) into `out`;
     returns the metrics (empty without ground truth). The run folder is bound to its inputs:
     a changed database image or query is refused unless `recompute`."""
     confidence_model = _check_arguments(conf, model, pv, gate, target_precision)
-    data = load_dataset(dataset, format)
-    if queries is not None:
-        data = QueryFolder(data, queries)
+    data = open_dataset(dataset, format, queries, exclude_database)
     _check_query_names(data, Path(queries) if queries is not None else Path(dataset))
     if pv:
         verify.load_dense_model(data)  # fail before any work
@@ -81,16 +79,14 @@ def main(dataset: str | Path, out: str | Path, top_k: int = 10, conf: str = "def
             client.close()
     run_info = {"dataset": str(Path(dataset).resolve()), "format": format, "conf": conf,
                 "top_k": top_k, "pv": pv,
-                "queries": str(Path(queries).resolve()) if queries is not None else None}
+                "queries": str(Path(queries).resolve()) if queries is not None else None,
+                "exclude_database": sorted(exclude_database or [])}
     write_json(out / RUN_INFO, run_info)
     names = data.query_names()
     with h5py.File(path, "r") as h5:
         candidates = {q: read_candidates(h5, q) for q in names}
         timings = {q: read_timings(h5, q) for q in names}
-        failed = {q: error for q in names if (error := read_error(h5, q))}
-    if failed:
-        logger.warning("%d of %d queries failed (no candidates): %s", len(failed), len(names),
-                       "; ".join(list(failed.values())[:3]) + (" ..." if len(failed) > 3 else ""))
+            failed = {q: error for q in names if (error := read_error(h5, q))}
     by_inliers = {q: c.pose for q in names if (c := pick_by_inliers(candidates[q]))}
     write_poses(out / "results_inliers.txt", by_inliers)
     pv_scores, by_pv = _verify(data, candidates, out, pv_conf, timings) if pv else (None, None)
@@ -100,6 +96,21 @@ def main(dataset: str | Path, out: str | Path, top_k: int = 10, conf: str = "def
                                   target_precision, out, timings)
     _write_submission(data, out, final, by_pv, by_inliers)
     truth = {q: p for q in names if (p := data.query_pose(q)) is not None}
+    metrics = _metrics(data, candidates, truth, timings, by_pv, final, failed)
+    if metrics:
+        write_json(out / "metrics.json", metrics)
+    if failed:
+        raise QueriesFailed(f"{len(failed)} of {len(names)} queries failed (the others' results "
+                            f"are written): " + "; ".join(list(failed.values())[:3])
+                            + (" ..." if len(failed) > 3 else ""))
+    return metrics
+
+
+class QueriesFailed(DatasetError):
+    """Some queries' images could not be used; the run finished the others."""
+
+
+def _metrics(data, candidates, truth, timings, by_pv, final, failed) -> dict:
     if not truth:
         logger.info("no ground truth: wrote candidates and results only")
         return {}
@@ -110,7 +121,6 @@ def main(dataset: str | Path, out: str | Path, top_k: int = 10, conf: str = "def
         chosen = {q: f["pose"] for q, f in final.items()}
         metrics["accuracy"]["confidence"] = accuracy(chosen, truth)
         metrics["median_error"]["confidence"] = median_error(chosen, truth)
-    write_json(out / "metrics.json", metrics)
     acc = metrics["accuracy"]
     logger.info("accuracy at 1 m, 10°: " + ", ".join(
         f"{k} {100 * v['1.0m_10deg']:.1f}%" for k, v in acc.items()))

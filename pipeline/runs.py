@@ -16,7 +16,7 @@ from localizer.localize import CANDIDATES, check_inputs
 from localizer.pose import pose_error
 from verification.verify import PV_FILE, read_scores
 
-from .datasets import Dataset, DatasetError, load_dataset
+from .datasets import Dataset, DatasetError, open_dataset
 from .localize import RUN_INFO
 
 
@@ -34,11 +34,8 @@ def open_run(run: str | Path) -> tuple[Dataset, dict]:
     fmt = field(info, "format", (str, type(None)), info_path, RunError, None)
     queries = field(info, "queries", (str, type(None)), info_path, RunError, None)
     field(info, "pv", bool, info_path, RunError, False)
-    dataset = load_dataset(dataset_path, fmt)
-    if queries:
-        from .datasets.queryfolder import QueryFolder
-
-        dataset = QueryFolder(dataset, queries)
+    excluded = field(info, "exclude_database", list, info_path, RunError, [])
+    dataset = open_dataset(dataset_path, fmt, queries or None, excluded)
     if not (run / CANDIDATES).is_file():
         raise RunError(f"{run / CANDIDATES}: missing; run `trustloc localize` first")
     check_inputs(dataset, run, dataset.query_names())
@@ -84,6 +81,8 @@ def candidate_table(dataset: Dataset, candidates: dict[str, list[Candidate]],
         camera = dataset.query_camera(query)
         truth = dataset.query_pose(query)
         cands = candidates[query]
+        if not cands:  # a failed query (its image could not be read): no rows
+            continue
         db_cameras = [dataset.database_camera(c.db_name) for c in cands]
         f = query_features([c.inliers_query for c in cands], [c.inliers_db for c in cands],
                            (camera.width, camera.height),

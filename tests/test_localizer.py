@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import h5py
 import numpy as np
 import pytest
@@ -12,14 +14,13 @@ from scipy.spatial.transform import Rotation
 
 from localizer import localize
 from localizer.camera import Camera
-from localizer.candidate import read_candidates
+from localizer.candidate import read_candidates, read_error
 from localizer.features import SiftExtractor
 from localizer.lifting import lift_keypoints
 from localizer.matching import mutual_nn_ratio
 from localizer.pnp import estimate_pose
 from localizer.pose import Pose, pose_error
 from localizer.retrieval import top_k
-from pipeline.datasets import DatasetError
 from pipeline.datasets.base import MapWithQueries
 
 
@@ -302,13 +303,21 @@ def test_missing_query_image_and_wrong_intrinsics_are_named(tiny_building, tmp_p
     dataset = load_dataset(root)
     name = dataset.query_names()[0]
     (root / "queries" / "images" / name).unlink()
-    with pytest.raises(DatasetError, match=f"{name}: image file is missing"):
-        localize.main(dataset, tmp_path / "run1", queries=[name])
+    assert re.search(f"{name}: image file is missing",
+                     _query_error(localize.main(dataset, tmp_path / "run1", queries=[name]),
+                                  name))
     intrinsics = root / "queries" / "queries_with_intrinsics.txt"
     lines = intrinsics.read_text().splitlines()
     other = lines[1].split()
     other[2], other[3] = "640", "480"
     intrinsics.write_text("\n".join([lines[0], " ".join(other), *lines[2:]]) + "\n")
     dataset = load_dataset(root)
-    with pytest.raises(DatasetError, match=r"image is 320x240 but its camera is 640x480"):
-        localize.main(dataset, tmp_path / "run2", queries=[other[0]])
+    assert "image is 320x240 but its camera is 640x480" in _query_error(
+        localize.main(dataset, tmp_path / "run2", queries=[other[0]]), other[0])
+
+
+def _query_error(candidates_file, query: str) -> str:
+    """A query whose image cannot be used fails alone: no candidates, the reason recorded."""
+    with h5py.File(candidates_file, "r") as h5:
+        assert read_candidates(h5, query) == []
+        return read_error(h5, query)

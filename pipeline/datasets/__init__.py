@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from .aachen import Aachen, is_aachen
-from .base import Dataset, DatasetError, depth_to_world, read_image
+from .base import Dataset, DatasetError, WithoutDatabaseImages, depth_to_world, read_image
 from .cambridge import Cambridge, is_cambridge
 from .colmap import ColmapModel, is_colmap
 from .inloc import InLoc, is_inloc
@@ -40,5 +40,21 @@ def load_dataset(path: str | Path, format: str | None = None) -> Dataset:  # noq
         f"supported formats: {', '.join(FORMATS)}")
 
 
+def open_dataset(path: str | Path, format: str | None = None,  # noqa: A002
+                 queries: str | Path | None = None,
+                 exclude_database: list[str] | None = None) -> Dataset:
+    """The dataset a run localizes: `path` in its format, less the database images the user
+    excluded, with the images of the folder `queries` as queries when given."""
+    from .queryfolder import QueryFolder
+
+    data = load_dataset(path, format)
+    if exclude_database:
+        data = WithoutDatabaseImages(data, list(exclude_database))
+    if queries is not None:
+        data = QueryFolder(data, queries)
+    return data
+
+
 __all__ = ["Aachen", "Cambridge", "ColmapModel", "Dataset", "DatasetError", "InLoc",
-           "LayoutDataset", "SevenScenes", "depth_to_world", "load_dataset", "read_image"]
+           "LayoutDataset", "SevenScenes", "depth_to_world", "load_dataset", "open_dataset",
+           "read_image"]

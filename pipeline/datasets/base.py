@@ -161,6 +161,12 @@ class MapWithQueries(Dataset):
         self.root = map_dataset.root
         self.has_depth = map_dataset.has_depth
 
+    def __getattr__(self, name: str):
+        """The map's optional capabilities (InLoc's `scan_for`, `poses_from_files`, …)."""
+        if name == "map":  # not set yet (unpickling)
+            raise AttributeError(name)
+        return getattr(self.map, name)
+
     def database_names(self) -> list[str]:
         return self.map.database_names()
 
@@ -182,3 +188,43 @@ class MapWithQueries(Dataset):
     @property
     def dense_model(self) -> Path | None:
         return self.map.dense_model
+
+
+class WithoutDatabaseImages(MapWithQueries):
+    """A dataset with some database images left out (`--exclude-database`: a damaged image
+    the user chose to do without); its queries are the dataset's own."""
+
+    def __init__(self, dataset: Dataset, excluded: list[str]) -> None:
+        super().__init__(dataset)
+        self.name = dataset.name
+        known = set(dataset.database_names())
+        unknown = [n for n in excluded if n not in known]
+        if unknown:
+            raise DatasetError(f"{dataset.root}: --exclude-database {unknown[0]}: no such "
+                               "database image")
+        self.excluded = frozenset(excluded)
+
+    def database_names(self) -> list[str]:
+        return [n for n in self.map.database_names() if n not in self.excluded]
+
+    def query_names(self) -> list[str]:
+        return self.map.query_names()
+
+    def query_camera(self, name: str) -> Camera:
+        return self.map.query_camera(name)
+
+    def query_image(self, name: str) -> np.ndarray:
+        return self.map.query_image(name)
+
+    def query_files(self, name: str) -> list[Path]:
+        return self.map.query_files(name)
+
+    def query_pose(self, name: str) -> Pose | None:
+        return self.map.query_pose(name)
+
+    def submission_name(self, name: str) -> str | None:
+        return self.map.submission_name(name)
+
+    @property
+    def unmapped_queries(self) -> frozenset[str]:
+        return self.map.unmapped_queries
