@@ -86,7 +86,7 @@ def main(dataset: str | Path, out: str | Path, top_k: int = 10, conf: str = "def
     with h5py.File(path, "r") as h5:
         candidates = {q: read_candidates(h5, q) for q in names}
         timings = {q: read_timings(h5, q) for q in names}
-            failed = {q: error for q in names if (error := read_error(h5, q))}
+        failed = {q: error for q in names if (error := read_error(h5, q))}
     by_inliers = {q: c.pose for q in names if (c := pick_by_inliers(candidates[q]))}
     write_poses(out / "results_inliers.txt", by_inliers)
     pv_scores, by_pv = _verify(data, candidates, out, pv_conf, timings) if pv else (None, None)
