@@ -41,8 +41,7 @@ def read_json_object(path: str | os.PathLike, what: str, error=JsonFileError) ->
     a string) raises `error` naming the file and `what` it should hold."""
     path = Path(path)
     try:
-        value = json.loads(path.read_text(encoding="utf-8"),
-                           parse_constant=lambda c: _refuse_constant(path, c, error))
+        value = json.loads(path.read_text(encoding="utf-8"))  # NaN: checked per field
     except OSError as err:
         raise error(f"{path}: cannot read {what}: {err.strerror or err}") from None
     except (UnicodeDecodeError, json.JSONDecodeError) as err:
@@ -51,10 +50,6 @@ def read_json_object(path: str | os.PathLike, what: str, error=JsonFileError) ->
         raise error(f"{path}: expected a JSON object ({what}), got "
                     f"{type(value).__name__ if value is not None else 'null'}")
     return value
-
-
-def _refuse_constant(path: Path, constant: str, error):
-    raise error(f"{path}: {constant} is not a JSON value")
 
 
 def field(data: dict, key: str, kind, path, error=JsonFileError, default=...):

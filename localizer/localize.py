@@ -335,8 +335,9 @@ def _check_conf(out: Path, conf: dict) -> None:
     if recorded is not None and recorded != current:
         changed = sorted(k for k in set(recorded) | set(current)
                          if recorded.get(k) != current.get(k))
-        raise ValueError(f"{out}: its candidates were made with another localizer conf "
-                         f"(differs in {', '.join(changed)}); use a new output folder")
+        raise inputs.InputsChanged(
+            f"{path}: the run's candidates were made with another localizer conf (differs in "
+            f"{', '.join(changed) or 'its form'}); use a new output folder")
     if recorded is None:
         atomic_write_text(path, json.dumps(current, indent=1, sort_keys=True))
 

@@ -44,3 +44,23 @@ def mesh_renderer(tiny_dataset):
     renderer = Renderer(load_mesh(tiny_dataset.dense_model))
     yield renderer
     renderer.close()
+
+
+@pytest.fixture(scope="session")
+def tiny_run(tiny_building, tmp_path_factory) -> Path:
+    """The tiny building localized once (default conf); tests copy it, never change it."""
+    from pipeline import localize
+
+    run = tmp_path_factory.mktemp("tiny-run") / "run"
+    localize.main(tiny_building, run)
+    return run
+
+
+@pytest.fixture(scope="session")
+def tiny_model(tiny_run) -> Path:
+    """A confidence model trained on `tiny_run`."""
+    from pipeline import train
+
+    path = tiny_run.parent / "model.json"
+    train.main(tiny_run, path)
+    return path

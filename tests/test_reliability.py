@@ -1,0 +1,552 @@
+"""Reliability II, through the CLI: a run folder bound to its inputs, damaged files and models
+refused with the file named, names in any script, clean interrupts. Every refusal is checked
+for its exit code, its one line, and that nothing already written was lost."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import h5py
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from PIL import Image
+
+from localizer.candidate import read_candidates, read_error
+from localizer.jsonfile import dumps, write_json
+from localizer.pose import pose_error
+from pipeline.cli import main as cli
+from pipeline.datasets import load_dataset
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _copy(src: Path, dst: Path) -> Path:
+    shutil.copytree(src, dst)
+    return dst
+
+
+def _one_line_error(capsys, *needles: str) -> str:
+    """The command's stderr ends in exactly one `trustloc: error:` line holding `needles`,
+    and prints no traceback."""
+    err = capsys.readouterr().err
+    lines = [line for line in err.splitlines() if line.startswith("trustloc: error:")]
+    assert len(lines) == 1 and "Traceback" not in err, err[-2000:]
+    for needle in needles:
+        assert needle in lines[0], lines[0]
+    return lines[0]
+
+
+def _candidates(path: Path) -> dict[str, list[tuple]]:
+    with h5py.File(path, "r") as h5:
+        return {q: [(c.db_name, c.num_inliers, None if c.pose is None else
+                     tuple(np.round(c.pose.matrix.ravel(), 9))) for c in read_candidates(h5, q)]
+                for q in h5}
+
+
+def _snapshot(run: Path) -> dict[str, bytes]:
+    return {p.name: p.read_bytes() for p in run.iterdir() if p.is_file()}
+
+
+def _edit_line(path: Path, index: int, edit) -> str:
+    lines = path.read_text(encoding="utf-8").splitlines()
+    lines[index] = edit(lines[index])
+    path.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    return lines[index]
+
+
+# --- 1. a run folder bound to its inputs -------------------------------------------------
+
+def test_changed_database_is_refused_and_recompute_equals_a_fresh_run(
+        tiny_building, tiny_run, tmp_path, capsys):
+    """One pose changed and one image renamed to a non-ASCII name: the copied run is refused,
+    naming both, with every file as it was; --recompute gives a fresh run's candidates."""
+    data = _copy(tiny_building, tmp_path / "B2")
+    moved = _edit_line(data / "database" / "poses.txt", 0,
+                       lambda line: " ".join([*line.split()[:-1], "-1.6"]))
+    old = load_dataset(tiny_building).database_names()[5]
+    new = "café/ünï_日本.jpg"
+    for folder, suffix in (("images", ".jpg"), ("depth", ".png")):
+        src = data / "database" / folder / Path(old).with_suffix(suffix)
+        dst = data / "database" / folder / Path(new).with_suffix(suffix)
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        src.rename(dst)
+    for listing in ("cameras.txt", "poses.txt"):
+        path = data / "database" / listing
+        path.write_text(path.read_text().replace(old, new), encoding="utf-8")
+    run = _copy(tiny_run, tmp_path / "R2")
+    before = _snapshot(run)
+    assert cli(["-q", "localize", str(data), "--out", str(run)]) == 1
+    line = _one_line_error(capsys, "database changed", "--recompute")
+    assert f"{moved.split()[0]} (pose)" in line
+    assert f"{old} (removed)" in line and f"{new} (added)" in line
+    assert _snapshot(run) == before
+    assert cli(["-q", "localize", str(data), "--out", str(run), "--recompute"]) == 0
+    fresh = tmp_path / "fresh"
+    assert cli(["-q", "localize", str(data), "--out", str(fresh)]) == 0
+    assert _candidates(run / "candidates.h5") == _candidates(fresh / "candidates.h5")
+    with h5py.File(fresh / "retrieval.h5", "r") as h5:
+        assert new in [n.decode() for n in h5["names"][()]]
+
+
+def test_another_building_into_a_copied_run_is_refused(tiny_run, tmp_path, capsys):
+    other = tmp_path / "other"
+    assert cli(["-q", "dataset", "synthetic", str(other), "--size", "tiny", "--seed", "8"]) == 0
+    run = _copy(tiny_run, tmp_path / "R")
+    before = _snapshot(run)
+    assert cli(["-q", "localize", str(other), "--out", str(run)]) == 1
+    _one_line_error(capsys, "database changed", "more")
+    assert _snapshot(run) == before  # results_inliers.txt is still the run's own
+
+
+def test_query_of_the_same_name_but_another_image_is_refused(tiny_building, tiny_run,
+                                                             tmp_path, capsys):
+    data = load_dataset(tiny_building)
+    a, b = data.query_names()[:2]
+    folder = tmp_path / "queries"
+    folder.mkdir()
+    shutil.copy(tiny_building / "queries" / "images" / b, folder / a)
+    (folder / "queries_with_intrinsics.txt").write_text(data.query_camera(b).to_line(a) + "\n")
+    run = _copy(tiny_run, tmp_path / "R")
+    assert cli(["-q", "localize", str(tiny_building), "--out", str(run),
+                "--queries", str(folder)]) == 1
+    _one_line_error(capsys, f"query {a} is not the image localized")
+    assert cli(["-q", "localize", str(tiny_building), "--out", str(run),
+                "--queries", str(folder), "--recompute"]) == 0
+    localized = _candidates(run / "candidates.h5")
+    assert localized[a] == _candidates(tiny_run / "candidates.h5")[b]
+
+
+def test_stale_results_do_not_outlive_their_run(tiny_building, tiny_run, tiny_model, tmp_path):
+    run = _copy(tiny_run, tmp_path / "R")
+    assert cli(["-q", "localize", str(tiny_building), "--out", str(run),
+                "--model", str(tiny_model)]) == 0
+    assert (run / "queries.jsonl").is_file() and (run / "results.txt").is_file()
+    assert cli(["-q", "localize", str(tiny_building), "--out", str(run)]) == 0
+    for stale in ("queries.jsonl", "results.txt", "results_all.txt", "results_pv.txt"):
+        assert not (run / stale).exists(), stale
+    assert (run / "results_inliers.txt").read_bytes() == \
+        (tiny_run / "results_inliers.txt").read_bytes()
+
+
+def test_train_refuses_a_run_whose_dataset_changed_since(tiny_building, tiny_run, tmp_path,
+                                                         capsys):
+    data = _copy(tiny_building, tmp_path / "B")
+    run = _copy(tiny_run, tmp_path / "R")
+    info = json.loads((run / "run.json").read_text())
+    (run / "run.json").write_text(json.dumps({**info, "dataset": str(data)}))
+    query = load_dataset(data).query_names()[3]
+    image = data / "queries" / "images" / query
+    cv2.imwrite(str(image), 255 - cv2.imread(str(image)))
+    assert cli(["-q", "train", str(run), "--out", str(tmp_path / "m.json")]) == 1
+    _one_line_error(capsys, f"query {query} is not the image")
+    assert not (tmp_path / "m.json").exists()
+
+
+# --- 2. truncated images --------------------------------------------------------------------
+
+def _truncate(path: Path, keep: int = 5000) -> None:
+    path.write_bytes(path.read_bytes()[:keep])
+
+
+def test_truncated_database_image_is_named_and_can_be_excluded(tiny_building, tmp_path,
+                                                               capsys):
+    data = _copy(tiny_building, tmp_path / "B")
+    name = load_dataset(data).database_names()[7]
+    _truncate(data / "database" / "images" / name)
+    assert cli(["-q", "localize", str(data), "--out", str(tmp_path / "R")]) == 1
+    _one_line_error(capsys, name, "truncated", f"--exclude-database {name}")
+    assert cli(["-q", "localize", str(data), "--out", str(tmp_path / "R"),
+                "--exclude-database", name]) == 0
+    with h5py.File(tmp_path / "R" / "retrieval.h5", "r") as h5:
+        names = [n.decode() for n in h5["names"][()]]
+    assert name not in names and len(names) == len(load_dataset(data).database_names()) - 1
+    assert cli(["-q", "train", str(tmp_path / "R"), "--out", str(tmp_path / "m.json")]) == 0
+
+
+def test_truncated_query_fails_alone_and_is_retried_once_fixed(tiny_building, tiny_run,
+                                                               tmp_path, capsys):
+    data = _copy(tiny_building, tmp_path / "B")
+    query = load_dataset(data).query_names()[2]
+    image = data / "queries" / "images" / query
+    whole = image.read_bytes()
+    _truncate(image)
+    run = tmp_path / "R"
+    assert cli(["-q", "localize", str(data), "--out", str(run)]) == 1
+    _one_line_error(capsys, "1 of 16 queries failed", query, "truncated")
+    with h5py.File(run / "candidates.h5", "r") as h5:
+        assert "truncated" in read_error(h5, query)
+    assert query not in (run / "results_inliers.txt").read_text()
+    reference = _candidates(tiny_run / "candidates.h5")
+    got = _candidates(run / "candidates.h5")
+    assert got[query] == [] and all(got[q] == reference[q] for q in reference if q != query)
+    assert json.loads((run / "metrics.json").read_text())["failed_queries"].keys() == {query}
+    image.write_bytes(whole)
+    assert cli(["-q", "localize", str(data), "--out", str(run)]) == 0
+    assert _candidates(run / "candidates.h5") == reference
+
+
+# --- 3. damaged models ------------------------------------------------------------------------
+
+DAMAGE = {
+    "zero scale": lambda m: m["scaler"].__setitem__("scale", [0.0] * len(m["weights"])),
+    "nan weight": lambda m: m["weights"].__setitem__(0, float("nan")),
+    "nan bias": lambda m: m.__setitem__("bias", float("nan")),
+    "huge weights": lambda m: m.__setitem__("weights", [1e308] * len(m["weights"])),
+    "other kind": lambda m: m.__setitem__("kind", "sklearn.svm"),
+    "short gate curve": lambda m: m["training"]["gate_curve"]["gamma"].pop(),
+    "scale as text": lambda m: m["scaler"].__setitem__("scale", "big"),
+}
+
+
+@pytest.mark.parametrize("damage", sorted(DAMAGE))
+def test_damaged_model_is_refused_before_any_work(tiny_building, tiny_model, tmp_path, capsys,
+                                                  damage):
+    model = json.loads(tiny_model.read_text())
+    DAMAGE[damage](model)
+    path = tmp_path / "damaged.json"
+    path.write_text(json.dumps(model))  # json writes NaN as a bare NaN, as a hand edit would
+    assert cli(["-q", "localize", str(tiny_building), "--out", str(tmp_path / "R"),
+                "--model", str(path)]) == 1
+    _one_line_error(capsys, str(path))
+    assert not (tmp_path / "R").exists()
+
+
+# --- 4. gate arguments, and JSON without NaN ---------------------------------------------------
+
+@pytest.mark.parametrize("args", [["--gate", "1.5"], ["--gate", "-1"], ["--gate", "nan"],
+                                  ["--target-precision", "0"], ["--target-precision", "2"],
+                                  ["--target-precision", "nan"]])
+def test_gate_out_of_range_is_a_usage_error(tiny_building, tiny_model, tmp_path, capsys,
+                                            args):
+    assert cli(["-q", "localize", str(tiny_building), "--out", str(tmp_path / "R"),
+                "--model", str(tiny_model), *args]) == 2
+    _one_line_error(capsys, args[0])
+    assert not (tmp_path / "R").exists()
+
+
+def test_evaluate_checks_the_target_precision_the_same_way(tiny_run, tiny_model, tmp_path,
+                                                           capsys):
+    assert cli(["-q", "evaluate", str(tiny_run), "--model", str(tiny_model), "--out",
+                str(tmp_path / "E"), "--target-precision", "nan"]) == 2
+    _one_line_error(capsys, "--target-precision must be a number in (0, 1]")
+
+
+@given(st.recursive(st.floats() | st.integers() | st.text(max_size=3) | st.none(),
+                    lambda inner: st.lists(inner, max_size=3)
+                    | st.dictionaries(st.text(max_size=3), inner, max_size=3), max_leaves=8))
+def test_written_json_is_always_valid_json(value):
+    def strict(constant):
+        raise AssertionError(f"{constant} written")
+
+    decoded = json.loads(dumps(value), parse_constant=strict)
+    flat = json.dumps(value, allow_nan=True)
+    assert ("NaN" in flat or "Infinity" in flat) or decoded == json.loads(flat)
+
+
+def test_queries_jsonl_is_strict_json(tiny_building, tiny_run, tiny_model, tmp_path):
+    run = _copy(tiny_run, tmp_path / "R")
+    assert cli(["-q", "localize", str(tiny_building), "--out", str(run), "--model",
+                str(tiny_model), "--target-precision", "1.0"]) == 0
+    for line in (run / "queries.jsonl").read_text(encoding="utf-8").splitlines():
+        record = json.loads(line, parse_constant=lambda c: pytest.fail(f"{c} in jsonl"))
+        assert record["gamma0"] is None or math.isfinite(record["gamma0"])
+
+
+# --- 5. depth -----------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("scale", [float("nan"), -0.001, 0.0, "x"])
+def test_bad_depth_scale_is_named(tiny_building, tmp_path, capsys, scale):
+    data = tmp_path / "B"
+    shutil.copytree(tiny_building, data, ignore=shutil.ignore_patterns("images", "depth"))
+    info = json.loads((data / "dataset.json").read_text())
+    (data / "dataset.json").write_text(json.dumps({**info, "depth_scale": scale}))
+    assert cli(["-q", "localize", str(data), "--out", str(tmp_path / "R")]) == 1
+    _one_line_error(capsys, "dataset.json", "depth_scale")
+
+
+def test_eight_bit_depth_png_is_refused(tiny_building, tmp_path, capsys):
+    data = _copy(tiny_building, tmp_path / "B")
+    name = load_dataset(data).database_names()[0]
+    depth = data / "database" / "depth" / Path(name).with_suffix(".png")
+    raw = cv2.imread(str(depth), cv2.IMREAD_UNCHANGED)
+    cv2.imwrite(str(depth), (raw // 256).astype(np.uint8))
+    assert cli(["-q", "localize", str(data), "--out", str(tmp_path / "R")]) == 1
+    _one_line_error(capsys, str(depth), "16-bit", "uint8")
+
+
+# --- 6. evaluate's output folder -----------------------------------------------------------
+
+def test_evaluate_does_not_write_into_the_run_or_among_other_files(tiny_run, tiny_model,
+                                                                   tmp_path, capsys):
+    run = _copy(tiny_run, tmp_path / "R")
+    before = (run / "metrics.json").read_bytes()
+    assert cli(["-q", "evaluate", str(run), "--model", str(tiny_model), "--out",
+                str(run)]) == 1
+    _one_line_error(capsys, "is a localization run")
+    assert (run / "metrics.json").read_bytes() == before
+    busy = tmp_path / "busy"
+    busy.mkdir()
+    (busy / "notes.txt").write_text("mine")
+    assert cli(["-q", "evaluate", str(run), "--model", str(tiny_model), "--out",
+                str(busy)]) == 1
+    _one_line_error(capsys, "notes.txt")
+    assert sorted(p.name for p in busy.iterdir()) == ["notes.txt"]
+    assert cli(["-q", "evaluate", str(run), "--model", str(tiny_model), "--out", str(busy),
+                "--overwrite"]) == 0
+    assert (busy / "notes.txt").read_text() == "mine" and (busy / "metrics.json").is_file()
+
+
+# --- 7. names in any script -----------------------------------------------------------------
+
+def test_query_names_in_any_script_end_to_end(tiny_building, tiny_run, tiny_model, tmp_path):
+    data = load_dataset(tiny_building)
+    source = data.query_names()[1]
+    folder = tmp_path / "queries"
+    (folder / "sub").mkdir(parents=True)
+    name = "sub/é日本語.jpg"
+    shutil.copy(tiny_building / "queries" / "images" / source, folder / name)
+    (folder / "queries_with_intrinsics.txt").write_text(
+        data.query_camera(source).to_line(name) + "\n", encoding="utf-8")
+    run = _copy(tiny_run, tmp_path / "R")
+    env = {**os.environ, "LC_ALL": "C", "LANG": "C"}
+    done = subprocess.run([sys.executable, "-m", "pipeline.cli", "-q", "localize",
+                           str(tiny_building), "--out", str(run), "--queries", str(folder),
+                           "--model", str(tiny_model)], cwd=ROOT, env=env,
+                          capture_output=True)
+    assert done.returncode == 0, done.stderr.decode(errors="replace")[-2000:]
+    assert (run / "results_all.txt").read_text(encoding="utf-8").startswith(name + " ")
+    record = json.loads((run / "queries.jsonl").read_text(encoding="utf-8"))
+    assert record["query"] == name
+    assert _candidates(run / "candidates.h5")[name] == \
+        _candidates(tiny_run / "candidates.h5")[source]
+
+
+def test_query_name_with_white_space_is_refused_before_any_work(tiny_building, tmp_path,
+                                                                 capsys):
+    folder = tmp_path / "queries"
+    folder.mkdir()
+    image = cv2.imread(str(next((tiny_building / "queries" / "images").iterdir())))
+    exif = Image.Exif()
+    exif[41989] = 28  # FocalLengthIn35mmFilm: the EXIF fallback gives it a camera
+    Image.fromarray(image[:, :, ::-1]).save(folder / "my photo.jpg", exif=exif)
+    run = tmp_path / "R"
+    assert cli(["-q", "localize", str(tiny_building), "--out", str(run),
+                "--queries", str(folder)]) == 1
+    _one_line_error(capsys, "my photo.jpg", "white space")
+    assert not run.exists()
+
+
+# --- 8. malformed JSON files -------------------------------------------------------------------
+
+json_values = st.one_of(st.none(), st.booleans(), st.integers(), st.floats(), st.text(max_size=4),
+                        st.lists(st.integers(), max_size=2),
+                        st.dictionaries(st.sampled_from(["format", "layout_version",
+                                                         "dense_model", "depth_scale", "x"]),
+                                        st.none() | st.integers() | st.text(max_size=3),
+                                        max_size=3))
+
+
+@settings(max_examples=40, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(value=json_values, which=st.sampled_from(["dataset.json", "run.json",
+                                                 "localizer_conf.json", "model"]))
+def test_malformed_json_gives_one_line_naming_the_file(tiny_building, tiny_run, tiny_model,
+                                                        tmp_path_factory, capsys, value, which):
+    """Any JSON value (or not JSON at all) in a file a command reads: exit 1 or success,
+    never a traceback; an error names the file."""
+    tmp = tmp_path_factory.mktemp("fuzz")
+    text = json.dumps(value) if value is not None or which != "run.json" else "{"
+    if which == "dataset.json":
+        data = tmp / "B"
+        shutil.copytree(tiny_building, data, ignore=shutil.ignore_patterns("images", "depth"))
+        target, args = data / "dataset.json", ["localize", str(data), "--out", str(tmp / "R")]
+    elif which == "model":
+        target = tmp / "model.json"
+        args = ["localize", str(tiny_building), "--out", str(tmp / "R"), "--model",
+                str(target)]
+    else:
+        run = tmp / "R"
+        shutil.copytree(tiny_run, run, ignore=shutil.ignore_patterns("features", "*.journal"))
+        target = run / which
+        args = (["train", str(run), "--out", str(tmp / "m.json")] if which == "run.json"
+                else ["localize", str(tiny_building), "--out", str(run)])
+    target.write_text(text)
+    capsys.readouterr()
+    code = cli(["-q", *args])
+    err = capsys.readouterr().err
+    assert code == 1 and "Traceback" not in err, err[-1500:]
+    assert str(target) in err.splitlines()[-1]
+
+
+def test_dense_model_of_the_wrong_type_is_named(tiny_building, tmp_path, capsys):
+    data = tmp_path / "B"
+    shutil.copytree(tiny_building, data, ignore=shutil.ignore_patterns("images", "depth"))
+    info = json.loads((data / "dataset.json").read_text())
+    (data / "dataset.json").write_text(json.dumps({**info, "dense_model": 5}))
+    assert cli(["-q", "localize", str(data), "--out", str(tmp_path / "R"), "--pv"]) == 1
+    _one_line_error(capsys, "dataset.json", "dense_model")
+
+
+# --- 9. damaged shards --------------------------------------------------------------------------
+
+@pytest.mark.parametrize("store", ["features", "candidates.journal"])
+@pytest.mark.parametrize("damage", ["empty", "truncated"])
+def test_damaged_shard_is_set_aside_and_recomputed(tiny_building, tiny_run, tmp_path, store,
+                                                   damage):
+    run = _copy(tiny_run, tmp_path / "R")
+    shard = sorted((run / store).glob("shard-*.h5"))[0]
+    shard.write_bytes(b"" if damage == "empty" else shard.read_bytes()[:300])
+    assert cli(["-q", "localize", str(tiny_building), "--out", str(run)]) == 0
+    assert (run / store / f"damaged-{shard.name}").is_file()
+    assert _candidates(run / "candidates.h5") == _candidates(tiny_run / "candidates.h5")
+
+
+# --- 10. COLMAP text models of pose lines ---------------------------------------------------
+
+@pytest.mark.parametrize("layout", ["pose lines only", "empty POINTS2D lines", "no points3D"])
+def test_colmap_text_model_without_observations(tiny_dataset, tmp_path, layout):
+    from .writers import write_colmap
+
+    renamed = write_colmap(tiny_dataset, tmp_path / "scene", binary=False)
+    model = tmp_path / "scene" / "sparse" / "0"
+    lines = [line for line in (model / "images.txt").read_text().splitlines()
+             if not line.startswith("#")]
+    poses = [line for line in lines if len(line.split()) == 10]
+    assert len(poses) == len(renamed)
+    body = {"pose lines only": poses, "no points3D": poses,
+            "empty POINTS2D lines": [x for p in poses for x in (p, "")]}[layout]
+    (model / "images.txt").write_text("# a header\n" + "\n".join(body) + "\n")
+    if layout == "no points3D":
+        (model / "points3D.txt").write_text("")
+    data = load_dataset(tmp_path / "scene")
+    assert len(data.database_names()) + len(data.query_names()) == len(renamed)
+    for name in data.database_names():
+        np.testing.assert_allclose(data.database_pose(name).matrix,
+                                   tiny_dataset.database_pose(renamed[name]).matrix, atol=1e-9)
+    for name in data.query_names():
+        np.testing.assert_allclose(data.query_pose(name).matrix,
+                                   tiny_dataset.query_pose(renamed[name]).matrix, atol=1e-9)
+
+
+def test_colmap_images_txt_with_a_bad_line_is_named(tiny_dataset, tmp_path, capsys):
+    from .writers import write_colmap
+
+    write_colmap(tiny_dataset, tmp_path / "scene", binary=False)
+    images = tmp_path / "scene" / "sparse" / "0" / "images.txt"
+    images.write_text(images.read_text() + "7 0.5 0.5 x\n")
+    assert cli(["-q", "localize", str(tmp_path / "scene"), "--out", str(tmp_path / "R")]) == 1
+    _one_line_error(capsys, "images.txt:")
+
+
+# --- 11. corrupt dense model -----------------------------------------------------------------
+
+def test_corrupt_mesh_is_refused_before_any_work(tiny_building, tmp_path, capsys):
+    data = _copy(tiny_building, tmp_path / "B")
+    (data / "model" / "mesh.glb").write_bytes(b"glTF" + bytes(40))
+    run = tmp_path / "R"
+    assert cli(["-q", "localize", str(data), "--out", str(run), "--pv"]) == 1
+    _one_line_error(capsys, "mesh.glb")
+    assert not run.exists()
+
+
+# --- 12. interrupts ---------------------------------------------------------------------------
+
+@pytest.mark.parametrize(("signum", "code"), [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
+def test_interrupt_prints_one_line_and_the_rerun_resumes(tiny_building, tiny_run, tmp_path,
+                                                         signum, code):
+    run = tmp_path / "R"
+    args = [sys.executable, "-m", "pipeline.cli", "-q", "localize", str(tiny_building),
+            "--out", str(run)]
+    proc = subprocess.Popen(args, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                            text=True)
+    deadline = time.monotonic() + 120
+    while not list((run / "features").glob("shard-*.h5")) and time.monotonic() < deadline:
+        time.sleep(0.05)  # interrupt mid-extraction, once the first shard is on disk
+    proc.send_signal(signum)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == code, err[-2000:]
+    assert err.strip().splitlines() == ["trustloc: " + (
+        "interrupted" if signum == signal.SIGINT else "terminated")
+        + "; rerun the same command to resume"], err[-2000:]
+    assert subprocess.run(args, cwd=ROOT).returncode == 0
+    assert _candidates(run / "candidates.h5") == _candidates(tiny_run / "candidates.h5")
+
+
+# --- 13. minor ------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("listing", ["database/poses.txt", "database/cameras.txt"])
+def test_duplicate_line_names_both_lines(tiny_building, tmp_path, capsys, listing):
+    data = tmp_path / "B"
+    shutil.copytree(tiny_building, data, ignore=shutil.ignore_patterns("images", "depth"))
+    path = data / listing
+    lines = path.read_text().splitlines()
+    path.write_text("\n".join([*lines, lines[2]]) + "\n")
+    assert cli(["-q", "localize", str(data), "--out", str(tmp_path / "R")]) == 1
+    _one_line_error(capsys, f"{listing}:{len(lines) + 1}", "first on line 3")
+
+
+def test_empty_query_list_is_said_as_such(tiny_building, tmp_path, capsys):
+    data = tmp_path / "B"
+    shutil.copytree(tiny_building, data, ignore=shutil.ignore_patterns("images", "depth"))
+    (data / "queries" / "queries_with_intrinsics.txt").write_text("# none\n")
+    assert cli(["-q", "localize", str(data), "--out", str(tmp_path / "R")]) == 1
+    _one_line_error(capsys, "no query images")
+
+
+def test_model_from_another_run_warns_on_the_test_split(tiny_run, tiny_model, tmp_path,
+                                                        caplog):
+    run = _copy(tiny_run, tmp_path / "R")
+    assert cli(["-q", "evaluate", str(run), "--model", str(tiny_model), "--out",
+                str(tmp_path / "E")]) == 0
+    assert any("was trained on" in r.getMessage() and "--split all" in r.getMessage()
+               for r in caplog.records)
+
+
+def test_large_query_is_downscaled_to_the_database_size(tiny_building, tiny_run, tmp_path,
+                                                        caplog):
+    """A query 4× the database's resolution localizes as the original does (poses in its own
+    pixels), and the downscale is said once."""
+    data = load_dataset(tiny_building)
+    folder = tmp_path / "queries"
+    folder.mkdir()
+    names = [q for q, cands in _best(tiny_run).items()
+             if pose_error(cands.pose, data.query_pose(q))[0] < 0.1][:2]
+    assert len(names) == 2
+    lines = []
+    for name in names:
+        image = cv2.imread(str(tiny_building / "queries" / "images" / name))
+        big = cv2.resize(image, None, fx=4, fy=4, interpolation=cv2.INTER_CUBIC)
+        cv2.imwrite(str(folder / name), big, [cv2.IMWRITE_JPEG_QUALITY, 95])
+        lines.append(data.query_camera(name).scaled(4).to_line(name))
+    (folder / "queries_with_intrinsics.txt").write_text("\n".join(lines) + "\n")
+    caplog.set_level("INFO", logger="localizer")
+    run = tmp_path / "R"
+    assert cli(["localize", str(tiny_building), "--out", str(run), "--queries",
+                str(folder)]) == 0
+    said = [r for r in caplog.records if "downscaled" in r.getMessage()]
+    assert len(said) == 1
+    for name, best in _best(run).items():
+        t_err, r_err = pose_error(best.pose, data.query_pose(name))
+        assert t_err < 0.25 and r_err < 5.0, (name, t_err, r_err)
+
+
+def _best(run: Path) -> dict:
+    """Each query's most-inliers candidate with a pose."""
+    with h5py.File(run / "candidates.h5", "r") as h5:
+        return {q: max(posed, key=lambda c: c.num_inliers) for q in h5
+                if (posed := [c for c in read_candidates(h5, q) if c.pose is not None])}
+
+
+def test_write_json_replaces_non_finite_numbers(tmp_path):
+    write_json(tmp_path / "x.json", {"a": float("inf"), "b": [1.0, float("nan")]})
+    assert json.loads((tmp_path / "x.json").read_text()) == {"a": None, "b": [1.0, None]}
