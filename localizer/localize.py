@@ -346,6 +346,16 @@ DATABASE_CACHES = (FEATURES, RETRIEVAL, triangulation.MATCHES, triangulation.TRI
                    JOURNAL, CANDIDATES)  # everything computed from the database
 
 
+def _computed_from(out: Path, names) -> bool:
+    """Whether any cache depends on these database images yet: their features, or anything
+    built from the whole database. (An image left out after its extraction failed, before
+    the index was built, changes nothing computed.)"""
+    if not inputs.is_empty_run(out, DATABASE_CACHES[1:]):
+        return True
+    with ShardedH5(out / FEATURES) as store:
+        return any(n in store for n in names)
+
+
 def _bind_database(dataset, out: Path, recompute: bool) -> dict | None:
     """Check the run's caches against the database they were computed from (RUN/inputs.json);
     refuse on a change, or with `recompute` drop what depends on the changed images."""
@@ -358,7 +368,7 @@ def _bind_database(dataset, out: Path, recompute: bool) -> dict | None:
                 "--recompute")
         inputs.remove(out / c for c in DATABASE_CACHES)
     database, changes = inputs.database_changes(dataset, previous)
-    if previous is not None and changes:
+    if previous is not None and changes and _computed_from(out, changes):
         if not recompute:
             raise inputs.InputsChanged(
                 f"{out}: the dataset's database changed since this run was made: "

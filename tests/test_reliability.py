@@ -47,11 +47,19 @@ def _one_line_error(capsys, *needles: str) -> str:
     return lines[0]
 
 
+def _query_groups(h5: h5py.File) -> list[str]:
+    """Every query of a candidates file (names with '/' are nested groups)."""
+    found = []
+    h5.visititems(lambda name, item: found.append(name)
+                  if isinstance(item, h5py.Group) and "inputs" in item.attrs else None)
+    return found
+
+
 def _candidates(path: Path) -> dict[str, list[tuple]]:
     with h5py.File(path, "r") as h5:
         return {q: [(c.db_name, c.num_inliers, None if c.pose is None else
                      tuple(np.round(c.pose.matrix.ravel(), 9))) for c in read_candidates(h5, q)]
-                for q in h5}
+                for q in _query_groups(h5)}
 
 
 def _snapshot(run: Path) -> dict[str, bytes]:
@@ -543,7 +551,7 @@ def test_large_query_is_downscaled_to_the_database_size(tiny_building, tiny_run,
 def _best(run: Path) -> dict:
     """Each query's most-inliers candidate with a pose."""
     with h5py.File(run / "candidates.h5", "r") as h5:
-        return {q: max(posed, key=lambda c: c.num_inliers) for q in h5
+        return {q: max(posed, key=lambda c: c.num_inliers) for q in _query_groups(h5)
                 if (posed := [c for c in read_candidates(h5, q) if c.pose is not None])}
 
 
