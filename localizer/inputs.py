@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from .pose import atomic_write_text
+from .jsonfile import write_json
 
 logger = logging.getLogger("localizer")
 
@@ -135,7 +135,7 @@ def read_record(out: Path) -> dict | None:
 
 
 def write_record(out: Path, record: dict) -> None:
-    atomic_write_text(Path(out) / RECORD, json.dumps(record, sort_keys=True))
+    write_json(Path(out) / RECORD, record, indent=None, sort_keys=True)
 
 
 def _progress(names: list[str], what: str) -> Iterable[str]:

@@ -27,11 +27,10 @@ from . import features as features_mod
 from . import inputs, triangulation
 from . import retrieval as retrieval_mod
 from .candidate import Candidate, write_query
-from .jsonfile import read_json_object
+from .jsonfile import read_json_object, write_json
 from .lifting import lift_keypoints
 from .matching import mutual_nn_ratio
 from .pnp import estimate_pose
-from .pose import atomic_write_text
 from .store import (
     ShardedH5,
     batches,
@@ -339,7 +338,7 @@ def _check_conf(out: Path, conf: dict) -> None:
             f"{path}: the run's candidates were made with another localizer conf (differs in "
             f"{', '.join(changed) or 'its form'}); use a new output folder")
     if recorded is None:
-        atomic_write_text(path, json.dumps(current, indent=1, sort_keys=True))
+        write_json(path, current, sort_keys=True)
 
 
 DATABASE_CACHES = (FEATURES, RETRIEVAL, triangulation.MATCHES, triangulation.TRIANGULATION,

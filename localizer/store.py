@@ -20,6 +20,19 @@ import numpy as np
 
 logger = logging.getLogger("localizer")
 
+# Crash tests: `TRUSTLOC_KILL_AT=STORE:N` makes the process SIGKILL itself right after it has
+# renamed shard N of the store folder named STORE into place, a deterministic kill point at
+# any stage (features, sfm_matches, candidates.journal, pv.journal). A rerun starts past N.
+KILL_AT_ENV = "TRUSTLOC_KILL_AT"
+
+
+def _kill_if_asked(folder: Path, index: int) -> None:
+    spec = os.environ.get(KILL_AT_ENV)
+    if spec and spec.rpartition(":")[::2] == (folder.name, str(index)):
+        import signal
+
+        os.kill(os.getpid(), signal.SIGKILL)
+
 
 def encode_names(names) -> np.ndarray:
     """Image names as an HDF5 byte-string array, UTF-8 (any file name a user has)."""
@@ -101,6 +114,7 @@ def write_shard(folder: str | Path, items: Mapping[str, Callable[[h5py.Group], N
             os.fsync(handle.fileno())
         target = folder / f"shard-{index:06d}.h5"
         os.replace(tmp, target)
+        _kill_if_asked(folder, index)
         return target
     finally:
         Path(tmp).unlink(missing_ok=True)

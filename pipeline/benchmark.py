@@ -8,10 +8,10 @@ beside ours, REPORT/metrics.json (DESIGN.md's keys) and the figures of `trustloc
 
 from __future__ import annotations
 
-import json
 import logging
 from pathlib import Path
 
+from localizer.jsonfile import write_json
 from localizer.pose import atomic_write_text
 
 from . import assess, localize, train
@@ -51,7 +51,7 @@ def main(dataset: str | Path, out: str | Path, pv: bool = False, jobs: int = 1,
             metrics["generalization"][name] = {
                 "auc_best": result["auc"]["best"], "auc_extended": result["auc"]["extended"],
                 "accuracy": result["accuracy_test"]["no_pv"]}
-    atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=1))
+    write_json(out / "metrics.json", metrics)
     atomic_write_text(out / "report.md", report(metrics, dataset))
     logger.info("wrote %s", out / "report.md")
     return metrics

@@ -65,9 +65,9 @@ def main(dataset: str | Path, out: str | Path, top_k: int = 10, conf: str = "def
     a changed database image or query is refused unless `recompute`."""
     confidence_model = _check_arguments(conf, model, pv, gate, target_precision)
     data = open_dataset(dataset, format, queries, exclude_database)
-    _check_query_names(data, Path(queries) if queries is not None else Path(dataset))
     if pv:
         verify.load_dense_model(data)  # fail before any work
+    _check_query_names(data, Path(queries) if queries is not None else Path(dataset))
     out = Path(out)
     client = _dask_client(dask_scheduler)
     try:

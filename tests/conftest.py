@@ -47,6 +47,16 @@ def mesh_renderer(tiny_dataset):
 
 
 @pytest.fixture(scope="session")
+def other_building(tmp_path_factory) -> Path:
+    """A second tiny building (seed 2), made through the CLI."""
+    from pipeline.cli import main
+
+    out = tmp_path_factory.mktemp("other") / "building"
+    assert main(["-q", "dataset", "synthetic", str(out), "--size", "tiny", "--seed", "2"]) == 0
+    return out
+
+
+@pytest.fixture(scope="session")
 def tiny_run(tiny_building, tmp_path_factory) -> Path:
     """The tiny building localized once (default conf); tests copy it, never change it."""
     from pipeline import localize

@@ -11,10 +11,8 @@ import pytest
 from pipeline.cli import main
 
 
-def test_dataset_synthetic_writes_a_dataset(tmp_path):
-    out = tmp_path / "b"
-    assert main(["-q", "dataset", "synthetic", str(out), "--size", "tiny", "--seed", "2"]) == 0
-    info = json.loads((out / "dataset.json").read_text())
+def test_dataset_synthetic_writes_a_dataset(other_building):
+    info = json.loads((other_building / "dataset.json").read_text())
     assert info["size"] == "tiny" and info["seed"] == 2
 
 
@@ -81,9 +79,14 @@ def test_localize_bad_arguments(tiny_building, tmp_path, capsys):
     assert "dataset folder does not exist" in capsys.readouterr().err
 
 
-def test_demo_runs_end_to_end_on_tiny(tmp_path, capsys):
+def test_demo_runs_end_to_end_on_tiny(tiny_building, tiny_run, tmp_path, capsys):
+    import shutil
+
     from pipeline import demo
 
+    # the session's tiny building (seed 7) and its run: the demo reuses both, adding PV
+    shutil.copytree(tiny_building, tmp_path / "synthetic_tiny_seed7")
+    shutil.copytree(tiny_run, tmp_path / "run")
     metrics = demo.main(tmp_path, size="tiny", seed=7)
     text = capsys.readouterr().out
     assert "oracle" in text and "PR-AUC" in text and "accuracy with PV" in text

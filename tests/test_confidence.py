@@ -180,9 +180,8 @@ def test_reliability_of_a_calibrated_and_a_wrong_predictor():
     assert cm.reliability(1 - gamma, labels)["ece"] > 0.3
 
 
-def test_train_and_evaluate_on_a_tiny_run(tiny_building, tmp_path):
-    run = tmp_path / "run"
-    assert cli(["-q", "localize", str(tiny_building), "--out", str(run)]) == 0
+def test_train_and_evaluate_on_a_tiny_run(tiny_run, tmp_path):
+    run = tiny_run  # the session's run, read only
     model = tmp_path / "model.json"
     assert cli(["-q", "train", str(run), "--out", str(model)]) == 0
     assert json.loads(model.read_text())["features"] == ["inliers", "query_coverage",

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import h5py
@@ -20,7 +20,7 @@ from localizer.camera import Camera, CameraError
 from localizer.candidate import read_candidates
 from localizer.pnp import estimate_pose
 from localizer.pose import ResultsFileError, read_poses
-from localizer.store import ShardedH5
+from localizer.store import KILL_AT_ENV, ShardedH5
 from pipeline import localize
 from pipeline.datasets import DatasetError, load_dataset
 from pipeline.datasets.layout import read_cameras
@@ -29,19 +29,17 @@ from pipeline.datasets.sevenscenes import read_pose
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _kill_and_resume(args: list[str], seed: int, kills: int = 3,
+def _kill_and_resume(args: list[str], kills: list[tuple[str, int]],
                      before_final=lambda: None) -> list[str]:
-    """Start the command, SIGKILL it at random moments `kills` times, then let it finish.
-    Returns the log of the final, uninterrupted run."""
-    rng = np.random.default_rng(seed)
+    """Run the command once per kill point (STORE, N), each run SIGKILLed by itself right
+    after writing shard N of STORE (`TRUSTLOC_KILL_AT`), then let it finish. Returns the log
+    of the final, uninterrupted run."""
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    for _ in range(kills):
-        proc = subprocess.Popen([sys.executable, "-m", "pipeline.cli", *args], cwd=ROOT,
-                                env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                                start_new_session=True)
-        time.sleep(float(rng.uniform(2.0, 7.0)))
-        os.killpg(proc.pid, signal.SIGKILL)
-        proc.wait()
+    for store, index in kills:
+        killed = subprocess.run([sys.executable, "-m", "pipeline.cli", *args], cwd=ROOT,
+                                env={**env, KILL_AT_ENV: f"{store}:{index}"},
+                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        assert killed.returncode == -signal.SIGKILL, (store, index, killed.returncode)
     before_final()
     final = subprocess.run([sys.executable, "-m", "pipeline.cli", *args], cwd=ROOT, env=env,
                            capture_output=True, text=True)
@@ -60,9 +58,9 @@ def _same_candidates(a: Path, b: Path, queries: list[str] | None = None) -> None
                     np.testing.assert_array_equal(x.pose.matrix, y.pose.matrix)
 
 
-def test_killed_localize_resumes_and_matches_an_uninterrupted_run(tiny_building, tmp_path):
-    reference = tmp_path / "reference"
-    localize.main(tiny_building, reference)
+def test_killed_localize_resumes_and_matches_an_uninterrupted_run(tiny_building, tiny_run,
+                                                                   tmp_path):
+    reference = tiny_run
     run = tmp_path / "killed"
     finished = {}
 
@@ -71,18 +69,15 @@ def test_killed_localize_resumes_and_matches_an_uninterrupted_run(tiny_building,
                 run / "features") as features:
             finished["queries"], finished["images"] = len(journal), len(features)
 
-    log = _kill_and_resume(["localize", str(tiny_building), "--out", str(run)], seed=1,
+    # killed during database features (after 3 of 5 shards of 16), then after 4 queries
+    log = _kill_and_resume(["localize", str(tiny_building), "--out", str(run)],
+                           [("features", 2), ("candidates.journal", 3)],
                            before_final=count_finished)
     _same_candidates(reference / "candidates.h5", run / "candidates.h5")
-    assert finished["queries"] + finished["images"] > 0, "no kill landed mid-run"
-    if finished["queries"]:  # the rerun skipped exactly the queries finished before it
-        assert any(f"{finished['queries']} of 16 queries already localized" in line
-                   for line in log), log[-5:]
+    assert finished == {"queries": 4, "images": 80}
+    assert any("4 of 16 queries already localized" in line for line in log), log[-5:]
     for folder in (run / "features", run / "candidates.journal"):  # every shard is whole
-        with ShardedH5(folder) as store:
-            for name in store.names():
-                assert len(store[name].keys()) >= 0
-        assert not list(folder.glob(".tmp-*"))
+        assert not list(folder.glob(".tmp-*")) and not list(folder.glob("damaged-*"))
 
 
 def test_killed_sfm_localize_resumes_and_matches_an_uninterrupted_run(tiny_dataset, tmp_path):
@@ -95,7 +90,8 @@ def test_killed_sfm_localize_resumes_and_matches_an_uninterrupted_run(tiny_datas
     reference = tmp_path / "reference"
     localize.main(scene, reference)
     run = tmp_path / "killed"
-    _kill_and_resume(["localize", str(scene), "--out", str(run)], seed=4, kills=2)
+    _kill_and_resume(["localize", str(scene), "--out", str(run)],
+                     [("features", 1), ("sfm_matches", 2), ("candidates.journal", 1)])
     _same_candidates(reference / "candidates.h5", run / "candidates.h5",
                      load_dataset(scene).query_names())
     with h5py.File(reference / "triangulation.h5", "r") as a, \
@@ -106,13 +102,14 @@ def test_killed_sfm_localize_resumes_and_matches_an_uninterrupted_run(tiny_datas
     assert not list((run / "sfm_matches").glob(".tmp-*"))
 
 
-def test_killed_benchmark_resumes_with_the_same_results(tiny_building, tmp_path):
+def test_killed_benchmark_resumes_with_the_same_results(tiny_building, tiny_run, tmp_path):
     reference = tmp_path / "reference"
+    shutil.copytree(tiny_run, reference / "run")  # its localization is the session's run
     assert subprocess.run([sys.executable, "-m", "pipeline.cli", "-q", "benchmark",
                            str(tiny_building), "--out", str(reference)], cwd=ROOT).returncode == 0
     run = tmp_path / "killed"
-    _kill_and_resume(["-q", "benchmark", str(tiny_building), "--out", str(run)], seed=2,
-                     kills=2)
+    _kill_and_resume(["-q", "benchmark", str(tiny_building), "--out", str(run)],
+                     [("features", 3), ("candidates.journal", 9)])
     a = json.loads((reference / "metrics.json").read_text())
     b = json.loads((run / "metrics.json").read_text())
     for key in ("auc", "average_precision", "ablation", "accuracy_test", "calibration"):

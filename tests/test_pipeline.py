@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 
 import h5py
 import numpy as np
@@ -16,12 +17,9 @@ from pipeline.datasets import DatasetError
 
 
 @pytest.fixture(scope="module")
-def tiny_run(tiny_building, tmp_path_factory):
-    run = tmp_path_factory.mktemp("e2e") / "run"
-    localize.main(tiny_building, run)
-    model = run.parent / "model.json"
-    assert cli(["-q", "train", str(run), "--out", str(model)]) == 0
-    return run, model
+def trained_run(tiny_run, tiny_model):
+    """The session's tiny run (shared, read only) and the model trained on it."""
+    return tiny_run, tiny_model
 
 
 def _candidates(run):
@@ -29,9 +27,10 @@ def _candidates(run):
         return {q: read_candidates(h5, q) for q in h5}
 
 
-def test_model_reranks_and_gates(tiny_building, tiny_run, tmp_path):
-    run, model = tiny_run
+def test_model_reranks_and_gates(tiny_building, trained_run, tmp_path):
+    run, model = trained_run
     out = tmp_path / "gated"
+    shutil.copytree(run, out)  # the rerun reuses the candidates and only adds the γ stage
     assert cli(["-q", "localize", str(tiny_building), "--out", str(out), "--model", str(model),
                 "--gate", "0.3"]) == 0
     lines = [json.loads(line) for line in (out / "queries.jsonl").read_text().splitlines()]
@@ -50,8 +49,8 @@ def test_model_reranks_and_gates(tiny_building, tiny_run, tmp_path):
     assert "confidence" in metrics["accuracy"] and "confidence" in metrics["timing_s_per_query"]
 
 
-def test_gate_arguments_are_checked(tiny_building, tiny_run, tmp_path, capsys):
-    run, model = tiny_run
+def test_gate_arguments_are_checked(tiny_building, trained_run, tmp_path, capsys):
+    run, model = trained_run
     assert cli(["localize", str(tiny_building), "--out", str(tmp_path), "--gate", "0.5"]) == 2
     assert "need --model" in capsys.readouterr().err
     assert cli(["localize", str(tiny_building), "--out", str(tmp_path), "--jobs", "0"]) == 2
@@ -68,30 +67,30 @@ def _same(a, b):
                 np.testing.assert_array_equal(x.pose.matrix, y.pose.matrix)
 
 
-def test_jobs_2_gives_results_identical_to_serial(tiny_building, tiny_run, tmp_path):
-    run, _ = tiny_run
+def test_jobs_2_gives_results_identical_to_serial(tiny_building, trained_run, tmp_path):
+    run, _ = trained_run
     localize.main(tiny_building, tmp_path / "par", jobs=2)
     _same(_candidates(run), _candidates(tmp_path / "par"))
 
 
-def test_dask_local_cluster_gives_results_identical_to_serial(tiny_building, tiny_run,
+def test_dask_local_cluster_gives_results_identical_to_serial(tiny_building, trained_run,
                                                               tmp_path):
     from dask.distributed import LocalCluster
 
-    run, _ = tiny_run
+    run, _ = trained_run
     with LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
                       dashboard_address=None) as cluster:
         localize.main(tiny_building, tmp_path / "dask", dask_scheduler=cluster.scheduler_address)
     _same(_candidates(run), _candidates(tmp_path / "dask"))
 
 
-def test_a_folder_of_query_images_without_ground_truth(tiny_building, tiny_dataset, tiny_run,
+def test_a_folder_of_query_images_without_ground_truth(tiny_building, tiny_dataset, trained_run,
                                                        tmp_path, caplog):
     import shutil
 
     from PIL import Image
 
-    run, model = tiny_run
+    run, model = trained_run
     folder = tmp_path / "photos"
     folder.mkdir()
     names = tiny_dataset.query_names()[:2]

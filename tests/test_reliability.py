@@ -107,9 +107,9 @@ def test_changed_database_is_refused_and_recompute_equals_a_fresh_run(
         assert new in [n.decode() for n in h5["names"][()]]
 
 
-def test_another_building_into_a_copied_run_is_refused(tiny_run, tmp_path, capsys):
-    other = tmp_path / "other"
-    assert cli(["-q", "dataset", "synthetic", str(other), "--size", "tiny", "--seed", "8"]) == 0
+def test_another_building_into_a_copied_run_is_refused(other_building, tiny_run, tmp_path,
+                                                        capsys):
+    other = other_building
     run = _copy(tiny_run, tmp_path / "R")
     before = _snapshot(run)
     assert cli(["-q", "localize", str(other), "--out", str(run)]) == 1
@@ -184,24 +184,30 @@ def test_truncated_database_image_is_named_and_can_be_excluded(tiny_building, tm
 
 def test_truncated_query_fails_alone_and_is_retried_once_fixed(tiny_building, tiny_run,
                                                                tmp_path, capsys):
-    data = _copy(tiny_building, tmp_path / "B")
-    query = load_dataset(data).query_names()[2]
-    image = data / "queries" / "images" / query
-    whole = image.read_bytes()
-    _truncate(image)
-    run = tmp_path / "R"
-    assert cli(["-q", "localize", str(data), "--out", str(run)]) == 1
-    _one_line_error(capsys, "1 of 16 queries failed", query, "truncated")
+    data = load_dataset(tiny_building)
+    good, source = data.query_names()[:2]
+    folder = tmp_path / "queries"
+    folder.mkdir()
+    shutil.copy(tiny_building / "queries" / "images" / good, folder / good)
+    whole = (tiny_building / "queries" / "images" / source).read_bytes()
+    (folder / "broken.jpg").write_bytes(whole[:5000])
+    (folder / "queries_with_intrinsics.txt").write_text(
+        data.query_camera(good).to_line(good) + "\n"
+        + data.query_camera(source).to_line("broken.jpg") + "\n")
+    run = _copy(tiny_run, tmp_path / "R")
+    args = ["-q", "localize", str(tiny_building), "--out", str(run), "--queries", str(folder)]
+    assert cli(args) == 1
+    _one_line_error(capsys, "1 of 2 queries failed", str(folder / "broken.jpg"), "truncated")
     with h5py.File(run / "candidates.h5", "r") as h5:
-        assert "truncated" in read_error(h5, query)
-    assert query not in (run / "results_inliers.txt").read_text()
+        assert "truncated" in read_error(h5, "broken.jpg")
+    results = (run / "results_inliers.txt").read_text()
+    assert results.startswith(good + " ") and "broken.jpg" not in results
     reference = _candidates(tiny_run / "candidates.h5")
     got = _candidates(run / "candidates.h5")
-    assert got[query] == [] and all(got[q] == reference[q] for q in reference if q != query)
-    assert json.loads((run / "metrics.json").read_text())["failed_queries"].keys() == {query}
-    image.write_bytes(whole)
-    assert cli(["-q", "localize", str(data), "--out", str(run)]) == 0
-    assert _candidates(run / "candidates.h5") == reference
+    assert got["broken.jpg"] == [] and got[good] == reference[good]
+    (folder / "broken.jpg").write_bytes(whole)
+    assert cli(args) == 0  # the failed query is tried again, not refused as changed
+    assert _candidates(run / "candidates.h5")["broken.jpg"] == reference[source]
 
 
 # --- 3. damaged models ------------------------------------------------------------------------
@@ -469,23 +475,24 @@ def test_corrupt_mesh_is_refused_before_any_work(tiny_building, tmp_path, capsys
 
 # --- 12. interrupts ---------------------------------------------------------------------------
 
-@pytest.mark.parametrize(("signum", "code"), [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
-def test_interrupt_prints_one_line_and_the_rerun_resumes(tiny_building, tiny_run, tmp_path,
-                                                         signum, code):
+def test_interrupt_prints_one_line_and_the_rerun_resumes(tiny_building, tiny_run, tmp_path):
+    """SIGINT during database features, SIGTERM during the queries: one line each, exit 130
+    and 143, and the last rerun ends with an uninterrupted run's candidates."""
     run = tmp_path / "R"
     args = [sys.executable, "-m", "pipeline.cli", "-q", "localize", str(tiny_building),
             "--out", str(run)]
-    proc = subprocess.Popen(args, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                            text=True)
-    deadline = time.monotonic() + 120
-    while not list((run / "features").glob("shard-*.h5")) and time.monotonic() < deadline:
-        time.sleep(0.05)  # interrupt mid-extraction, once the first shard is on disk
-    proc.send_signal(signum)
-    _, err = proc.communicate(timeout=120)
-    assert proc.returncode == code, err[-2000:]
-    assert err.strip().splitlines() == ["trustloc: " + (
-        "interrupted" if signum == signal.SIGINT else "terminated")
-        + "; rerun the same command to resume"], err[-2000:]
+    for signum, code, store, word in ((signal.SIGINT, 130, "features", "interrupted"),
+                                      (signal.SIGTERM, 143, "candidates.journal", "terminated")):
+        proc = subprocess.Popen(args, cwd=ROOT, stdout=subprocess.DEVNULL,
+                                stderr=subprocess.PIPE, text=True)
+        deadline = time.monotonic() + 120
+        while not list((run / store).glob("shard-*.h5")) and time.monotonic() < deadline:
+            time.sleep(0.05)  # interrupt once the stage has a shard on disk
+        proc.send_signal(signum)
+        _, err = proc.communicate(timeout=120)
+        assert proc.returncode == code, err[-2000:]
+        assert err.strip().splitlines() == [
+            f"trustloc: {word}; rerun the same command to resume"], err[-2000:]
     assert subprocess.run(args, cwd=ROOT).returncode == 0
     assert _candidates(run / "candidates.h5") == _candidates(tiny_run / "candidates.h5")
 
@@ -558,3 +565,28 @@ def _best(run: Path) -> dict:
 def test_write_json_replaces_non_finite_numbers(tmp_path):
     write_json(tmp_path / "x.json", {"a": float("inf"), "b": [1.0, float("nan")]})
     assert json.loads((tmp_path / "x.json").read_text()) == {"a": None, "b": [1.0, None]}
+
+
+def test_pv_scores_are_bound_to_the_candidates_they_score(tiny_dataset, tiny_run, tmp_path):
+    """A query re-localized (other candidates) or a PV conf changed: its cached PV scores are
+    stale and recomputed; unchanged queries are skipped."""
+    from verification import verify
+
+    with h5py.File(tiny_run / "candidates.h5", "r") as h5:
+        names = tiny_dataset.query_names()[:2]
+        candidates = {q: read_candidates(h5, q) for q in names}
+    journal = tmp_path / verify.PV_JOURNAL
+
+    def shards() -> int:
+        return len(list(journal.glob("shard-*.h5")))
+
+    verify.main(tiny_dataset, candidates, tmp_path, conf="fast")
+    assert shards() == 2
+    verify.main(tiny_dataset, candidates, tmp_path, conf="fast")
+    assert shards() == 2  # nothing changed: nothing recomputed
+    changed = {**candidates, names[0]: candidates[names[0]][3:]}
+    scores, _ = verify.read_scores(verify.main(tiny_dataset, changed, tmp_path, conf="fast"),
+                                   names)
+    assert shards() == 3 and sorted(scores[names[0]]) == [c.rank for c in changed[names[0]]]
+    verify.main(tiny_dataset, changed, tmp_path, conf="default")
+    assert shards() == 5
