@@ -57,6 +57,25 @@ def other_building(tmp_path_factory) -> Path:
 
 
 @pytest.fixture(scope="session")
+def cambridge(tiny_dataset, tmp_path_factory):
+    """The tiny building written in Cambridge Landmarks' format: (root, {name: source})."""
+    from .writers import write_cambridge
+
+    root = tmp_path_factory.mktemp("cambridge") / "KingsCollege"
+    return root, write_cambridge(tiny_dataset, root)
+
+
+@pytest.fixture(scope="session")
+def cambridge_run(cambridge, tmp_path_factory) -> Path:
+    """`cambridge` localized once (the SfM-map variant); read only."""
+    from pipeline.cli import main
+
+    run = tmp_path_factory.mktemp("cambridge-run") / "run"
+    assert main(["-q", "localize", str(cambridge[0]), "--out", str(run)]) == 0
+    return run
+
+
+@pytest.fixture(scope="session")
 def tiny_run(tiny_building, tmp_path_factory) -> Path:
     """The tiny building localized once (default conf); tests copy it, never change it."""
     from pipeline import localize

@@ -20,22 +20,7 @@ from pipeline.cli import main as cli
 from pipeline.datasets import DatasetError, load_dataset
 from pipeline.datasets.cambridge import read_nvm_cameras, read_split
 
-from .writers import HEADER, write_cambridge
-
-
-@pytest.fixture(scope="module")
-def cambridge(tiny_dataset, tmp_path_factory):
-    root = tmp_path_factory.mktemp("cambridge") / "KingsCollege"
-    renamed = write_cambridge(tiny_dataset, root)
-    return root, renamed
-
-
-@pytest.fixture(scope="module")
-def cambridge_run(cambridge, tmp_path_factory):
-    root, _ = cambridge
-    run = tmp_path_factory.mktemp("cambridge-run") / "run"
-    assert cli(["-q", "localize", str(root), "--out", str(run)]) == 0
-    return run
+from .writers import HEADER
 
 
 def test_poses_and_cameras_survive_the_format(cambridge, tiny_dataset):

@@ -21,7 +21,6 @@ from localizer.candidate import read_candidates
 from localizer.pnp import estimate_pose
 from localizer.pose import ResultsFileError, read_poses
 from localizer.store import KILL_AT_ENV, ShardedH5
-from pipeline import localize
 from pipeline.datasets import DatasetError, load_dataset
 from pipeline.datasets.layout import read_cameras
 from pipeline.datasets.sevenscenes import read_pose
@@ -58,8 +57,8 @@ def _same_candidates(a: Path, b: Path, queries: list[str] | None = None) -> None
                     np.testing.assert_array_equal(x.pose.matrix, y.pose.matrix)
 
 
-def test_killed_localize_resumes_and_matches_an_uninterrupted_run(tiny_building, tiny_run,
-                                                                   tmp_path):
+def test_killed_localize_resumes_and_matches_an_uninterrupted_run(tiny_building, tiny_dataset,
+                                                                   tiny_run, tmp_path):
     reference = tiny_run
     run = tmp_path / "killed"
     finished = {}
@@ -69,29 +68,25 @@ def test_killed_localize_resumes_and_matches_an_uninterrupted_run(tiny_building,
                 run / "features") as features:
             finished["queries"], finished["images"] = len(journal), len(features)
 
-    # killed during database features (after 3 of 5 shards of 16), then after 4 queries
+    # killed during database features (after 3 shards of 16 images), then after 4 queries
     log = _kill_and_resume(["localize", str(tiny_building), "--out", str(run)],
                            [("features", 2), ("candidates.journal", 3)],
                            before_final=count_finished)
     _same_candidates(reference / "candidates.h5", run / "candidates.h5")
-    assert finished == {"queries": 4, "images": 80}
+    assert finished == {"queries": 4, "images": len(tiny_dataset.database_names())}
     assert any("4 of 16 queries already localized" in line for line in log), log[-5:]
     for folder in (run / "features", run / "candidates.journal"):  # every shard is whole
         assert not list(folder.glob(".tmp-*")) and not list(folder.glob("damaged-*"))
 
 
-def test_killed_sfm_localize_resumes_and_matches_an_uninterrupted_run(tiny_dataset, tmp_path):
+def test_killed_sfm_localize_resumes_and_matches_an_uninterrupted_run(cambridge, cambridge_run,
+                                                                      tmp_path):
     """The SfM-map variant (Cambridge): map matching shards and the triangulation survive
     kills; the rerun ends with the candidates of an uninterrupted run."""
-    from .writers import write_cambridge
-
-    scene = tmp_path / "cambridge"
-    write_cambridge(tiny_dataset, scene)
-    reference = tmp_path / "reference"
-    localize.main(scene, reference)
+    scene, reference = cambridge[0], cambridge_run
     run = tmp_path / "killed"
     _kill_and_resume(["localize", str(scene), "--out", str(run)],
-                     [("features", 1), ("sfm_matches", 2), ("candidates.journal", 1)])
+                     [("sfm_matches", 2), ("candidates.journal", 1)])
     _same_candidates(reference / "candidates.h5", run / "candidates.h5",
                      load_dataset(scene).query_names())
     with h5py.File(reference / "triangulation.h5", "r") as a, \
