@@ -56,11 +56,10 @@ import_pyrender("osmesa")
     assert "RenderError" in result.stderr and "apt-get install libosmesa6" in result.stderr
 
 
-def test_localize_writes_results_and_metrics(tiny_building, tmp_path):
+def test_localize_writes_results_and_metrics(tiny_run):
     from localizer.pose import read_poses
 
-    run = tmp_path / "run"
-    assert main(["-q", "localize", str(tiny_building), "--out", str(run), "--top-k", "5"]) == 0
+    run = tiny_run
     metrics = json.loads((run / "metrics.json").read_text())
     assert metrics["num_queries"] == 16
     assert set(metrics["accuracy"]) == {"oracle", "inliers"}

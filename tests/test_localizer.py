@@ -293,19 +293,22 @@ def test_lifting_is_bilinear_on_planes_and_nearest_across_edges(seed):
     assert np.isnan(lift_keypoints(np.array([[7.5, 4.5]]), holes)).all()
 
 
-def test_missing_query_image_and_wrong_intrinsics_are_named(tiny_building, tmp_path):
+def test_missing_query_image_and_wrong_intrinsics_are_named(tiny_building, tiny_run, tmp_path):
+    """On copies of the session's run: the database is the same, the query is recomputed."""
     import shutil
 
     from pipeline.datasets import load_dataset
 
     root = tmp_path / "bad"
     shutil.copytree(tiny_building, root)
+    for run in ("run1", "run2"):
+        shutil.copytree(tiny_run, tmp_path / run)
     dataset = load_dataset(root)
     name = dataset.query_names()[0]
     (root / "queries" / "images" / name).unlink()
     assert re.search(f"{name}: image file is missing",
-                     _query_error(localize.main(dataset, tmp_path / "run1", queries=[name]),
-                                  name))
+                     _query_error(localize.main(dataset, tmp_path / "run1", queries=[name],
+                                               recompute=True), name))
     intrinsics = root / "queries" / "queries_with_intrinsics.txt"
     lines = intrinsics.read_text().splitlines()
     other = lines[1].split()
@@ -313,7 +316,7 @@ def test_missing_query_image_and_wrong_intrinsics_are_named(tiny_building, tmp_p
     intrinsics.write_text("\n".join([lines[0], " ".join(other), *lines[2:]]) + "\n")
     dataset = load_dataset(root)
     assert "image is 320x240 but its camera is 640x480" in _query_error(
-        localize.main(dataset, tmp_path / "run2", queries=[other[0]]), other[0])
+        localize.main(dataset, tmp_path / "run2", queries=[other[0]], recompute=True), other[0])
 
 
 def _query_error(candidates_file, query: str) -> str:

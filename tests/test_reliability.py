@@ -66,6 +66,19 @@ def _snapshot(run: Path) -> dict[str, bytes]:
     return {p.name: p.read_bytes() for p in run.iterdir() if p.is_file()}
 
 
+def _query_folder(building: Path, folder: Path, images: dict[str, str]) -> Path:
+    """A folder of query images, {name in the folder: the building's query it copies}, with
+    their intrinsics listed."""
+    data = load_dataset(building)
+    for name, source in images.items():
+        (folder / name).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy(building / "queries" / "images" / source, folder / name)
+    (folder / "queries_with_intrinsics.txt").write_text(
+        "".join(data.query_camera(s).to_line(n) + "\n" for n, s in images.items()),
+        encoding="utf-8")
+    return folder
+
+
 def _edit_line(path: Path, index: int, edit) -> str:
     lines = path.read_text(encoding="utf-8").splitlines()
     lines[index] = edit(lines[index])
@@ -119,12 +132,8 @@ def test_another_building_into_a_copied_run_is_refused(other_building, tiny_run,
 
 def test_query_of_the_same_name_but_another_image_is_refused(tiny_building, tiny_run,
                                                              tmp_path, capsys):
-    data = load_dataset(tiny_building)
-    a, b = data.query_names()[:2]
-    folder = tmp_path / "queries"
-    folder.mkdir()
-    shutil.copy(tiny_building / "queries" / "images" / b, folder / a)
-    (folder / "queries_with_intrinsics.txt").write_text(data.query_camera(b).to_line(a) + "\n")
+    a, b = load_dataset(tiny_building).query_names()[:2]
+    folder = _query_folder(tiny_building, tmp_path / "queries", {a: b})
     run = _copy(tiny_run, tmp_path / "R")
     assert cli(["-q", "localize", str(tiny_building), "--out", str(run),
                 "--queries", str(folder)]) == 1
@@ -184,16 +193,11 @@ def test_truncated_database_image_is_named_and_can_be_excluded(tiny_building, tm
 
 def test_truncated_query_fails_alone_and_is_retried_once_fixed(tiny_building, tiny_run,
                                                                tmp_path, capsys):
-    data = load_dataset(tiny_building)
-    good, source = data.query_names()[:2]
-    folder = tmp_path / "queries"
-    folder.mkdir()
-    shutil.copy(tiny_building / "queries" / "images" / good, folder / good)
-    whole = (tiny_building / "queries" / "images" / source).read_bytes()
-    (folder / "broken.jpg").write_bytes(whole[:5000])
-    (folder / "queries_with_intrinsics.txt").write_text(
-        data.query_camera(good).to_line(good) + "\n"
-        + data.query_camera(source).to_line("broken.jpg") + "\n")
+    good, source = load_dataset(tiny_building).query_names()[:2]
+    folder = _query_folder(tiny_building, tmp_path / "queries",
+                           {good: good, "broken.jpg": source})
+    whole = (folder / "broken.jpg").read_bytes()
+    _truncate(folder / "broken.jpg")
     run = _copy(tiny_run, tmp_path / "R")
     args = ["-q", "localize", str(tiny_building), "--out", str(run), "--queries", str(folder)]
     assert cli(args) == 1
@@ -256,9 +260,13 @@ def test_evaluate_checks_the_target_precision_the_same_way(tiny_run, tiny_model,
     _one_line_error(capsys, "--target-precision must be a number in (0, 1]")
 
 
-@given(st.recursive(st.floats() | st.integers() | st.text(max_size=3) | st.none(),
-                    lambda inner: st.lists(inner, max_size=3)
-                    | st.dictionaries(st.text(max_size=3), inner, max_size=3), max_leaves=8))
+def _nested(inner):
+    return st.lists(inner, max_size=3) | st.dictionaries(st.text(max_size=3), inner,
+                                                          max_size=3)
+
+
+@given(st.recursive(st.floats() | st.integers() | st.text(max_size=3) | st.none(), _nested,
+                    max_leaves=8))
 def test_written_json_is_always_valid_json(value):
     def strict(constant):
         raise AssertionError(f"{constant} written")
@@ -324,14 +332,9 @@ def test_evaluate_does_not_write_into_the_run_or_among_other_files(tiny_run, tin
 # --- 7. names in any script -----------------------------------------------------------------
 
 def test_query_names_in_any_script_end_to_end(tiny_building, tiny_run, tiny_model, tmp_path):
-    data = load_dataset(tiny_building)
-    source = data.query_names()[1]
-    folder = tmp_path / "queries"
-    (folder / "sub").mkdir(parents=True)
+    source = load_dataset(tiny_building).query_names()[1]
     name = "sub/é日本語.jpg"
-    shutil.copy(tiny_building / "queries" / "images" / source, folder / name)
-    (folder / "queries_with_intrinsics.txt").write_text(
-        data.query_camera(source).to_line(name) + "\n", encoding="utf-8")
+    folder = _query_folder(tiny_building, tmp_path / "queries", {name: source})
     run = _copy(tiny_run, tmp_path / "R")
     env = {**os.environ, "LC_ALL": "C", "LANG": "C"}
     done = subprocess.run([sys.executable, "-m", "pipeline.cli", "-q", "localize",

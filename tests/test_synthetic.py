@@ -153,7 +153,7 @@ def test_repeated_posters_are_the_same_pixels_in_different_places(tiny_building,
         assert views[0].std() > 10  # and they are posters, not plain wall
 
 
-def test_same_seed_same_bytes(tmp_path, tiny_building):
+def test_same_seed_same_bytes(tmp_path, tiny_building, other_building):
     def digest(root):
         return {p.relative_to(root).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
                 for p in sorted(root.rglob("*")) if p.is_file()}
@@ -162,8 +162,7 @@ def test_same_seed_same_bytes(tmp_path, tiny_building):
     again = generate.main(tmp_path / "again", size="tiny", seed=7)
     elapsed = time.perf_counter() - start
     assert digest(again) == digest(tiny_building)
-    other = generate.main(tmp_path / "other", size="tiny", seed=8)
-    assert digest(other) != digest(tiny_building)
+    assert digest(other_building) != digest(tiny_building)  # seed 2
     # "tiny is made in seconds": a loose bound that catches pathologies (e.g. shaders
     # recompiled every frame, which made it 15x slower); speed itself is in bench_render.py
     assert elapsed < 120
