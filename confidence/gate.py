@@ -4,6 +4,10 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
+
+from .metrics import threshold_for_precision
+
 
 def check_gate(gate: float | None) -> None:
     """γ0 must be a number in [0, 1] (γ is a probability); None means "not given"."""
@@ -17,3 +21,11 @@ def check_target_precision(target: float | None) -> None:
     if target is not None and not (isinstance(target, int | float) and math.isfinite(target)
                                    and 0.0 < target <= 1.0):
         raise ValueError(f"--target-precision must be a number in (0, 1], got {target!r}")
+
+
+def gate_for_precision(gamma: np.ndarray, correct: np.ndarray, target: float) -> float:
+    """γ0 for a target precision, from final poses' γ and correctness (a model's training
+    queries, or an evaluation's): the smallest γ0 whose accepted poses reach `target`; +inf
+    (accept nothing) when none does. The one definition every command uses."""
+    check_target_precision(target)
+    return threshold_for_precision(gamma, correct, target)

@@ -1,5 +1,5 @@
-"""The confidence model: γ = logsig(b + Σ wᵢ xᵢ) on standardised features (paper, Eq. 1),
-in scikit-learn style, persisted as JSON."""
+"""The confidence model: γ = logsig(b + Σ wᵢ xᵢ) on standardised features (paper, Eq. 1), a
+scikit-learn estimator, persisted as JSON."""
 
 from __future__ import annotations
 
@@ -7,8 +7,11 @@ import json
 from pathlib import Path
 
 import numpy as np
+from sklearn.base import BaseEstimator, ClassifierMixin
 from sklearn.linear_model import LogisticRegression
 from sklearn.preprocessing import StandardScaler
+from sklearn.utils.multiclass import check_classification_targets
+from sklearn.utils.validation import check_is_fitted, validate_data
 
 from .features import resolve_features
 
@@ -60,75 +63,105 @@ def _validate(path: Path, data: dict, model: ConfidenceModel) -> None:
             raise bad("gate_curve correct must be true/false values")
 
 
-class ConfidenceModel:
-    """Standardisation + logistic regression over named candidate features.
+class ConfidenceModel(ClassifierMixin, BaseEstimator):
+    """Standardisation + logistic regression over named candidate features; a scikit-learn
+    binary classifier (clone, get_params, GridSearchCV, CalibratedClassifierCV, GroupKFold).
 
-    `fit(X, y)` and `predict_proba(X)` take an N×F matrix whose columns are `features`, in
-    order. Rows without a pose or with no inliers get γ = 0 (pass `valid`).
+    Parameters
+    ----------
+    features : a feature-set name (`confidence.features.FEATURE_SETS`), a list of feature
+        names, or None (any N×F matrix; its columns are named x0, x1, ...). The columns of
+        every X are these features, in order.
+    C : inverse L2 regularisation strength of the logistic regression.
+    seed : the solver's random_state.
+    threshold : (metres, degrees) at which the training labels call a pose correct; kept with
+        the model so an evaluation uses the same definition.
+
+    Fitted attributes: `features_`, `n_features_in_`, `classes_`, `mean_`, `scale_`, `coef_`,
+    `intercept_`, `threshold_`, `training_` (counts and feature statistics; `trustloc train`
+    adds the run and split through `describe_training`, and the gate curve).
+
+    `predict_proba` is N×2 ([1 − γ, γ]); `gamma(X, valid)` is γ alone, 0 where `valid` is
+    False (a candidate without a pose or inliers).
     """
 
-    def __init__(self, features: str | tuple[str, ...] = "full", C: float = 1.0,  # noqa: N803
-                 seed: int = 0) -> None:
-        self.features = resolve_features(features)
+    def __init__(self, features: str | tuple[str, ...] | None = None, C: float = 1.0,  # noqa: N803
+                 seed: int = 0, threshold: tuple[float, float] = (1.0, 10.0)) -> None:
+        self.features = features
         self.C = C
         self.seed = seed
-        self.mean_: np.ndarray | None = None
-        self.scale_: np.ndarray | None = None
-        self.coef_: np.ndarray | None = None
-        self.intercept_: float | None = None
-        self.threshold_: tuple[float, float] | None = None
-        self.training_: dict = {}
+        self.threshold = threshold
 
-    def _check(self, X) -> np.ndarray:  # noqa: N803
-        X = np.asarray(X, dtype=np.float64)  # noqa: N806
-        if X.ndim != 2 or X.shape[1] != len(self.features):
-            raise ValueError(f"expected an N×{len(self.features)} matrix of "
-                             f"{', '.join(self.features)}, got shape {X.shape}")
-        if not np.all(np.isfinite(X)):
-            raise ValueError("features contain NaN or inf")
-        return X
+    def __sklearn_tags__(self):
+        tags = super().__sklearn_tags__()
+        tags.classifier_tags.multi_class = False  # correct or not
+        return tags
 
-    def fit(self, X, y, threshold: tuple[float, float] = (1.0, 10.0)) -> ConfidenceModel:  # noqa: N803
-        X, y = self._check(X), np.asarray(y, dtype=bool)  # noqa: N806
-        if len(np.unique(y)) < 2:
-            raise ValueError("training needs both correct and incorrect candidates")
+    def _names(self, num_columns: int) -> tuple[str, ...]:
+        if self.features is None:
+            return tuple(f"x{i}" for i in range(num_columns))
+        return resolve_features(self.features)
+
+    def fit(self, X, y) -> ConfidenceModel:  # noqa: N803
+        X, y = validate_data(self, X, y, dtype=np.float64)  # noqa: N806
+        check_classification_targets(y)
+        names = self._names(X.shape[1])
+        if len(names) != X.shape[1]:
+            raise ValueError(f"expected an N×{len(names)} matrix of {', '.join(names)}, got "
+                             f"shape {X.shape}")
+        classes = np.unique(y)
+        if len(classes) < 2:
+            raise ValueError("training needs both correct and incorrect candidates; got one "
+                             "class")
+        if len(classes) > 2:
+            raise ValueError(f"Only binary classification is supported (correct or not); got "
+                             f"{len(classes)} classes")
+        if not (np.isfinite(self.C) and self.C > 0):
+            raise ValueError(f"C must be a positive number, got {self.C!r}")
+        positive = y == classes[1]
         scaler = StandardScaler().fit(X)
         logistic = LogisticRegression(C=self.C, random_state=self.seed, max_iter=1000)
-        logistic.fit(scaler.transform(X), y)
+        logistic.fit(scaler.transform(X), positive)
+        self.features_ = names
+        self.classes_ = classes
         self.mean_ = scaler.mean_.copy()
         self.scale_ = scaler.scale_.copy()
         self.coef_ = logistic.coef_[0].copy()
         self.intercept_ = float(logistic.intercept_[0])
-        self.threshold_ = (float(threshold[0]), float(threshold[1]))
-        self.training_ = {"num_candidates": int(len(y)), "num_correct": int(y.sum()),
+        self.threshold_ = (float(self.threshold[0]), float(self.threshold[1]))
+        self.training_ = {"num_candidates": int(len(y)), "num_correct": int(positive.sum()),
                           "feature_mean": self.mean_.tolist(),
                           "feature_std": self.scale_.tolist()}
         return self
 
+    def describe_training(self, **info) -> ConfidenceModel:
+        """Record where the model was trained (run, split seed, ...), saved with it."""
+        check_is_fitted(self)
+        self.training_ = {**self.training_, **info}
+        return self
+
     def set_gate_curve(self, gamma: np.ndarray, correct: np.ndarray) -> ConfidenceModel:
         """Remember the training queries' final γ and correctness, to pick γ0 later."""
-        self.training_["gate_curve"] = {"gamma": np.asarray(gamma, float).tolist(),
-                                        "correct": np.asarray(correct, bool).tolist()}
-        return self
+        return self.describe_training(gate_curve={
+            "gamma": np.asarray(gamma, float).tolist(),
+            "correct": np.asarray(correct, bool).tolist()})
 
     def gate_for_precision(self, target: float) -> float:
         """The smallest γ0 whose accepted training queries reach `target` precision."""
-        from .metrics import threshold_for_precision
+        from .gate import gate_for_precision
 
-        curve = self.training_.get("gate_curve")
+        curve = self.training_.get("gate_curve") if hasattr(self, "training_") else None
         if not curve:
             raise ValueError("this model has no gate curve; train it with `trustloc train`, "
                              "or give --gate")
-        return threshold_for_precision(np.array(curve["gamma"]), np.array(curve["correct"]),
-                                       target)
+        return gate_for_precision(np.array(curve["gamma"]), np.array(curve["correct"]), target)
 
     def decision_function(self, X) -> np.ndarray:  # noqa: N803
-        if self.coef_ is None:
-            raise ValueError("the model is not fitted")
-        X = self._check(X)  # noqa: N806
+        check_is_fitted(self)
+        X = validate_data(self, X, reset=False, dtype=np.float64)  # noqa: N806
         return ((X - self.mean_) / self.scale_) @ self.coef_ + self.intercept_
 
-    def predict_proba(self, X, valid: np.ndarray | None = None) -> np.ndarray:  # noqa: N803
+    def gamma(self, X, valid: np.ndarray | None = None) -> np.ndarray:  # noqa: N803
         """γ per row, in [0, 1]; rows with `valid` False get 0."""
         z = self.decision_function(X)
         gamma = np.exp(-np.logaddexp(0.0, -z))  # logsig, stable for large |z|
@@ -136,11 +169,18 @@ class ConfidenceModel:
             gamma = np.where(np.asarray(valid, dtype=bool), gamma, 0.0)
         return gamma
 
+    def predict_proba(self, X) -> np.ndarray:  # noqa: N803
+        gamma = self.gamma(X)
+        return np.column_stack([1.0 - gamma, gamma])
+
+    def predict(self, X) -> np.ndarray:  # noqa: N803
+        positive = self.decision_function(X) >= 0  # checks it is fitted first
+        return self.classes_[positive.astype(int)]
+
     def to_dict(self) -> dict:
-        if self.coef_ is None:
-            raise ValueError("the model is not fitted")
+        check_is_fitted(self)
         return {"schema_version": SCHEMA_VERSION, "kind": KIND,
-                "features": list(self.features), "C": self.C,
+                "features": list(self.features_), "C": float(self.C), "seed": int(self.seed),
                 "scaler": {"mean": self.mean_.tolist(), "scale": self.scale_.tolist()},
                 "weights": self.coef_.tolist(), "bias": self.intercept_,
                 "training_threshold": {"t_m": self.threshold_[0], "R_deg": self.threshold_[1]},
@@ -164,21 +204,26 @@ class ConfidenceModel:
             raise ModelFileError(f"{path}: schema version {version!r}, expected "
                                  f"{SCHEMA_VERSION}")
         try:
-            model = cls(tuple(data["features"]), float(data.get("C", 1.0)))
-            n = len(model.features)
+            thr = data["training_threshold"]
+            names = resolve_features(tuple(data["features"]))
+            model = cls(names, float(data.get("C", 1.0)), int(data.get("seed", 0)),
+                        (float(thr["t_m"]), float(thr["R_deg"])))
+            model.features_ = names
+            model.n_features_in_ = len(names)
+            model.classes_ = np.array([False, True])
             model.mean_ = np.asarray(data["scaler"]["mean"], np.float64)
             model.scale_ = np.asarray(data["scaler"]["scale"], np.float64)
             model.coef_ = np.asarray(data["weights"], np.float64)
             model.intercept_ = float(data["bias"])
-            thr = data["training_threshold"]
-            model.threshold_ = (float(thr["t_m"]), float(thr["R_deg"]))
+            model.threshold_ = model.threshold
             model.training_ = data.get("training", {})
         except (KeyError, TypeError, ValueError) as err:
             raise ModelFileError(f"{path}: malformed model: {err}") from None
+        n = len(names)
         if not (model.mean_.shape == model.scale_.shape == model.coef_.shape == (n,)):
             raise ModelFileError(f"{path}: scaler and weights do not match {n} features")
         _validate(path, data, model)
-        if features is not None and tuple(features) != model.features:
-            raise ModelFileError(f"{path}: the model uses features {list(model.features)}, "
+        if features is not None and tuple(features) != model.features_:
+            raise ModelFileError(f"{path}: the model uses features {list(model.features_)}, "
                                  f"not {list(features)}")
         return model

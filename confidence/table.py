@@ -84,7 +84,7 @@ def split_by_query(table: CandidateTable, test_share: float = 0.25, seed: int = 
 
 def gamma_of(model, table: CandidateTable) -> np.ndarray:
     """γ of every candidate of the table under a `ConfidenceModel` (0 where not valid)."""
-    return model.predict_proba(table.matrix(model.features), valid=table.valid)
+    return model.gamma(table.matrix(model.features_), valid=table.valid)
 
 
 def rerank(table: CandidateTable, score: np.ndarray) -> np.ndarray:

@@ -13,7 +13,7 @@ import numpy as np
 
 from confidence import metrics as cm
 from confidence.features import FEATURE_SETS
-from confidence.gate import check_target_precision
+from confidence.gate import check_target_precision, gate_for_precision
 from confidence.model import ConfidenceModel
 from confidence.table import CandidateTable, extended, gamma_of, rerank, test_queries
 from localizer.jsonfile import write_json
@@ -133,7 +133,7 @@ def main(run: str | Path, model_path: str | Path, out: str | Path, split: str = 
             for name, feats in FEATURE_SETS.items() if "pv" not in feats}
     full_labels = test_full.labels(*threshold)
     result["accuracy_test"] = {}
-    if "pv" not in model.features:
+    if "pv" not in model.features_:
         result["accuracy_test"]["no_pv"] = accuracy_after_ranking(
             test_full, _scores(test_full), full_labels, test_q)
     if "pv" in full.features and split == "test":
@@ -185,7 +185,7 @@ def _gate(full, test_full, train_q, threshold, target) -> dict:
     queries when there are any (else on the evaluated ones, and said so)."""
     source = full.subset(np.isin(full.query, list(train_q))) if train_q else test_full
     g_train, y_train, _ = _finals(source, threshold)
-    gamma0 = cm.threshold_for_precision(g_train, y_train, target)
+    gamma0 = gate_for_precision(g_train, y_train, target)
     g, y, unmapped = _finals(test_full, threshold)
     report = cm.gate_report(g, y, gamma0, unmapped)
     report["target_precision"] = target

@@ -48,7 +48,7 @@ def _check_arguments(conf, model, pv, gate, target_precision):
     if (gate is not None or target_precision is not None) and model is None:
         raise ValueError("--gate and --target-precision need --model")
     loaded = ConfidenceModel.load(model) if model is not None else None
-    if loaded is not None and "pv" in loaded.features and not pv:
+    if loaded is not None and "pv" in loaded.features_ and not pv:
         raise ValueError(f"{model}: the model uses the PV score; run with --pv")
     return loaded
 

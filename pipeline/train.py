@@ -6,6 +6,7 @@ from __future__ import annotations
 import logging
 from pathlib import Path
 
+from confidence.features import resolve_features
 from confidence.model import ConfidenceModel
 from confidence.table import extended, gamma_of, rerank, split_by_query
 
@@ -28,19 +29,19 @@ def main(run: str | Path, out: str | Path, features: str = "full",
     train, _ = split_by_query(table, test_share, split_seed, queries=dataset.query_names())
     model = fit_on(table.subset(train), features, threshold)
     _gate_curve(model, table.subset(train), threshold)
-    model.training_ |= {"run": str(Path(run).resolve()), "split_seed": split_seed,
-                        "test_share": test_share,
-                        "num_queries": int(len(table.subset(train).queries))}
+    model.describe_training(run=str(Path(run).resolve()), split_seed=split_seed,
+                            test_share=test_share,
+                            num_queries=int(len(table.subset(train).queries)))
     model.save(out)
     logger.info("trained %s on %d candidates of %d queries (%d correct); wrote %s",
-                "+".join(model.features), model.training_["num_candidates"],
+                "+".join(model.features_), model.training_["num_candidates"],
                 model.training_["num_queries"], model.training_["num_correct"], out)
     return model
 
 
 def fit_on(table, features: str | tuple[str, ...], threshold) -> ConfidenceModel:
-    model = ConfidenceModel(features)
-    return model.fit(table.matrix(model.features), table.labels(*threshold), threshold)
+    model = ConfidenceModel(features, threshold=tuple(threshold))
+    return model.fit(table.matrix(resolve_features(features)), table.labels(*threshold))
 
 
 def _gate_curve(model: ConfidenceModel, train, threshold) -> None:

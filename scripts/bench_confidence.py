@@ -71,7 +71,7 @@ def main() -> None:
     def gamma(features):
         x = np.column_stack([features["inliers"], features["query_coverage"],
                              features["db_coverage"]])
-        return model.predict_proba(x, valid=x[:, 0] > 0)
+        return model.gamma(x, valid=x[:, 0] > 0)
 
     def per_query(cands):  # one vectorised coverage pass per image size
         return gamma(query_features([q for q, _ in cands], [d for _, d in cands], (640, 480),

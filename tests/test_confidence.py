@@ -96,14 +96,54 @@ def _toy(n_queries=40, per_query=5, seed=0, separable=True):
     return table, good
 
 
-def test_model_ranks_a_separable_set_perfectly():
-    table, good = _toy()
+def test_model_uses_coverage_where_the_inlier_count_cannot_tell():
+    """Inlier counts drawn alike for right and wrong candidates, coverage apart: the full
+    model ranks perfectly, the inlier count alone near chance (a model ignoring a feature,
+    or one that only counts inliers, fails this)."""
+    table, good = _toy(separable=False)
     model = ConfidenceModel("full").fit(table.matrix(("inliers", "query_coverage",
                                                       "db_coverage")), good)
-    gamma = model.predict_proba(table.matrix(model.features))
-    assert cm.pr_auc(gamma, good) == pytest.approx(1.0)
+    gamma = model.gamma(table.matrix(model.features_))
     assert cm.average_precision(gamma, good) == pytest.approx(1.0)
     assert gamma[good].min() > gamma[~good].max()
+    inliers_only = ConfidenceModel("inliers").fit(table.matrix(("inliers",)), good)
+    assert cm.average_precision(inliers_only.gamma(table.matrix(("inliers",))), good) < 0.6
+    assert abs(model.coef_[0]) < min(abs(model.coef_[1:]))  # the weight is on coverage
+
+
+@pytest.mark.filterwarnings("ignore::sklearn.exceptions.SkipTestWarning")
+def test_model_is_a_scikit_learn_classifier():
+    """Every applicable check of scikit-learn's check_estimator passes; the two it skips
+    here need optional packages (pandas; the array API with SCIPY_ARRAY_API set)."""
+    from sklearn.utils.estimator_checks import check_estimator
+
+    results = check_estimator(ConfidenceModel(), on_fail=None)
+    failed = [(r["check_name"], str(r["exception"])[:200]) for r in results
+              if r["status"] == "failed"]
+    skipped = {r["check_name"] for r in results if r["status"] == "skipped"}
+    assert not failed and skipped <= {"check_array_api_input",
+                                      "check_classifier_data_not_an_array"}, (failed, skipped)
+
+
+def test_model_in_grid_search_and_calibration_grouped_by_query():
+    from sklearn.base import clone
+    from sklearn.calibration import CalibratedClassifierCV
+    from sklearn.model_selection import GridSearchCV, GroupKFold
+
+    table, good = _toy(n_queries=60, separable=False)
+    x = table.matrix(("inliers", "query_coverage", "db_coverage"))
+    model = ConfidenceModel("full", C=0.5, threshold=(0.5, 5.0))
+    copy = clone(model)
+    assert copy.get_params() == model.get_params() and copy is not model
+    search = GridSearchCV(model, {"C": [0.01, 1.0, 100.0]}, cv=GroupKFold(3),
+                          scoring="average_precision").fit(x, good, groups=table.query)
+    assert search.best_estimator_.threshold_ == (0.5, 5.0)
+    assert search.best_score_ > 0.95
+    folds = list(GroupKFold(3).split(x, good, groups=table.query))  # no query on both sides
+    calibrated = CalibratedClassifierCV(ConfidenceModel("full"), cv=folds)
+    proba = calibrated.fit(x, good).predict_proba(x)
+    assert proba.shape == (len(x), 2) and np.allclose(proba.sum(axis=1), 1.0)
+    assert ConfidenceModel("full").fit(x, good).predict_proba(x).shape == (len(x), 2)
 
 
 def test_json_round_trip_gives_identical_gamma(tmp_path):
@@ -113,7 +153,7 @@ def test_json_round_trip_gives_identical_gamma(tmp_path):
     path = tmp_path / "model.json"
     model.save(path)
     again = ConfidenceModel.load(path)
-    x = table.matrix(model.features)
+    x = table.matrix(model.features_)
     np.testing.assert_array_equal(again.predict_proba(x), model.predict_proba(x))
     data = json.loads(path.read_text())
     assert data["features"] == ["inliers", "query_coverage"]
@@ -134,10 +174,10 @@ def test_candidates_without_pose_or_inliers_get_zero_never_nan():
     model = ConfidenceModel("full").fit(table.matrix(("inliers", "query_coverage",
                                                       "db_coverage")), good)
     x = np.array([[0.0, 0.0, 0.0], [1e6, 1.0, 1.0], [-1e6, 0.0, 0.0]])
-    gamma = model.predict_proba(x, valid=np.array([False, True, True]))
+    gamma = model.gamma(x, valid=np.array([False, True, True]))
     assert gamma[0] == 0.0 and np.all(np.isfinite(gamma)) and 0 <= gamma.min() <= gamma.max() <= 1
     with pytest.raises(ValueError, match="NaN"):
-        model.predict_proba(np.array([[np.nan, 0.0, 0.0]]))
+        model.gamma(np.array([[np.nan, 0.0, 0.0]]))
     with pytest.raises(ValueError, match="both correct and incorrect"):
         ConfidenceModel("inliers").fit(np.ones((5, 1)), np.zeros(5, bool))
 
