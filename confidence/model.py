@@ -13,6 +13,8 @@ from sklearn.preprocessing import StandardScaler
 from sklearn.utils.multiclass import check_classification_targets
 from sklearn.utils.validation import check_is_fitted, validate_data
 
+from localizer.errors import DataError
+
 from .features import resolve_features
 
 SCHEMA_VERSION = 1
@@ -22,7 +24,7 @@ KIND = "trustloc.confidence.logistic"
 MAX_ABS_WEIGHT = 1e6
 
 
-class ModelFileError(ValueError):
+class ModelFileError(DataError):
     """A model file that cannot be used; the message names the file."""
 
 
@@ -152,7 +154,7 @@ class ConfidenceModel(ClassifierMixin, BaseEstimator):
 
         curve = self.training_.get("gate_curve") if hasattr(self, "training_") else None
         if not curve:
-            raise ValueError("this model has no gate curve; train it with `trustloc train`, "
+            raise ModelFileError("this model has no gate curve; train it with `trustloc train`, "
                              "or give --gate")
         return gate_for_precision(np.array(curve["gamma"]), np.array(curve["correct"]), target)
 

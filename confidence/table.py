@@ -7,6 +7,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from localizer.errors import DataError
+
 MIN_CORRESPONDENCES = 3  # the paper drops pairs with fewer: trivially failed estimates
 
 
@@ -40,14 +42,14 @@ class CandidateTable:
     def matrix(self, names: tuple[str, ...]) -> np.ndarray:
         missing = [n for n in names if n not in self.features]
         if missing:
-            raise ValueError(f"the candidates lack the feature(s) {', '.join(missing)}; they "
+            raise DataError(f"the candidates lack the feature(s) {', '.join(missing)}; they "
                              f"have {', '.join(sorted(self.features))}"
                              + (" (run localize with --pv for 'pv')" if "pv" in missing else ""))
         return np.column_stack([np.asarray(self.features[n], np.float64) for n in names])
 
     def labels(self, max_t_m: float = 1.0, max_r_deg: float = 10.0) -> np.ndarray:
         if self.t_err is None or self.r_err is None:
-            raise ValueError("these candidates have no ground truth to label them")
+            raise DataError("these candidates have no ground truth to label them")
         return (self.t_err <= max_t_m) & (self.r_err <= max_r_deg)
 
     @property

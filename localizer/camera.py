@@ -11,6 +11,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import pycolmap
 
+from .errors import DataError
+
 # model name -> parameter names, in COLMAP's order
 CAMERA_MODELS: dict[str, tuple[str, ...]] = {
     "SIMPLE_PINHOLE": ("f", "cx", "cy"),
@@ -19,7 +21,7 @@ CAMERA_MODELS: dict[str, tuple[str, ...]] = {
 }
 
 
-class CameraError(ValueError):
+class CameraError(DataError):
     """A camera definition that cannot be used."""
 
 

@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from .errors import DataError
 from .jsonfile import write_json
 
 logger = logging.getLogger("localizer")
@@ -34,7 +35,7 @@ FULL_HASH_LIMIT = 16 << 20
 SAMPLE_BYTES = 1 << 20
 
 
-class InputsChanged(ValueError):
+class InputsChanged(DataError):
     """A run folder's caches were computed from other inputs than the ones given now."""
 
 

@@ -8,10 +8,11 @@ import math
 import os
 from pathlib import Path
 
+from .errors import DataError
 from .pose import atomic_write_text
 
 
-class JsonFileError(ValueError):
+class JsonFileError(DataError):
     """A JSON file that cannot be used; the message names the file."""
 
 

@@ -12,13 +12,15 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 
+from .errors import DataError
+
 ORTHONORMAL_TOLERANCE = 1e-2
 """Largest |RᵀR − I| entry accepted as a rotation; smaller deviations are projected onto SO(3)."""
 
 _GL_FROM_CV = np.diag([1.0, -1.0, -1.0, 1.0])
 
 
-class PoseError(ValueError):
+class PoseError(DataError):
     """A pose that is not a finite rigid transform."""
 
 
@@ -165,7 +167,7 @@ def threshold_key(max_t_m: float, max_r_deg: float) -> str:
     return f"{float(max_t_m)}m_{deg}deg"
 
 
-class ResultsFileError(ValueError):
+class ResultsFileError(DataError):
     """A malformed line in a results file; the message names the file and line."""
 
 

@@ -13,6 +13,8 @@ import numpy as np
 from sklearn.cluster import MiniBatchKMeans
 from sklearn.decomposition import PCA
 
+from .errors import DataError
+
 confs = {
     "vlad128": {"num_words": 128, "sample_per_image": 300, "pca_dim": None, "seed": 0},
     "vlad64": {"num_words": 64, "sample_per_image": 300, "pca_dim": None, "seed": 0},
@@ -33,7 +35,7 @@ class VladIndex:
 
     def fit_codebook(self, samples: np.ndarray) -> VladIndex:
         if len(samples) < self.num_words:
-            raise ValueError(f"need at least {self.num_words} descriptors to learn the "
+            raise DataError(f"need at least {self.num_words} descriptors to learn the "
                              f"codebook, got {len(samples)}")
         kmeans = MiniBatchKMeans(n_clusters=self.num_words, random_state=self.seed,
                                  n_init=3, batch_size=4096, max_iter=100)

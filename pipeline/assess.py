@@ -16,6 +16,7 @@ from confidence.features import FEATURE_SETS
 from confidence.gate import check_target_precision, gate_for_precision
 from confidence.model import ConfidenceModel
 from confidence.table import CandidateTable, extended, gamma_of, rerank, test_queries
+from localizer.errors import DataError
 from localizer.jsonfile import write_json
 from localizer.pose import threshold_key
 
@@ -92,7 +93,7 @@ def main(run: str | Path, model_path: str | Path, out: str | Path, split: str = 
     full.extra["gamma"] = gamma_of(model, full)
     confidence_s = (time.perf_counter() - start) / max(len(queries), 1)
     if full.t_err is None:
-        raise ValueError(f"{run}: the run's dataset has no ground truth to evaluate against")
+        raise DataError(f"{run}: the run's dataset has no ground truth to evaluate against")
     threshold = tuple(threshold) if threshold is not None else model.threshold_
     seed = int(model.training_.get("split_seed", 0))
     share = float(model.training_.get("test_share", 0.25))

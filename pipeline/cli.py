@@ -9,23 +9,17 @@ import signal
 import sys
 from pathlib import Path
 
-from confidence.model import ModelFileError
-from localizer.camera import CameraError
-from localizer.inputs import InputsChanged
-from localizer.jsonfile import JsonFileError
-from localizer.pose import PoseError, ResultsFileError
+from localizer.errors import DataError
 from verification.model import DenseModelError
 
-from .datasets import DatasetError
-
 logger = logging.getLogger("pipeline")
+
 
 class UsageError(ValueError):
     """A bad argument (exit code 2)."""
 
 
-DATA_ERRORS = (DatasetError, InputsChanged, JsonFileError, ModelFileError, DenseModelError,
-               CameraError, PoseError, ResultsFileError, FileExistsError, OSError)
+DATA_ERRORS = (DataError, DenseModelError, FileExistsError, OSError)
 
 
 def _add_dataset(sub) -> None:
@@ -187,9 +181,11 @@ def _on_sigterm(signum, frame) -> None:
 
 def _install_signal_handlers() -> None:
     """One line and exit 130 (SIGINT) or 143 (SIGTERM), never a traceback or glog's native
-    stack dump: pycolmap's glog installs a failure handler for SIGTERM when imported (which
-    the imports above have done), so Python's own handler is put back over it here. Every
-    cache is an atomic shard, so the rerun resumes where the run stopped."""
+    stack dump: pycolmap's glog installs a failure handler for SIGTERM when imported, so it is
+    imported first and Python's own handler is put back over it. Every cache is an atomic
+    shard, so the rerun resumes where the run stopped."""
+    import pycolmap  # noqa: F401  (its import installs glog's handler, replaced below)
+
     signal.signal(signal.SIGINT, signal.default_int_handler)
     signal.signal(signal.SIGTERM, _on_sigterm)
 

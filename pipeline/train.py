@@ -9,6 +9,7 @@ from pathlib import Path
 from confidence.features import resolve_features
 from confidence.model import ConfidenceModel
 from confidence.table import extended, gamma_of, rerank, split_by_query
+from localizer.errors import DataError
 
 from .runs import run_table
 
@@ -18,7 +19,7 @@ logger = logging.getLogger("pipeline")
 def load_extended(run: str | Path):
     dataset, table = run_table(run)
     if table.t_err is None:
-        raise ValueError(f"{run}: the run's dataset has no ground truth to train on")
+        raise DataError(f"{run}: the run's dataset has no ground truth to train on")
     return dataset, extended(table)
 
 
@@ -41,7 +42,12 @@ def main(run: str | Path, out: str | Path, features: str = "full",
 
 def fit_on(table, features: str | tuple[str, ...], threshold) -> ConfidenceModel:
     model = ConfidenceModel(features, threshold=tuple(threshold))
-    return model.fit(table.matrix(resolve_features(features)), table.labels(*threshold))
+    labels = table.labels(*threshold)
+    if labels.all() or not labels.any():
+        raise DataError(f"all {len(labels)} training candidates are "
+                        f"{'correct' if labels.any() else 'wrong'} at {threshold[0]} m, "
+                        f"{threshold[1]}°: a confidence model needs both")
+    return model.fit(table.matrix(resolve_features(features)), labels)
 
 
 def _gate_curve(model: ConfidenceModel, train, threshold) -> None:

@@ -593,3 +593,18 @@ def test_pv_scores_are_bound_to_the_candidates_they_score(tiny_dataset, tiny_run
     assert shards() == 3 and sorted(scores[names[0]]) == [c.rank for c in changed[names[0]]]
     verify.main(tiny_dataset, changed, tmp_path, conf="default")
     assert shards() == 5
+
+
+def test_a_run_without_ground_truth_is_a_data_error_for_train(tiny_building, tiny_run,
+                                                             tmp_path, capsys):
+    """Data errors exit 1 whatever module raises them (here `train` on photos without ground
+    truth), usage errors 2."""
+    source = load_dataset(tiny_building).query_names()[0]
+    folder = _query_folder(tiny_building, tmp_path / "photos", {"photo.jpg": source})
+    run = _copy(tiny_run, tmp_path / "R")
+    assert cli(["-q", "localize", str(tiny_building), "--out", str(run), "--queries",
+                str(folder)]) == 0
+    assert cli(["-q", "train", str(run), "--out", str(tmp_path / "m.json")]) == 1
+    _one_line_error(capsys, "no ground truth to train on")
+    assert cli(["-q", "localize", str(tiny_building), "--out", str(run), "--gate", "0.5"]) == 2
+    _one_line_error(capsys, "need --model")

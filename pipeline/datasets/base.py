@@ -10,10 +10,11 @@ import cv2
 import numpy as np
 
 from localizer.camera import Camera
+from localizer.errors import DataError
 from localizer.pose import Pose
 
 
-class DatasetError(ValueError):
+class DatasetError(DataError):
     """Bad or missing dataset files; the message names the file and what is wrong."""
 
 
