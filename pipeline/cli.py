@@ -22,46 +22,87 @@ class UsageError(ValueError):
 DATA_ERRORS = (DataError, DenseModelError, FileExistsError, OSError)
 
 
+FORMATS_HELP = ("dataset format: %(choices)s (default: detected — dataset.json, 7-Scenes split "
+                "files, InLoc's database/cutouts, Cambridge's dataset_train.txt, Aachen's "
+                "images_upright, a COLMAP model)")
+
+
+class _HelpWithDefaults(argparse.HelpFormatter):
+    """Each option's help ends with its default, where it has one worth saying."""
+
+    def _get_help_string(self, action) -> str:
+        text = action.help or ""
+        default = action.default
+        if not (default is None or default is False or default is argparse.SUPPRESS
+                or "%(default)" in text):
+            text += " (default: %(default)s)"
+        return text
+
+
+def _parser(sub, name: str, summary: str, writes: str) -> argparse.ArgumentParser:
+    """A subcommand whose --help says what it does and what it writes."""
+    return sub.add_parser(name, help=summary, description=f"{summary}. Writes {writes}",
+                          formatter_class=_HelpWithDefaults)
+
+
 def _add_dataset(sub) -> None:
     from .synthetic.generate import SIZES
 
-    p = sub.add_parser("dataset", help="make a dataset")
+    p = sub.add_parser("dataset", help="make a dataset",
+                       description="Make a dataset in trustloc's layout.")
     kinds = p.add_subparsers(dest="kind", required=True)
-    syn = kinds.add_parser("synthetic", help="render the synthetic InLoc-like building")
-    syn.add_argument("out", type=Path)
+    syn = _parser(kinds, "synthetic", "render the synthetic InLoc-like building",
+                  "OUT/dataset.json, database/ (images, 16-bit depth, cameras.txt, poses.txt), "
+                  "queries/ (images, intrinsics, poses_gt.txt) and model/mesh.glb.")
+    syn.add_argument("out", type=Path, help="folder to write the dataset into")
     syn.add_argument("--size", default="default", choices=list(SIZES),
                      help="tiny (unit tests), small, default (the demo), large (the benchmark)")
-    syn.add_argument("--seed", type=int, default=0)
+    syn.add_argument("--seed", type=int, default=0, help="the building's random seed")
     syn.add_argument("--overwrite", action="store_true", help="replace a non-empty OUT")
     syn.add_argument("--gl", choices=["osmesa", "egl"], default=None,
                      help="offscreen GL platform (default: osmesa, or $TRUSTLOC_GL)")
 
 
 def _add_demo(sub) -> None:
-    p = sub.add_parser("demo", help="run the built-in synthetic default building end to end")
-    p.add_argument("--out", type=Path, default=Path("outputs/demo"))
+    p = _parser(sub, "demo", "run the built-in synthetic default building end to end",
+                "the building, its run (with PV), the model and the evaluation under OUT, "
+                "and prints the inlier count against γ.")
+    p.add_argument("--out", type=Path, default=Path("outputs/demo"), help="output folder")
     p.add_argument("--size", default="default", help=argparse.SUPPRESS)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="the building's random seed")
 
 
 def _add_localize(sub) -> None:
     from localizer.localize import confs
 
-    p = sub.add_parser("localize", help="top-k candidate poses of every query")
-    p.add_argument("dataset", type=Path)
-    p.add_argument("--out", type=Path, required=True)
-    p.add_argument("--top-k", type=int, default=10)
-    p.add_argument("--conf", default="default", choices=list(confs))
-    p.add_argument("--format", default=None, help="dataset format (detected by default)")
+    from .datasets import FORMATS
+
+    p = _parser(sub, "localize", "top-k candidate poses of every query",
+                "RUN/candidates.h5, results_inliers.txt, run.json, inputs.json, "
+                "localizer_conf.json and the caches; with --pv pv.h5 and results_pv.txt; with "
+                "--model results.txt (accepted poses), results_all.txt and queries.jsonl; "
+                "metrics.json where ground truth exists.")
+    p.add_argument("dataset", type=Path, help="the dataset folder (any supported format)")
+    p.add_argument("--out", type=Path, required=True, metavar="RUN",
+                   help="the run folder (a rerun resumes; bound to the inputs it was made from)")
+    p.add_argument("--top-k", type=int, default=10, help="candidate poses per query")
+    p.add_argument("--conf", default="default", choices=list(confs),
+                   help="localizer preset (README: Localizer confs)")
+    p.add_argument("--format", default=None, choices=FORMATS, help=FORMATS_HELP)
     p.add_argument("--pv", action="store_true",
                    help="pose verification (DensePV) of every candidate; needs a dense model")
-    p.add_argument("--pv-conf", default="default", choices=["default", "fast", "inloc"])
-    p.add_argument("--model", type=Path, default=None,
+    p.add_argument("--pv-conf", default="default", choices=["default", "fast", "inloc"],
+                   help="DensePV preset: render resolution and descriptor grid")
+    p.add_argument("--model", type=Path, default=None, metavar="MODEL.json",
                    help="confidence model: rerank by γ and gate the final pose")
     gate = p.add_mutually_exclusive_group()
-    gate.add_argument("--gate", type=float, default=None, help="accept when γ ≥ G (0.5)")
-    gate.add_argument("--target-precision", type=float, default=None,
-                      help="γ0 reaching this precision on the model's training queries")
+    gate.add_argument("--gate", type=float, default=None,
+                      metavar="G",
+                      help="accept a final pose when γ ≥ G, G in [0, 1] (without --gate and "
+                           "--target-precision: 0.5)")
+    gate.add_argument("--target-precision", type=float, default=None, metavar="P",
+                      help="γ0 reaching precision P, in (0, 1], on the model's training "
+                           "queries")
     p.add_argument("--jobs", type=int, default=1, help="processes for per-query work")
     p.add_argument("--dask-scheduler", default=None, metavar="ADDR",
                    help="run per-query work on this Dask cluster (shared paths)")
@@ -77,31 +118,45 @@ def _add_localize(sub) -> None:
 def _add_confidence(sub) -> None:
     from confidence.features import FEATURE_SETS
 
-    p = sub.add_parser("train", help="fit the confidence model on a run's training split")
-    p.add_argument("run", type=Path)
-    p.add_argument("--out", type=Path, required=True)
-    p.add_argument("--features", default="full", choices=list(FEATURE_SETS))
+    p = _parser(sub, "train", "fit the confidence model on a run's training split",
+                "MODEL.json: features, scaler, weights, bias, training threshold, the split "
+                "and the training queries' γ and correctness (for --target-precision).")
+    p.add_argument("run", type=Path, help="a finished `trustloc localize` run with ground truth")
+    p.add_argument("--out", type=Path, required=True, help="the model file (JSON)")
+    p.add_argument("--features", default="full", choices=list(FEATURE_SETS),
+                   help="the model's features (full+pv needs a run made with --pv)")
     p.add_argument("--threshold", type=float, nargs=2, default=(1.0, 10.0),
                    metavar=("T_M", "R_DEG"), help="correct at T_M metres and R_DEG degrees")
-    p.add_argument("--split-seed", type=int, default=0)
-    p = sub.add_parser("evaluate", help="confidence vs inlier count on a run")
-    p.add_argument("run", type=Path)
-    p.add_argument("--model", type=Path, required=True)
-    p.add_argument("--out", type=Path, required=True)
-    p.add_argument("--split", default="test", choices=["test", "all"])
-    p.add_argument("--threshold", type=float, nargs=2, default=None, metavar=("T_M", "R_DEG"))
-    p.add_argument("--target-precision", type=float, default=0.95)
+    p.add_argument("--split-seed", type=int, default=0,
+                   help="seed of the train/test split of the run's queries")
+    p = _parser(sub, "evaluate", "confidence against the inlier count on a run",
+                "EVAL/metrics.json (PR-AUC, AP, ablation, accuracy, calibration, gate) and "
+                "PNG figures.")
+    p.add_argument("run", type=Path, help="a finished `trustloc localize` run with ground truth")
+    p.add_argument("--model", type=Path, required=True, help="a model from `trustloc train`")
+    p.add_argument("--out", type=Path, required=True,
+                   help="the evaluation folder (not the run; empty or an earlier evaluation)")
+    p.add_argument("--split", default="test", choices=["test", "all"],
+                   help="the model's held-out queries, or every query of the run")
+    p.add_argument("--threshold", type=float, nargs=2, default=None, metavar=("T_M", "R_DEG"),
+                   help="correct at T_M metres and R_DEG degrees (default: the model's)")
+    p.add_argument("--target-precision", type=float, default=0.95,
+                   help="the gate's target precision, in (0, 1]")
     p.add_argument("--overwrite", action="store_true",
                    help="write into OUT even if it is the run or holds other files")
 
 
 def _add_benchmark(sub) -> None:
-    p = sub.add_parser("benchmark", help="the paper's experiments on one dataset")
-    p.add_argument("dataset", type=Path)
-    p.add_argument("--out", type=Path, required=True)
-    p.add_argument("--pv", action="store_true")
-    p.add_argument("--jobs", type=int, default=1)
-    p.add_argument("--format", default=None)
+    from .datasets import FORMATS
+
+    p = _parser(sub, "benchmark", "the paper's experiments on one dataset",
+                "OUT/run (localize), OUT/model.json (train), OUT/eval (evaluate), "
+                "OUT/metrics.json and OUT/report.md.")
+    p.add_argument("dataset", type=Path, help="the dataset folder (any supported format)")
+    p.add_argument("--out", type=Path, required=True, help="the benchmark folder")
+    p.add_argument("--pv", action="store_true", help="with pose verification")
+    p.add_argument("--jobs", type=int, default=1, help="processes for per-query work")
+    p.add_argument("--format", default=None, choices=FORMATS, help=FORMATS_HELP)
     p.add_argument("--generalize", nargs=3, action="append", default=None,
                    metavar=("NAME", "DATASET", "CONF"),
                    help="also evaluate the trained model on DATASET localized with CONF")

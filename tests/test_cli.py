@@ -91,3 +91,32 @@ def test_demo_runs_end_to_end_on_tiny(tiny_building, tiny_run, tmp_path, capsys)
     assert "oracle" in text and "PR-AUC" in text and "accuracy with PV" in text
     assert (tmp_path / "report.md").is_file() and (tmp_path / "run" / "metrics.json").is_file()
     assert metrics["localization"]["num_queries"] == 16
+
+
+def test_every_option_and_positional_has_a_help_line():
+    """Each subcommand says what it writes; every argument says what it is; --format lists
+    the formats."""
+    import argparse
+
+    from pipeline.cli import build_parser
+
+    def subparsers(parser):
+        for action in parser._actions:
+            if isinstance(action, argparse._SubParsersAction):
+                for name, sub in action.choices.items():
+                    yield name, sub
+                    yield from subparsers(sub)
+
+    seen = set()
+    for name, sub in subparsers(build_parser()):
+        seen.add(name)
+        if name != "dataset":
+            assert "Writes" in (sub.description or ""), name
+        for action in sub._actions:
+            if isinstance(action, argparse._SubParsersAction):
+                continue
+            assert action.help, (name, action.dest)
+            if action.dest == "format":
+                assert "colmap" in sub.format_help() and action.choices
+    assert {"dataset", "synthetic", "localize", "train", "evaluate", "benchmark",
+            "demo"} <= seen
