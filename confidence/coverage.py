@@ -15,7 +15,7 @@ The map is computed exactly in O(pixels + inliers) with a 2-D difference array. 
 which needs only the number of covered pixels, is computed on bit rows: each image row is a
 row of 64-bit words, an inlier sets its rectangle's columns in its own row, and a sliding OR
 over the rectangle's height (log₂ of it in doublings) spreads them to the rows it covers, then
-the bits are counted — exact, and ~40 words a row instead of 640 pixels.
+the bits are counted — exact, and 10 words a row instead of 640 pixels.
 """
 
 from __future__ import annotations

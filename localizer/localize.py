@@ -1,9 +1,11 @@
 """Localize queries against a database: features → retrieval → matching → 2D–3D → PnP.
 
-Each stage caches its output in HDF5 keyed by image name, as hloc does, and skips work already
-on disk: `features/` (database keypoints, RootSIFT and the keypoints' 3D points, in atomic
-shards), `retrieval.h5` (codebook and database descriptors), `candidates.journal/` (one atomic
-shard per finished query) merged into `candidates.h5` at the end of every run.
+The database stages and the candidates are cached in HDF5 keyed by image name, as hloc does,
+and work already on disk is skipped (query features are computed afresh, not cached):
+`features/` (database keypoints, RootSIFT and the keypoints' 3D points, in atomic shards),
+`retrieval.h5` (codebook and database descriptors), `candidates.journal/` (one atomic shard per
+finished query) merged into `candidates.h5` at the end of every run; `inputs.json` binds them
+to the inputs they were computed from (`inputs`).
 The dataset is any object with the `pipeline.datasets.Dataset` methods. A dataset whose
 `has_depth` is False (no per-pixel 3D, e.g. Cambridge Landmarks) gets the SfM-map variant:
 the database keypoints' 3D comes from `triangulation` at the known database poses.
@@ -64,6 +66,9 @@ FEATURES, RETRIEVAL, CANDIDATES = "features", "retrieval.h5", "candidates.h5"
 CONF_FILE = "localizer_conf.json"  # the conf the run's candidates were made with
 JOURNAL = "candidates.journal"  # one atomic shard per finished query; candidates.h5 is merged
 MAX_CODEBOOK_SAMPLES = 200_000
+# Queries per task of a worker (joblib, Dask): small enough to balance 2–16 workers over a
+# few hundred queries, large enough that opening the feature store is paid once per batch.
+QUERY_BATCH = 4
 DOWNSCALE_ABOVE = 1.5  # a query whose longer side exceeds this × the database's is downscaled
 
 
@@ -143,7 +148,7 @@ def build_index(dataset, out: Path, conf: dict) -> None:
                     return
         except (OSError, KeyError):
             logger.warning("%s is unreadable: rebuilding it", path)
-    index = retrieval_mod.VladIndex(rconf["num_words"], rconf["pca_dim"], rconf["seed"])
+    index = retrieval_mod.VladIndex(rconf["num_words"], rconf["seed"])
     rng = np.random.default_rng(rconf["seed"])
     per_image = _sample_size(rconf, len(names))
     tmp = out / f".{RETRIEVAL}.tmp"
@@ -155,15 +160,10 @@ def build_index(dataset, out: Path, conf: dict) -> None:
             samples.append(np.asarray(desc[()][take], np.float32))
         index.fit_codebook(np.concatenate(samples))
         del samples
-        vlads = h5.create_dataset("vlad", shape=(len(names), index.centroids.size),
+        vlads = h5.create_dataset("descriptors", shape=(len(names), index.centroids.size),
                                   dtype=np.float32)
         for i, name in enumerate(tqdm(names, desc="database VLAD", unit="img")):
             vlads[i] = index.vlad(feats[name]["descriptors"][()])
-        index.fit_pca(vlads[()] if rconf["pca_dim"] else None)
-        final = h5.create_dataset("descriptors", shape=(len(names),
-                                  index.project(vlads[0:1]).shape[1]), dtype=np.float32)
-        for start in range(0, len(names), 1024):
-            final[start:start + 1024] = index.project(vlads[start:start + 1024])
         for key, value in index.state().items():
             h5.create_dataset(f"index/{key}", data=value)
         h5.create_dataset("names", data=encode_names(names))
@@ -179,7 +179,7 @@ class _Localizer:
         self.features = ShardedH5(out / FEATURES)
         self.retrieval = h5py.File(out / RETRIEVAL, "r")
         rconf = retrieval_mod.confs[conf["retrieval"]]
-        self.index = retrieval_mod.VladIndex(rconf["num_words"], rconf["pca_dim"]).load_state(
+        self.index = retrieval_mod.VladIndex(rconf["num_words"]).load_state(
             {k: v[()] for k, v in self.retrieval["index"].items()})
         self.db_names = decode_names(self.retrieval["names"][()])
         self.sfm = (None if has_depth(dataset)
@@ -245,7 +245,7 @@ class _Localizer:
         timings["features"] = time.perf_counter() - t
 
         t = time.perf_counter()
-        global_desc = self.index.project(self.index.vlad(desc))[0]
+        global_desc = self.index.vlad(desc)
         top_k = self.conf["top_k"]
         shortlist = max(top_k, self.conf.get("shortlist") or top_k)
         idx, scores = retrieval_mod.top_k(global_desc,
@@ -298,7 +298,7 @@ def _run_batches(dataset, out: Path, conf: dict, todo: list[str], jobs: int,
         from dask.distributed import as_completed
 
         futures = [client.submit(_localize_batch, dataset, out, conf, b, pure=False)
-                   for b in batches(todo, 4)]
+                   for b in batches(todo, QUERY_BATCH)]
         for future in as_completed(futures):
             yield from future.result()
     elif jobs > 1:
@@ -306,7 +306,7 @@ def _run_batches(dataset, out: Path, conf: dict, todo: list[str], jobs: int,
 
         parallel = Parallel(n_jobs=jobs, backend="loky", return_as="generator_unordered")
         for batch in parallel(delayed(_localize_batch)(dataset, out, conf, b)
-                              for b in batches(todo, 4)):
+                              for b in batches(todo, QUERY_BATCH)):
             yield from batch
     else:
         localizer = _Localizer(dataset, out, conf)

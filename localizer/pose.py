@@ -162,7 +162,7 @@ def is_correct(estimate: Pose | None, truth: Pose, max_t_m: float, max_r_deg: fl
 
 
 def threshold_key(max_t_m: float, max_r_deg: float) -> str:
-    """DESIGN.md's key for a threshold pair: `"1.0m_10deg"`, `"0.25m_10deg"`."""
+    """The metrics' key for a threshold pair: `"1.0m_10deg"`, `"0.25m_10deg"`."""
     deg = int(max_r_deg) if float(max_r_deg).is_integer() else max_r_deg
     return f"{float(max_t_m)}m_{deg}deg"
 

@@ -3,7 +3,7 @@
 Localize (with pose verification under --pv), train the confidence model at (1 m, 10°) on
 the training split, evaluate it on the held-out split, and optionally evaluate the same model
 unchanged on other datasets (generalization). Writes REPORT/report.md with the paper's numbers
-beside ours, REPORT/metrics.json (DESIGN.md's keys) and the figures of `trustloc evaluate`.
+beside ours, REPORT/metrics.json (the keys the README lists) and the figures of `trustloc evaluate`.
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ from . import assess, localize, train
 
 logger = logging.getLogger("pipeline")
 
-PAPER = {  # Ferranti et al. 2020 on InLoc (DESIGN.md): inliers, ours
+PAPER = {  # Ferranti et al. 2020 on InLoc (Table 1, Figs. 5-7): inliers, ours
     "auc_extended": (0.698, 0.750), "auc_best": (0.869, 0.912),
     "auc_by_threshold": {"1.5m_10deg": (0.871, 0.918), "1.0m_10deg": (0.869, 0.911),
                          "0.5m_10deg": (0.687, 0.768), "0.25m_10deg": (0.518, 0.568)},

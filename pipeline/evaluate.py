@@ -69,7 +69,7 @@ def localization_metrics(candidates: Mapping[str, Sequence[Candidate]],
                          truth: Mapping[str, Pose], db_pose: Callable[[str], Pose],
                          timings: Mapping[str, Mapping[str, float]],
                          by_pv: Mapping[str, Pose] | None = None) -> dict:
-    """RUN/metrics.json of `trustloc localize` (DESIGN.md's keys)."""
+    """RUN/metrics.json of `trustloc localize` (the keys the README lists)."""
     by_inliers = {q: (c.pose if (c := pick_by_inliers(cs)) else None)
                   for q, cs in candidates.items()}
     stages = sorted({s for t in timings.values() for s in t})

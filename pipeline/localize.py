@@ -30,7 +30,7 @@ from .evaluate import accuracy, localization_metrics, median_error, pick_by_inli
 logger = logging.getLogger("pipeline")
 
 RUN_INFO = "run.json"
-DEFAULT_GATE = 0.5
+DEFAULT_GATE = 0.5  # without --gate/--target-precision: accept when γ says "more likely right"
 # What a run writes beside its caches; removed when a run starts, so none outlives the run
 # that wrote it (a rerun without --pv leaves no results_pv.txt of an earlier one).
 RESULTS = (RUN_INFO, "results_inliers.txt", "results_pv.txt", "results.txt",

@@ -70,13 +70,11 @@ def run_table(run: str | Path) -> tuple[Dataset, CandidateTable]:
 
 
 def candidate_table(dataset: Dataset, candidates: dict[str, list[Candidate]],
-                    fraction: float | None = None,
                     pv: dict[str, dict[int, float]] | None = None) -> CandidateTable:
     """Features of every candidate and, where ground truth exists, its pose errors."""
     rows, feats = [], {"inliers": [], "query_coverage": [], "db_coverage": []}
     inliers_query = []
     t_err, r_err = [], []
-    kwargs = {} if fraction is None else {"fraction": fraction}
     for query in tqdm(sorted(candidates), desc="confidence features", unit="query"):
         camera = dataset.query_camera(query)
         truth = dataset.query_pose(query)
@@ -86,7 +84,7 @@ def candidate_table(dataset: Dataset, candidates: dict[str, list[Candidate]],
         db_cameras = [dataset.database_camera(c.db_name) for c in cands]
         f = query_features([c.inliers_query for c in cands], [c.inliers_db for c in cands],
                            (camera.width, camera.height),
-                           [(d.width, d.height) for d in db_cameras], **kwargs)
+                           [(d.width, d.height) for d in db_cameras])
         if pv is not None:
             f["pv"] = np.array([float(pv[query].get(c.rank, 0.0)) for c in cands])
             feats.setdefault("pv", [])

@@ -52,7 +52,7 @@ def main() -> None:
     results = {}
     for conf in args.confs:
         timed = TimedRenderer(renderer)
-        pv = densepv.DensePV(timed, **densepv.confs[conf])
+        pv = densepv.DensePV(**densepv.confs[conf])
         count, total, correct = 0, 0.0, 0
         for q in names:
             image, camera, truth = (dataset.query_image(q), dataset.query_camera(q),
@@ -62,7 +62,7 @@ def main() -> None:
                 if c.pose is None:
                     continue
                 start = time.perf_counter()
-                scored.append((pv.score(image, camera, c.pose).score, -c.rank, c))
+                scored.append((pv.score(image, camera, c.pose, timed).score, -c.rank, c))
                 total += time.perf_counter() - start
                 count += 1
             best = max(scored, key=lambda s: s[:2])[2] if scored else None

@@ -62,7 +62,7 @@ def test_pv_on_the_scan_prefers_the_true_pose(inloc_scene):
     data = load_dataset(root)
     """Among the queries that see a good part of their nearest scan (not those of the
     unmapped wing), the true pose outscores poses turned by 10° or moved by 0.5 m."""
-    pv = DensePV(None, **confs["fast"])
+    pv = DensePV(**confs["fast"])
     seen = wins = 0
     for query in sorted(truth):
         pose = truth[query]

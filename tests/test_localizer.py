@@ -150,7 +150,7 @@ def test_shortlist_rerank_orders_by_matches_and_keeps_top_k(near_run, tmp_path):
     try:
         _, desc, _ = worker.extractor(dataset.query_image(query))
         idx, _ = localize.retrieval_mod.top_k(
-            worker.index.project(worker.index.vlad(desc))[0],
+            worker.index.vlad(desc),
             localize.retrieval_mod.chunks(worker.retrieval["descriptors"]), 20)
         counts = [len(mutual_nn_ratio(desc[:512], worker.features[worker.db_names[int(i)]]
                                       ["descriptors"][:512].astype(np.float32), 0.8))

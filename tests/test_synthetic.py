@@ -13,7 +13,19 @@ import pytest
 from localizer.pose import Pose
 from pipeline.datasets import load_dataset
 from pipeline.synthetic import generate
-from verification.model import load_mesh, triangle_soup
+from verification.model import load_mesh
+
+
+def triangle_soup(meshes: list):
+    """All meshes' vertices (float32) and faces (uint32) concatenated, for ray casting."""
+
+    vertices, faces, offset = [], [], 0
+    for mesh in meshes:
+        vertices.append(np.asarray(mesh.vertices, dtype=np.float32))
+        faces.append(np.asarray(mesh.faces, dtype=np.uint32) + offset)
+        offset += len(mesh.vertices)
+    return np.concatenate(vertices), np.concatenate(faces)
+
 
 
 def _raycaster(dataset):

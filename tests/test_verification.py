@@ -17,7 +17,9 @@ from verification.model import DenseModelError, load_mesh
 
 @pytest.fixture(scope="module")
 def densepv(mesh_renderer):
-    return DensePV(mesh_renderer, width=320)
+    """DensePV at 320 px and the renderer of the tiny building's mesh."""
+    pv = DensePV(width=320)
+    return lambda image, camera, pose: pv.score(image, camera, pose, mesh_renderer)
 
 
 def test_ground_truth_beats_perturbed_poses(tiny_dataset, densepv):
@@ -26,12 +28,12 @@ def test_ground_truth_beats_perturbed_poses(tiny_dataset, densepv):
     for name in names[:6]:
         image, camera, truth = (tiny_dataset.query_image(name), tiny_dataset.query_camera(name),
                                 tiny_dataset.query_pose(name))
-        at_truth = densepv.score(image, camera, truth)
+        at_truth = densepv(image, camera, truth)
         assert at_truth.score > 0 and at_truth.error_map is not None
         perturbed = [Pose(truth.R, truth.t + d) for d in np.eye(3) * 0.5] + [
             Pose(Rotation.from_euler(axis, 10, degrees=True).as_matrix() @ truth.R, truth.t)
             for axis in "xyz"]
-        scores = [densepv.score(image, camera, p).score for p in perturbed]
+        scores = [densepv(image, camera, p).score for p in perturbed]
         wins += at_truth.score > max(scores)
     assert wins == 6
 
@@ -50,10 +52,10 @@ def test_render_at_a_database_pose_reproduces_the_image(tiny_dataset, mesh_rende
 def test_no_pose_and_nothing_in_view_score_zero_with_a_reason(tiny_dataset, densepv):
     name = tiny_dataset.query_names()[0]
     image, camera = tiny_dataset.query_image(name), tiny_dataset.query_camera(name)
-    none = densepv.score(image, camera, None)
+    none = densepv(image, camera, None)
     assert none.score == 0.0 and "pose" in none.reason
     away = Pose.from_center(np.diag([1.0, -1.0, -1.0]), [500.0, 500.0, 500.0])  # looks up
-    nothing = densepv.score(image, camera, away)
+    nothing = densepv(image, camera, away)
     assert nothing.score == 0.0 and "not in view" in nothing.reason
 
 

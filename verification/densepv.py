@@ -69,11 +69,11 @@ def dense_sift(gray: np.ndarray, grid: np.ndarray, bin_size: int = 8) -> np.ndar
 
 
 class DensePV:
-    """Scores candidate poses of queries against renders of one dense model."""
+    """Scores candidate poses of queries against renders of a dense model (each call names
+    the renderer: the mesh's, or for InLoc the scan of the candidate's cutout)."""
 
-    def __init__(self, renderer: Renderer | None, width: int = 320, bin_size: int = 8,
-                 step: int = 4, min_valid: float = 0.05) -> None:
-        self.renderer = renderer
+    def __init__(self, width: int = 320, bin_size: int = 8, step: int = 4,
+                 min_valid: float = 0.05) -> None:
         self.width, self.bin_size, self.step, self.min_valid = width, bin_size, step, min_valid
         self._grids: dict[tuple[int, int], np.ndarray] = {}
 
@@ -88,14 +88,14 @@ class DensePV:
         return self._grids[key]
 
     def score(self, query_image: np.ndarray, camera: Camera, pose: Pose | None,
-              renderer=None) -> PVResult:
-        """The score of `pose`; `renderer` (anything with the renderer's `render`) overrides
-        the default one, e.g. the scan of the candidate's cutout for InLoc."""
+              renderer: Renderer | None) -> PVResult:
+        """The score of `pose` rendered by `renderer` (anything with the renderer's
+        `render`; None only where there is no pose to render)."""
         if pose is None or not (np.all(np.isfinite(pose.R)) and np.all(np.isfinite(pose.t))):
             return PVResult(0.0, 0.0, None, "no finite pose")
         scale = self.width / camera.width
         small = camera.scaled(scale)
-        color, depth = (renderer or self.renderer).render(small, pose, flat=True)
+        color, depth = renderer.render(small, pose, flat=True)
         valid = depth > 0
         if valid.mean() < self.min_valid:
             return PVResult(0.0, float(valid.mean()), None, "the model is not in view")

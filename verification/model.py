@@ -4,7 +4,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
 import trimesh
 
 
@@ -27,14 +26,3 @@ def load_mesh(path: str | Path) -> list[trimesh.Trimesh]:
     if not meshes:
         raise DenseModelError(f"{path}: the dense model holds no triangles; {hint}")
     return meshes
-
-
-def triangle_soup(meshes: list[trimesh.Trimesh]):
-    """All meshes' vertices (float32) and faces (uint32) concatenated, for ray casting."""
-
-    vertices, faces, offset = [], [], 0
-    for mesh in meshes:
-        vertices.append(np.asarray(mesh.vertices, dtype=np.float32))
-        faces.append(np.asarray(mesh.faces, dtype=np.uint32) + offset)
-        offset += len(mesh.vertices)
-    return np.concatenate(vertices), np.concatenate(faces)

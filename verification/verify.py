@@ -138,7 +138,7 @@ def main(dataset, candidates: dict, out: str | Path, conf: str = "default",
     if todo:
         model = open_dense_model(dataset, platform)
         try:
-            pv = DensePV(None, **confs[conf])
+            pv = DensePV(**confs[conf])
             for query in tqdm(todo, desc="pose verification", unit="query"):
                 start = time.perf_counter()
                 image, camera = dataset.query_image(query), dataset.query_camera(query)

@@ -70,7 +70,6 @@ class QueryFolder(MapWithQueries):
             logger.warning("%d queries use their EXIF focal length (no entry in %s): %s",
                            len(fallback), listed.name, ", ".join(fallback[:5])
                            + (" ..." if len(fallback) > 5 else ""))
-        self.exif_fallback = fallback
         self._names = images
 
     def query_names(self) -> list[str]:

@@ -171,6 +171,7 @@ def _write_jpeg(path: Path, rgb: np.ndarray) -> None:
 
 def _write_depth(path: Path, depth: np.ndarray) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
+    # millimetres in 16 bits; 65535 is left unused, as some readers take it for "no data"
     mm = np.clip(np.rint(depth * 1000.0), 0, 65534).astype(np.uint16)
     if not cv2.imwrite(str(path), mm):
         raise OSError(f"cannot write {path}")
