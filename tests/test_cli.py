@@ -78,6 +78,7 @@ def test_localize_bad_arguments(tiny_building, tmp_path, capsys):
     assert "dataset folder does not exist" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_demo_runs_end_to_end_on_tiny(tiny_building, tiny_run, tmp_path, capsys):
     import shutil
 

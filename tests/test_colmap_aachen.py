@@ -52,6 +52,7 @@ def test_colmap_model_poses_and_cameras_survive(tiny_dataset, tmp_path, binary):
     _assert_same_views(data, tiny_dataset, renamed, data.query_names()[:4], False)
 
 
+@pytest.mark.slow
 def test_colmap_scene_localizes_end_to_end(colmap_scene, tmp_path):
     root, _ = colmap_scene
     run = tmp_path / "run"
@@ -104,6 +105,7 @@ def test_aachen_without_intrinsics_uses_the_nvm_focal(tiny_dataset, tmp_path):
                                atol=1e-9)
 
 
+@pytest.mark.slow
 def test_aachen_run_writes_the_benchmark_submission(aachen_scene, tmp_path):
     root, _ = aachen_scene
     run = tmp_path / "run"

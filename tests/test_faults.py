@@ -57,6 +57,7 @@ def _same_candidates(a: Path, b: Path, queries: list[str] | None = None) -> None
                     np.testing.assert_array_equal(x.pose.matrix, y.pose.matrix)
 
 
+@pytest.mark.slow
 def test_killed_localize_resumes_and_matches_an_uninterrupted_run(tiny_building, tiny_dataset,
                                                                    tiny_run, tmp_path):
     reference = tiny_run
@@ -79,6 +80,7 @@ def test_killed_localize_resumes_and_matches_an_uninterrupted_run(tiny_building,
         assert not list(folder.glob(".tmp-*")) and not list(folder.glob("damaged-*"))
 
 
+@pytest.mark.slow
 def test_killed_sfm_localize_resumes_and_matches_an_uninterrupted_run(cambridge, cambridge_run,
                                                                       tmp_path):
     """The SfM-map variant (Cambridge): map matching shards and the triangulation survive
@@ -97,6 +99,7 @@ def test_killed_sfm_localize_resumes_and_matches_an_uninterrupted_run(cambridge,
     assert not list((run / "sfm_matches").glob(".tmp-*"))
 
 
+@pytest.mark.slow
 def test_killed_benchmark_resumes_with_the_same_results(tiny_building, tiny_run, tmp_path):
     reference = tmp_path / "reference"
     shutil.copytree(tiny_run, reference / "run")  # its localization is the session's run

@@ -81,6 +81,7 @@ def test_pv_on_the_scan_prefers_the_true_pose(inloc_scene):
     assert seen >= 5 and wins >= seen - 1
 
 
+@pytest.mark.slow
 def test_localize_with_pv_on_inloc_renders_the_scans(inloc_scene, tmp_path):
     root, truth = inloc_scene
     run = tmp_path / "run"

@@ -139,6 +139,7 @@ def test_rerun_skips_finished_queries(near_run, tmp_path, tiny_dataset, monkeypa
     assert sorted(calls) == [q for q in dataset.query_names() if q != "blank.png"]
 
 
+@pytest.mark.slow
 def test_shortlist_rerank_orders_by_matches_and_keeps_top_k(near_run, tmp_path):
     """The candidates are the shortlist's best `top_k` by match count among the strongest
     keypoints, ranked 0..k−1; without a shortlist they are VLAD's top k in its order."""

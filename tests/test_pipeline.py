@@ -67,12 +67,14 @@ def _same(a, b):
                 np.testing.assert_array_equal(x.pose.matrix, y.pose.matrix)
 
 
+@pytest.mark.slow
 def test_jobs_2_gives_results_identical_to_serial(tiny_building, trained_run, tmp_path):
     run, _ = trained_run
     localize.main(tiny_building, tmp_path / "par", jobs=2)
     _same(_candidates(run), _candidates(tmp_path / "par"))
 
 
+@pytest.mark.slow
 def test_dask_local_cluster_gives_results_identical_to_serial(tiny_building, trained_run,
                                                               tmp_path):
     from dask.distributed import LocalCluster

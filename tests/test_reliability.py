@@ -88,6 +88,7 @@ def _edit_line(path: Path, index: int, edit) -> str:
 
 # --- 1. a run folder bound to its inputs -------------------------------------------------
 
+@pytest.mark.slow
 def test_changed_database_is_refused_and_recompute_equals_a_fresh_run(
         tiny_building, tiny_run, tmp_path, capsys):
     """One pose changed and one image renamed to a non-ASCII name: the copied run is refused,
@@ -176,6 +177,7 @@ def _truncate(path: Path, keep: int = 5000) -> None:
     path.write_bytes(path.read_bytes()[:keep])
 
 
+@pytest.mark.slow
 def test_truncated_database_image_is_named_and_can_be_excluded(tiny_building, tmp_path,
                                                                capsys):
     data = _copy(tiny_building, tmp_path / "B")
@@ -478,6 +480,7 @@ def test_corrupt_mesh_is_refused_before_any_work(tiny_building, tmp_path, capsys
 
 # --- 12. interrupts ---------------------------------------------------------------------------
 
+@pytest.mark.slow
 def test_interrupt_prints_one_line_and_the_rerun_resumes(tiny_building, tiny_run, tmp_path):
     """SIGINT during database features, SIGTERM during the queries: one line each, exit 130
     and 143, and the last rerun ends with an uninterrupted run's candidates."""
@@ -530,6 +533,7 @@ def test_model_from_another_run_warns_on_the_test_split(tiny_run, tiny_model, tm
                for r in caplog.records)
 
 
+@pytest.mark.slow
 def test_large_query_is_downscaled_to_the_database_size(tiny_building, tiny_run, tmp_path,
                                                         caplog):
     """A query 4× the database's resolution localizes as the original does (poses in its own

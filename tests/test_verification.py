@@ -84,6 +84,7 @@ def test_missing_dense_model_is_named_with_how_to_build_it(tmp_path, tiny_buildi
     assert not run.exists()  # refused before any work
 
 
+@pytest.mark.slow
 def test_localize_with_pv_writes_pv_results(tiny_building, tmp_path):
     run = tmp_path / "run"
     assert cli(["-q", "localize", str(tiny_building), "--out", str(run), "--pv",
