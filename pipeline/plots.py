@@ -9,6 +9,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+from matplotlib.figure import Figure  # noqa: E402
 
 from confidence import metrics as cm  # noqa: E402
 from confidence.coverage import coverage_map  # noqa: E402
@@ -16,7 +17,16 @@ from confidence.coverage import coverage_map  # noqa: E402
 LABELS = {"inliers": "inlier count", "confidence": "confidence γ"}
 
 
-def pr_figure(path: Path, scores: dict, labels: np.ndarray, title: str) -> None:
+def _save(fig, path: Path):
+    """Write the figure and close it; the closed figure is returned, so what was plotted can
+    be read back (`fig.axes[0].lines[0].get_xydata()`)."""
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return fig
+
+
+def pr_figure(path: Path, scores: dict, labels: np.ndarray, title: str) -> Figure:
     fig, ax = plt.subplots(figsize=(4.5, 4))
     for name, score in scores.items():
         if labels.any():
@@ -26,12 +36,10 @@ def pr_figure(path: Path, scores: dict, labels: np.ndarray, title: str) -> None:
     ax.set(xlabel="recall", ylabel="precision", xlim=(0, 1), ylim=(0, 1.02), title=title)
     if ax.lines:
         ax.legend(loc="lower left")
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    return _save(fig, path)
 
 
-def histograms(path: Path, features: dict, labels: np.ndarray) -> None:
+def histograms(path: Path, features: dict, labels: np.ndarray) -> Figure:
     fig, axes = plt.subplots(1, len(features), figsize=(4 * len(features), 3.2))
     for ax, (name, values) in zip(np.atleast_1d(axes), features.items(), strict=True):
         bins = np.linspace(values.min(), values.max() + 1e-9, 30)
@@ -39,12 +47,10 @@ def histograms(path: Path, features: dict, labels: np.ndarray) -> None:
         ax.hist(values[~labels], bins, alpha=0.6, density=True, label="incorrect")
         ax.set(title=name, xlabel=name)
         ax.legend()
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    return _save(fig, path)
 
 
-def reliability_figure(path: Path, rel: dict) -> None:
+def reliability_figure(path: Path, rel: dict) -> Figure:
     fig, ax = plt.subplots(figsize=(4.5, 4))
     edges = np.array(rel["edges"])
     centers = (edges[1:] + edges[:-1]) / 2
@@ -55,12 +61,10 @@ def reliability_figure(path: Path, rel: dict) -> None:
     ax.set(xlabel="γ", ylabel="share correct", xlim=(0, 1), ylim=(0, 1),
            title=f"reliability (ECE {rel['ece']:.3f}, Brier {rel['brier']:.3f})")
     ax.legend(loc="upper left")
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    return _save(fig, path)
 
 
-def coverage_figure(path: Path, image: np.ndarray, points: np.ndarray, title: str) -> None:
+def coverage_figure(path: Path, image: np.ndarray, points: np.ndarray, title: str) -> Figure:
     h, w = image.shape[:2]
     fig, axes = plt.subplots(1, 2, figsize=(9, 3.6))
     axes[0].imshow(image)
@@ -72,9 +76,7 @@ def coverage_figure(path: Path, image: np.ndarray, points: np.ndarray, title: st
     for ax in axes:
         ax.axis("off")
     fig.suptitle(title)
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    return _save(fig, path)
 
 
 def confidence_report(out: Path, dataset, test, scores, labels, best_rows, rel) -> None:
@@ -91,7 +93,7 @@ def confidence_report(out: Path, dataset, test, scores, labels, best_rows, rel) 
                         f"{query} ↔ {test.db_name[row]}")
 
 
-def accuracy_figure(path: Path, by_threshold: dict) -> None:
+def accuracy_figure(path: Path, by_threshold: dict) -> Figure:
     """Accuracy against the translation threshold at 10° (the paper's Fig. 7)."""
     thresholds = [float(k.split("m_")[0]) for k in by_threshold]
     fig, ax = plt.subplots(figsize=(4.5, 4))
@@ -100,24 +102,20 @@ def accuracy_figure(path: Path, by_threshold: dict) -> None:
                 label=LABELS.get(name, name))
     ax.set(xlabel="translation threshold (m), 10°", ylabel="accuracy (%)", ylim=(0, 100))
     ax.legend(loc="lower right")
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    return _save(fig, path)
 
 
-def risk_coverage_figure(path: Path, gamma: np.ndarray, correct: np.ndarray) -> None:
+def risk_coverage_figure(path: Path, gamma: np.ndarray, correct: np.ndarray) -> Figure:
     """Precision of the accepted final poses against the share accepted, as γ0 falls."""
     share, precision = cm.risk_coverage(gamma, correct)
     fig, ax = plt.subplots(figsize=(4.5, 4))
     ax.plot(share, precision)
     ax.set(xlabel="share of queries accepted", ylabel="precision of accepted poses",
            xlim=(0, 1), ylim=(0, 1.02), title="gate: precision vs coverage")
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    return _save(fig, path)
 
 
-def pv_feature_figure(path: Path, pv_feature: dict) -> None:
+def pv_feature_figure(path: Path, pv_feature: dict) -> Figure:
     """PR-AUC with and without the PV score as a fourth feature (the paper's Fig. 6)."""
     sets = list(pv_feature)
     models = ["inliers", "full", "full+pv"]
@@ -129,6 +127,4 @@ def pv_feature_figure(path: Path, pv_feature: dict) -> None:
     ax.set_xticks(np.arange(len(sets)), sets)
     ax.set(ylabel="PR-AUC (%)", ylim=(0, 100), title="PV score as a feature")
     ax.legend()
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    return _save(fig, path)

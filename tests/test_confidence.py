@@ -235,9 +235,35 @@ def test_train_and_evaluate_on_a_tiny_run(tiny_run, tmp_path):
         assert key in metrics
     acc = metrics["accuracy_test"]["no_pv"]
     assert acc["oracle"] >= max(acc["inliers"], acc["confidence"])
+    import cv2
+
     for png in ("pr_extended.png", "pr_best.png", "feature_histograms.png", "reliability.png",
-                "coverage_example.png"):
-        assert (out / png).stat().st_size > 1000
+                "coverage_example.png"):  # what they plot: test_plots_show_the_computed_curves
+        image = cv2.imread(str(out / png))
+        assert image is not None and image.std() > 5, png  # a decodable, non-blank figure
     bad = tmp_path / "bad.json"
     bad.write_text("[]")
     assert cli(["evaluate", str(run), "--model", str(bad), "--out", str(out)]) == 1
+
+
+def test_plots_show_the_computed_curves(tmp_path):
+    """The PR figure plots each score's precision-recall curve and names its AUC; the
+    reliability diagram plots the observed share correct per γ bin."""
+    import cv2
+
+    from pipeline import plots
+
+    table, good = _toy(separable=False)
+    scores = {"inliers": table.features["inliers"],
+              "confidence": table.features["query_coverage"]}
+    fig = plots.pr_figure(tmp_path / "pr.png", scores, good, "toy")
+    for line, score in zip(fig.axes[0].lines, scores.values(), strict=True):
+        precision, recall = cm.pr_curve(score, good)
+        np.testing.assert_allclose(line.get_xydata(), np.column_stack([recall, precision]))
+        assert f"AUC {100 * cm.pr_auc(score, good):.1f}%" in line.get_label()
+    assert cv2.imread(str(tmp_path / "pr.png")).shape == (400, 450, 3)
+    rel = cm.reliability(np.linspace(0.01, 0.99, len(good)), good)
+    fig = plots.reliability_figure(tmp_path / "rel.png", rel)
+    heights = [bar.get_height() for bar in fig.axes[0].patches]
+    observed = np.array(rel["accuracy"])[np.array(rel["count"]) > 0]
+    np.testing.assert_allclose(heights, observed)

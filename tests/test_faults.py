@@ -19,10 +19,10 @@ from hypothesis import strategies as st
 from localizer.camera import Camera, CameraError
 from localizer.candidate import read_candidates
 from localizer.pnp import estimate_pose
-from localizer.pose import ResultsFileError, read_poses
+from localizer.pose import ResultsFileError, read_poses, write_poses
 from localizer.store import KILL_AT_ENV, ShardedH5
 from pipeline.datasets import DatasetError, load_dataset
-from pipeline.datasets.layout import read_cameras
+from pipeline.datasets.layout import read_cameras, write_cameras
 from pipeline.datasets.sevenscenes import read_pose
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -118,35 +118,49 @@ text_lines = st.lists(st.text(alphabet=st.characters(blacklist_categories=("Cs",
                               max_size=60), max_size=6)
 
 
-PARSERS = {"results.txt": (read_poses, ResultsFileError),
-           "cameras.txt": (read_cameras, DatasetError)}
+PARSERS = {"results.txt": (read_poses, write_poses, ResultsFileError),
+           "cameras.txt": (read_cameras, write_cameras, DatasetError)}
 
 
 @pytest.mark.parametrize("filename", sorted(PARSERS))
 @settings(max_examples=150, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(lines=text_lines)
 def test_text_parsers_parse_or_fail_cleanly(tmp_path, filename, lines):
-    """Fuzzed lines: a clean parse (finite poses, valid cameras) or an error naming the file."""
-    parse, error = PARSERS[filename]
+    """Fuzzed lines: an error naming the file, or a parse of the names the lines hold that
+    survives writing and reading back."""
+    parse, write, error = PARSERS[filename]
     path = tmp_path / filename
     path.write_text("\n".join(lines), encoding="utf-8")
     try:
         parsed = parse(path)
     except error as err:
         assert filename in str(err)
-    else:
-        for value in parsed.values():
-            assert isinstance(value, Camera) or np.all(np.isfinite(value.matrix))
+        return
+    listed = {line.split()[0] for line in "\n".join(lines).splitlines()
+              if line.strip() and not line.strip().startswith("#")}
+    assert set(parsed) == listed
+    again = tmp_path / f"again-{filename}"
+    write(again, parsed)
+    back = parse(again)
+    assert set(back) == set(parsed)
+    for name, value in parsed.items():
+        if isinstance(value, Camera):
+            assert back[name] == value
+        else:
+            np.testing.assert_allclose(back[name].matrix, value.matrix, atol=1e-12)
 
 
 @settings(max_examples=100)
 @given(st.lists(st.one_of(st.text(max_size=8), st.floats(allow_nan=True).map(str),
                           st.integers(-5, 5000).map(str)), max_size=8))
 def test_camera_tokens_parse_or_fail_cleanly(tokens):
+    """A CameraError, or a camera whose own line parses back to it."""
     try:
-        Camera.from_tokens(tokens)
+        camera = Camera.from_tokens(tokens)
     except CameraError:
-        pass
+        return
+    assert camera.width > 0 and camera.height > 0 and camera.model == tokens[0]
+    assert Camera.from_tokens(camera.to_line("x").split()[1:]) == camera
 
 
 @settings(max_examples=100, suppress_health_check=[HealthCheck.function_scoped_fixture])
@@ -159,8 +173,9 @@ def test_sevenscenes_pose_parser_parses_or_fails_cleanly(tmp_path, values):
         pose = read_pose(path)
     except DatasetError as err:
         assert "pose.txt" in str(err)
-    else:
-        assert np.all(np.isfinite(pose.matrix))
+    else:  # the file's camera-to-world matrix, inverted (rotation within the SO(3) tolerance)
+        np.testing.assert_allclose(pose.inverse().matrix,
+                                   np.array(values, float).reshape(4, 4), atol=2e-2)
 
 
 @pytest.mark.parametrize("layout", ["collinear", "one point", "two"])
@@ -174,8 +189,15 @@ def test_degenerate_correspondences_give_no_pose_or_a_finite_one(layout):
         points3d = np.array([[0.0, 0.0, 4.0], [1.0, 0.0, 4.0]])
     points2d = camera.project(points3d)
     result = estimate_pose(points2d, points3d, camera)
-    assert result.pose is None or np.all(np.isfinite(result.pose.matrix))
     assert result.inlier_mask.shape == (len(points3d),)
+    if result.pose is None:
+        assert not result.inlier_mask.any()
+    else:  # a pose is only returned with inliers it reprojects within the error bound
+        inliers = result.inlier_mask
+        assert inliers.sum() >= 3
+        cam = result.pose.transform(points3d[inliers])
+        error = np.linalg.norm(camera.project(cam) - points2d[inliers], axis=1)
+        assert np.all(cam[:, 2] > 0) and error.max() <= 8.0
 
 
 @settings(max_examples=100, suppress_health_check=[HealthCheck.function_scoped_fixture])
