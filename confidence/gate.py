@@ -8,6 +8,8 @@ import numpy as np
 
 from .metrics import threshold_for_precision
 
+DEFAULT_GATE = 0.5  # without --gate/--target-precision: accept when γ says "more likely right"
+
 
 def check_gate(gate: float | None) -> None:
     """γ0 must be a number in [0, 1] (γ is a probability); None means "not given"."""
@@ -29,3 +31,18 @@ def gate_for_precision(gamma: np.ndarray, correct: np.ndarray, target: float) ->
     (accept nothing) when none does. The one definition every command uses."""
     check_target_precision(target)
     return threshold_for_precision(gamma, correct, target)
+
+
+def resolve_gate(model, gate: float | None = None,
+                 target_precision: float | None = None) -> float:
+    """γ0: `gate` as given, or reaching `target_precision` on the model's training queries,
+    or DEFAULT_GATE."""
+    check_gate(gate)
+    check_target_precision(target_precision)
+    if gate is not None and target_precision is not None:
+        raise ValueError("give --gate or --target-precision, not both")
+    if gate is not None:
+        return float(gate)
+    if target_precision is not None:
+        return model.gate_for_precision(target_precision)
+    return DEFAULT_GATE

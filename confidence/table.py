@@ -3,13 +3,20 @@ pose errors. The extended dataset, its split and the best-candidate subset (pape
 
 from __future__ import annotations
 
+from collections.abc import Callable, Collection, Mapping, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
+from tqdm import tqdm
 
+from localizer.candidate import Candidate
 from localizer.errors import DataError
+from localizer.pose import Pose, pose_error
+
+from .features import query_features
 
 MIN_CORRESPONDENCES = 3  # the paper drops pairs with fewer: trivially failed estimates
+FEATURE_COLUMNS = ("inliers", "query_coverage", "db_coverage")
 
 
 @dataclass
@@ -67,7 +74,7 @@ def extended(table: CandidateTable) -> CandidateTable:
     return table.subset(table.num_correspondences >= MIN_CORRESPONDENCES)
 
 
-def test_queries(queries, test_share: float = 0.25, seed: int = 0) -> set[str]:
+def held_out_queries(queries, test_share: float = 0.25, seed: int = 0) -> set[str]:
     """The held-out share of `queries` (names), drawn with `seed` from their sorted list, so
     the split depends only on the names and the seed — not on how localization went."""
     names = np.unique(np.asarray(list(queries), dtype=str))
@@ -79,7 +86,7 @@ def split_by_query(table: CandidateTable, test_share: float = 0.25, seed: int = 
                    queries=None) -> tuple[np.ndarray, np.ndarray]:
     """Boolean train/test masks; all candidates of one query fall on the same side. The split
     is drawn over `queries` (default: the table's own queries)."""
-    held_out = test_queries(table.queries if queries is None else queries, test_share, seed)
+    held_out = held_out_queries(table.queries if queries is None else queries, test_share, seed)
     test = np.array([q in held_out for q in table.query], dtype=bool)
     return ~test, test
 
@@ -101,3 +108,46 @@ def best_per_query(table: CandidateTable, score: np.ndarray) -> np.ndarray:
     first = np.ones(len(order), dtype=bool)
     first[1:] = table.query[order][1:] != table.query[order][:-1]
     return np.sort(order[first])
+
+
+def build_table(candidates: Mapping[str, Sequence[Candidate]],
+                query_size: Callable[[str], tuple[int, int]],
+                db_size: Callable[[str], tuple[int, int]],
+                pv: Mapping[str, Mapping[int, float]] | None = None,
+                truth: Mapping[str, Pose] | None = None,
+                unmapped: Collection[str] = ()) -> CandidateTable:
+    """One row per candidate with its features (inliers, the two coverage scores, PV where
+    given); with `truth` (every query's pose), its pose errors. Image sizes come from
+    `query_size(query)` and `db_size(database name)` as (width, height)."""
+    rows, inliers_query = [], []
+    feats: dict[str, list[float]] = {k: [] for k in FEATURE_COLUMNS + (("pv",) if pv else ())}
+    errors = []
+    for query in tqdm(sorted(candidates), desc="confidence features", unit="query"):
+        cands = candidates[query]
+        if not cands:  # a failed query (its image could not be read): no rows
+            continue
+        f = query_features([c.inliers_query for c in cands], [c.inliers_db for c in cands],
+                           query_size(query), [db_size(c.db_name) for c in cands])
+        if pv is not None:
+            f["pv"] = np.array([float(pv[query].get(c.rank, 0.0)) for c in cands])
+        for key in feats:
+            feats[key].extend(f[key].tolist())
+        for c in cands:
+            rows.append((query, c.db_name, c.rank, c.num_correspondences, c.pose is not None))
+            inliers_query.append(c.inliers_query)
+            if truth is not None:
+                errors.append(pose_error(c.pose, truth[query]))
+    query, db_name, rank, corr, has_pose = (np.array(col) for col in zip(*rows, strict=True))
+    err = np.array(errors, np.float64).reshape(-1, 2) if truth is not None else None
+    return CandidateTable(query.astype(str), db_name.astype(str), rank.astype(int),
+                          corr.astype(int), has_pose.astype(bool),
+                          {k: np.array(v, np.float64) for k, v in feats.items()},
+                          None if err is None else err[:, 0], None if err is None else err[:, 1],
+                          {"unmapped": np.isin(query.astype(str), list(unmapped)),
+                           "inliers_query": _objects(inliers_query)})
+
+
+def _objects(arrays: list[np.ndarray]) -> np.ndarray:
+    out = np.empty(len(arrays), dtype=object)
+    out[:] = arrays
+    return out

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
 import h5py
@@ -79,3 +80,16 @@ def read_error(handle: h5py.File, query: str) -> str | None:
 
 def read_timings(handle: h5py.File, query: str) -> dict[str, float]:
     return {k[5:]: float(v) for k, v in handle[query].attrs.items() if k.startswith("time_")}
+
+
+# InLoc's two choices of a final pose among a query's candidates.
+def pick_by_inliers(candidates: Sequence[Candidate]) -> Candidate | None:
+    """InLoc's ranking without PV: the most inliers; ties go to the better retrieval rank."""
+    posed = [c for c in candidates if c.pose is not None]
+    return max(posed, key=lambda c: (c.num_inliers, -c.rank)) if posed else None
+
+
+def pick_by_score(candidates: Sequence[Candidate], scores: Mapping[int, float]):
+    """InLoc with PV: the highest PV score (rank → score); ties go to the better rank."""
+    posed = [c for c in candidates if c.pose is not None and scores.get(c.rank, 0.0) > 0]
+    return max(posed, key=lambda c: (scores[c.rank], -c.rank)) if posed else None

@@ -140,8 +140,11 @@ def write_record(out: Path, record: dict) -> None:
 
 
 def _progress(names: list[str], what: str) -> Iterable[str]:
-    return tqdm(names, desc=f"checking {what}", unit="img", leave=False,
-                disable=len(names) < 200)
+    """A progress bar where checking can take a while (a large dataset's first look hashes
+    every file); `-q`'s default of no bars still holds, as `disable` is not passed."""
+    if len(names) < 200:
+        return names
+    return tqdm(names, desc=f"checking {what}", unit="img", leave=False)
 
 
 def database_changes(dataset, previous: dict | None) -> tuple[dict, dict[str, str]]:

@@ -14,7 +14,7 @@ from pathlib import Path
 from localizer.jsonfile import write_json
 from localizer.pose import atomic_write_text
 
-from . import assess, localize, train
+from . import evaluate, localize, train
 
 logger = logging.getLogger("pipeline")
 
@@ -37,7 +37,7 @@ def main(dataset: str | Path, out: str | Path, pv: bool = False, jobs: int = 1,
     loc = localize.main(dataset, run, conf=conf, pv=pv, jobs=jobs, format=format)
     model_path = out / "model.json"
     train.main(run, model_path, features="full")
-    metrics = assess.main(run, model_path, out / "eval")
+    metrics = evaluate.main(run, model_path, out / "eval")
     metrics["localization"] = loc
     metrics["timing_s_per_query"] = {**loc.get("timing_s_per_query", {}),
                                      **metrics.get("timing_s_per_query", {})}
@@ -46,7 +46,7 @@ def main(dataset: str | Path, out: str | Path, pv: bool = False, jobs: int = 1,
         for name, other, other_conf in generalize:
             other_run = out / "generalization" / name / "run"
             localize.main(other, other_run, conf=other_conf, jobs=jobs)
-            result = assess.main(other_run, model_path, out / "generalization" / name / "eval",
+            result = evaluate.main(other_run, model_path, out / "generalization" / name / "eval",
                                  split="all")
             metrics["generalization"][name] = {
                 "auc_best": result["auc"]["best"], "auc_extended": result["auc"]["extended"],

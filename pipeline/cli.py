@@ -200,9 +200,9 @@ def _run(args) -> None:
         train.main(args.run, args.out, features=args.features,
                    threshold=tuple(args.threshold), split_seed=args.split_seed)
     elif args.command == "evaluate":
-        from . import assess
+        from . import evaluate
 
-        assess.main(args.run, args.model, args.out, split=args.split,
+        evaluate.main(args.run, args.model, args.out, split=args.split,
                     threshold=args.threshold, target_precision=args.target_precision,
                     overwrite=args.overwrite)
     elif args.command == "benchmark":

@@ -15,42 +15,44 @@ from pathlib import Path
 
 import h5py
 
-from confidence.gate import check_gate, check_target_precision
+from confidence.gate import check_gate, check_target_precision, resolve_gate
 from confidence.model import ConfidenceModel
-from confidence.table import gamma_of, rerank
+from confidence.stage import FinalPose, final_poses
 from localizer import localize as localizer_stage
-from localizer.candidate import Candidate, read_candidates, read_error, read_timings
+from localizer.candidate import (
+    Candidate,
+    pick_by_inliers,
+    pick_by_score,
+    read_candidates,
+    read_error,
+    read_timings,
+)
 from localizer.jsonfile import dumps, write_json
 from localizer.pose import atomic_write_text, write_poses
 from verification import verify
 
 from .datasets import DatasetError, open_dataset
-from .evaluate import accuracy, localization_metrics, median_error, pick_by_inliers, pick_by_score
+from .metrics import accuracy, localization_metrics, median_error
+from .run_folder import RESULTS, RUN_INFO
+from .runs import candidate_table
 
 logger = logging.getLogger("pipeline")
 
-RUN_INFO = "run.json"
-DEFAULT_GATE = 0.5  # without --gate/--target-precision: accept when γ says "more likely right"
-# What a run writes beside its caches; removed when a run starts, so none outlives the run
-# that wrote it (a rerun without --pv leaves no results_pv.txt of an earlier one).
-RESULTS = (RUN_INFO, "results_inliers.txt", "results_pv.txt", "results.txt",
-           "results_all.txt", "queries.jsonl", "metrics.json", "submission.txt", verify.PV_FILE)
-
-
 def _check_arguments(conf, model, pv, gate, target_precision):
+    """The model and its gate γ0 (None, None without a model), before any work."""
     check_gate(gate)
     check_target_precision(target_precision)
     if conf not in localizer_stage.confs:
         raise ValueError(f"unknown localizer conf {conf!r}; choose one of "
                          f"{', '.join(localizer_stage.confs)}")
-    if gate is not None and target_precision is not None:
-        raise ValueError("give --gate or --target-precision, not both")
     if (gate is not None or target_precision is not None) and model is None:
         raise ValueError("--gate and --target-precision need --model")
-    loaded = ConfidenceModel.load(model) if model is not None else None
-    if loaded is not None and "pv" in loaded.features_ and not pv:
+    if model is None:
+        return None, None
+    loaded = ConfidenceModel.load(model)
+    if "pv" in loaded.features_ and not pv:
         raise ValueError(f"{model}: the model uses the PV score; run with --pv")
-    return loaded
+    return loaded, resolve_gate(loaded, gate, target_precision)
 
 
 def main(dataset: str | Path, out: str | Path, top_k: int = 10, conf: str = "default",
@@ -63,7 +65,7 @@ def main(dataset: str | Path, out: str | Path, top_k: int = 10, conf: str = "def
     """Localize all queries of `dataset` (or the images of the folder `queries`) into `out`;
     returns the metrics (empty without ground truth). The run folder is bound to its inputs:
     a changed database image or query is refused unless `recompute`."""
-    confidence_model = _check_arguments(conf, model, pv, gate, target_precision)
+    confidence_model, gamma0 = _check_arguments(conf, model, pv, gate, target_precision)
     data = open_dataset(dataset, format, queries, exclude_database)
     if pv:
         verify.load_dense_model(data)  # fail before any work
@@ -92,8 +94,8 @@ def main(dataset: str | Path, out: str | Path, top_k: int = 10, conf: str = "def
     pv_scores, by_pv = _verify(data, candidates, out, pv_conf, timings) if pv else (None, None)
     final = None
     if confidence_model is not None:
-        final = _confidence_stage(data, candidates, pv_scores, confidence_model, gate,
-                                  target_precision, out, timings)
+        final = _confidence_stage(data, candidates, pv_scores, confidence_model, gamma0, out,
+                                  timings)
     _write_submission(data, out, final, by_pv, by_inliers)
     truth = {q: p for q in names if (p := data.query_pose(q)) is not None}
     metrics = _metrics(data, candidates, truth, timings, by_pv, final, failed)
@@ -118,7 +120,7 @@ def _metrics(data, candidates, truth, timings, by_pv, final, failed) -> dict:
                                    data.database_pose, timings, by_pv)
     metrics["failed_queries"] = failed
     if final is not None:
-        chosen = {q: f["pose"] for q, f in final.items()}
+        chosen = {q: f.pose for q, f in final.items()}
         metrics["accuracy"]["confidence"] = accuracy(chosen, truth)
         metrics["median_error"]["confidence"] = median_error(chosen, truth)
     acc = metrics["accuracy"]
@@ -153,7 +155,7 @@ def _write_submission(data, out: Path, final, by_pv, by_inliers) -> None:
     if not names:
         return
     if final is not None:
-        poses = {q: f["pose"] for q, f in final.items() if f["pose"] is not None}
+        poses = {q: f.pose for q, f in final.items() if f.pose is not None}
     else:
         poses = by_pv if by_pv is not None else by_inliers
     write_poses(out / "submission.txt", {names[q]: p for q, p in poses.items() if q in names})
@@ -180,61 +182,37 @@ def _verify(data, candidates, out, pv_conf, timings):
 
 
 def _confidence_stage(data, candidates: dict[str, list[Candidate]], pv_scores, model,
-                      gate, target_precision, out: Path, timings) -> dict:
+                      gamma0: float, out: Path, timings) -> dict[str, FinalPose]:
     """Rerank every query's candidates by γ, gate the final pose, write the results."""
-    from .runs import candidate_table
-
     start = time.perf_counter()
     table = candidate_table(data, candidates, pv=pv_scores)
-    valid = table.valid
-    gamma = gamma_of(model, table)
-    chosen_rows = rerank(table, gamma)
-    threshold = _gate_threshold(model, gate, target_precision)
+    finals, gamma = final_poses(table, candidates, model, gamma0)
     per_query = (time.perf_counter() - start) / max(len(candidates), 1)
-    final = {}
-    for row in chosen_rows:
-        query = str(table.query[row])
-        cands = candidates[query]
-        pick = next(c for c in cands if c.rank == table.rank[row]) if valid[row] else None
-        final[query] = {"pose": pick.pose if pick else None,
-                        "gamma": float(gamma[row]) if pick else 0.0,
-                        "accepted": bool(pick is not None and gamma[row] >= threshold),
-                        "rank": int(table.rank[row]) if pick else None}
     for query in candidates:
-        final.setdefault(query, {"pose": None, "gamma": 0.0, "accepted": False, "rank": None})
         timings[query]["confidence"] = per_query
-    write_poses(out / "results_all.txt", {q: f["pose"] for q, f in final.items() if f["pose"]})
-    write_poses(out / "results.txt",
-                {q: f["pose"] for q, f in final.items() if f["accepted"]})
-    _write_jsonl(out / "queries.jsonl", table, gamma, final, timings, threshold)
-    accepted = sum(f["accepted"] for f in final.values())
-    logger.info("γ0 = %.3f: accepted %d of %d queries", threshold, accepted, len(final))
-    return final
+    write_poses(out / "results_all.txt", {q: f.pose for q, f in finals.items() if f.pose})
+    write_poses(out / "results.txt", {q: f.pose for q, f in finals.items() if f.accepted})
+    _write_jsonl(out / "queries.jsonl", table, gamma, finals, timings)
+    accepted = sum(f.accepted for f in finals.values())
+    logger.info("γ0 = %.3f: accepted %d of %d queries", gamma0, accepted, len(finals))
+    return finals
 
 
-def _gate_threshold(model: ConfidenceModel, gate, target_precision) -> float:
-    if gate is not None:
-        return float(gate)
-    if target_precision is not None:
-        return model.gate_for_precision(target_precision)
-    return DEFAULT_GATE
-
-
-def _write_jsonl(path: Path, table, gamma, final, timings, threshold) -> None:
+def _write_jsonl(path: Path, table, gamma, finals: dict[str, FinalPose], timings) -> None:
     rows_of: dict[str, list[int]] = {}
     for i, q in enumerate(table.query):
         rows_of.setdefault(str(q), []).append(i)
     lines = []
-    for query in sorted(final):
-        f = final[query]
+    for query in sorted(finals):
+        final = finals[query]
         cands = [{"db_name": str(table.db_name[i]), "rank": int(table.rank[i]),
                   "has_pose": bool(table.has_pose[i]),
                   **{k: float(v[i]) for k, v in table.features.items()},
                   "gamma": float(gamma[i])} for i in rows_of.get(query, [])]
-        pose = f["pose"]
+        pose = final.pose
         lines.append(dumps({
-            "query": query, "chosen_rank": f["rank"], "gamma": f["gamma"],
-            "accepted": f["accepted"], "gamma0": threshold,
+            "query": query, "chosen_rank": final.rank, "gamma": final.gamma,
+            "accepted": final.accepted, "gamma0": final.gamma0,
             "qvec": pose.qvec.tolist() if pose else None,
             "tvec": pose.t.tolist() if pose else None,
             "candidates": cands, "timing_s": timings.get(query, {})}, indent=None))

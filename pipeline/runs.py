@@ -5,19 +5,15 @@ from __future__ import annotations
 from pathlib import Path
 
 import h5py
-import numpy as np
-from tqdm import tqdm
 
-from confidence.features import query_features
-from confidence.table import CandidateTable
+from confidence.table import CandidateTable, build_table
 from localizer.candidate import Candidate, read_candidates
 from localizer.jsonfile import field, read_json_object
 from localizer.localize import CANDIDATES, check_inputs
-from localizer.pose import pose_error
 from verification.verify import PV_FILE, read_scores
 
 from .datasets import Dataset, DatasetError, open_dataset
-from .localize import RUN_INFO
+from .run_folder import RUN_INFO
 
 
 class RunError(DatasetError):
@@ -71,44 +67,13 @@ def run_table(run: str | Path) -> tuple[Dataset, CandidateTable]:
 
 def candidate_table(dataset: Dataset, candidates: dict[str, list[Candidate]],
                     pv: dict[str, dict[int, float]] | None = None) -> CandidateTable:
-    """Features of every candidate and, where ground truth exists, its pose errors."""
-    rows, feats = [], {"inliers": [], "query_coverage": [], "db_coverage": []}
-    inliers_query = []
-    t_err, r_err = [], []
-    for query in tqdm(sorted(candidates), desc="confidence features", unit="query"):
-        camera = dataset.query_camera(query)
-        truth = dataset.query_pose(query)
-        cands = candidates[query]
-        if not cands:  # a failed query (its image could not be read): no rows
-            continue
-        db_cameras = [dataset.database_camera(c.db_name) for c in cands]
-        f = query_features([c.inliers_query for c in cands], [c.inliers_db for c in cands],
-                           (camera.width, camera.height),
-                           [(d.width, d.height) for d in db_cameras])
-        if pv is not None:
-            f["pv"] = np.array([float(pv[query].get(c.rank, 0.0)) for c in cands])
-            feats.setdefault("pv", [])
-        for key in feats:
-            feats[key].extend(f[key].tolist())
-        for c in cands:
-            rows.append((query, c.db_name, c.rank, c.num_correspondences, c.pose is not None))
-            inliers_query.append(c.inliers_query)
-            if truth is not None:
-                t, r = pose_error(c.pose, truth)
-                t_err.append(t)
-                r_err.append(r)
-    query, db_name, rank, corr, has_pose = (np.array(col) for col in zip(*rows, strict=True))
-    has_truth = len(t_err) == len(rows)
-    unmapped = np.array([q in dataset.unmapped_queries for q in query], dtype=bool)
-    return CandidateTable(query.astype(str), db_name.astype(str), rank.astype(int),
-                          corr.astype(int), has_pose.astype(bool),
-                          {k: np.array(v, np.float64) for k, v in feats.items()},
-                          np.array(t_err) if has_truth else None,
-                          np.array(r_err) if has_truth else None,
-                          {"unmapped": unmapped, "inliers_query": _objects(inliers_query)})
+    """The confidence table of a run's candidates on `dataset`: image sizes from its cameras,
+    pose errors from its ground truth, its unmapped queries flagged."""
+    def size(camera) -> tuple[int, int]:
+        return camera.width, camera.height
 
-
-def _objects(arrays: list[np.ndarray]) -> np.ndarray:
-    out = np.empty(len(arrays), dtype=object)
-    out[:] = arrays
-    return out
+    truth = {q: p for q in candidates if (p := dataset.query_pose(q)) is not None}
+    return build_table(candidates, lambda q: size(dataset.query_camera(q)),
+                       lambda name: size(dataset.database_camera(name)), pv=pv,
+                       truth=truth if len(truth) == len(candidates) else None,
+                       unmapped=dataset.unmapped_queries)
