@@ -8,8 +8,8 @@ import math
 import os
 from pathlib import Path
 
+from .atomic import atomic_write_text
 from .errors import DataError
-from .pose import atomic_write_text
 
 
 class JsonFileError(DataError):

@@ -16,7 +16,6 @@ from __future__ import annotations
 import functools
 import json
 import logging
-import os
 import time
 from pathlib import Path
 
@@ -28,6 +27,7 @@ from tqdm import tqdm
 from . import features as features_mod
 from . import inputs, triangulation
 from . import retrieval as retrieval_mod
+from .atomic import atomic_path
 from .candidate import Candidate, write_query
 from .jsonfile import read_json_object, write_json
 from .lifting import lift_keypoints
@@ -40,6 +40,7 @@ from .store import (
     decode_names,
     discard,
     encode_names,
+    is_current,
     merge,
     write_shard,
 )
@@ -141,18 +142,13 @@ def build_index(dataset, out: Path, conf: dict) -> None:
     names = dataset.database_names()
     rconf = retrieval_mod.confs[conf["retrieval"]]
     path = out / RETRIEVAL
-    if path.is_file():
-        try:
-            with h5py.File(path, "r") as h5:
-                if decode_names(h5["names"][()]) == names:
-                    return
-        except (OSError, KeyError):
-            logger.warning("%s is unreadable: rebuilding it", path)
+    if is_current(path, names):
+        return
     index = retrieval_mod.VladIndex(rconf["num_words"], rconf["seed"])
     rng = np.random.default_rng(rconf["seed"])
     per_image = _sample_size(rconf, len(names))
-    tmp = out / f".{RETRIEVAL}.tmp"
-    with ShardedH5(out / FEATURES) as feats, h5py.File(tmp, "w") as h5:
+    with (ShardedH5(out / FEATURES) as feats, atomic_path(path) as tmp,
+          h5py.File(tmp, "w") as h5):
         samples = []
         for name in names:
             desc = feats[name]["descriptors"]
@@ -167,7 +163,6 @@ def build_index(dataset, out: Path, conf: dict) -> None:
         for key, value in index.state().items():
             h5.create_dataset(f"index/{key}", data=value)
         h5.create_dataset("names", data=encode_names(names))
-    os.replace(tmp, path)
 
 
 class _Localizer:

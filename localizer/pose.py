@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import math
 import os
-import tempfile
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -12,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 
+from .atomic import atomic_write_text
 from .errors import DataError
 
 ORTHONORMAL_TOLERANCE = 1e-2
@@ -206,22 +206,6 @@ def format_pose_line(name: str, pose: Pose) -> str:
         raise ResultsFileError(f"image name {name!r} is empty or contains white space")
     values = [*pose.qvec, *pose.t]
     return name + " " + " ".join(repr(float(v)) for v in values)
-
-
-def atomic_write_text(path: str | os.PathLike, text: str) -> None:
-    """Write through a temporary file and rename, so a reader never sees half a file."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as handle:
-            handle.write(text)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def write_poses(path: str | os.PathLike, poses: Mapping[str, Pose]) -> None:

@@ -11,12 +11,13 @@ from __future__ import annotations
 import functools
 import logging
 import os
-import tempfile
 from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
 
 import h5py
 import numpy as np
+
+from .atomic import atomic_path, clean_temporaries  # noqa: F401  (clean_temporaries: re-exported)
 
 logger = logging.getLogger("localizer")
 
@@ -102,22 +103,13 @@ def write_shard(folder: str | Path, items: Mapping[str, Callable[[h5py.Group], N
     folder.mkdir(parents=True, exist_ok=True)
     existing = sorted(folder.glob("shard-*.h5"))
     index = int(existing[-1].stem.split("-")[1]) + 1 if existing else 0
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp-", suffix=".h5")
-    os.close(fd)
-    try:
-        with h5py.File(tmp, "w") as h5:
-            for name, fill in items.items():
-                fill(h5.create_group(name))
-            h5.create_dataset("names", data=encode_names(items))
-            h5.flush()
-        with open(tmp, "rb") as handle:
-            os.fsync(handle.fileno())
-        target = folder / f"shard-{index:06d}.h5"
-        os.replace(tmp, target)
-        _kill_if_asked(folder, index)
-        return target
-    finally:
-        Path(tmp).unlink(missing_ok=True)
+    target = folder / f"shard-{index:06d}.h5"
+    with atomic_path(target) as tmp, h5py.File(tmp, "w") as h5:
+        for name, fill in items.items():
+            fill(h5.create_group(name))
+        h5.create_dataset("names", data=encode_names(items))
+    _kill_if_asked(folder, index)
+    return target
 
 
 def _set_aside(shard: Path, err: Exception) -> None:
@@ -152,11 +144,6 @@ def discard(folder: str | Path, names) -> None:
         shard.unlink()
 
 
-def clean_temporaries(folder: str | Path) -> None:
-    for tmp in Path(folder).glob(".tmp-*"):
-        tmp.unlink(missing_ok=True)
-
-
 def batches(items: list, size: int) -> Iterator[list]:
     for start in range(0, len(items), size):
         yield items[start:start + size]
@@ -165,10 +152,22 @@ def batches(items: list, size: int) -> Iterator[list]:
 def merge(folder: str | Path, target: str | Path) -> Path:
     """Copy every name of a store into one HDF5 file, written whole and renamed."""
     target = Path(target)
-    tmp = target.with_name(f".{target.name}.tmp")
-    with ShardedH5(folder) as store, h5py.File(tmp, "w") as h5:
+    with ShardedH5(folder) as store, atomic_path(target) as tmp, h5py.File(tmp, "w") as h5:
         for name in store.names():
             group = store[name]
             group.file.copy(group, h5, name=name)
-    os.replace(tmp, target)
     return target
+
+
+def is_current(path: Path, names: list[str]) -> bool:
+    """Whether `path` is a complete cache of exactly `names` (its `names` dataset), the one
+    freshness check of the caches built from the whole database; an unreadable file is
+    reported and rebuilt."""
+    if not path.is_file():
+        return False
+    try:
+        with h5py.File(path, "r") as h5:
+            return decode_names(h5["names"][()]) == names
+    except (OSError, KeyError, UnicodeDecodeError):
+        logger.warning("%s is unreadable: building it again", path)
+        return False

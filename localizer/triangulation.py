@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import functools
 import logging
-import os
 from pathlib import Path
 
 import h5py
@@ -28,10 +27,19 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from tqdm import tqdm
 
+from .atomic import atomic_path
 from .camera import Camera
 from .matching import mutual_nn_ratio
 from .pose import Pose
-from .store import ShardedH5, batches, clean_temporaries, decode_names, encode_names, write_shard
+from .store import (
+    ShardedH5,
+    batches,
+    clean_temporaries,
+    decode_names,
+    encode_names,
+    is_current,
+    write_shard,
+)
 
 logger = logging.getLogger("localizer")
 
@@ -196,17 +204,6 @@ def _read_edges(matches: ShardedH5, names: list[str], offsets: np.ndarray) -> np
     return np.concatenate(edges) if edges else np.zeros((0, 2), np.int64)
 
 
-def _is_current(path: Path, names: list[str]) -> bool:
-    if not path.is_file():
-        return False
-    try:
-        with h5py.File(path, "r") as h5:
-            return decode_names(h5["names"][()]) == names
-    except (OSError, KeyError):
-        logger.warning("%s is unreadable: triangulating again", path)
-        return False
-
-
 def main(dataset, out: str | Path, features_dir: str | Path,
          conf: dict | str = "default") -> Path:
     """Triangulate the database's keypoints (features already in `features_dir`); returns
@@ -215,7 +212,7 @@ def main(dataset, out: str | Path, features_dir: str | Path,
     out, features_dir = Path(out), Path(features_dir)
     names = dataset.database_names()
     path = out / TRIANGULATION
-    if _is_current(path, names):
+    if is_current(path, names):
         return path
     match_database(dataset, out, conf, features_dir)
     with ShardedH5(features_dir) as features:
@@ -232,12 +229,10 @@ def main(dataset, out: str | Path, features_dir: str | Path,
                                 [dataset.database_pose(n) for n in names], conf)
     logger.info("triangulated %d of %d database keypoints", np.isfinite(points[:, 0]).sum(),
                 len(points))
-    tmp = out / f".{TRIANGULATION}.tmp"
-    with h5py.File(tmp, "w") as h5:
+    with atomic_path(path) as tmp, h5py.File(tmp, "w") as h5:
         for i, name in enumerate(names):
             h5.create_dataset(f"points3d/{name}",
                               data=points[offsets[i]:offsets[i + 1]].astype(np.float32))
         h5.create_dataset("names", data=encode_names(names))
         h5.attrs["conf"] = repr(sorted(conf.items()))
-    os.replace(tmp, path)
     return path

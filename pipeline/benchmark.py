@@ -11,8 +11,8 @@ from __future__ import annotations
 import logging
 from pathlib import Path
 
+from localizer.atomic import atomic_write_text
 from localizer.jsonfile import write_json
-from localizer.pose import atomic_write_text
 
 from . import evaluate, localize, train
 

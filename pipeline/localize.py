@@ -19,6 +19,7 @@ from confidence.gate import check_gate, check_target_precision, resolve_gate
 from confidence.model import ConfidenceModel
 from confidence.stage import FinalPose, final_poses
 from localizer import localize as localizer_stage
+from localizer.atomic import atomic_write_text
 from localizer.candidate import (
     Candidate,
     pick_by_inliers,
@@ -28,7 +29,7 @@ from localizer.candidate import (
     read_timings,
 )
 from localizer.jsonfile import dumps, write_json
-from localizer.pose import atomic_write_text, write_poses
+from localizer.pose import write_poses
 from verification import verify
 
 from .datasets import DatasetError, open_dataset

@@ -16,6 +16,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from localizer.atomic import TEMPORARY_GLOB
 from localizer.camera import Camera, CameraError
 from localizer.candidate import read_candidates
 from localizer.pnp import estimate_pose
@@ -77,7 +78,7 @@ def test_killed_localize_resumes_and_matches_an_uninterrupted_run(tiny_building,
     assert finished == {"queries": 4, "images": len(tiny_dataset.database_names())}
     assert any("4 of 16 queries already localized" in line for line in log), log[-5:]
     for folder in (run / "features", run / "candidates.journal"):  # every shard is whole
-        assert not list(folder.glob(".tmp-*")) and not list(folder.glob("damaged-*"))
+        assert not list(folder.glob(TEMPORARY_GLOB)) and not list(folder.glob("damaged-*"))
 
 
 @pytest.mark.slow
@@ -96,7 +97,7 @@ def test_killed_sfm_localize_resumes_and_matches_an_uninterrupted_run(cambridge,
         for name in a["names"][()]:
             key = f"points3d/{name.decode()}"
             np.testing.assert_array_equal(a[key][()], b[key][()])
-    assert not list((run / "sfm_matches").glob(".tmp-*"))
+    assert not list((run / "sfm_matches").glob(TEMPORARY_GLOB))
 
 
 @pytest.mark.slow
@@ -241,3 +242,20 @@ def test_inf_and_nan_in_inloc_xyzcut_become_holes(tmp_path):
     world = InLoc(tmp_path).database_xyz("DUC1/000/DUC_cutout_000_0_0.jpg")
     holes = ~np.isfinite(world).all(axis=2)
     assert holes.sum() == 3 and np.isnan(world[holes]).all()
+
+
+def test_atomic_path_leaves_the_whole_file_or_nothing(tmp_path):
+    """The one temporary-file-and-rename writer: a block that raises leaves no file and no
+    temporary; the temporary keeps the target's extension; strays are cleaned up."""
+    from localizer.atomic import atomic_path, atomic_write_text, clean_temporaries
+
+    atomic_write_text(tmp_path / "a.txt", "héllo")
+    assert (tmp_path / "a.txt").read_text(encoding="utf-8") == "héllo"
+    with pytest.raises(RuntimeError), atomic_path(tmp_path / "b.h5") as tmp:
+        assert tmp.parent == tmp_path and tmp.suffix == ".h5"
+        tmp.write_text("half")
+        raise RuntimeError
+    assert not (tmp_path / "b.h5").exists() and not list(tmp_path.glob(TEMPORARY_GLOB))
+    (tmp_path / ".c.ply.x1.tmp.ply").write_text("stray")
+    clean_temporaries(tmp_path)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.txt"]

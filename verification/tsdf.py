@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import itertools
-import os
-import tempfile
 from collections.abc import Callable, Iterable
 from pathlib import Path
 
@@ -12,6 +10,7 @@ import numpy as np
 import open3d as o3d
 from tqdm import tqdm
 
+from localizer.atomic import atomic_path
 from localizer.camera import Camera
 from localizer.pose import Pose
 
@@ -61,12 +60,6 @@ def fuse(frames: Callable[[], Iterable[tuple[np.ndarray, np.ndarray, Pose]]], ca
         volume.integrate(rgbd, intrinsic, pose.matrix)
     mesh = volume.extract_triangle_mesh()
     out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=out.parent, suffix=".ply")
-    os.close(fd)
-    try:
-        o3d.io.write_triangle_mesh(tmp, mesh)
-        os.replace(tmp, out)
-    finally:
-        Path(tmp).unlink(missing_ok=True)
+    with atomic_path(out) as tmp:  # keeps the .ply extension open3d writes by
+        o3d.io.write_triangle_mesh(str(tmp), mesh)
     return out

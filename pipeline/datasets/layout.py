@@ -25,9 +25,10 @@ from pathlib import Path, PurePosixPath
 import cv2
 import numpy as np
 
+from localizer.atomic import atomic_write_text
 from localizer.camera import Camera, CameraError
 from localizer.jsonfile import field, read_json_object
-from localizer.pose import ResultsFileError, atomic_write_text, read_poses
+from localizer.pose import ResultsFileError, read_poses
 
 from .base import Dataset, DatasetError, decode_image_file, depth_to_world, read_image
 
