@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from .dataset import MapDataset
 from .errors import DataError
 from .jsonfile import write_json
 
@@ -82,15 +83,15 @@ def _file_records(paths: list[Path], known: dict | None) -> list[dict]:
             for i, p in enumerate(paths)]
 
 
-def database_record(dataset, name: str, known: dict | None = None) -> dict:
+def database_record(dataset: MapDataset, name: str, known: dict | None = None) -> dict:
     record = {"camera": dataset.database_camera(name).to_line(name),
               "files": _file_records(dataset.database_files(name), known)}
-    if not getattr(dataset, "poses_from_files", False):  # else the files hold the pose
+    if not dataset.poses_from_files:  # else the files hold the pose
         record["pose"] = _pose_values(dataset.database_pose(name))
     return record
 
 
-def query_record(dataset, name: str, known: dict | None = None) -> dict:
+def query_record(dataset: MapDataset, name: str, known: dict | None = None) -> dict:
     """A query's camera and files; a query held in memory (no files) by its pixels."""
     record = {"camera": dataset.query_camera(name).to_line(name),
               "files": _file_records(dataset.query_files(name), known)}
@@ -147,7 +148,7 @@ def _progress(names: list[str], what: str) -> Iterable[str]:
     return tqdm(names, desc=f"checking {what}", unit="img", leave=False)
 
 
-def database_changes(dataset, previous: dict | None) -> tuple[dict, dict[str, str]]:
+def database_changes(dataset: MapDataset, previous: dict | None) -> tuple[dict, dict[str, str]]:
     """The database's record now, and {name: what changed} against `previous` (names added
     or removed included)."""
     old = (previous or {}).get("database", {})
@@ -161,7 +162,7 @@ def database_changes(dataset, previous: dict | None) -> tuple[dict, dict[str, st
     return now, changes
 
 
-def query_records(dataset, names: list[str], previous: dict | None) -> dict[str, dict]:
+def query_records(dataset: MapDataset, names: list[str], previous: dict | None) -> dict[str, dict]:
     old = (previous or {}).get("queries", {})
     return {n: query_record(dataset, n, old.get(n)) for n in _progress(names, "queries")}
 

@@ -6,9 +6,9 @@ and work already on disk is skipped (query features are computed afresh, not cac
 `retrieval.h5` (codebook and database descriptors), `candidates.journal/` (one atomic shard per
 finished query) merged into `candidates.h5` at the end of every run; `inputs.json` binds them
 to the inputs they were computed from (`inputs`).
-The dataset is any object with the `pipeline.datasets.Dataset` methods. A dataset whose
-`has_depth` is False (no per-pixel 3D, e.g. Cambridge Landmarks) gets the SfM-map variant:
-the database keypoints' 3D comes from `triangulation` at the known database poses.
+The dataset is any `localizer.dataset.MapDataset` (`pipeline.datasets.Dataset` is one). A
+dataset whose `has_depth` is False (no per-pixel 3D, e.g. Cambridge Landmarks) gets the
+SfM-map variant: the database keypoints' 3D comes from `triangulation` at the known poses.
 """
 
 from __future__ import annotations
@@ -29,6 +29,7 @@ from . import inputs, triangulation
 from . import retrieval as retrieval_mod
 from .atomic import atomic_path
 from .candidate import Candidate, write_query
+from .dataset import MapDataset
 from .jsonfile import read_json_object, write_json
 from .lifting import lift_keypoints
 from .matching import mutual_nn_ratio
@@ -73,11 +74,6 @@ QUERY_BATCH = 4
 DOWNSCALE_ABOVE = 1.5  # a query whose longer side exceeds this × the database's is downscaled
 
 
-def has_depth(dataset) -> bool:
-    """Whether the database has per-pixel 3D; if not, keypoints are triangulated."""
-    return bool(getattr(dataset, "has_depth", True))
-
-
 def _extractor(conf: dict) -> features_mod.SiftExtractor:
     return features_mod.SiftExtractor(**features_mod.confs[conf["features"]])
 
@@ -88,7 +84,7 @@ def _write_db_features(group: h5py.Group, kp, desc, xyz) -> None:
     group.create_dataset("points3d", data=xyz.astype(np.float32))
 
 
-def _extract_batch(dataset, conf: dict, names: list[str]) -> list[tuple]:
+def _extract_batch(dataset: MapDataset, conf: dict, names: list[str]) -> list[tuple]:
     """(name, keypoints, RootSIFT, 3D points) of a batch of database images (any process)."""
     extractor = _extractor(conf)
     out = []
@@ -99,13 +95,13 @@ def _extract_batch(dataset, conf: dict, names: list[str]) -> list[tuple]:
             raise type(err)(f"{err}; a damaged database image can be left out with "
                             f"--exclude-database {name}") from None
         kp, desc, _ = extractor(image)
-        xyz = (lift_keypoints(kp, dataset.database_xyz(name)) if has_depth(dataset)
+        xyz = (lift_keypoints(kp, dataset.database_xyz(name)) if dataset.has_depth
                else np.full((len(kp), 3), np.nan))  # filled by triangulation
         out.append((name, kp, desc, xyz))
     return out
 
 
-def extract_database(dataset, out: Path, conf: dict, shard_size: int = 16,
+def extract_database(dataset: MapDataset, out: Path, conf: dict, shard_size: int = 16,
                      jobs: int = 1) -> None:
     """Features and 3D points of every database image not yet in the features store,
     written in atomic shards (a kill loses at most the shards being computed). With
@@ -136,7 +132,7 @@ def _sample_size(rconf: dict, num_images: int) -> int:
     return max(10, min(rconf["sample_per_image"], MAX_CODEBOOK_SAMPLES // max(num_images, 1)))
 
 
-def build_index(dataset, out: Path, conf: dict) -> None:
+def build_index(dataset: MapDataset, out: Path, conf: dict) -> None:
     """The VLAD codebook and the database's global descriptors, once per database; written
     to a temporary file and renamed, so retrieval.h5 is either complete or absent."""
     names = dataset.database_names()
@@ -168,7 +164,7 @@ def build_index(dataset, out: Path, conf: dict) -> None:
 class _Localizer:
     """Per-query work, with the database read from disk one retrieved image at a time."""
 
-    def __init__(self, dataset, out: Path, conf: dict) -> None:
+    def __init__(self, dataset: MapDataset, out: Path, conf: dict) -> None:
         self.dataset, self.conf = dataset, conf
         self.extractor = _extractor(conf)
         self.features = ShardedH5(out / FEATURES)
@@ -177,7 +173,7 @@ class _Localizer:
         self.index = retrieval_mod.VladIndex(rconf["num_words"]).load_state(
             {k: v[()] for k, v in self.retrieval["index"].items()})
         self.db_names = decode_names(self.retrieval["names"][()])
-        self.sfm = (None if has_depth(dataset)
+        self.sfm = (None if dataset.has_depth
                     else h5py.File(out / triangulation.TRIANGULATION, "r"))
         self.max_side = max(max(c.width, c.height) for c in
                             map(dataset.database_camera, self.db_names))
@@ -276,7 +272,7 @@ class _Localizer:
         return candidates, timings, None
 
 
-def _localize_batch(dataset, out: Path, conf: dict, queries: list[str]):
+def _localize_batch(dataset: MapDataset, out: Path, conf: dict, queries: list[str]):
     """Localize a batch of queries in one worker (a process of joblib or Dask)."""
     localizer = _Localizer(dataset, Path(out), conf)
     try:
@@ -285,7 +281,7 @@ def _localize_batch(dataset, out: Path, conf: dict, queries: list[str]):
         localizer.close()
 
 
-def _run_batches(dataset, out: Path, conf: dict, todo: list[str], jobs: int,
+def _run_batches(dataset: MapDataset, out: Path, conf: dict, todo: list[str], jobs: int,
                  client=None):
     """Yield (query, candidates, timings) as batches finish: serially, with joblib
     processes, or on a Dask cluster. Results do not depend on which (PnP is seeded)."""
@@ -350,7 +346,7 @@ def _computed_from(out: Path, names) -> bool:
         return any(n in store for n in names)
 
 
-def _bind_database(dataset, out: Path, recompute: bool) -> dict | None:
+def _bind_database(dataset: MapDataset, out: Path, recompute: bool) -> dict | None:
     """Check the run's caches against the database they were computed from (RUN/inputs.json);
     refuse on a change, or with `recompute` drop what depends on the changed images."""
     previous = inputs.read_record(out)
@@ -376,7 +372,7 @@ def _bind_database(dataset, out: Path, recompute: bool) -> dict | None:
             "queries": (previous or {}).get("queries", {})}
 
 
-def _bind_queries(dataset, out: Path, record: dict, queries: list[str],
+def _bind_queries(dataset: MapDataset, out: Path, record: dict, queries: list[str],
                   recompute: bool) -> tuple[dict[str, str], list[str]]:
     """Each query's inputs digest, and the queries still to localize: those not in the
     journal, and (with `recompute`) those whose image or camera changed since."""
@@ -397,7 +393,7 @@ def _bind_queries(dataset, out: Path, record: dict, queries: list[str],
     return digests, todo
 
 
-def check_inputs(dataset, out: str | Path, queries: list[str]) -> None:
+def check_inputs(dataset: MapDataset, out: str | Path, queries: list[str]) -> None:
     """Refuse to read a finished run back (train, evaluate) when its dataset's database or
     queries are no longer what its candidates were computed from."""
     out = Path(out)
@@ -420,8 +416,8 @@ def check_inputs(dataset, out: str | Path, queries: list[str]) -> None:
             "rerun `trustloc localize` (with --recompute)")
 
 
-def main(dataset, out: str | Path, conf: dict | str = "default", top_k: int | None = None,
-         queries: list[str] | None = None, jobs: int = 1, client=None,
+def main(dataset: MapDataset, out: str | Path, conf: dict | str = "default",
+         top_k: int | None = None, queries: list[str] | None = None, jobs: int = 1, client=None,
          recompute: bool = False, before_work=None) -> Path:
     """Localize every query (or `queries`) of `dataset`; returns the candidates file.
 
@@ -445,7 +441,7 @@ def main(dataset, out: str | Path, conf: dict | str = "default", top_k: int | No
     if before_work is not None:
         before_work()
     extract_database(dataset, out, conf, jobs=jobs)
-    if not has_depth(dataset):
+    if not dataset.has_depth:
         triangulation.main(dataset, out, out / FEATURES, conf.get("triangulation", "default"))
     build_index(dataset, out, conf)
     journal = out / JOURNAL

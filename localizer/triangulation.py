@@ -29,6 +29,7 @@ from tqdm import tqdm
 
 from .atomic import atomic_path
 from .camera import Camera
+from .dataset import MapDataset
 from .matching import mutual_nn_ratio
 from .pose import Pose
 from .store import (
@@ -95,8 +96,8 @@ def _write_matches(group: h5py.Group, neighbours: list[str], matches: list[np.nd
                          if matches else np.zeros((0, 2), np.int32))
 
 
-def _match_image(dataset, features: ShardedH5, names: list[str], i: int, others: list[int],
-                 conf: dict) -> tuple[list[str], list[np.ndarray]]:
+def _match_image(dataset: MapDataset, features: ShardedH5, names: list[str], i: int,
+                 others: list[int], conf: dict) -> tuple[list[str], list[np.ndarray]]:
     name = names[i]
     kp, desc = features[name]["keypoints"][()], features[name]["descriptors"][()]
     camera, pose = dataset.database_camera(name), dataset.database_pose(name)
@@ -115,7 +116,7 @@ def _match_image(dataset, features: ShardedH5, names: list[str], i: int, others:
     return out_names, out_matches
 
 
-def match_database(dataset, out: Path, conf: dict, features_dir: Path,
+def match_database(dataset: MapDataset, out: Path, conf: dict, features_dir: Path,
                    shard_size: int = 16) -> None:
     """Match every database image with its pose neighbours (each pair once), in shards."""
     names = dataset.database_names()
@@ -204,7 +205,7 @@ def _read_edges(matches: ShardedH5, names: list[str], offsets: np.ndarray) -> np
     return np.concatenate(edges) if edges else np.zeros((0, 2), np.int64)
 
 
-def main(dataset, out: str | Path, features_dir: str | Path,
+def main(dataset: MapDataset, out: str | Path, features_dir: str | Path,
          conf: dict | str = "default") -> Path:
     """Triangulate the database's keypoints (features already in `features_dir`); returns
     the triangulation file. Skips the work when it is already on disk for these images."""

@@ -1,10 +1,11 @@
 """The pose-verification stage: the DensePV score of every candidate with a pose, cached in
-RUN/pv.h5 keyed by query name (a rerun skips finished queries).
+RUN/pv.h5 keyed by query name (a rerun skips finished queries; a cached score is used only
+for the same candidates and PV conf).
 
 The dense model is the dataset's mesh (`dataset.dense_model`: synthetic GLB, 7-Scenes TSDF
-PLY), rendered with one pyrender renderer for the whole run, or, for a dataset with
-`scan_for(db_name) -> (scan file, 4×4 alignment)` (InLoc), the laser scan each candidate's
-database image was cut from, projected with a z-buffer as InLoc does."""
+PLY), rendered with one pyrender renderer for the whole run, or, for a dataset that
+`has_scans` (InLoc: `scan_for(db_name) -> (scan file, 4×4 alignment)`), the laser scan each
+candidate's database image was cut from, projected with a z-buffer as InLoc does."""
 
 from __future__ import annotations
 
@@ -19,6 +20,8 @@ import h5py
 import numpy as np
 from tqdm import tqdm
 
+from localizer.dataset import MapDataset
+
 from .densepv import DensePV, confs
 from .model import DenseModelError, load_mesh
 from .pointcloud import PointCloudRenderer, read_ptx_mat
@@ -30,10 +33,10 @@ PV_FILE = "pv.h5"
 PV_JOURNAL = "pv.journal"
 
 
-def check_dense_model(dataset) -> Path:
+def check_dense_model(dataset: MapDataset) -> Path:
     """The dataset's dense model, or a clear error before any work starts."""
     path = dataset.dense_model
-    if path is None and hasattr(dataset, "scan_for"):
+    if path is None and dataset.has_scans:
         raise DenseModelError(
             f"{dataset.root}: the scans for pose verification are missing; InLoc ships them "
             "as database/scans/<FLOOR>/<bldg>_scan_<scan>.ptx.mat")
@@ -44,12 +47,12 @@ def check_dense_model(dataset) -> Path:
     return Path(path)
 
 
-def load_dense_model(dataset) -> Path:
+def load_dense_model(dataset: MapDataset) -> Path:
     """Check the dense model can be used before any work: a mesh is loaded whole (a corrupt
     GLB is refused now, not after every query was localized); scans are checked per cutout
     when rendered."""
     path = check_dense_model(dataset)
-    if not hasattr(dataset, "scan_for"):
+    if not dataset.has_scans:
         load_mesh(path)
     return path
 
@@ -79,7 +82,7 @@ class ScanModel:
     """The scan each candidate's database image came from (InLoc); the `keep` most recently
     used scans stay in memory, as a query's candidates often share scans."""
 
-    def __init__(self, dataset, keep: int = 2) -> None:
+    def __init__(self, dataset: MapDataset, keep: int = 2) -> None:
         self.dataset, self.keep = dataset, keep
         self._loaded: dict[Path, PointCloudRenderer] = {}
 
@@ -102,9 +105,9 @@ def _renderer(model, candidate):
     return model.renderer_for(candidate.db_name) if candidate.pose is not None else None
 
 
-def open_dense_model(dataset, platform: str | None = None):
+def open_dense_model(dataset: MapDataset, platform: str | None = None):
     path = check_dense_model(dataset)
-    if hasattr(dataset, "scan_for"):
+    if dataset.has_scans:
         return ScanModel(dataset)
     return MeshModel(path, platform)
 
@@ -117,7 +120,7 @@ def _write_scores(group, scores, valid, ranks, seconds, key) -> None:
     group.attrs["time_pv"] = seconds
 
 
-def main(dataset, candidates: dict, out: str | Path, conf: str = "default",
+def main(dataset: MapDataset, candidates: dict, out: str | Path, conf: str = "default",
          platform: str | None = None) -> Path:
     """Score `candidates` ({query: [Candidate]}) into out/pv.h5; returns its path.
 

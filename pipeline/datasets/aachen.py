@@ -86,10 +86,6 @@ class Aachen(Dataset):
     def database_image(self, name: str) -> np.ndarray:
         return read_image(self.root / IMAGES / name, self.database_camera(name))
 
-    def database_xyz(self, name: str) -> np.ndarray:
-        raise DatasetError(f"{self.root}: Aachen has no per-pixel 3D; the localizer "
-                           "triangulates its own features at the database poses")
-
     def database_files(self, name: str) -> list[Path]:
         return [self.root / IMAGES / name]
 

@@ -99,7 +99,10 @@ class Dataset(ABC):
 
     name: str = "dataset"
     root: Path
+    # The capabilities of `localizer.dataset.MapDataset`, declared by each loader:
     has_depth: bool = True  # per-pixel 3D for database images; False: an SfM map is built
+    poses_from_files: bool = False  # True: database poses come from the files themselves
+    has_scans: bool = False  # True: PV renders each cutout's scan (`scan_for`)
 
     @abstractmethod
     def database_names(self) -> list[str]: ...
@@ -113,9 +116,16 @@ class Dataset(ABC):
     @abstractmethod
     def database_image(self, name: str) -> np.ndarray: ...
 
-    @abstractmethod
     def database_xyz(self, name: str) -> np.ndarray:
-        """H×W×3 world coordinates of every pixel (like InLoc's XYZcut), NaN where unknown."""
+        """H×W×3 world coordinates of every pixel (like InLoc's XYZcut), NaN where unknown;
+        only for a dataset that `has_depth` (the localizer triangulates for the others)."""
+        raise DatasetError(f"{self.root}: {type(self).__name__} has no per-pixel 3D; the "
+                           "localizer triangulates its own features at the database poses")
+
+    def scan_for(self, name: str) -> tuple[Path, np.ndarray]:
+        """The laser scan a database image was cut from and its 4×4 alignment; only for a
+        dataset that `has_scans`."""
+        raise DatasetError(f"{self.root}: {type(self).__name__} has no scans")
 
     @abstractmethod
     def database_files(self, name: str) -> list[Path]:
@@ -161,12 +171,8 @@ class MapWithQueries(Dataset):
         self.map = map_dataset
         self.root = map_dataset.root
         self.has_depth = map_dataset.has_depth
-
-    def __getattr__(self, name: str):
-        """The map's optional capabilities (InLoc's `scan_for`, `poses_from_files`, …)."""
-        if name == "map":  # not set yet (unpickling)
-            raise AttributeError(name)
-        return getattr(self.map, name)
+        self.poses_from_files = map_dataset.poses_from_files
+        self.has_scans = map_dataset.has_scans
 
     def database_names(self) -> list[str]:
         return self.map.database_names()
@@ -185,6 +191,9 @@ class MapWithQueries(Dataset):
 
     def database_files(self, name: str) -> list[Path]:
         return self.map.database_files(name)
+
+    def scan_for(self, name: str) -> tuple[Path, np.ndarray]:
+        return self.map.scan_for(name)
 
     @property
     def dense_model(self) -> Path | None:

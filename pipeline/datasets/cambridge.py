@@ -109,10 +109,6 @@ class Cambridge(Dataset):
     def database_image(self, name: str) -> np.ndarray:
         return read_image(self.root / name, self._camera(name))
 
-    def database_xyz(self, name: str) -> np.ndarray:
-        raise DatasetError(f"{self.root}: Cambridge has no per-pixel 3D; the localizer "
-                           "triangulates its own features at the training poses")
-
     def database_files(self, name: str) -> list[Path]:
         return [self.root / name]
 

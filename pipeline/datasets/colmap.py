@@ -161,10 +161,6 @@ class ColmapModel(Dataset):
     def database_image(self, name: str) -> np.ndarray:
         return read_image(self.images_dir / name, self.database_camera(name))
 
-    def database_xyz(self, name: str) -> np.ndarray:
-        raise DatasetError(f"{self.model_dir}: a COLMAP model has no per-pixel 3D; the "
-                           "localizer triangulates its own features at the model's poses")
-
     def database_files(self, name: str) -> list[Path]:
         return [self.images_dir / name]
 

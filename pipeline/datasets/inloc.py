@@ -104,10 +104,11 @@ def query_camera_for(width: int, height: int) -> Camera:
 
 
 class InLoc(Dataset):
+    poses_from_files = True  # PnP on each XYZcut: a run is bound to the files
+    has_scans = True
     def __init__(self, root: str | Path) -> None:
         self.root = Path(root)
         self.name = "inloc"
-        self.poses_from_files = True  # PnP on each XYZcut: a run is bound to the files
         cutouts = self.root / "database" / "cutouts"
         queries = self.root / "query" / "iphone7"
         if not cutouts.is_dir() or not queries.is_dir():
