@@ -31,8 +31,16 @@ def _assert_same_views(data, source, renamed, names, is_db):
 
 @pytest.fixture(scope="module")
 def colmap_scene(tiny_dataset, tmp_path_factory):
+    """The tiny building as a COLMAP text model found in the wild (ETH3D-style): images.txt
+    holds the pose lines only, points3D.txt is empty; trustloc needs the poses alone."""
     root = tmp_path_factory.mktemp("colmap") / "scene"
-    return root, write_colmap(tiny_dataset, root)
+    renamed = write_colmap(tiny_dataset, root, binary=False)
+    model = root / "sparse" / "0"
+    lines = (model / "images.txt").read_text().splitlines()
+    (model / "images.txt").write_text("\n".join(line for line in lines
+                                                if len(line.split()) == 10) + "\n")
+    (model / "points3D.txt").write_text("")
+    return root, renamed
 
 
 @pytest.fixture(scope="module")
@@ -54,6 +62,7 @@ def test_colmap_model_poses_and_cameras_survive(tiny_dataset, tmp_path, binary):
 
 @pytest.mark.slow
 def test_colmap_scene_localizes_end_to_end(colmap_scene, tmp_path):
+    """Through the CLI, on pose lines alone (the binary reader: the loader tests above)."""
     root, _ = colmap_scene
     run = tmp_path / "run"
     assert cli(["-q", "localize", str(root), "--out", str(run)]) == 0
