@@ -132,6 +132,12 @@ def _sample_size(rconf: dict, num_images: int) -> int:
     return max(10, min(rconf["sample_per_image"], MAX_CODEBOOK_SAMPLES // max(num_images, 1)))
 
 
+def database_max_side(dataset: MapDataset, names: list[str]) -> int:
+    """The longer side of the largest database image, in pixels (queries far larger are
+    downscaled to it)."""
+    return max(max(c.width, c.height) for c in map(dataset.database_camera, names))
+
+
 def build_index(dataset: MapDataset, out: Path, conf: dict) -> None:
     """The VLAD codebook and the database's global descriptors, once per database; written
     to a temporary file and renamed, so retrieval.h5 is either complete or absent."""
@@ -159,6 +165,7 @@ def build_index(dataset: MapDataset, out: Path, conf: dict) -> None:
         for key, value in index.state().items():
             h5.create_dataset(f"index/{key}", data=value)
         h5.create_dataset("names", data=encode_names(names))
+        h5.attrs["max_side"] = database_max_side(dataset, names)
 
 
 class _Localizer:
@@ -175,8 +182,9 @@ class _Localizer:
         self.db_names = decode_names(self.retrieval["names"][()])
         self.sfm = (None if dataset.has_depth
                     else h5py.File(out / triangulation.TRIANGULATION, "r"))
-        self.max_side = max(max(c.width, c.height) for c in
-                            map(dataset.database_camera, self.db_names))
+        # recorded with the index (computed here for an index made before it was recorded)
+        self.max_side = int(self.retrieval.attrs.get("max_side", 0)
+                            or database_max_side(dataset, self.db_names))
         self._said_downscaled = False
 
     def fit_to_database(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
