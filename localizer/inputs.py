@@ -26,7 +26,7 @@ from tqdm import tqdm
 
 from .dataset import MapDataset
 from .errors import DataError
-from .jsonfile import write_json
+from .jsonfile import read_json_object, write_json
 
 logger = logging.getLogger("localizer")
 
@@ -124,11 +124,8 @@ def read_record(out: Path) -> dict | None:
     path = Path(out) / RECORD
     if not path.is_file():
         return None
-    try:
-        record = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
-        raise InputsChanged(f"{path}: unreadable ({err}); use a new output folder") from None
-    if (not isinstance(record, dict) or record.get("version") != RECORD_VERSION
+    record = read_json_object(path, "the run's inputs record", InputsChanged)
+    if (record.get("version") != RECORD_VERSION
             or not isinstance(record.get("database"), dict)
             or not isinstance(record.get("queries"), dict)):
         raise InputsChanged(f"{path}: not an inputs record of version {RECORD_VERSION}; "
