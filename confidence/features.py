@@ -4,16 +4,25 @@ from __future__ import annotations
 
 import numpy as np
 
+from .candidate_set import AGREEMENT, PNP, RIVAL, SET_FEATURES
 from .coverage import DEFAULT_FRACTION, coverage_scores
 
-FEATURES = ("inliers", "query_coverage", "db_coverage", "pv")
+PAPER_FEATURES = ("inliers", "query_coverage", "db_coverage")
+FEATURES = PAPER_FEATURES + SET_FEATURES + ("pv",)
 FEATURE_SETS: dict[str, tuple[str, ...]] = {
+    # the paper's (Sec. 4 and Table III)
     "inliers": ("inliers",),
     "inliers+db": ("inliers", "db_coverage"),
     "inliers+query": ("inliers", "query_coverage"),
     "query+db": ("query_coverage", "db_coverage"),
-    "full": ("inliers", "query_coverage", "db_coverage"),
-    "full+pv": ("inliers", "query_coverage", "db_coverage", "pv"),
+    "full": PAPER_FEATURES,
+    "full+pv": PAPER_FEATURES + ("pv",),
+    # beyond it: features that look across the query's candidates (`candidate_set`)
+    "full+rival": PAPER_FEATURES + RIVAL,
+    "full+agreement": PAPER_FEATURES + AGREEMENT,
+    "full+pnp": PAPER_FEATURES + PNP,
+    "all": PAPER_FEATURES + SET_FEATURES,
+    "all+pv": PAPER_FEATURES + SET_FEATURES + ("pv",),
 }
 
 

@@ -65,7 +65,34 @@ def _validate(path: Path, data: dict, model: ConfidenceModel) -> None:
             raise bad("gate_curve correct must be true/false values")
 
 
-class ConfidenceModel(ClassifierMixin, BaseEstimator):
+class TrainingRecord:
+    """What every confidence model keeps of its training (`training_`): counts, where it was
+    trained, and the training queries' final γ and correctness that γ0 is chosen from."""
+
+    def describe_training(self, **info):
+        """Record where the model was trained (run, split seed, ...), saved with it."""
+        check_is_fitted(self)
+        self.training_ = {**self.training_, **info}
+        return self
+
+    def set_gate_curve(self, gamma: np.ndarray, correct: np.ndarray):
+        """Remember the training queries' final γ and correctness, to pick γ0 later."""
+        return self.describe_training(gate_curve={
+            "gamma": np.asarray(gamma, float).tolist(),
+            "correct": np.asarray(correct, bool).tolist()})
+
+    def gate_for_precision(self, target: float) -> float:
+        """The smallest γ0 whose accepted training queries reach `target` precision."""
+        from .gate import gate_for_precision
+
+        curve = self.training_.get("gate_curve") if hasattr(self, "training_") else None
+        if not curve:
+            raise ModelFileError("this model has no gate curve; train it with `trustloc train`, "
+                                 "or give --gate")
+        return gate_for_precision(np.array(curve["gamma"]), np.array(curve["correct"]), target)
+
+
+class ConfidenceModel(TrainingRecord, ClassifierMixin, BaseEstimator):
     """Standardisation + logistic regression over named candidate features; a scikit-learn
     binary classifier (clone, get_params, GridSearchCV, CalibratedClassifierCV, GroupKFold).
 
@@ -135,28 +162,6 @@ class ConfidenceModel(ClassifierMixin, BaseEstimator):
                           "feature_mean": self.mean_.tolist(),
                           "feature_std": self.scale_.tolist()}
         return self
-
-    def describe_training(self, **info) -> ConfidenceModel:
-        """Record where the model was trained (run, split seed, ...), saved with it."""
-        check_is_fitted(self)
-        self.training_ = {**self.training_, **info}
-        return self
-
-    def set_gate_curve(self, gamma: np.ndarray, correct: np.ndarray) -> ConfidenceModel:
-        """Remember the training queries' final γ and correctness, to pick γ0 later."""
-        return self.describe_training(gate_curve={
-            "gamma": np.asarray(gamma, float).tolist(),
-            "correct": np.asarray(correct, bool).tolist()})
-
-    def gate_for_precision(self, target: float) -> float:
-        """The smallest γ0 whose accepted training queries reach `target` precision."""
-        from .gate import gate_for_precision
-
-        curve = self.training_.get("gate_curve") if hasattr(self, "training_") else None
-        if not curve:
-            raise ModelFileError("this model has no gate curve; train it with `trustloc train`, "
-                             "or give --gate")
-        return gate_for_precision(np.array(curve["gamma"]), np.array(curve["correct"]), target)
 
     def decision_function(self, X) -> np.ndarray:  # noqa: N803
         check_is_fitted(self)
@@ -229,3 +234,19 @@ class ConfidenceModel(ClassifierMixin, BaseEstimator):
             raise ModelFileError(f"{path}: the model uses features {list(model.features_)}, "
                                  f"not {list(features)}")
         return model
+
+
+def load_model(path: str | Path, features: tuple[str, ...] | None = None):
+    """A confidence model of either kind from its file: the paper's logistic model (JSON) or
+    the boosted one (skops, `confidence.boosted`), told apart by the file's content."""
+    path = Path(path)
+    try:
+        with path.open("rb") as handle:
+            head = handle.read(2)
+    except OSError as err:
+        raise ModelFileError(f"{path}: cannot read the model: {err}") from None
+    if head == b"PK":  # a zip archive: skops' format
+        from .boosted import BoostedConfidenceModel
+
+        return BoostedConfidenceModel.load(path, features)
+    return ConfidenceModel.load(path, features)

@@ -9,14 +9,16 @@ from dataclasses import dataclass, field
 import numpy as np
 from tqdm import tqdm
 
+from localizer.camera import Camera
 from localizer.candidate import Candidate
 from localizer.errors import DataError
 from localizer.pose import Pose, pose_error
 
+from .candidate_set import SET_FEATURES, query_set_features
 from .features import query_features
 
 MIN_CORRESPONDENCES = 3  # the paper drops pairs with fewer: trivially failed estimates
-FEATURE_COLUMNS = ("inliers", "query_coverage", "db_coverage")
+FEATURE_COLUMNS = ("inliers", "query_coverage", "db_coverage") + SET_FEATURES
 
 
 @dataclass
@@ -111,14 +113,15 @@ def best_per_query(table: CandidateTable, score: np.ndarray) -> np.ndarray:
 
 
 def build_table(candidates: Mapping[str, Sequence[Candidate]],
-                query_size: Callable[[str], tuple[int, int]],
+                query_camera: Callable[[str], Camera],
                 db_size: Callable[[str], tuple[int, int]],
                 pv: Mapping[str, Mapping[int, float]] | None = None,
                 truth: Mapping[str, Pose] | None = None,
                 unmapped: Collection[str] = ()) -> CandidateTable:
-    """One row per candidate with its features (inliers, the two coverage scores, PV where
-    given); with `truth` (every query's pose), its pose errors. Image sizes come from
-    `query_size(query)` and `db_size(database name)` as (width, height)."""
+    """One row per candidate with its features (inliers, the two coverage scores, the
+    candidate-set features of `candidate_set`, PV where given); with `truth` (every query's
+    pose), its pose errors. `query_camera(query)` gives the query's camera, `db_size(database
+    name)` a database image's (width, height)."""
     rows, inliers_query = [], []
     feats: dict[str, list[float]] = {k: [] for k in FEATURE_COLUMNS + (("pv",) if pv else ())}
     errors = []
@@ -126,8 +129,10 @@ def build_table(candidates: Mapping[str, Sequence[Candidate]],
         cands = candidates[query]
         if not cands:  # a failed query (its image could not be read): no rows
             continue
+        camera = query_camera(query)
         f = query_features([c.inliers_query for c in cands], [c.inliers_db for c in cands],
-                           query_size(query), [db_size(c.db_name) for c in cands])
+                           (camera.width, camera.height), [db_size(c.db_name) for c in cands])
+        f.update(query_set_features(cands, camera))
         if pv is not None:
             f["pv"] = np.array([float(pv[query].get(c.rank, 0.0)) for c in cands])
         for key in feats:

@@ -3,7 +3,8 @@
 Localize (with pose verification under --pv), train the confidence model at (1 m, 10°) on
 the training split, evaluate it on the held-out split, and optionally evaluate the same model
 unchanged on other datasets (generalization). Writes REPORT/report.md with the paper's numbers
-beside ours, REPORT/metrics.json (the keys the README lists) and the figures of `trustloc evaluate`.
+beside ours, REPORT/metrics.json (the keys the README lists), the figures of `trustloc
+evaluate` and the failure taxonomy of the most-inliers poses (REPORT/taxonomy/).
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ from pathlib import Path
 from localizer.atomic import atomic_write_text
 from localizer.jsonfile import write_json
 
-from . import evaluate, localize, train
+from . import evaluate, localize, taxonomy, train
 
 logger = logging.getLogger("pipeline")
 
@@ -39,6 +40,8 @@ def main(dataset: str | Path, out: str | Path, pv: bool = False, jobs: int = 1,
     train.main(run, model_path, features="full")
     metrics = evaluate.main(run, model_path, out / "eval")
     metrics["localization"] = loc
+    found = taxonomy.main(run, out / "taxonomy")
+    metrics["taxonomy"] = {k: v for k, v in found.items() if k != "failures"}
     metrics["timing_s_per_query"] = {**loc.get("timing_s_per_query", {}),
                                      **metrics.get("timing_s_per_query", {})}
     if generalize:
@@ -126,6 +129,8 @@ def report(m: dict, dataset) -> str:
                          f"{_pct(g['auc_best']['confidence'])} | "
                          f"{_pct(g['accuracy']['inliers'])} | "
                          f"{_pct(g['accuracy']['confidence'])} |")
+    if "taxonomy" in m:
+        lines += ["", *taxonomy.report(m["taxonomy"]).splitlines()]
     timing = m.get("timing_s_per_query", {})
     if timing:
         lines += ["", "## Time per query (the paper: PV 47 s, confidence milliseconds)", "",

@@ -46,7 +46,7 @@ def _parser(sub, name: str, summary: str, writes: str) -> argparse.ArgumentParse
 
 
 def _add_dataset(sub) -> None:
-    from .synthetic.generate import SIZES
+    from .synthetic.generate import GENERATOR_VERSION, GENERATOR_VERSIONS, SIZES
 
     p = sub.add_parser("dataset", help="make a dataset",
                        description="Make a dataset in trustloc's layout.")
@@ -58,6 +58,15 @@ def _add_dataset(sub) -> None:
     syn.add_argument("--size", default="default", choices=list(SIZES),
                      help="tiny (unit tests), small, default (the demo), large (the benchmark)")
     syn.add_argument("--seed", type=int, default=0, help="the building's random seed")
+    syn.add_argument("--generator-version", choices=GENERATOR_VERSIONS,
+                     default=GENERATOR_VERSION,
+                     help="1: floor 1 is a copy of floor 0 (exact twins; kept so that numbers "
+                          "measured on it can be re-measured); 2: each floor has its own plan, "
+                          "a share of rooms are one 'standard office' (same style and kit, "
+                          "arranged anew), every room's walls differ (door, window over a "
+                          "radiator, whiteboard, accent wall); both keep the repeated ceiling "
+                          "grid and posters, textureless walls, query-time lighting, moved "
+                          "furniture, people and the unmapped wing")
     syn.add_argument("--overwrite", action="store_true", help="replace a non-empty OUT")
     syn.add_argument("--gl", choices=["osmesa", "egl"], default=None,
                      help="offscreen GL platform (default: osmesa, or $TRUSTLOC_GL)")
@@ -129,6 +138,10 @@ def _add_confidence(sub) -> None:
                    metavar=("T_M", "R_DEG"), help="correct at T_M metres and R_DEG degrees")
     p.add_argument("--split-seed", type=int, default=0,
                    help="seed of the train/test split of the run's queries")
+    p.add_argument("--kind", default="logistic", choices=["logistic", "boosted"],
+                   help="logistic: the paper's model (OUT .json); boosted: gradient-boosted "
+                        "trees with isotonic calibration on grouped folds (OUT .skops, "
+                        "skops' secure format)")
     p = _parser(sub, "evaluate", "confidence against the inlier count on a run",
                 "EVAL/metrics.json (PR-AUC, AP, ablation, accuracy, calibration, gate) and "
                 "PNG figures.")
@@ -144,6 +157,11 @@ def _add_confidence(sub) -> None:
                    help="the gate's target precision, in (0, 1]")
     p.add_argument("--overwrite", action="store_true",
                    help="write into OUT even if it is the run or holds other files")
+    p.add_argument("--cv", type=int, default=None, metavar="K",
+                   help="also cross-validate the model's features and kind: grouped K-fold "
+                        "over the run's queries, every query tested once by a model that "
+                        "never saw it, with 95%% bootstrap intervals and the paired "
+                        "difference to the inlier count (metrics.json: cross_validation)")
 
 
 def _add_benchmark(sub) -> None:
@@ -180,7 +198,7 @@ def _run(args) -> None:
         from .synthetic import generate
 
         generate.main(args.out, size=args.size, seed=args.seed, overwrite=args.overwrite,
-                      platform=args.gl)
+                      platform=args.gl, version=args.generator_version)
     elif args.command == "localize":
         from . import localize
 
@@ -198,13 +216,13 @@ def _run(args) -> None:
         from . import train
 
         train.main(args.run, args.out, features=args.features,
-                   threshold=tuple(args.threshold), split_seed=args.split_seed)
+                   threshold=tuple(args.threshold), split_seed=args.split_seed, kind=args.kind)
     elif args.command == "evaluate":
         from . import evaluate
 
         evaluate.main(args.run, args.model, args.out, split=args.split,
                     threshold=args.threshold, target_precision=args.target_precision,
-                    overwrite=args.overwrite)
+                    overwrite=args.overwrite, cv=args.cv)
     elif args.command == "benchmark":
         from . import benchmark
 

@@ -15,7 +15,7 @@ import numpy as np
 from confidence import metrics as cm
 from confidence.features import FEATURE_SETS
 from confidence.gate import check_target_precision, gate_for_precision
-from confidence.model import ConfidenceModel
+from confidence.model import ConfidenceModel, load_model
 from confidence.table import CandidateTable, extended, gamma_of, held_out_queries, rerank
 from localizer.errors import DataError
 from localizer.jsonfile import write_json
@@ -187,16 +187,31 @@ def _sections(s: _Split, model: ConfidenceModel, split: str, target_precision: f
     return result
 
 
+def _cross_validation(full: CandidateTable, model, threshold, k: int) -> dict:
+    """Grouped K-fold over the run's queries with the model's features and kind (each query
+    tested once, by a model fitted without it), the inlier count beside it, with bootstrap
+    intervals and paired differences; the gate's γ0 from each fold's training queries."""
+    from confidence.boosted import BoostedConfidenceModel
+    from confidence.compare import cross_validate
+
+    kind = "boosted" if isinstance(model, BoostedConfidenceModel) else "logistic"
+    name = "+".join(model.features_)
+    result = cross_validate(full, threshold, k, {name: (model.features_, kind)})
+    result["model"] = {"features": list(model.features_), "kind": kind}
+    return result
+
+
 def main(run: str | Path, model_path: str | Path, out: str | Path, split: str = "test",
          threshold: tuple[float, float] | None = None, target_precision: float = 0.95,
-         plots: bool = True, overwrite: bool = False) -> dict:
-    """Evaluate `model_path` on the run; writes OUT/metrics.json (and the figures)."""
+         plots: bool = True, overwrite: bool = False, cv: int | None = None) -> dict:
+    """Evaluate `model_path` on the run; writes OUT/metrics.json (and the figures). With
+    `cv`, also a grouped `cv`-fold cross-validation of the model's configuration."""
     if split not in ("test", "all"):
         raise ValueError(f"--split must be 'test' or 'all', not {split!r}")
     check_target_precision(target_precision)
     run, out = Path(run), Path(out)
     check_output(out, run, overwrite)
-    model = ConfidenceModel.load(model_path)
+    model = load_model(model_path)
     _warn_if_trained_elsewhere(model, run, split)
     dataset, _ = open_run(run)
     queries = dataset.query_names()
@@ -212,6 +227,8 @@ def main(run: str | Path, model_path: str | Path, out: str | Path, split: str = 
     rel = cm.reliability(s.scores()["confidence"], s.labels)
     result = _sections(s, model, split, target_precision, rel)
     result["timing_s_per_query"] = {"confidence": confidence_s}
+    if cv is not None:
+        result["cross_validation"] = _cross_validation(full, model, s.threshold, cv)
     out.mkdir(parents=True, exist_ok=True)
     write_json(out / "metrics.json", result)
     if plots:

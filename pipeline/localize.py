@@ -16,7 +16,7 @@ from pathlib import Path
 import h5py
 
 from confidence.gate import check_gate, check_target_precision, resolve_gate
-from confidence.model import ConfidenceModel
+from confidence.model import load_model
 from confidence.stage import FinalPose, final_poses
 from localizer import localize as localizer_stage
 from localizer.atomic import atomic_write_text
@@ -50,7 +50,7 @@ def _check_arguments(conf, model, pv, gate, target_precision):
         raise ValueError("--gate and --target-precision need --model")
     if model is None:
         return None, None
-    loaded = ConfidenceModel.load(model)
+    loaded = load_model(model)
     if "pv" in loaded.features_ and not pv:
         raise ValueError(f"{model}: the model uses the PV score; run with --pv")
     return loaded, resolve_gate(loaded, gate, target_precision)

@@ -20,22 +20,25 @@ class RunError(DatasetError):
     """A run folder that is missing files or was made from another dataset."""
 
 
-def open_run(run: str | Path) -> tuple[Dataset, dict]:
+def open_run(run: str | Path, dataset: str | Path | None = None) -> tuple[Dataset, dict]:
+    """A finished run's dataset (the one it recorded, or `dataset`: the same inputs moved
+    elsewhere; either way checked against the run's record of its inputs) and its record."""
     run = Path(run)
     info_path = run / RUN_INFO
     if not info_path.is_file():
         raise RunError(f"{info_path}: missing; {run} is not a finished `trustloc localize` run")
     info = read_json_object(info_path, "a run's record", RunError)
-    dataset_path = field(info, "dataset", str, info_path, RunError)
+    dataset_path = field(info, "dataset", str, info_path, RunError) if dataset is None \
+        else str(dataset)
     fmt = field(info, "format", (str, type(None)), info_path, RunError, None)
     queries = field(info, "queries", (str, type(None)), info_path, RunError, None)
     field(info, "pv", bool, info_path, RunError, False)
     excluded = field(info, "exclude_database", list, info_path, RunError, [])
-    dataset = open_dataset(dataset_path, fmt, queries or None, excluded)
+    data = open_dataset(dataset_path, fmt, queries or None, excluded)
     if not (run / CANDIDATES).is_file():
         raise RunError(f"{run / CANDIDATES}: missing; run `trustloc localize` first")
-    check_inputs(dataset, run, dataset.query_names())
-    return dataset, info
+    check_inputs(data, run, data.query_names())
+    return data, info
 
 
 def read_run_candidates(run: str | Path, queries: list[str]) -> dict[str, list[Candidate]]:
@@ -73,7 +76,7 @@ def candidate_table(dataset: Dataset, candidates: dict[str, list[Candidate]],
         return camera.width, camera.height
 
     truth = {q: p for q in candidates if (p := dataset.query_pose(q)) is not None}
-    return build_table(candidates, lambda q: size(dataset.query_camera(q)),
+    return build_table(candidates, dataset.query_camera,
                        lambda name: size(dataset.database_camera(name)), pv=pv,
                        truth=truth if len(truth) == len(candidates) else None,
                        unmapped=dataset.unmapped_queries)

@@ -210,3 +210,107 @@ def test_loader_reports_bad_files(tiny_building, tmp_path):
         handle.write("extra.jpg PINHOLE 320 two 1 1 1 1\n")
     with pytest.raises(DatasetError, match=r"cameras.txt:\d+: not a number"):
         load_dataset(broken)
+
+
+# -- generator versions ---------------------------------------------------------------------
+
+# sha256 of version 1's text files for tiny seed 7, as the generator wrote them before version
+# 2 existed: version 1 must stay byte for byte what every number measured on it was made from
+V1_TINY_SEED7 = {
+    "database/cameras.txt": "c52bdbdc5628dd96acb4c008f86b7db0340022054ae282bb5749b521711bf8aa",
+    "database/poses.txt": "36e4f1732c1a1ececed2ab08d2a5727e414fdc9a0d307416b06ff184cd0c5370",
+    "dataset.json": "135b167bb7b268c9785f1f498eeebeb45796944f01d3ede36ecc5c8977c9aeb0",
+    "model/building.json": "3f01ffcac32daa06222c9d4c11cd863c4347f004b63eec6d415393023deba7f0",
+    "queries/poses_gt.txt": "9d08097c6934add856f214372fca74cd9dc83adaf8ab30b024e476ad0d834167",
+    "queries/queries_with_intrinsics.txt":
+        "a161ff75f63935167759c5c6a989f69656e3bb6d4011124d6aa4fc0f1faf5f05",
+}
+
+
+def test_version_1_is_what_it_always_was(tmp_path, tiny_building):
+    out = generate.main(tmp_path / "v1", size="tiny", seed=7, version="1")
+    for name, digest in V1_TINY_SEED7.items():
+        assert hashlib.sha256((out / name).read_bytes()).hexdigest() == digest, name
+    assert json.loads((out / "dataset.json").read_text())["generator_version"] == "1"
+    assert json.loads((tiny_building / "dataset.json").read_text())["generator_version"] == "2"
+    with pytest.raises(ValueError, match="valid versions: 1, 2"):
+        generate.main(tmp_path / "v3", size="tiny", version="3")
+
+
+def _plan(version: str, seed: int = 4):
+    """A default-size plan; seed 4 has standard offices on both floors (each room is one
+    with probability 0.4, so some seeds have them on one floor only)."""
+    from pipeline.synthetic.plan import PlanSettings, PlanSettingsV2, make_plan, make_plan_v2
+
+    if version == "1":
+        return make_plan(seed, PlanSettings(rooms_per_side=3))
+    return make_plan_v2(seed, PlanSettingsV2(rooms_per_side=3))
+
+
+def _floor_plan(building, doors, floor: int) -> set:
+    """A floor's rooms (rectangles) and doors (spans), rounded to centimetres."""
+    rooms = {(s.kind, round(s.x0, 2), round(s.x1, 2), round(s.y0, 2), round(s.y1, 2))
+             for s in building.spaces if s.floor == floor and s.mapped}
+    mapped = {s.name for s in building.spaces if s.mapped}
+    spans = {(d["axis"], round(d["s0"], 2), round(d["a"], 2)) for d in doors
+             if d["floor"] == floor and set(d["spaces"]) <= mapped}
+    return rooms | spans
+
+
+def test_version_2_floors_have_their_own_plans():
+    v1, v1_doors = _plan("1")
+    assert _floor_plan(v1, v1_doors, 0) == _floor_plan(v1, v1_doors, 1)  # the twins of v1
+    v2, doors = _plan("2")
+    plan0, plan1 = _floor_plan(v2, doors, 0), _floor_plan(v2, doors, 1)
+    rooms = [s for s in v2.spaces if s.kind == "room" and s.mapped]
+    assert {s.floor for s in rooms} == {0, 1} and len(rooms) == 12
+    # no room of floor 1 has the footprint of a room of floor 0, and no door is in the same place
+    assert len(plan0 & plan1) <= 1  # at most the corridor, which starts at x = 0 on both floors
+    furniture = {f: {(b.kind, round(b.center[0], 1), round(b.center[1], 1))
+                     for b in v2.map_furniture if v2.space(b.space).floor == f} for f in (0, 1)}
+    assert not furniture[0] & furniture[1]
+    # similar, not identical: the standard offices (one carpet, one wall style, one furniture
+    # kit) are on both floors, each with the kit arranged its own way
+    by_carpet: dict[str, list] = {}
+    for room in rooms:
+        by_carpet.setdefault(room.floor_texture, []).append(room)
+    standard = max(by_carpet.values(), key=len)
+    assert {s.floor for s in standard} == {0, 1}
+    assert len({(s.wall_style, s.wall_color) for s in standard}) == 1
+
+    def kit(room):
+        boxes = [b for b in v2.map_furniture if b.space == room.name]
+        return (sorted((b.kind, b.texture) for b in boxes),
+                sorted((b.kind, round(b.center[0] - room.x0, 1), round(b.center[1] - room.y0, 1))
+                       for b in boxes))
+
+    kits = [kit(s) for s in standard]
+    assert all(k[0] == kits[0][0] for k in kits)
+    assert len({tuple(k[1]) for k in kits}) == len(kits)
+
+
+def _wall_signature(building, space, side: str) -> tuple:
+    """What a wall shows: its texture, its openings, and what hangs on it."""
+    on_wall = sorted(p.texture for p in building.posters if p.space == space.name
+                     and p.name.rsplit("_", 1)[-1].startswith(side))
+    return (space.side_textures.get(side, space.wall_texture),
+            bool(space.openings.get(side)), tuple(on_wall))
+
+
+def test_version_2_rooms_look_different_from_each_side():
+    building, _ = _plan("2")
+    rooms = [s for s in building.spaces if s.kind == "room"]
+    for room in rooms:
+        signatures = [_wall_signature(building, room, side) for side in ("x0", "x1", "y0", "y1")]
+        assert len(set(signatures)) == 4, room.name
+        kinds = {p.name.split("_")[-2] for p in building.posters if p.space == room.name}
+        assert {"window", "radiator"} <= kinds, room.name
+    # the windows show each their own view; radiators are one object repeated
+    windows = [p.texture for p in building.posters if "_window_" in p.name]
+    assert len(set(windows)) == len(windows) == len(rooms)
+    assert {p.texture for p in building.posters if "_radiator_" in p.name} == {"radiator"}
+    # version 1's rooms: every side that has no door looks the same
+    v1, _ = _plan("1")
+    same = sum(len({_wall_signature(v1, r, s)[:2] for s in ("x0", "x1", "y0", "y1")}) <= 2
+               for r in v1.spaces if r.kind == "room")
+    assert same == sum(r.kind == "room" for r in v1.spaces)

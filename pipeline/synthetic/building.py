@@ -7,6 +7,7 @@ merged into one mesh, so the model is a few dozen meshes.
 
 from __future__ import annotations
 
+import io
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
@@ -24,7 +25,9 @@ CORRIDOR_HALF_WIDTH = 1.2
 
 @dataclass
 class Space:
-    """A rectangular room or corridor; `openings` maps a side (x0, x1, y0, y1) to door spans."""
+    """A rectangular room or corridor; `openings` maps a side (x0, x1, y0, y1) to door spans;
+    `side_styles` gives a side its own wall style and colour (generator version 2's accent
+    walls), `side_textures` the texture it gets."""
 
     name: str
     floor: int
@@ -39,6 +42,9 @@ class Space:
     openings: dict[str, list[tuple[float, float, float]]] = field(default_factory=dict)
     wall_texture: str = ""
     floor_texture: str = ""
+    side_styles: dict[str, tuple[str, tuple[float, float, float]]] = field(default_factory=dict)
+    side_textures: dict[str, str] = field(default_factory=dict)
+    wall_phase: dict[str, float] = field(default_factory=dict)  # metres added to a side's u
 
     @property
     def z0(self) -> float:
@@ -93,19 +99,29 @@ class Building:
     query_furniture: list[Box]
     posters: list[Poster]
     textures: dict[str, np.ndarray]
+    # textures as JPEG (version 2: four walls a room make PNG textures slow and large)
+    jpeg_textures: bool = False
 
     def space(self, name: str) -> Space:
         return next(s for s in self.spaces if s.name == name)
 
     def summary(self) -> dict:
         return {
-            "spaces": [
-                {k: v for k, v in asdict(s).items() if k != "openings"} for s in self.spaces
-            ],
+            "spaces": [_space_summary(s) for s in self.spaces],
             "map_furniture": [asdict(b) for b in self.map_furniture],
             "query_furniture": [asdict(b) for b in self.query_furniture],
             "posters": [asdict(p) for p in self.posters],
         }
+
+
+def _space_summary(space: Space) -> dict:
+    """A space as building.json lists it: no openings (the doors say them), and the side
+    walls only where a side has its own (so version 1's file is what it always was)."""
+    out = {k: v for k, v in asdict(space).items() if k != "openings"}
+    for key in ("side_styles", "side_textures", "wall_phase"):
+        if not out[key]:
+            del out[key]
+    return out
 
 
 # ---------------------------------------------------------------------------------------------
@@ -126,7 +142,10 @@ class MeshBuilder:
             corners, uvs = corners[::-1], uvs[::-1]
         self._quads.setdefault(key, []).append((corners, uvs))
 
-    def meshes(self, images: dict[str, np.ndarray]) -> list[trimesh.Trimesh]:
+    def meshes(self, images: dict[str, np.ndarray], jpeg: bool = False) -> list[trimesh.Trimesh]:
+        """A mesh per texture. With `jpeg`, each texture is what JPEG at quality 75 decodes
+        to, so that the renders made here and the exported model (which trimesh writes as
+        JPEG at that quality) show the same pixels."""
         out = []
         for key in sorted(self._quads):
             quads = self._quads[key]
@@ -135,7 +154,7 @@ class MeshBuilder:
             base = np.arange(len(quads))[:, None] * 4
             faces = np.concatenate([base + [0, 1, 2], base + [0, 2, 3]], axis=1).reshape(-1, 3)
             material = trimesh.visual.material.PBRMaterial(
-                name=key, baseColorTexture=Image.fromarray(images[key]),
+                name=key, baseColorTexture=_texture_image(images[key], jpeg),
                 metallicFactor=0.0, roughnessFactor=1.0, doubleSided=True,
             )
             visual = trimesh.visual.TextureVisuals(uv=uv, material=material)
@@ -143,6 +162,15 @@ class MeshBuilder:
             mesh.metadata["name"] = key
             out.append(mesh)
         return out
+
+
+def _texture_image(pixels: np.ndarray, jpeg: bool) -> Image.Image:
+    image = Image.fromarray(pixels)
+    if not jpeg:
+        return image
+    buffer = io.BytesIO()
+    image.save(buffer, format="JPEG", quality=75)
+    return Image.open(io.BytesIO(buffer.getvalue()))
 
 
 def _wall_quads(mb: MeshBuilder, key: str, space: Space, side: str, tile_w: float) -> None:
@@ -163,12 +191,15 @@ def _wall_quads(mb: MeshBuilder, key: str, space: Space, side: str, tile_w: floa
         def point(s, z):
             return (fixed, s, z)
 
+    phase = space.wall_phase.get(side, 0.0)
+
     def piece(s0, s1, za, zb):
         if s1 - s0 < 1e-6 or zb - za < 1e-6:
             return
         corners = [point(s0, za), point(s1, za), point(s1, zb), point(s0, zb)]
         va, vb = (za - z0) / CEILING_HEIGHT, (zb - z0) / CEILING_HEIGHT
-        uvs = [(s0 / tile_w, va), (s1 / tile_w, va), (s1 / tile_w, vb), (s0 / tile_w, vb)]
+        u0, u1 = (s0 + phase) / tile_w, (s1 + phase) / tile_w
+        uvs = [(u0, va), (u1, va), (u1, vb), (u0, vb)]
         mb.quad(key, corners, uvs, normal)
 
     cursor = lo
@@ -231,10 +262,11 @@ def _poster_quad(mb: MeshBuilder, poster: Poster) -> None:
 def structure_builder(building: Building, doors: list[dict]) -> MeshBuilder:
     mb = MeshBuilder()
     for space in building.spaces:
-        wall_key, floor_key = space.wall_texture, space.floor_texture
-        tile_w = building.textures[wall_key].shape[1] / tex.PX_PER_M
         for side in ("x0", "x1", "y0", "y1"):
+            wall_key = space.side_textures.get(side, space.wall_texture)
+            tile_w = building.textures[wall_key].shape[1] / tex.PX_PER_M
             _wall_quads(mb, wall_key, space, side, tile_w)
+        floor_key = space.floor_texture
         period = building.textures[floor_key].shape[1] / tex.PX_PER_M
         _horizontal(mb, floor_key, space.x0, space.x1, space.y0, space.y1, space.z0, True, period)
         _horizontal(mb, "ceiling", space.x0, space.x1, space.y0, space.y1,
@@ -250,4 +282,4 @@ def furniture_meshes(building: Building, boxes: list[Box]) -> list[trimesh.Trime
     mb = MeshBuilder()
     for box in boxes:
         _box_quads(mb, box)
-    return mb.meshes(building.textures)
+    return mb.meshes(building.textures, building.jpeg_textures)

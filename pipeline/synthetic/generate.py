@@ -1,7 +1,9 @@
 """`trustloc dataset synthetic OUT --size S --seed N`: render the synthetic building to disk.
 
 The layout written here is trustloc's own dataset layout (see `pipeline.datasets.layout`).
-Everything is drawn from `seed`: the same seed and size give the same bytes.
+Everything is drawn from `seed`: the same seed, size and generator version give the same
+bytes. Version 1 (floor 1 a copy of floor 0) stays reproducible for the numbers measured on
+it; version 2, the default, gives each floor its own plan (see `plan.make_plan_v2`).
 """
 
 from __future__ import annotations
@@ -26,11 +28,12 @@ from verification.render import Lighting, Renderer
 
 from ..datasets import layout
 from .building import Building, Space, furniture_meshes, structure_builder
-from .plan import PlanSettings, make_plan
+from .plan import PlanSettings, PlanSettingsV2, make_plan, make_plan_v2
 
 logger = logging.getLogger("pipeline")
 
-GENERATOR_VERSION = "1"
+GENERATOR_VERSIONS = ("1", "2")
+GENERATOR_VERSION = "2"  # the default; frozen once calibrated (see the README)
 
 
 @dataclass(frozen=True)
@@ -187,15 +190,20 @@ def _prepare_output(out: Path, overwrite: bool) -> Path:
 
 
 def main(out: str | Path, size: str = "default", seed: int = 0, overwrite: bool = False,
-         platform: str | None = None) -> Path:
-    """Render the synthetic building `size` from `seed` into `out`; returns `out`."""
+         platform: str | None = None, version: str = GENERATOR_VERSION) -> Path:
+    """Render the synthetic building `size` from `seed` into `out` with generator `version`;
+    returns `out`."""
     if size not in SIZES:
         raise ValueError(f"unknown size {size!r}; valid sizes: {', '.join(SIZES)}")
+    version = str(version)
+    if version not in GENERATOR_VERSIONS:
+        raise ValueError(f"unknown generator version {version!r}; valid versions: "
+                         f"{', '.join(GENERATOR_VERSIONS)}")
     preset = SIZES[size]
     out = Path(out)
     tmp = _prepare_output(out, overwrite)
     try:
-        _generate(tmp, size, preset, seed, platform)
+        _generate(tmp, size, preset, seed, platform, version)
         if out.exists():
             shutil.rmtree(out)
         tmp.rename(out)
@@ -206,11 +214,17 @@ def main(out: str | Path, size: str = "default", seed: int = 0, overwrite: bool 
     return out
 
 
-def _generate(root: Path, size: str, preset: SizePreset, seed: int, platform: str | None) -> None:
+def _generate(root: Path, size: str, preset: SizePreset, seed: int, platform: str | None,
+              version: str) -> None:
     rng = np.random.default_rng(seed)
-    settings = PlanSettings(rooms_per_side=preset.rooms_per_side)
-    building, doors = make_plan(int(rng.integers(2**31)), settings)
-    structure = structure_builder(building, doors).meshes(building.textures)
+    if version == "1":
+        settings = PlanSettings(rooms_per_side=preset.rooms_per_side)
+        building, doors = make_plan(int(rng.integers(2**31)), settings)
+    else:
+        settings = PlanSettingsV2(rooms_per_side=preset.rooms_per_side)
+        building, doors = make_plan_v2(int(rng.integers(2**31)), settings)
+    structure = structure_builder(building, doors).meshes(building.textures,
+                                                          building.jpeg_textures)
     map_furniture = furniture_meshes(building, building.map_furniture)
     query_furniture = furniture_meshes(building, building.query_furniture)
 
@@ -259,7 +273,7 @@ def _generate(root: Path, size: str, preset: SizePreset, seed: int, platform: st
         json.dumps(building.summary(), indent=1, sort_keys=True), encoding="utf-8")
     info = {
         "format": layout.FORMAT, "layout_version": layout.LAYOUT_VERSION,
-        "generator": "trustloc.synthetic", "generator_version": GENERATOR_VERSION,
+        "generator": "trustloc.synthetic", "generator_version": version,
         "seed": seed, "size": size, "preset": asdict(preset), "plan": asdict(settings),
         "num_database": len(db_poses), "num_queries": len(query_poses),
         "unmapped_queries": sorted(n for n, m in query_meta.items() if not m["mapped"]),

@@ -56,6 +56,16 @@ def _rng_color(rng: np.random.Generator, lo: float = 120, hi: float = 240) -> tu
     return tuple(float(c) for c in rng.uniform(lo, hi, size=3))
 
 
+def _on_wall(space: Space, side: str, s: float, z: float, offset: float = 0.01):
+    """Centre and inward normal of a flat thing on a wall of `space`, at position `s` along
+    the wall and height `z`, `offset` in front of it."""
+    if side in ("y0", "y1"):
+        y = space.y0 + offset if side == "y0" else space.y1 - offset
+        return (s, y, z), (0.0, 1.0 if side == "y0" else -1.0, 0.0)
+    x = space.x0 + offset if side == "x0" else space.x1 - offset
+    return (x, s, z), (1.0 if side == "x0" else -1.0, 0.0, 0.0)
+
+
 def _partition(rng: np.random.Generator, n: int, lo: float, hi: float) -> list[float]:
     return [float(rng.uniform(lo, hi)) for _ in range(n)]
 
@@ -72,19 +82,26 @@ class _PlanMaker:
         self.poster_widths: dict[str, float] = {}
 
     # -- rooms and corridors ------------------------------------------------------------------
-    def floor0_layout(self) -> None:
+    def floor_layout(self, floor: int, wing: bool) -> None:
+        """A corridor with rooms of drawn widths and depths on both sides, and on floor 0
+        the unmapped wing beyond the corridor's far end."""
         s, rng = self.s, self.rng
         widths = {side: _partition(rng, s.rooms_per_side, *s.room_width) for side in ("n", "s")}
         depths = {side: _partition(rng, s.rooms_per_side, *s.room_depth) for side in ("n", "s")}
         length = max(sum(w) + WALL_GAP * (len(w) - 1) for w in widths.values())
-        corridor = self.add_space("F0_corridor", 0, "corridor", 0.0, length,
+        corridor = self.add_space(f"F{floor}_corridor", floor, "corridor", 0.0, length,
                                   -CORRIDOR_HALF_WIDTH, CORRIDOR_HALF_WIDTH, True)
         for side in ("n", "s"):
             x = 0.0
             for k, (w, d) in enumerate(zip(widths[side], depths[side], strict=True)):
-                self.add_side_room(f"F0_room_{side}{k}", 0, corridor, side, x, x + w, d, True)
+                self.add_side_room(f"F{floor}_room_{side}{k}", floor, corridor, side, x, x + w,
+                                   d, True)
                 x += w + WALL_GAP
-        # the unmapped wing beyond the corridor's far end
+        if wing:
+            self.add_wing(corridor, length)
+
+    def add_wing(self, corridor: Space, length: float) -> None:
+        s, rng = self.s, self.rng
         wx0 = length + WALL_GAP
         wing = self.add_space("F0_wing_corridor", 0, "corridor", wx0, wx0 + s.wing_length,
                               -CORRIDOR_HALF_WIDTH, CORRIDOR_HALF_WIDTH, False)
@@ -139,7 +156,10 @@ class _PlanMaker:
             self.place_box(space, f"{space.name}_{kind}{k}", kind, self.boxes)
 
     def place_box(self, space: Space, name: str, kind: str, boxes: list[Box],
-                  size=None, texture_kind=None, against_wall=None) -> Box | None:
+                  size=None, texture_kind=None, against_wall=None,
+                  texture: str | None = None) -> Box | None:
+        """Place a box at random where it blocks no door and keeps clear of the others;
+        `texture` fixes its texture (else one of its kind's three, drawn)."""
         rng = self.rng
         if size is None:
             size, texture_kind, against_wall = FURNITURE[kind]
@@ -164,8 +184,8 @@ class _PlanMaker:
                     sx, sy = sy, sx
                 x = float(rng.uniform(space.x0 + sx / 2 + 0.6, space.x1 - sx / 2 - 0.6))
                 y = float(rng.uniform(space.y0 + sy / 2 + 0.6, space.y1 - sy / 2 - 0.6))
-            texture = f"furniture_{texture_kind}_{int(rng.integers(3))}"
-            box = Box(name, space.name, kind, texture, (x, y, space.z0), (sx, sy, sz))
+            drawn = f"furniture_{texture_kind}_{int(rng.integers(3))}"
+            box = Box(name, space.name, kind, texture or drawn, (x, y, space.z0), (sx, sy, sz))
             if self.blocks_door(space, box) or any(box.overlaps(o, 0.4) for o in boxes
                                                    if o.space == space.name):
                 continue
@@ -191,7 +211,7 @@ class _PlanMaker:
         for side in ("x0", "x1", "y0", "y1"):
             horizontal = side in ("y0", "y1")
             lo, hi = (space.x0, space.x1) if horizontal else (space.y0, space.y1)
-            blocked = [(s0 - 0.3, s1 + 0.3) for s0, s1, _ in space.openings.get(side, [])]
+            blocked = self.blocked_spans(space, side)
             slot = 3.0 if space.kind == "room" else 4.0
             for k in range(int((hi - lo) // slot)):
                 if rng.random() > 0.7:
@@ -205,15 +225,13 @@ class _PlanMaker:
                 img = self.textures[key]
                 height = width * img.shape[0] / img.shape[1]
                 z = space.z0 + float(rng.uniform(1.3, 1.8))
-                offset = 0.01
-                if horizontal:
-                    y = space.y0 + offset if side == "y0" else space.y1 - offset
-                    center, normal = (s, y, z), (0.0, 1.0 if side == "y0" else -1.0, 0.0)
-                else:
-                    x = space.x0 + offset if side == "x0" else space.x1 - offset
-                    center, normal = (x, s, z), (1.0 if side == "x0" else -1.0, 0.0, 0.0)
+                center, normal = _on_wall(space, side, s, z)
                 self.posters.append(Poster(f"{space.name}_poster_{side}{k}", space.name, key,
                                            center, normal, width, height))
+
+    def blocked_spans(self, space: Space, side: str) -> list[tuple[float, float]]:
+        """Spans of a wall where no poster may hang: its doors, with a margin."""
+        return [(s0 - 0.3, s1 + 0.3) for s0, s1, _ in space.openings.get(side, [])]
 
     def poster_texture(self, repeated: list[str]) -> str:
         if self.rng.random() < self.s.repeated_poster_share:
@@ -314,29 +332,52 @@ class _PlanMaker:
                                                (100.0, 110.0, 80.0), (130.0, 130.0, 140.0))]
         walls: dict[tuple, str] = {}
         carpets: dict[str, str] = {}
+        def texture_of(style: str, color: tuple, instance: str | None) -> str:
+            key = (style, color, instance)
+            if key not in walls:
+                walls[key] = f"wall_{style}_{len(walls)}"
+                self.textures[walls[key]] = tex.wall(style, self.rng, np.array(color),
+                                                     self.plain_width_m)
+            return walls[key]
+
         for space in self.spaces:
-            style = (space.wall_style, space.wall_color)
-            if style not in walls:
-                walls[style] = f"wall_{space.wall_style}_{len(walls)}"
-                self.textures[walls[style]] = tex.wall(space.wall_style, self.rng,
-                                                       np.array(space.wall_color))
-            space.wall_texture = walls[style]
+            self.wall_styles(space)
+            space.wall_texture = texture_of(space.wall_style, space.wall_color,
+                                            self.wall_instance(space))
+            for side, (style, color) in sorted(space.side_styles.items()):
+                space.side_textures[side] = texture_of(style, tuple(color),
+                                                       self.wall_instance(space, side))
             if space.kind == "corridor":
                 space.floor_texture = "floor_corridor"
                 continue
-            base = space.name.split("_", 1)[1]
+            base = self.carpet_key(space)
             if base not in carpets:
                 carpets[base] = f"carpet_{len(carpets)}"
                 color = carpet_colors[int(self.rng.integers(len(carpet_colors)))]
                 self.textures[carpets[base]] = tex.carpet(self.rng, color)
             space.floor_texture = carpets[base]
 
+    def carpet_key(self, space: Space) -> str:
+        """Rooms with one key share a carpet: here the same room on both floors."""
+        return space.name.split("_", 1)[1]
+
+    plain_width_m = 2.0  # painted walls repeat their pixels every 2 m
+
+    def wall_instance(self, space: Space, side: str | None = None) -> str | None:
+        """Walls with one style, colour and instance share one texture: here every wall
+        of one style and colour."""
+        return None
+
+    def wall_styles(self, space: Space) -> None:
+        """Sides with a style of their own (`Space.side_styles`): here none."""
+
 
 def make_plan(seed: int, settings: PlanSettings) -> tuple[Building, list[dict]]:
+    """Generator version 1: floor 1 is a copy of floor 0 (exact twins across the floors)."""
     maker = _PlanMaker(seed, settings)
     repeated = [f"poster_repeated_{i}" for i in range(settings.num_repeated_posters)]
     maker.make_textures(repeated)
-    maker.floor0_layout()
+    maker.floor_layout(0, wing=True)
     for space in list(maker.spaces):
         maker.furnish(space)
         maker.hang_posters(space, repeated)
@@ -344,4 +385,144 @@ def make_plan(seed: int, settings: PlanSettings) -> tuple[Building, list[dict]]:
     maker.space_textures()
     query_boxes = maker.query_changes()
     building = Building(maker.spaces, maker.boxes, query_boxes, maker.posters, maker.textures)
+    return building, maker.doors
+
+
+# -- generator version 2 ----------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class PlanSettingsV2(PlanSettings):
+    """Version 2: each floor has its own plan; rooms draw their walls from a small building
+    palette, a share of them are the "standard office" (one style, one furniture kit,
+    arranged anew in each), and every room's four walls differ (door, window over a
+    radiator, whiteboard, accent wall)."""
+
+    repeated_poster_share: float = 0.2
+    palette_size: int = 4
+    standard_office_share: float = 0.4
+    whiteboard_share: float = 0.8
+
+
+STANDARD_KIT = (("desk", "furniture_wood_0"), ("desk", "furniture_wood_0"),
+                ("cabinet", "furniture_cabinet_0"), ("bookshelf", "furniture_bookshelf_0"))
+OPPOSITE = {"x0": "x1", "x1": "x0", "y0": "y1", "y1": "y0"}
+
+
+class _PlanMakerV2(_PlanMaker):
+    s: PlanSettingsV2
+
+    def __init__(self, seed: int, settings: PlanSettingsV2) -> None:
+        super().__init__(seed, settings)
+        # the first entry is the standard office's paint; the others the building's styles
+        self.palette = [("plain", _rng_color(self.rng))] + [
+            (str(self.rng.choice(tex.WALL_STYLES)), _rng_color(self.rng))
+            for _ in range(settings.palette_size - 1)]
+        self.standard: set[str] = set()
+        self.fixtures: dict[tuple[str, str], list[tuple[float, float]]] = {}
+
+    def make_textures(self, repeated: list[str]) -> None:
+        super().make_textures(repeated)
+        self.textures["ceiling"] = tex.ceiling_tiles_v2(self.rng)
+        self.textures["radiator"] = tex.radiator(self.rng)
+
+    def add_space(self, name, floor, kind, x0, x1, y0, y1, mapped) -> Space:
+        space = super().add_space(name, floor, kind, x0, x1, y0, y1, mapped)
+        if kind == "room":
+            if self.rng.random() < self.s.standard_office_share:
+                self.standard.add(name)
+                k = 0
+            else:
+                k = 1 + int(self.rng.integers(len(self.palette) - 1))
+            space.wall_style, space.wall_color = self.palette[k]
+        return space
+
+    def furnish(self, space: Space) -> None:
+        if space.name not in self.standard:
+            super().furnish(space)
+            return
+        for k, (kind, texture) in enumerate(STANDARD_KIT):
+            self.place_box(space, f"{space.name}_{kind}{k}", kind, self.boxes, texture=texture)
+
+    def carpet_key(self, space: Space) -> str:
+        return "standard" if space.name in self.standard else space.name
+
+    plain_width_m = 6.0  # painted walls are nearly textureless, and do not repeat within 6 m
+
+    def wall_instance(self, space: Space, side: str | None = None) -> str | None:
+        """Every wall has its own texture of its space's style (paint, bricks or panels have
+        no pixels that repeat from wall to wall, even in the standard offices)."""
+        return space.name if side is None else f"{space.name}/{side}"
+
+    def wall_styles(self, space: Space) -> None:
+        """Each side its own instance of the space's style, unless it has an accent."""
+        for side in ("x0", "x1", "y0", "y1"):
+            space.side_styles.setdefault(side, (space.wall_style, space.wall_color))
+
+    def blocked_spans(self, space: Space, side: str) -> list[tuple[float, float]]:
+        return super().blocked_spans(space, side) + self.fixtures.get((space.name, side), [])
+
+    def dress_walls(self, space: Space) -> None:
+        """Make the four walls of a room differ: the door's, a window (each with its own
+        view) over a radiator opposite it, a whiteboard on one side wall, an accent wall
+        on the other."""
+        if space.kind != "room":
+            return
+        rng = self.rng
+        door_side = next(iter(space.openings))
+        outer = OPPOSITE[door_side]
+        sides = [sd for sd in ("x0", "x1", "y0", "y1") if sd not in (door_side, outer)]
+        board_side, accent_side = (sides if rng.random() < 0.5 else sides[::-1])
+        width = min(2.2, 0.45 * self.wall_length(space, outer))
+        self.fixture(space, outer, "window", width, 1.4, 1.6,
+                     tex.window_view(rng, width, 1.4))
+        self.fixture(space, outer, "radiator", 1.0, 0.6, 0.45, None,
+                     at=self.fixtures[space.name, outer][-1])
+        if rng.random() < self.s.whiteboard_share:
+            width = float(rng.uniform(1.3, 2.0))
+            self.fixture(space, board_side, "whiteboard", width, 1.1, 1.45,
+                         tex.whiteboard(rng, width, 1.1))
+        others = [p for p in self.palette if p != (space.wall_style, space.wall_color)]
+        space.side_styles[accent_side] = others[int(rng.integers(len(others)))]
+        for side in ("x0", "x1", "y0", "y1"):  # no two walls show the same stretch of texture
+            space.wall_phase[side] = float(rng.uniform(0.0, 20.0))
+
+    @staticmethod
+    def wall_length(space: Space, side: str) -> float:
+        return space.x1 - space.x0 if side in ("y0", "y1") else space.y1 - space.y0
+
+    def fixture(self, space: Space, side: str, kind: str, width: float, height: float,
+                z: float, image: np.ndarray | None, at: tuple[float, float] | None = None):
+        """A flat fixture on a wall (drawn along it unless `at`: below another one)."""
+        lo, hi = (space.x0, space.x1) if side in ("y0", "y1") else (space.y0, space.y1)
+        if at is None:
+            s = float(self.rng.uniform(lo + width / 2 + 0.3, hi - width / 2 - 0.3))
+        else:
+            s = (at[0] + at[1]) / 2
+        key = kind if image is None else f"{kind}_{len(self.textures)}"
+        if image is not None:
+            self.textures[key] = image
+        center, normal = _on_wall(space, side, s, space.z0 + z)
+        self.posters.append(Poster(f"{space.name}_{kind}_{side}", space.name, key, center,
+                                   normal, width, height))
+        self.fixtures.setdefault((space.name, side), []).append((s - width / 2 - 0.2,
+                                                                 s + width / 2 + 0.2))
+
+
+def make_plan_v2(seed: int, settings: PlanSettingsV2) -> tuple[Building, list[dict]]:
+    """Generator version 2: two floors with their own plans (InLoc's DUC1/DUC2: one style,
+    their own layouts), similar rooms rather than identical ones."""
+    maker = _PlanMakerV2(seed, settings)
+    repeated = [f"poster_repeated_{i}" for i in range(settings.num_repeated_posters)]
+    maker.make_textures(repeated)
+    maker.floor_layout(0, wing=True)
+    maker.floor_layout(1, wing=False)
+    for space in list(maker.spaces):
+        maker.furnish(space)
+        maker.dress_walls(space)
+        maker.hang_posters(space, repeated)
+    maker.space_textures()
+    query_boxes = maker.query_changes()
+    building = Building(maker.spaces, maker.boxes, query_boxes, maker.posters, maker.textures,
+                        jpeg_textures=True)
     return building, maker.doors

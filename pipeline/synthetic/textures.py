@@ -140,9 +140,12 @@ def wallpaper(rng: np.random.Generator, color: np.ndarray, width_m: float = 0.8)
 WALL_STYLES = ("plain", "brick", "wood", "wallpaper")
 
 
-def wall(style: str, rng: np.random.Generator, color: np.ndarray) -> np.ndarray:
-    return {"plain": plain_wall, "brick": brick_wall, "wood": wood_panels,
-            "wallpaper": wallpaper}[style](rng, color)
+def wall(style: str, rng: np.random.Generator, color: np.ndarray,
+         plain_width_m: float = 2.0) -> np.ndarray:
+    """A wall texture of `style`; painted walls `plain_width_m` wide before they repeat."""
+    if style == "plain":
+        return plain_wall(rng, color, plain_width_m)
+    return {"brick": brick_wall, "wood": wood_panels, "wallpaper": wallpaper}[style](rng, color)
 
 
 def procedural_poster(rng: np.random.Generator, width_px: int = 240,
@@ -220,3 +223,105 @@ def furniture(kind: str, rng: np.random.Generator) -> np.ndarray:
         img[size // 2 - 6:size // 2 + 6, :] = 0.6  # tape
         return _to_u8(_colorize(img * 255, np.array([190.0, 150.0, 100.0])))
     return wood_panels(rng, rng.uniform(140, 210, size=3) * np.array([1.0, 0.8, 0.6]), 1.0)[:size]
+
+
+# -- generator version 2: fixtures that make the walls of one room differ ---------------------
+
+
+def window_view(rng: np.random.Generator, width_m: float, height_m: float) -> np.ndarray:
+    """A window: a frame with mullions (the same in every window) around a view outside
+    (sky, facades with their own window grids, trees) that is this window's own."""
+    w, h = int(width_m * PX_PER_M), int(height_m * PX_PER_M)
+    sky = np.linspace(rng.uniform(150, 200), rng.uniform(220, 250), h, dtype=np.float32)
+    img = np.repeat(sky[:, None], w, axis=1)[..., None] * np.array([0.8, 0.9, 1.0], np.float32)
+    horizon = int(h * rng.uniform(0.35, 0.65))
+    x = 0
+    while x < w:  # facades across the street
+        bw, top = int(rng.integers(w // 8, w // 3)), int(rng.integers(h // 10, horizon))
+        color = rng.uniform(70, 200, size=3)
+        cv2.rectangle(img, (x, top), (x + bw, h), tuple(float(c) for c in color), -1)
+        cell = int(rng.integers(14, 30))
+        for wy in range(top + 6, h - 8, cell):
+            for wx in range(x + 6, x + bw - 10, cell):
+                cv2.rectangle(img, (wx, wy), (wx + cell // 2, wy + cell // 2),
+                              tuple(float(c) * 0.45 for c in color), -1)
+        x += bw + int(rng.integers(0, 12))
+    for _ in range(int(rng.integers(0, 4))):  # trees
+        cx, cy = int(rng.integers(0, w)), int(rng.integers(horizon, h))
+        cv2.circle(img, (cx, cy), int(rng.integers(15, 45)),
+                   tuple(float(c) for c in rng.uniform([30, 80, 30], [80, 140, 70])), -1)
+    img += _noise(rng, h, w, 1.0, 3.0)[..., None]
+    frame = (235.0, 235.0, 230.0)
+    cv2.rectangle(img, (0, 0), (w - 1, h - 1), frame, 10)
+    cv2.line(img, (w // 2, 0), (w // 2, h), frame, 8)
+    cv2.line(img, (0, int(h * 0.3)), (w, int(h * 0.3)), frame, 6)
+    return _to_u8(img)
+
+
+def whiteboard(rng: np.random.Generator, width_m: float, height_m: float) -> np.ndarray:
+    """A whiteboard in an aluminium frame with its own marker sketches and words."""
+    w, h = int(width_m * PX_PER_M), int(height_m * PX_PER_M)
+    img = np.full((h, w, 3), 244.0, np.float32) + _noise(rng, h, w, 6.0, 2.0)[..., None]
+    inks = ((30.0, 30.0, 40.0), (40.0, 60.0, 170.0), (170.0, 40.0, 40.0), (30.0, 130.0, 60.0))
+    for _ in range(int(rng.integers(4, 9))):
+        ink = inks[int(rng.integers(len(inks)))]
+        pts = np.cumsum(rng.normal(0, 25, size=(int(rng.integers(3, 8)), 2)), axis=0)
+        pts += rng.uniform([0.1 * w, 0.1 * h], [0.9 * w, 0.9 * h])
+        cv2.polylines(img, [pts.astype(np.int32)], bool(rng.random() < 0.3), ink, 3)
+    letters = "ABCDEFGHKLMNPRSTUVWXYZ0123456789+=-"
+    img = _to_u8(img)  # putText draws on 8-bit images only
+    for _ in range(int(rng.integers(2, 6))):
+        text = "".join(rng.choice(list(letters), size=int(rng.integers(3, 9))))
+        org = (int(rng.integers(10, max(11, w - 200))), int(rng.integers(30, h - 10)))
+        cv2.putText(img, text, org, cv2.FONT_HERSHEY_SIMPLEX, float(rng.uniform(0.7, 1.3)),
+                    inks[int(rng.integers(len(inks)))], 2)
+    cv2.rectangle(img, (0, 0), (w - 1, h - 1), (170, 172, 175), 8)
+    return img
+
+
+def radiator(rng: np.random.Generator, width_m: float = 1.0, height_m: float = 0.6) -> np.ndarray:
+    """A panel radiator: vertical fins, the same everywhere in the building."""
+    w, h = int(width_m * PX_PER_M), int(height_m * PX_PER_M)
+    img = np.full((h, w), 0.88, np.float32) + _noise(rng, h, w, 1.0, 0.01)
+    for x in range(0, w, 10):
+        img[:, x:x + 3] = 0.62
+    img[:8], img[-8:] = 0.7, 0.7
+    return _to_u8(_colorize(img * 255, np.array([235.0, 235.0, 228.0])))
+
+
+def ceiling_tiles_v2(rng: np.random.Generator, period_m: float = 2.4,
+                     tile_m: float = 0.6) -> np.ndarray:
+    """Version 2's ceiling: version 1's tiles and light panel, plus an air vent with
+    concentric louvres and sprinkler heads in every period — more structure that repeats
+    exactly every 2.4 m all over the building (InLoc's ceilings, the paper's Fig. 1)."""
+    img = ceiling_tiles(rng, period_m, tile_m).astype(np.float32)
+    tile = int(tile_m * PX_PER_M)
+    size = img.shape[0]
+    # fissured acoustic tiles: the same dark strokes in every tile, in contrast
+    strokes = rng.integers(10, tile - 10, size=(14, 4))
+    for ty in range(0, size, tile):
+        for tx in range(0, size, tile):
+            if (ty, tx) in ((tile, 0), (tile, tile), (2 * tile, 2 * tile)):
+                continue  # the light panel's two tiles and the vent's
+            for x0, y0, x1, y1 in strokes:
+                x1, y1 = x0 + (x1 - x0) // 4, y0 + (y1 - y0) // 4
+                cv2.line(img, (tx + int(x0), ty + int(y0)), (tx + int(x1), ty + int(y1)),
+                         (150.0, 150.0, 148.0), 3)
+    for k in range(0, size + 1, tile):  # darker T-bars
+        img[max(0, k - 3):k + 3, :] = 110.0
+        img[:, max(0, k - 3):k + 3] = 110.0
+    # the light panel in high contrast, as a lit panel is against its frame and louvres
+    py0, px0, py1, px1 = tile + 6, 6, 2 * tile - 6, 2 * tile - 6
+    cv2.rectangle(img, (px0, py0), (px1, py1), (70.0, 70.0, 70.0), 9)
+    for x in range(px0 + 20, px1 - 10, 24):
+        img[py0 + 9:py1 - 9, x:x + 4] = 150.0
+    y0, x0 = 2 * tile + 8, 2 * tile + 8
+    side = tile - 16
+    img[y0:y0 + side, x0:x0 + side] = 215.0
+    for k in range(4, side // 2 - 4, 10):
+        cv2.rectangle(img, (x0 + k, y0 + k), (x0 + side - 1 - k, y0 + side - 1 - k),
+                      (110.0, 110.0, 108.0), 3)
+    for cy, cx in ((tile // 2, 3 * tile + tile // 2), (3 * tile + tile // 2, tile // 2)):
+        cv2.circle(img, (cx, cy), 9, (90.0, 90.0, 90.0), -1)
+        cv2.circle(img, (cx, cy), 16, (160.0, 160.0, 160.0), 2)
+    return _to_u8(img)

@@ -1,0 +1,177 @@
+"""Train confidence models of several feature sets and kinds on one table and compare them
+with the inlier count on another (or on held-out folds of the same), with intervals.
+
+A *ranker* is fitted as the paper fits γ: on the extended set (every candidate with ≥ 3
+correspondences) of the training queries. A *gate model* is fitted on what the gate sees: each
+training query's candidate chosen by the ranker. γ0 for a target precision is chosen on the
+training queries' finals; the test queries only measure.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from .boosted import BoostedConfidenceModel
+from .features import resolve_features
+from .model import ConfidenceModel
+from .table import CandidateTable, extended, rerank
+from .validation import bootstrap, finals, gate_metrics, out_of_fold
+
+# name: (feature set, model kind)
+CANDIDATE_MODELS: dict[str, tuple[str, str]] = {
+    "full": ("full", "logistic"),  # the paper's
+    "full+rival": ("full+rival", "logistic"),
+    "full+agreement": ("full+agreement", "logistic"),
+    "full+pnp": ("full+pnp", "logistic"),
+    "all": ("all", "logistic"),
+    "all/boosted": ("all", "boosted"),
+}
+
+
+MODEL_KINDS = ("logistic", "boosted")
+
+
+def make_model(features: str | tuple[str, ...], kind: str, threshold: tuple[float, float],
+               seed: int = 0):
+    """An unfitted model of `kind`: the paper's logistic regression, or boosted trees."""
+    if kind == "logistic":
+        return ConfidenceModel(features, threshold=threshold, seed=seed)
+    if kind == "boosted":
+        return BoostedConfidenceModel(features, threshold=threshold, seed=seed)
+    raise ValueError(f"unknown model kind {kind!r}; choose logistic or boosted")
+
+
+def fit_model(model, table: CandidateTable, features: str | tuple[str, ...], threshold):
+    """Fit `model` on the table's rows at `threshold`; a boosted model's calibration folds
+    keep each query whole."""
+    X = table.matrix(resolve_features(features))  # noqa: N806
+    y = table.labels(*threshold)
+    if isinstance(model, BoostedConfidenceModel):
+        return model.fit(X, y, groups=table.query)
+    return model.fit(X, y)
+
+
+@dataclass
+class Fitted:
+    """A ranker and the gate model fitted on its choices, for one feature set and kind."""
+
+    features: str
+    ranker: object
+    gate: object
+
+    def rank_scores(self, table: CandidateTable) -> np.ndarray:
+        return self.ranker.gamma(table.matrix(self.ranker.features_), valid=table.valid)
+
+    def gate_scores(self, table: CandidateTable) -> np.ndarray:
+        return self.gate.gamma(table.matrix(self.gate.features_), valid=table.valid)
+
+
+def fit_pair(train: CandidateTable, features: str, kind: str,
+             threshold: tuple[float, float], seed: int = 0) -> Fitted:
+    """The ranker on the training queries' extended set, the gate model on their finals."""
+    ranker = fit_model(make_model(features, kind, threshold, seed), extended(train), features,
+                  threshold)
+    gamma = ranker.gamma(train.matrix(ranker.features_), valid=train.valid)
+    rows = rerank(train, gamma)
+    rows = rows[train.valid[rows]]
+    chosen = train.subset(rows)
+    labels = chosen.labels(*threshold)
+    if labels.all() or not labels.any():  # a gate needs both; fall back to the ranker
+        return Fitted(features, ranker, ranker)
+    gate_kind = "logistic" if kind == "logistic" else kind
+    gate = fit_model(make_model(features, gate_kind, threshold, seed), chosen, features, threshold)
+    return Fitted(features, ranker, gate)
+
+
+def _final_with_gate(table: CandidateTable, fitted: Fitted | None, threshold):
+    """Finals chosen by the ranker (or by inliers), gated by the gate model's γ on them."""
+    if fitted is None:
+        score = table.features["inliers"]
+        return finals(table, score, threshold)
+    query, _, correct, unmapped = finals(table, fitted.rank_scores(table), threshold)
+    rows = rerank(table, fitted.rank_scores(table))
+    gate = np.where(table.valid[rows], fitted.gate_scores(table)[rows], 0.0)
+    return query, gate, correct, unmapped
+
+
+def compare(train: CandidateTable, test: CandidateTable, threshold: tuple[float, float],
+            models: dict[str, tuple[str, str]] | None = None, num_samples: int = 1000,
+            seed: int = 0) -> dict:
+    """Fit every model on `train`, measure it and the inlier count on `test`: the ranking
+    metrics with bootstrap intervals and paired differences to the inlier count, and the
+    gate at the target precisions (γ0 from `train`'s finals)."""
+    models = CANDIDATE_MODELS if models is None else models
+    fitted = {name: fit_pair(train, feats, kind, threshold, seed)
+              for name, (feats, kind) in models.items()}
+    scores = {"inliers": test.features["inliers"]}
+    scores.update({name: f.rank_scores(test) for name, f in fitted.items()})
+    ranking = bootstrap(test, scores, threshold, num_samples=num_samples, seed=seed)
+    gates = {}
+    for name, f in [("inliers", None), *fitted.items()]:
+        _, s_train, y_train, _ = _final_with_gate(train, f, threshold)
+        _, s_test, y_test, unmapped = _final_with_gate(test, f, threshold)
+        gates[name] = gate_metrics((s_train, y_train), (s_test, y_test, unmapped))
+    return {"ranking": ranking, "gate": gates,
+            "num_train_queries": int(len(train.queries)),
+            "num_test_queries": int(len(test.queries))}
+
+
+def cross_validate(table: CandidateTable, threshold: tuple[float, float], k: int = 5,
+                   models: dict[str, tuple[str, str]] | None = None, num_samples: int = 1000,
+                   seed: int = 0) -> dict:
+    """Grouped K-fold over the queries of one table: every query's γ comes from the model of
+    the fold that held it out; then the same metrics as `compare` on the pooled scores
+    (the gate: γ0 chosen on each fold's training queries)."""
+    models = CANDIDATE_MODELS if models is None else models
+    scores = {"inliers": table.features["inliers"]}
+    gate_scores = {}
+    for name, (feats, kind) in models.items():
+        def fit(train, feats=feats, kind=kind) -> Callable:
+            return fit_pair(train, feats, kind, threshold, seed)
+
+        fold_models: list = []
+
+        def fit_rank(train, fit=fit, fold_models=fold_models):
+            pair = fit(train)
+            fold_models.append(pair)
+            return pair.rank_scores
+
+        scores[name], folds = out_of_fold(table, fit_rank, k, seed)
+        gate_scores[name] = (fold_models, folds)
+    ranking = bootstrap(table, scores, threshold, num_samples=num_samples, seed=seed)
+    gates = {"inliers": _cv_gate(table, None, None, threshold, k, seed)}
+    for name, (fold_models, folds) in gate_scores.items():
+        gates[name] = _cv_gate(table, fold_models, folds, threshold, k, seed)
+    return {"ranking": ranking, "gate": gates, "k": k, "num_queries": int(len(table.queries))}
+
+
+def _cv_gate(table, fold_models, folds, threshold, k, seed) -> dict:
+    """Gate metrics pooled over folds: each fold's γ0 from its own training queries."""
+    from .validation import query_folds
+
+    folds = folds if folds is not None else query_folds(table.query, k, seed)
+    pooled = {}
+    for i, test_queries in enumerate(folds):
+        in_test = np.isin(table.query, test_queries)
+        fitted = fold_models[i] if fold_models is not None else None
+        train_f = _final_with_gate(table.subset(~in_test), fitted, threshold)
+        test_f = _final_with_gate(table.subset(in_test), fitted, threshold)
+        for target, m in gate_metrics(train_f[1:3], test_f[1:]).items():
+            pooled.setdefault(target, []).append((m, test_f))
+    out = {}
+    for target, parts in pooled.items():
+        accepted = np.concatenate([f[1] >= (m["threshold"] if m["threshold"] is not None
+                                            else np.inf) for m, f in parts])
+        correct = np.concatenate([f[2] for _, f in parts])
+        unmapped = np.concatenate([f[3] for _, f in parts])
+        mapped = ~unmapped
+        out[target] = {
+            "accepted_mapped": float(accepted[mapped].mean()) if mapped.any() else None,
+            "accepted": float(accepted.mean()),
+            "precision": float(correct[accepted].mean()) if accepted.any() else None,
+            "accepted_unmapped": float(accepted[unmapped].mean()) if unmapped.any() else None,
+        }
+    return out

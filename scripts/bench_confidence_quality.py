@@ -1,0 +1,141 @@
+"""Does γ know when the pose is wrong, on buildings nobody tuned on? Train on one synthetic
+building (seed), evaluate on others, with 95% bootstrap intervals over queries and paired
+intervals of the difference to the inlier count; plus grouped K-fold on the training building.
+
+    python scripts/bench_confidence_quality.py [--size large] [--train-seed 0]
+        [--test-seeds 2 3] [--cv 5] [--jobs 2] [--out outputs/bench_confidence_quality]
+
+Buildings and runs are cached under OUT (a rerun resumes). Prints the tables and the targets
+of the issue "Confidence that sees the whole candidate set", and writes OUT/results.json.
+No PV: the targets are about the candidates alone.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+THRESHOLD = (1.0, 10.0)
+
+
+def _table(out: Path, size: str, seed: int, jobs: int):
+    from pipeline import localize
+    from pipeline.runs import run_table
+    from pipeline.synthetic import generate
+
+    building = out / "buildings" / f"{size}_seed{seed}"
+    if not (building / "dataset.json").is_file():
+        generate.main(building, size=size, seed=seed, overwrite=True)
+    run = out / "runs" / f"{size}_seed{seed}"
+    localize.main(building, run, jobs=jobs)
+    return run_table(run)[1]
+
+
+def _pct(v) -> str:
+    return "—" if v is None else f"{100 * v:5.1f}"
+
+
+def _interval(r: dict) -> str:
+    lo, hi = r["interval"]
+    return f"{_pct(r['value'])} [{_pct(lo)}, {_pct(hi)}]"
+
+
+def _difference(r: dict) -> str:
+    if r["difference"] is None:
+        return "—"
+    lo, hi = r["difference_interval"]
+    return f"{100 * r['difference']:+5.1f} [{100 * lo:+5.1f}, {100 * hi:+5.1f}]"
+
+
+def print_result(title: str, result: dict) -> list[str]:
+    lines = [f"## {title}", "",
+             "| model | best PR-AUC [95%] | Δ vs inliers [95%] | extended PR-AUC | "
+             "accuracy 1 m 10° | Δ accuracy | AURC |",
+             "| --- | --- | --- | --- | --- | --- | --- |"]
+    for name, r in result["ranking"].items():
+        lines.append(f"| {name} | {_interval(r['pr_auc_best'])} | "
+                     f"{_difference(r['pr_auc_best'])} | {_pct(r['pr_auc_extended']['value'])} | "
+                     f"{_interval(r['accuracy'])} | {_difference(r['accuracy'])} | "
+                     f"{r['aurc']['value']:.3f} |")
+    lines += ["", "| model | target | γ0 (train) | accepted mapped | precision | "
+              "accepted unmapped |", "| --- | --- | --- | --- | --- | --- |"]
+    for name, by_target in result["gate"].items():
+        for target, g in by_target.items():
+            threshold = g.get("threshold")
+            lines.append(f"| {name} | {target} | "
+                         f"{'—' if threshold is None else f'{threshold:.3f}'} | "
+                         f"{_pct(g['accepted_mapped'])} | {_pct(g['precision'])} | "
+                         f"{_pct(g['accepted_unmapped'])} |")
+    return lines + [""]
+
+
+def targets(result: dict) -> list[str]:
+    """The issue's targets on one test building, each said met or not."""
+    ranking, gate = result["ranking"], result["gate"]
+    base = ranking["inliers"]["pr_auc_best"]["value"]
+    need = max(0.05, (1 - base) / 2)
+    new = {k: v for k, v in ranking.items() if k not in ("inliers", "full")}
+    best_name = max(new, key=lambda k: new[k]["pr_auc_best"]["value"] or 0)
+    best = new[best_name]["pr_auc_best"]
+    lo = best["difference_interval"][0]
+    g_in, g_new = gate["inliers"]["0.9"], gate[best_name]["0.9"]
+    acc_new, acc_in = new[best_name]["accuracy"]["value"], ranking["inliers"]["accuracy"]["value"]
+    rows = [
+        (f"best-candidate PR-AUC of {best_name} ≥ inliers + {100 * need:.1f} pts, paired "
+         "interval above 0", best["difference"] >= need and lo > 0,
+         f"{100 * best['difference']:+.1f} pts, interval low {100 * lo:+.1f}"),
+        ("gate at 0.9 accepts ≥ 1.5× the inlier threshold's mapped share and ≥ 20%",
+         g_new["accepted_mapped"] >= max(0.2, 1.5 * g_in["accepted_mapped"]),
+         f"{_pct(g_new['accepted_mapped'])}% vs inliers {_pct(g_in['accepted_mapped'])}%"),
+        ("realised precision ≥ 0.85 at target 0.9",
+         g_new["precision"] is not None and g_new["precision"] >= 0.85,
+         f"{_pct(g_new['precision'])}%"),
+        ("no unmapped query accepted", not g_new["accepted_unmapped"],
+         f"{_pct(g_new['accepted_unmapped'])}%"),
+        ("γ reranking accuracy ≥ the inlier count's", acc_new >= acc_in,
+         f"{_pct(acc_new)}% vs {_pct(acc_in)}%"),
+    ]
+    return [f"- [{'x' if ok else ' '}] {what}: {got}" for what, ok, got in rows]
+
+
+def main(argv: list[str] | None = None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--size", default="large")
+    parser.add_argument("--train-seed", type=int, default=0)
+    parser.add_argument("--test-seeds", type=int, nargs="+", default=[2, 3])
+    parser.add_argument("--cv", type=int, default=5, help="folds on the training building")
+    parser.add_argument("--bootstrap", type=int, default=1000)
+    parser.add_argument("--jobs", type=int, default=2)
+    parser.add_argument("--out", type=Path, default=Path("outputs/bench_confidence_quality"))
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    from confidence.compare import compare, cross_validate
+    from localizer.jsonfile import write_json
+
+    train = _table(args.out, args.size, args.train_seed, args.jobs)
+    results = {"size": args.size, "train_seed": args.train_seed, "threshold": THRESHOLD,
+               "cv": cross_validate(train, THRESHOLD, args.cv, num_samples=args.bootstrap),
+               "test": {}}
+    lines = print_result(f"{args.size} seed {args.train_seed}, grouped {args.cv}-fold CV",
+                         results["cv"])
+    for seed in args.test_seeds:
+        result = compare(train, _table(args.out, args.size, seed, args.jobs), THRESHOLD,
+                         num_samples=args.bootstrap)
+        results["test"][str(seed)] = result
+        lines += print_result(f"trained on {args.size} seed {args.train_seed}, tested on seed "
+                              f"{seed}", result)
+        lines += [f"Targets on seed {seed}:", *targets(result), ""]
+    write_json(args.out / "results.json", results)
+    (args.out / "results.md").write_text("\n".join(lines), encoding="utf-8")
+    print("\n".join(lines))
+    return results
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,164 @@
+"""Grouped cross-validation, bootstrap intervals, the gate metrics, and both model kinds'
+files."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from confidence import metrics as cm
+from confidence.boosted import BoostedConfidenceModel
+from confidence.compare import compare, cross_validate
+from confidence.model import ConfidenceModel, ModelFileError, load_model
+from confidence.table import CandidateTable
+from confidence.validation import _pr, bootstrap, gate_metrics, out_of_fold, query_folds
+
+THRESHOLD = (1.0, 10.0)
+
+
+def _table(num_queries: int = 60, per_query: int = 5, seed: int = 0) -> CandidateTable:
+    """Candidates whose correctness depends on inliers and on a rival-like second feature,
+    so that a model can do better than the inlier count but not perfectly."""
+    rng = np.random.default_rng(seed)
+    n = num_queries * per_query
+    query = np.repeat([f"q{i:03d}" for i in range(num_queries)], per_query)
+    inliers = rng.integers(5, 300, n).astype(float)
+    other = rng.random(n)
+    correct = rng.random(n) < 1 / (1 + np.exp(-(inliers - 150) / 40 + 3 * (other - 0.5)))
+    t_err = np.where(correct, 0.2, 5.0)
+    features = {"inliers": inliers, "query_coverage": rng.random(n), "db_coverage": other}
+    unmapped = np.isin(query, [f"q{i:03d}" for i in range(5)])
+    return CandidateTable(query, np.array([f"db{i}" for i in range(n)]),
+                          np.tile(np.arange(per_query), num_queries), np.full(n, 20),
+                          np.ones(n, bool), features, t_err, np.zeros(n),
+                          {"unmapped": unmapped})
+
+
+def test_grouped_cv_never_tests_a_query_with_a_model_that_saw_it():
+    table = _table()
+    seen: list[set] = []
+
+    def fit(train):
+        trained_on = set(train.query)
+        seen.append(trained_on)
+
+        def score(test):
+            assert not trained_on & set(test.query)
+            return test.features["inliers"]
+        return score
+
+    scores, folds = out_of_fold(table, fit, k=5, seed=1)
+    assert len(seen) == 5 and np.all(np.isfinite(scores))
+    tested = np.concatenate(folds)
+    assert sorted(tested) == sorted(set(table.query))  # every query exactly once
+    assert len(tested) == len(set(tested))
+    for fold, trained_on in zip(folds, seen, strict=True):
+        assert trained_on == set(table.query) - set(fold)
+    with pytest.raises(ValueError, match="2 ≤ K"):
+        query_folds(table.query, 1)
+
+
+def test_bootstrap_interval_of_a_known_difference_covers_it():
+    table = _table(num_queries=200)
+    labels = table.labels(*THRESHOLD)
+    oracle = labels.astype(float) + table.features["inliers"] / 1000  # always picks right
+    same = bootstrap(table, {"inliers": table.features["inliers"],
+                             "copy": table.features["inliers"].copy()}, THRESHOLD,
+                     num_samples=200)
+    assert same["copy"]["accuracy"]["difference_interval"] == [0.0, 0.0]
+    result = bootstrap(table, {"inliers": table.features["inliers"], "oracle": oracle},
+                       THRESHOLD, num_samples=300)
+    acc = result["oracle"]["accuracy"]
+    queries = np.unique(table.query)
+    any_right = np.mean([labels[table.query == q].any() for q in queries])
+    assert acc["value"] == pytest.approx(any_right)
+    known = acc["value"] - result["inliers"]["accuracy"]["value"]
+    lo, hi = acc["difference_interval"]
+    assert lo <= known <= hi and lo > 0  # the difference, and it is no noise
+    lo, hi = acc["interval"]
+    assert lo <= acc["value"] <= hi < 1.0 + 1e-12
+
+
+@given(st.lists(st.tuples(st.integers(0, 6), st.booleans()), min_size=1, max_size=40))
+def test_numpy_pr_auc_and_ap_are_scikit_learns(pairs):
+    score = np.array([p[0] for p in pairs], float)
+    labels = np.array([p[1] for p in pairs])
+    got = _pr(score, labels)
+    if not labels.any():
+        assert got == (None, None)
+        return
+    assert got[0] == pytest.approx(cm.pr_auc(score, labels), abs=1e-12)
+    assert got[1] == pytest.approx(cm.average_precision(score, labels), abs=1e-12)
+
+
+def test_gate_metrics_choose_the_threshold_on_training_and_measure_on_test():
+    train = (np.array([0.9, 0.8, 0.7, 0.6, 0.5]), np.array([True, True, True, False, True]))
+    test = (np.array([0.95, 0.75, 0.72, 0.4]), np.array([True, False, True, True]),
+            np.array([False, False, True, False]))
+    g = gate_metrics(train, test, targets=(1.0, 0.75))
+    assert g["1.0"]["threshold"] == 0.7  # the lowest γ0 whose training finals are all right
+    assert g["1.0"]["accepted_mapped"] == pytest.approx(2 / 3)
+    assert g["1.0"]["precision"] == pytest.approx(2 / 3)
+    assert g["1.0"]["accepted_unmapped"] == 1.0
+    assert g["0.75"]["threshold"] == 0.5
+
+
+def test_compare_and_cross_validate_report_every_model():
+    train, test = _table(seed=0), _table(seed=1)
+    models = {"full": ("full", "logistic"), "full/boosted": ("full", "boosted")}
+    result = compare(train, test, THRESHOLD, models, num_samples=50)
+    assert set(result["ranking"]) == {"inliers", "full", "full/boosted"}
+    assert set(result["gate"]["full"]) == {"0.8", "0.9", "0.95"}
+    cv = cross_validate(train, THRESHOLD, 4, {"full": ("full", "logistic")}, num_samples=50)
+    assert cv["k"] == 4 and set(cv["gate"]) == {"inliers", "full"}
+    # the logistic model uses the second feature: it beats the inlier count out of fold
+    assert cv["ranking"]["full"]["pr_auc_extended"]["value"] > \
+        cv["ranking"]["inliers"]["pr_auc_extended"]["value"]
+
+
+@pytest.mark.parametrize("kind", ["logistic", "boosted"])
+def test_save_load_round_trip_gives_identical_gamma(kind, tmp_path):
+    table = _table()
+    X, y = table.matrix(("inliers", "query_coverage", "db_coverage")), table.labels()  # noqa: N806
+    if kind == "logistic":
+        model, path = ConfidenceModel("full").fit(X, y), tmp_path / "m.json"
+    else:
+        model = BoostedConfidenceModel("full", max_iter=30).fit(X, y, groups=table.query)
+        path = tmp_path / "m.skops"
+    model.set_gate_curve(np.array([0.2, 0.9]), np.array([False, True]))
+    model.save(path)
+    loaded = load_model(path)
+    assert type(loaded) is type(model)
+    np.testing.assert_array_equal(loaded.gamma(X), model.gamma(X))
+    assert loaded.gate_for_precision(1.0) == 0.9
+    with pytest.raises(ModelFileError, match="uses features"):
+        load_model(path, features=("inliers",))
+
+
+def test_a_model_file_of_another_kind_or_schema_is_refused(tmp_path):
+    import skops.io
+    from sklearn.linear_model import LogisticRegression
+
+    table = _table()
+    X, y = table.matrix(("inliers",)), table.labels()  # noqa: N806
+    foreign = tmp_path / "foreign.skops"
+    skops.io.dump(LogisticRegression().fit(X, y), foreign)
+    with pytest.raises(ModelFileError, match="not a trustloc.confidence.boosted"):
+        load_model(foreign)
+    old = tmp_path / "old.skops"
+    model = BoostedConfidenceModel("inliers", max_iter=20).fit(X, y)
+    model.save(old)
+    model.schema_version_ = 99
+    skops.io.dump(model, old)
+    with pytest.raises(ModelFileError, match="schema version 99"):
+        load_model(old)
+    json_model = tmp_path / "m.json"
+    json_model.write_text(json.dumps({"schema_version": 1, "kind": "trustloc.other"}))
+    with pytest.raises(ModelFileError):
+        load_model(json_model)
+    with pytest.raises(ModelFileError, match="cannot read"):
+        load_model(tmp_path / "missing.skops")
