@@ -19,7 +19,7 @@ from sklearn.utils.multiclass import check_classification_targets
 from sklearn.utils.validation import check_is_fitted, validate_data
 
 from .features import resolve_features
-from .model import ModelFileError, TrainingRecord
+from .model import ModelFileError, TrainingRecord, logit
 
 KIND = "trustloc.confidence.boosted"
 SCHEMA_VERSION = 1
@@ -118,18 +118,18 @@ class BoostedConfidenceModel(TrainingRecord, ClassifierMixin, BaseEstimator):
         if self.calibration == "isotonic":
             return IsotonicRegression(y_min=0.0, y_max=1.0, out_of_bounds="clip").fit(
                 scores, positive)
-        return LogisticRegression(C=1e6, max_iter=1000).fit(_logit(scores)[:, None], positive)
+        return LogisticRegression(C=1e6, max_iter=1000).fit(logit(scores)[:, None], positive)
 
     def _calibrated(self, raw: np.ndarray) -> np.ndarray:
         if isinstance(self.calibrator_, IsotonicRegression):
             return np.clip(self.calibrator_.predict(raw), 0.0, 1.0)
-        return self.calibrator_.predict_proba(_logit(raw)[:, None])[:, 1]
+        return self.calibrator_.predict_proba(logit(raw)[:, None])[:, 1]
 
     def gamma(self, X, valid: np.ndarray | None = None) -> np.ndarray:  # noqa: N803
         """γ per row, in [0, 1]; rows with `valid` False get 0."""
         check_is_fitted(self)
         X = validate_data(self, X, reset=False, dtype=np.float64)  # noqa: N806
-        gamma = self._calibrated(self.booster_.predict_proba(X)[:, 1])
+        gamma = self.recalibrate(self._calibrated(self.booster_.predict_proba(X)[:, 1]))
         if valid is not None:
             gamma = np.where(np.asarray(valid, dtype=bool), gamma, 0.0)
         return gamma
@@ -195,7 +195,3 @@ TRUSTED_PREFIXES = ("sklearn.", "numpy.", "confidence.boosted.BoostedConfidenceM
 def _trusted(type_name: str) -> bool:
     return type_name.startswith(TRUSTED_PREFIXES)
 
-
-def _logit(p: np.ndarray) -> np.ndarray:
-    p = np.clip(p, 1e-6, 1 - 1e-6)
-    return np.log(p / (1 - p))

@@ -91,6 +91,58 @@ class TrainingRecord:
                                  "or give --gate")
         return gate_for_precision(np.array(curve["gamma"]), np.array(curve["correct"]), target)
 
+    def set_recalibration(self, gamma: np.ndarray, correct: np.ndarray,
+                          method: str = "sigmoid"):
+        """Map γ to the rate of correct poses observed on labelled target queries (their
+        final poses' γ and correctness): Platt scaling (`sigmoid`, two parameters: enough
+        with ~20 queries) or `isotonic` (a step function: needs ~100). γ0s chosen before
+        are no longer valid: the gate curve is recalibrated with it."""
+        gamma = np.asarray(gamma, np.float64)
+        correct = np.asarray(correct, bool)
+        if correct.all() or not correct.any():
+            raise ValueError(f"recalibration needs right and wrong poses among the "
+                             f"{len(correct)} labelled queries")
+        if method == "sigmoid":
+            from sklearn.linear_model import LogisticRegression
+
+            fit = LogisticRegression(C=1e6, max_iter=1000).fit(logit(gamma)[:, None], correct)
+            # a ≥ 0 keeps the ranking (a < 0 would say γ is backwards on these few queries;
+            # then only the base rate is learnt)
+            self.recalibration_ = {"method": "sigmoid", "a": max(float(fit.coef_[0, 0]), 0.0),
+                                   "b": float(fit.intercept_[0])}
+            if fit.coef_[0, 0] < 0:
+                self.recalibration_["b"] = float(logit(np.array([correct.mean()]))[0])
+        elif method == "isotonic":
+            from sklearn.isotonic import IsotonicRegression
+
+            fit = IsotonicRegression(y_min=0.0, y_max=1.0, out_of_bounds="clip").fit(gamma,
+                                                                                 correct)
+            self.recalibration_ = {"method": "isotonic", "x": fit.X_thresholds_.tolist(),
+                                   "y": fit.y_thresholds_.tolist()}
+        else:
+            raise ValueError(f"recalibration method must be sigmoid or isotonic, not "
+                             f"{method!r}")
+        self.recalibration_["num_queries"] = int(len(correct))
+        curve = self.training_.get("gate_curve")
+        if curve:
+            self.set_gate_curve(self.recalibrate(np.array(curve["gamma"])), curve["correct"])
+        return self
+
+    def recalibrate(self, gamma: np.ndarray) -> np.ndarray:
+        """γ through the recalibration map, if the model has one."""
+        rec = getattr(self, "recalibration_", None)
+        if not rec:
+            return gamma
+        if rec["method"] == "sigmoid":
+            z = rec["a"] * logit(gamma) + rec["b"]
+            return np.exp(-np.logaddexp(0.0, -z))
+        return np.interp(gamma, rec["x"], rec["y"])
+
+
+def logit(p: np.ndarray) -> np.ndarray:
+    p = np.clip(np.asarray(p, np.float64), 1e-6, 1 - 1e-6)
+    return np.log(p / (1 - p))
+
 
 class ConfidenceModel(TrainingRecord, ClassifierMixin, BaseEstimator):
     """Standardisation + logistic regression over named candidate features; a scikit-learn
@@ -171,7 +223,7 @@ class ConfidenceModel(TrainingRecord, ClassifierMixin, BaseEstimator):
     def gamma(self, X, valid: np.ndarray | None = None) -> np.ndarray:  # noqa: N803
         """γ per row, in [0, 1]; rows with `valid` False get 0."""
         z = self.decision_function(X)
-        gamma = np.exp(-np.logaddexp(0.0, -z))  # logsig, stable for large |z|
+        gamma = self.recalibrate(np.exp(-np.logaddexp(0.0, -z)))  # logsig, stable for |z| ≫ 1
         if valid is not None:
             gamma = np.where(np.asarray(valid, dtype=bool), gamma, 0.0)
         return gamma
@@ -191,7 +243,9 @@ class ConfidenceModel(TrainingRecord, ClassifierMixin, BaseEstimator):
                 "scaler": {"mean": self.mean_.tolist(), "scale": self.scale_.tolist()},
                 "weights": self.coef_.tolist(), "bias": self.intercept_,
                 "training_threshold": {"t_m": self.threshold_[0], "R_deg": self.threshold_[1]},
-                "training": self.training_}
+                "training": self.training_,
+                **({"recalibration": self.recalibration_}
+                   if getattr(self, "recalibration_", None) else {})}
 
     def save(self, path: str | Path) -> None:
         from localizer.jsonfile import write_json
@@ -224,6 +278,8 @@ class ConfidenceModel(TrainingRecord, ClassifierMixin, BaseEstimator):
             model.intercept_ = float(data["bias"])
             model.threshold_ = model.threshold
             model.training_ = data.get("training", {})
+            if data.get("recalibration"):
+                model.recalibration_ = _recalibration(data["recalibration"])
         except (KeyError, TypeError, ValueError) as err:
             raise ModelFileError(f"{path}: malformed model: {err}") from None
         n = len(names)
@@ -234,6 +290,24 @@ class ConfidenceModel(TrainingRecord, ClassifierMixin, BaseEstimator):
             raise ModelFileError(f"{path}: the model uses features {list(model.features_)}, "
                                  f"not {list(features)}")
         return model
+
+
+def _recalibration(data: dict) -> dict:
+    """A recalibration map as read from a model file, checked."""
+    if data["method"] == "sigmoid":
+        out = {"method": "sigmoid", "a": float(data["a"]), "b": float(data["b"])}
+        if not (np.isfinite(out["a"]) and np.isfinite(out["b"])):
+            raise ValueError("recalibration parameters must be finite")
+    elif data["method"] == "isotonic":
+        x, y = np.asarray(data["x"], np.float64), np.asarray(data["y"], np.float64)
+        if x.ndim != 1 or x.shape != y.shape or not len(x) or np.any(np.diff(x) < 0) \
+                or np.any((y < 0) | (y > 1)):
+            raise ValueError("isotonic recalibration needs increasing x and y in [0, 1]")
+        out = {"method": "isotonic", "x": x.tolist(), "y": y.tolist()}
+    else:
+        raise ValueError(f"unknown recalibration method {data['method']!r}")
+    out["num_queries"] = int(data.get("num_queries", 0))
+    return out
 
 
 def load_model(path: str | Path, features: tuple[str, ...] | None = None):

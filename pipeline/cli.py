@@ -164,6 +164,24 @@ def _add_confidence(sub) -> None:
                         "difference to the inlier count (metrics.json: cross_validation)")
 
 
+def _add_calibrate(sub) -> None:
+    p = _parser(sub, "calibrate", "recalibrate a confidence model on labelled queries of the "
+                "dataset it will be used on (its ranking unchanged)",
+                "M2: the model with a map from γ to the observed rate of right poses, and "
+                "the expected calibration error before and after on the other queries.")
+    p.add_argument("run", type=Path, help="a finished `trustloc localize` run with ground "
+                                          "truth, on the target dataset")
+    p.add_argument("--model", type=Path, required=True, help="a model from `trustloc train`")
+    p.add_argument("--out", type=Path, required=True, help="the recalibrated model file")
+    p.add_argument("--method", default="sigmoid", choices=["sigmoid", "isotonic"],
+                   help="sigmoid (Platt): two parameters, ~20 labelled queries suffice; "
+                        "isotonic: a step function, ~100 or more")
+    p.add_argument("--queries", type=int, default=None, metavar="N",
+                   help="label N of the run's queries (drawn with --seed) and measure on the "
+                        "rest (default: all, nothing left to measure on)")
+    p.add_argument("--seed", type=int, default=0, help="which queries --queries draws")
+
+
 def _add_benchmark(sub) -> None:
     from .datasets import FORMATS
 
@@ -188,6 +206,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_dataset(sub)
     _add_localize(sub)
     _add_confidence(sub)
+    _add_calibrate(sub)
     _add_benchmark(sub)
     _add_demo(sub)
     return parser
@@ -223,6 +242,11 @@ def _run(args) -> None:
         evaluate.main(args.run, args.model, args.out, split=args.split,
                     threshold=args.threshold, target_precision=args.target_precision,
                     overwrite=args.overwrite, cv=args.cv)
+    elif args.command == "calibrate":
+        from . import calibrate
+
+        calibrate.main(args.run, args.model, args.out, method=args.method,
+                       queries=args.queries, seed=args.seed)
     elif args.command == "benchmark":
         from . import benchmark
 

@@ -21,10 +21,23 @@ SEVEN_SCENES = SHARED / "data" / "7scenes_redkitchen_0-499"
 
 @pytest.fixture(scope="session")
 def tiny_building(tmp_path_factory) -> Path:
+    """The tiny building of generator version 1 (seed 7): the one the end-to-end tests'
+    figures were set on, with exact twins on its two floors (which the candidate-set tests
+    use). Version 2, the default, has its own tests (`tiny_building_v2`)."""
     from pipeline.synthetic import generate
 
     out = tmp_path_factory.mktemp("tiny") / "building"
-    generate.main(out, size="tiny", seed=7)
+    generate.main(out, size="tiny", seed=7, version="1")
+    return out
+
+
+@pytest.fixture(scope="session")
+def tiny_building_v2(tmp_path_factory) -> Path:
+    """The tiny building of the default generator (version 2), seed 7, through the CLI."""
+    from pipeline.cli import main
+
+    out = tmp_path_factory.mktemp("tiny-v2") / "building"
+    assert main(["-q", "dataset", "synthetic", str(out), "--size", "tiny", "--seed", "7"]) == 0
     return out
 
 
@@ -48,11 +61,12 @@ def mesh_renderer(tiny_dataset):
 
 @pytest.fixture(scope="session")
 def other_building(tmp_path_factory) -> Path:
-    """A second tiny building (seed 2), made through the CLI."""
+    """A second tiny building (seed 2, version 1 like `tiny_building`), through the CLI."""
     from pipeline.cli import main
 
     out = tmp_path_factory.mktemp("other") / "building"
-    assert main(["-q", "dataset", "synthetic", str(out), "--size", "tiny", "--seed", "2"]) == 0
+    assert main(["-q", "dataset", "synthetic", str(out), "--size", "tiny", "--seed", "2",
+                 "--generator-version", "1"]) == 0
     return out
 
 

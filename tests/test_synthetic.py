@@ -165,16 +165,17 @@ def test_repeated_posters_are_the_same_pixels_in_different_places(tiny_building,
         assert views[0].std() > 10  # and they are posters, not plain wall
 
 
-def test_same_seed_same_bytes(tmp_path, tiny_building, other_building):
-    def digest(root):
-        return {p.relative_to(root).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
-                for p in sorted(root.rglob("*")) if p.is_file()}
+def _digest(root):
+    return {p.relative_to(root).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(root.rglob("*")) if p.is_file()}
 
+
+def test_same_seed_same_bytes(tmp_path, tiny_building_v2, other_building):
     start = time.perf_counter()
-    again = generate.main(tmp_path / "again", size="tiny", seed=7)
+    again = generate.main(tmp_path / "again", size="tiny", seed=7)  # version 2, the default
     elapsed = time.perf_counter() - start
-    assert digest(again) == digest(tiny_building)
-    assert digest(other_building) != digest(tiny_building)  # seed 2
+    assert _digest(again) == _digest(tiny_building_v2)
+    assert _digest(other_building) != _digest(tiny_building_v2)
     # "tiny is made in seconds": a loose bound that catches pathologies (e.g. shaders
     # recompiled every frame, which made it 15x slower); speed itself is in bench_render.py
     assert elapsed < 120
@@ -227,12 +228,14 @@ V1_TINY_SEED7 = {
 }
 
 
-def test_version_1_is_what_it_always_was(tmp_path, tiny_building):
+def test_version_1_is_what_it_always_was(tmp_path, tiny_building, tiny_building_v2):
     out = generate.main(tmp_path / "v1", size="tiny", seed=7, version="1")
-    for name, digest in V1_TINY_SEED7.items():
+    assert _digest(out) == _digest(tiny_building)  # the same bytes again, images included
+    for name, digest in V1_TINY_SEED7.items():  # and the plan and poses it always had
         assert hashlib.sha256((out / name).read_bytes()).hexdigest() == digest, name
     assert json.loads((out / "dataset.json").read_text())["generator_version"] == "1"
-    assert json.loads((tiny_building / "dataset.json").read_text())["generator_version"] == "2"
+    info = json.loads((tiny_building_v2 / "dataset.json").read_text())
+    assert info["generator_version"] == "2"
     with pytest.raises(ValueError, match="valid versions: 1, 2"):
         generate.main(tmp_path / "v3", size="tiny", version="3")
 
@@ -314,3 +317,22 @@ def test_version_2_rooms_look_different_from_each_side():
     same = sum(len({_wall_signature(v1, r, s)[:2] for s in ("x0", "x1", "y0", "y1")}) <= 2
                for r in v1.spaces if r.kind == "room")
     assert same == sum(r.kind == "room" for r in v1.spaces)
+
+
+def test_version_2_model_renders_what_the_database_images_show(tiny_building_v2):
+    """The exported model (its textures stored as JPEG) renders the database images' pixels
+    (what pose verification compares queries with), and its depth the stored depth."""
+    from verification.render import Renderer
+
+    data = load_dataset(tiny_building_v2)
+    with Renderer(load_mesh(data.dense_model)) as renderer:
+        for name in data.database_names()[::23][:4]:
+            camera, pose = data.database_camera(name), data.database_pose(name)
+            color, depth = renderer.render(camera, pose)
+            image = data.database_image(name).astype(float)
+            assert np.abs(color.astype(float) - image).mean() < 4.0, name
+            assert image.std() > 10  # a view with content, not a blank frame
+            stored = (data.database_xyz(name) - pose.center) @ pose.R.T  # camera frame
+            both = (depth > 0) & np.isfinite(stored[..., 2])
+            assert both.mean() > 0.9
+            assert np.median(np.abs(depth[both] - stored[..., 2][both])) < 0.002, name

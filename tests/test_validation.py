@@ -162,3 +162,47 @@ def test_a_model_file_of_another_kind_or_schema_is_refused(tmp_path):
         load_model(json_model)
     with pytest.raises(ModelFileError, match="cannot read"):
         load_model(tmp_path / "missing.skops")
+
+
+def test_recalibration_fixes_a_miscalibrated_gamma_and_keeps_its_ranking():
+    rng = np.random.default_rng(3)
+    table = _table()
+    model = ConfidenceModel("inliers").fit(table.matrix(("inliers",)), table.labels())
+
+    def draw(n):  # overconfident: γ = 0.8 is right 43% of the time (a Platt-shaped error)
+        gamma = rng.uniform(0.05, 0.95, n)
+        truth = 1 / (1 + np.exp(-(0.6 * np.log(gamma / (1 - gamma)) - 1.0)))
+        return gamma, rng.random(n) < truth
+
+    g_fit, y_fit = draw(60)
+    g_test, y_test = draw(4000)
+    assert cm.reliability(g_test, y_test)["ece"] > 0.12
+    model.set_recalibration(g_fit, y_fit, "sigmoid")
+    after = model.recalibrate(g_test)
+    assert cm.reliability(after, y_test)["ece"] < 0.06
+    assert np.all(np.diff(after[np.argsort(g_test)]) >= 0)  # the ranking is kept
+    g_big, y_big = draw(400)
+    model.set_recalibration(g_big, y_big, "isotonic")
+    assert cm.reliability(model.recalibrate(g_test), y_test)["ece"] < 0.06
+    with pytest.raises(ValueError, match="right and wrong"):
+        model.set_recalibration(g_fit, np.ones(60, bool))
+
+
+def test_calibrate_cli_writes_a_model_that_ranks_the_same(tiny_run, tiny_model, tmp_path):
+    from pipeline.cli import main
+    from pipeline.runs import run_table
+
+    out = tmp_path / "recalibrated.json"
+    assert main(["-q", "calibrate", str(tiny_run), "--model", str(tiny_model), "--out",
+                 str(out), "--queries", "10"]) == 0
+    data = json.loads(out.read_text())
+    assert data["recalibration"]["method"] == "sigmoid"
+    assert data["training"]["recalibration"]["num_queries"] == 10
+    assert data["training"]["recalibration"]["num_measured"] > 0
+    _, table = run_table(tiny_run)
+    X = table.matrix(tuple(data["features"]))  # noqa: N806
+    before, after = load_model(tiny_model).gamma(X), load_model(out).gamma(X)
+    order = np.argsort(before, kind="stable")
+    assert np.all(np.diff(after[order]) >= -1e-12)
+    assert main(["-q", "calibrate", str(tiny_run), "--model", str(tiny_model), "--out",
+                 str(tmp_path / "x.json"), "--queries", "3"]) == 2

@@ -1,0 +1,68 @@
+"""`trustloc calibrate RUN --model M --out M2`: recalibrate a confidence model on labelled
+queries of the dataset it will be used on.
+
+The inlier count of a right pose depends on resolution, texture and the feature conf, so a
+model trained on synthetic buildings ranks real frames well but says the wrong
+probabilities. Recalibration keeps the ranking and maps γ to the rate of right final poses
+observed on `--queries N` labelled queries of RUN (drawn with `--seed`; default all):
+Platt scaling (`sigmoid`, two parameters, enough with ~20 queries) or `isotonic` (~100).
+The rest of the run's queries measure it: M2 records the expected calibration error before
+and after on them. M2 is M with the map (and its gate curve mapped too).
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import numpy as np
+
+from confidence import metrics as cm
+from confidence.model import load_model
+from confidence.table import gamma_of
+from confidence.validation import finals
+from localizer.errors import DataError
+
+from .runs import run_table
+
+logger = logging.getLogger("pipeline")
+
+MIN_QUERIES = 10
+
+
+def main(run: str | Path, model_path: str | Path, out: str | Path, method: str = "sigmoid",
+         queries: int | None = None, seed: int = 0):
+    """Recalibrate the model at `model_path` on `queries` labelled queries of `run`; write it
+    to `out` (same kind and suffix); returns the recalibrated model."""
+    if Path(out).suffix != Path(model_path).suffix:
+        raise ValueError(f"--out {out}: the recalibrated model keeps the model's file type "
+                         f"({Path(model_path).suffix})")
+    model = load_model(model_path)
+    _, table = run_table(run)
+    if table.t_err is None:
+        raise DataError(f"{run}: the run's dataset has no ground truth to calibrate on")
+    query, gamma, correct, _ = finals(table, gamma_of(model, table), model.threshold_)
+    names = np.unique(query)
+    count = len(names) if queries is None else queries
+    if not MIN_QUERIES <= count <= len(names):
+        raise ValueError(f"--queries must be between {MIN_QUERIES} and the run's "
+                         f"{len(names)} queries, got {count}")
+    chosen = np.isin(query, np.random.default_rng(seed).choice(names, count, replace=False))
+    before = gamma[~chosen]
+    model.set_recalibration(gamma[chosen], correct[chosen], method)
+    after = model.recalibrate(before)
+    report = {"run": str(Path(run).resolve()), "method": method, "num_queries": int(count),
+              "seed": seed, "num_measured": int((~chosen).sum())}
+    if (~chosen).any():
+        report["ece_before"] = cm.reliability(before, correct[~chosen])["ece"]
+        report["ece_after"] = cm.reliability(after, correct[~chosen])["ece"]
+    model.describe_training(recalibration=report)
+    model.save(out)
+    logger.info("recalibrated %s on %d queries of %s (%s); ECE on the other %d: %s → %s; "
+                "wrote %s", model_path, count, run, method, report["num_measured"],
+                _fmt(report.get("ece_before")), _fmt(report.get("ece_after")), out)
+    return model
+
+
+def _fmt(value) -> str:
+    return "—" if value is None else f"{value:.3f}"
