@@ -85,10 +85,11 @@ def report(m: dict, dataset) -> str:
         row = m["auc_by_threshold"][key]
         lines.append(f"| {key} | {_pct(p_in)} | {_pct(p_ours)} | {_pct(row['inliers'])} | "
                      f"{_pct(row['confidence'])} |")
-    lines += ["", "## Ablation, extended test set (Table III)", "",
-              "| features | paper | ours |", "| --- | --- | --- |"]
-    for key, paper in PAPER["ablation"].items():
-        lines.append(f"| {key} | {_pct(paper)} | {_pct(m['ablation'].get(key))} |")
+    lines += ["", "## Ablation, extended test set (Table III; beyond it, the candidate-set "
+              "features)", "", "| features | paper | ours |", "| --- | --- | --- |"]
+    for key in [*PAPER["ablation"], *(k for k in m["ablation"] if k not in PAPER["ablation"])]:
+        lines.append(f"| {key} | {_pct(PAPER['ablation'].get(key))} | "
+                     f"{_pct(m['ablation'].get(key))} |")
     acc = m["accuracy_test"]
     lines += ["", "## Accuracy at (1 m, 10°) on the held-out queries (Table IV)", "",
               "| ranking | paper: InLoc | paper: ours | InLoc-style | γ | oracle |",

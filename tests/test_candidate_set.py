@@ -93,3 +93,44 @@ def test_pnp_statistics_of_an_exact_pose():
     assert set(unposed) == set(SET_FEATURES) - {"rival_ratio", "rival_margin", "agree_count",
                                                  "agree_inliers", "support_share"}
     assert all(np.isfinite(v) for v in unposed.values())
+
+
+def test_a_twin_on_the_other_floor_is_a_rival_and_lowers_gamma(tiny_run):
+    """On version 1's tiny building (floor 1 copies floor 0) a query's right candidate and its
+    twin upstairs are in one candidate set: each is the other's rival, with a ratio near 1,
+    and a model with the rival features gives such a candidate a lower γ than the same
+    candidate would get unrivalled."""
+    from confidence.model import ConfidenceModel
+    from confidence.table import extended
+    from pipeline.runs import run_table
+
+    _, table = run_table(tiny_run)
+    rival = table.features["rival_ratio"]
+    twins = []
+    for q in table.queries:
+        rows = np.nonzero((table.query == q) & table.valid)[0]
+        best = rows[np.argmax(table.features["inliers"][rows])]
+        if rival[best] > 0.8 and table.features["inliers"][best] >= 30:
+            twins.append(best)
+    assert twins, "the tiny building of version 1 has twins across its floors"
+    from pipeline.runs import read_run_candidates
+
+    candidates = read_run_candidates(tiny_run, sorted(set(table.query[twins])))
+    upstairs = 0
+    for row in twins:
+        cands = {c.rank: c for c in candidates[table.query[row]]}
+        me = cands[int(table.rank[row])]
+        others = [c for c in cands.values() if c.pose is not None and c.rank != me.rank
+                  and np.linalg.norm(c.pose.center - me.pose.center) > 1.0]
+        top = max(others, key=lambda c: c.num_inliers)
+        upstairs += abs(abs(top.pose.center[2] - me.pose.center[2]) - 3.6) < 0.5
+    assert upstairs >= 1  # the rival is the same view one floor away
+    assert all(np.isfinite(table.features[name]).all() for name in SET_FEATURES)
+    ext = extended(table)
+    names = ("inliers", "query_coverage", "db_coverage", "rival_ratio", "rival_margin")
+    model = ConfidenceModel("full+rival").fit(ext.matrix(names), ext.labels())
+    rivalled = table.matrix(names)[twins]
+    unrivalled = rivalled.copy()
+    unrivalled[:, 3] = 0.0  # no rival ...
+    unrivalled[:, 4] = unrivalled[:, 0]  # ... so the margin is the inlier count itself
+    assert np.all(model.gamma(rivalled) < model.gamma(unrivalled))

@@ -206,3 +206,41 @@ def test_calibrate_cli_writes_a_model_that_ranks_the_same(tiny_run, tiny_model, 
     assert np.all(np.diff(after[order]) >= -1e-12)
     assert main(["-q", "calibrate", str(tiny_run), "--model", str(tiny_model), "--out",
                  str(tmp_path / "x.json"), "--queries", "3"]) == 2
+
+
+def test_evaluate_cv_tests_every_query_once_with_intervals(tiny_run, tiny_model, tmp_path):
+    from pipeline.cli import main
+
+    out = tmp_path / "eval"
+    assert main(["-q", "evaluate", str(tiny_run), "--model", str(tiny_model), "--out",
+                 str(out), "--cv", "4"]) == 0
+    cv = json.loads((out / "metrics.json").read_text())["cross_validation"]
+    assert cv["k"] == 4 and cv["num_queries"] == 16
+    assert cv["model"] == {"features": ["inliers", "query_coverage", "db_coverage"],
+                           "kind": "logistic"}
+    row = cv["ranking"]["inliers+query_coverage+db_coverage"]["pr_auc_best"]
+    lo, hi = row["interval"]
+    assert lo <= row["value"] <= hi
+    assert set(cv["gate"]["inliers"]) == {"0.8", "0.9", "0.95"}
+    assert main(["-q", "evaluate", str(tiny_run), "--model", str(tiny_model), "--out",
+                 str(tmp_path / "bad"), "--cv", "1"]) == 2
+
+
+def test_train_boosted_through_the_cli_and_use_it(tiny_run, tmp_path):
+    from pipeline.cli import main
+
+    model = tmp_path / "boosted.skops"
+    assert main(["-q", "train", str(tiny_run), "--out", str(model), "--kind", "boosted",
+                 "--features", "all"]) == 0
+    loaded = load_model(model)
+    assert isinstance(loaded, BoostedConfidenceModel) and loaded.features_[-1] == \
+        "retrieval_score"
+    assert loaded.training_["run"] and loaded.training_["gate_curve"]["gamma"]
+    assert main(["-q", "train", str(tiny_run), "--out", str(tmp_path / "b.json"), "--kind",
+                 "boosted"]) == 2
+    out = tmp_path / "eval"
+    assert main(["-q", "evaluate", str(tiny_run), "--model", str(model), "--out",
+                 str(out)]) == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["auc"]["best"]["confidence"] is not None
+    assert "all" in metrics["ablation"] and "full+rival" in metrics["ablation"]

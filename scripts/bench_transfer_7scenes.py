@@ -1,0 +1,145 @@
+"""Does a γ trained on synthetic buildings transfer to real frames? Train on a synthetic run
+(every query), evaluate on the real 7-Scenes redkitchen frames of ../shared/data (dev-hard
+split: database frames 0–249, queries 250–498 every 2nd), then recalibrate on N labelled
+real queries and measure on the others.
+
+    python scripts/bench_transfer_7scenes.py SYNTHETIC_RUN [--out outputs/bench_transfer]
+        [--recalibrate 20] [--seeds 0 1 2 3 4] [--jobs 2]
+
+Prints a table and the issue's targets; writes OUT/results.json. Needs ../shared/data.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import logging
+import sys
+from copy import deepcopy
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+SEVEN_SCENES = ROOT.parent / "shared" / "data" / "7scenes_redkitchen_0-499"
+REAL_THRESHOLD = (0.25, 10.0)
+MODELS = {"full": ("full", "logistic"), "all": ("all", "logistic"),
+          "all/boosted": ("all", "boosted")}
+
+
+def _split_run(out: Path, jobs: int) -> Path:
+    from pipeline import localize
+
+    spec = importlib.util.spec_from_file_location("make_7scenes_split",
+                                                  ROOT / "scripts" / "make_7scenes_split.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    split = out / "7scenes_dev-hard"
+    if not split.is_dir():
+        module.main(SEVEN_SCENES, split, "dev-hard", 1, 2)
+    run = out / "run_7scenes"
+    localize.main(split, run, jobs=jobs)
+    return run
+
+
+def _models(table, threshold):
+    from confidence.compare import fit_model, make_model
+    from confidence.table import extended, rerank
+
+    out = {}
+    for name, (features, kind) in MODELS.items():
+        model = fit_model(make_model(features, kind, threshold), extended(table), features,
+                          threshold)
+        gamma = model.gamma(table.matrix(model.features_), valid=table.valid)
+        rows = rerank(table, gamma)
+        model.set_gate_curve(gamma[rows], table.labels(*threshold)[rows] & table.valid[rows])
+        out[name] = model
+    return out
+
+
+def measure(real, models: dict, num_labelled: int, seeds: list[int]) -> dict:
+    from confidence import metrics as cm
+    from confidence.validation import bootstrap, finals
+
+    scores = {"inliers": real.features["inliers"]}
+    scores.update({n: m.gamma(real.matrix(m.features_), valid=real.valid)
+                   for n, m in models.items()})
+    result = {"ranking": bootstrap(real, scores, REAL_THRESHOLD, num_samples=1000)}
+    for name, model in models.items():
+        query, gamma, correct, _ = finals(real, scores[name], REAL_THRESHOLD)
+        gamma0 = model.gate_for_precision(0.95)
+        after = []
+        for seed in seeds:
+            rng = np.random.default_rng(seed)
+            labelled = np.isin(query, rng.choice(np.unique(query), num_labelled, replace=False))
+            copy = deepcopy(model)
+            copy.set_recalibration(gamma[labelled], correct[labelled], "sigmoid")
+            after.append(cm.reliability(copy.recalibrate(gamma[~labelled]),
+                                        correct[~labelled])["ece"])
+        result[name] = {
+            "ece": cm.reliability(gamma, correct)["ece"],
+            "gamma0_for_0.95": gamma0 if np.isfinite(gamma0) else None,
+            "accepted_of_right": float((gamma[correct] >= gamma0).mean()) if correct.any()
+            else None,
+            "precision_accepted": float(correct[gamma >= gamma0].mean())
+            if (gamma >= gamma0).any() else None,
+            "median_gamma_right": float(np.median(gamma[correct])) if correct.any() else None,
+            "ece_after_recalibration": {"num_labelled": num_labelled, "seeds": seeds,
+                                        "mean": float(np.mean(after)),
+                                        "max": float(np.max(after))},
+        }
+    return result
+
+
+def report(result: dict) -> list[str]:
+    r = result["ranking"]
+    lines = ["| model | best PR-AUC [95%] | Δ vs inliers [95%] | ECE | accepts right at γ0(0.95) "
+             "| median γ of right | ECE after recalibration (mean / max) |",
+             "| --- | --- | --- | --- | --- | --- | --- |"]
+    for name in MODELS:
+        m, b = result[name], r[name]["pr_auc_best"]
+        lo, hi = b["interval"]
+        dlo, dhi = b["difference_interval"]
+        rec = m["ece_after_recalibration"]
+        lines.append(f"| {name} | {100 * b['value']:.1f} [{100 * lo:.1f}, {100 * hi:.1f}] | "
+                     f"{100 * b['difference']:+.1f} [{100 * dlo:+.1f}, {100 * dhi:+.1f}] | "
+                     f"{m['ece']:.3f} | {_pct(m['accepted_of_right'])} | "
+                     f"{m['median_gamma_right']:.2f} | {rec['mean']:.3f} / {rec['max']:.3f} |")
+    base = r["inliers"]["pr_auc_best"]
+    lines.append(f"| inliers | {100 * base['value']:.1f} | | | | | |")
+    return lines
+
+
+def _pct(v) -> str:
+    return "—" if v is None else f"{100 * v:.1f}%"
+
+
+def main(argv: list[str] | None = None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("synthetic_run", type=Path)
+    parser.add_argument("--out", type=Path, default=Path("outputs/bench_transfer"))
+    parser.add_argument("--recalibrate", type=int, default=20)
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
+    parser.add_argument("--jobs", type=int, default=2)
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    if not SEVEN_SCENES.is_dir():
+        sys.exit(f"bench_transfer_7scenes: {SEVEN_SCENES} is missing")
+    from localizer.jsonfile import write_json
+    from pipeline.runs import run_table
+
+    _, synthetic = run_table(args.synthetic_run)
+    models = _models(synthetic, (1.0, 10.0))
+    _, real = run_table(_split_run(args.out, args.jobs))
+    result = measure(real, models, args.recalibrate, args.seeds)
+    write_json(args.out / "results.json", result)
+    lines = report(result)
+    (args.out / "results.md").write_text("\n".join(lines) + "\n", encoding="utf-8")
+    print("\n".join(lines))
+    return result
+
+
+if __name__ == "__main__":
+    main()
