@@ -125,18 +125,11 @@ class BoostedConfidenceModel(TrainingRecord, ClassifierMixin, BaseEstimator):
             return np.clip(self.calibrator_.predict(raw), 0.0, 1.0)
         return self.calibrator_.predict_proba(logit(raw)[:, None])[:, 1]
 
-    def gamma(self, X, valid: np.ndarray | None = None) -> np.ndarray:  # noqa: N803
-        """γ per row, in [0, 1]; rows with `valid` False get 0."""
+    def probability(self, X) -> np.ndarray:  # noqa: N803
+        """The trees' probability through the grouped-fold calibration."""
         check_is_fitted(self)
         X = validate_data(self, X, reset=False, dtype=np.float64)  # noqa: N806
-        gamma = self.recalibrate(self._calibrated(self.booster_.predict_proba(X)[:, 1]))
-        if valid is not None:
-            gamma = np.where(np.asarray(valid, dtype=bool), gamma, 0.0)
-        return gamma
-
-    def predict_proba(self, X) -> np.ndarray:  # noqa: N803
-        gamma = self.gamma(X)
-        return np.column_stack([1.0 - gamma, gamma])
+        return self._calibrated(self.booster_.predict_proba(X)[:, 1])
 
     def predict(self, X) -> np.ndarray:  # noqa: N803
         return self.classes_[(self.gamma(X) >= 0.5).astype(int)]

@@ -66,8 +66,21 @@ def _validate(path: Path, data: dict, model: ConfidenceModel) -> None:
 
 
 class TrainingRecord:
-    """What every confidence model keeps of its training (`training_`): counts, where it was
+    """What every confidence model shares: γ from its `probability(X)` through an optional
+    recalibration map, and what it keeps of its training (`training_`): counts, where it was
     trained, and the training queries' final γ and correctness that γ0 is chosen from."""
+
+    def gamma(self, X, valid: np.ndarray | None = None) -> np.ndarray:  # noqa: N803
+        """γ per row, in [0, 1]; rows with `valid` False get 0."""
+        gamma = self.recalibrate(self.probability(X))
+        if valid is not None:
+            gamma = np.where(np.asarray(valid, dtype=bool), gamma, 0.0)
+        return gamma
+
+    def predict_proba(self, X) -> np.ndarray:  # noqa: N803
+        """N×2: [1 − γ, γ]."""
+        gamma = self.gamma(X)
+        return np.column_stack([1.0 - gamma, gamma])
 
     def describe_training(self, **info):
         """Record where the model was trained (run, split seed, ...), saved with it."""
@@ -220,17 +233,9 @@ class ConfidenceModel(TrainingRecord, ClassifierMixin, BaseEstimator):
         X = validate_data(self, X, reset=False, dtype=np.float64)  # noqa: N806
         return ((X - self.mean_) / self.scale_) @ self.coef_ + self.intercept_
 
-    def gamma(self, X, valid: np.ndarray | None = None) -> np.ndarray:  # noqa: N803
-        """γ per row, in [0, 1]; rows with `valid` False get 0."""
+    def probability(self, X) -> np.ndarray:  # noqa: N803
         z = self.decision_function(X)
-        gamma = self.recalibrate(np.exp(-np.logaddexp(0.0, -z)))  # logsig, stable for |z| ≫ 1
-        if valid is not None:
-            gamma = np.where(np.asarray(valid, dtype=bool), gamma, 0.0)
-        return gamma
-
-    def predict_proba(self, X) -> np.ndarray:  # noqa: N803
-        gamma = self.gamma(X)
-        return np.column_stack([1.0 - gamma, gamma])
+        return np.exp(-np.logaddexp(0.0, -z))  # logsig, stable for |z| ≫ 1
 
     def predict(self, X) -> np.ndarray:  # noqa: N803
         positive = self.decision_function(X) >= 0  # checks it is fitted first
