@@ -74,13 +74,21 @@ def print_result(title: str, result: dict) -> list[str]:
     return lines + [""]
 
 
-def targets(result: dict) -> list[str]:
-    """The issue's targets on one test building, each said met or not."""
+def chosen_model(cv: dict) -> str:
+    """The new model the targets are checked on, chosen before any test building is looked
+    at: the best best-candidate PR-AUC in the training building's cross-validation (ties: the
+    first listed, i.e. the simpler)."""
+    new = [k for k in cv["ranking"] if k not in ("inliers", "full")]
+    return max(new, key=lambda k: round(cv["ranking"][k]["pr_auc_best"]["value"] or 0, 6))
+
+
+def targets(result: dict, best_name: str) -> list[str]:
+    """The issue's targets on one test building for the model `best_name`, each said met or
+    not."""
     ranking, gate = result["ranking"], result["gate"]
     base = ranking["inliers"]["pr_auc_best"]["value"]
     need = max(0.05, (1 - base) / 2)
-    new = {k: v for k, v in ranking.items() if k not in ("inliers", "full")}
-    best_name = max(new, key=lambda k: new[k]["pr_auc_best"]["value"] or 0)
+    new = ranking
     best = new[best_name]["pr_auc_best"]
     lo = best["difference_interval"][0]
     g_in, g_new = gate["inliers"]["0.9"], gate[best_name]["0.9"]
@@ -113,28 +121,49 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--bootstrap", type=int, default=1000)
     parser.add_argument("--jobs", type=int, default=2)
     parser.add_argument("--out", type=Path, default=Path("outputs/bench_confidence_quality"))
+    parser.add_argument("--report", action="store_true",
+                        help="only print OUT/results.json again (no computation)")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    from confidence.compare import compare, cross_validate
-    from localizer.jsonfile import write_json
+    from localizer.jsonfile import read_json_object, write_json
 
-    train = _table(args.out, args.size, args.train_seed, args.jobs)
-    results = {"size": args.size, "train_seed": args.train_seed, "threshold": THRESHOLD,
-               "cv": cross_validate(train, THRESHOLD, args.cv, num_samples=args.bootstrap),
-               "test": {}}
-    lines = print_result(f"{args.size} seed {args.train_seed}, grouped {args.cv}-fold CV",
-                         results["cv"])
-    for seed in args.test_seeds:
-        result = compare(train, _table(args.out, args.size, seed, args.jobs), THRESHOLD,
-                         num_samples=args.bootstrap)
-        results["test"][str(seed)] = result
-        lines += print_result(f"trained on {args.size} seed {args.train_seed}, tested on seed "
-                              f"{seed}", result)
-        lines += [f"Targets on seed {seed}:", *targets(result), ""]
-    write_json(args.out / "results.json", results)
+    if args.report:
+        results = read_json_object(args.out / "results.json", "benchmark results")
+    else:
+        results = _compute(args)
+        write_json(args.out / "results.json", results)
+    lines = render(results)
     (args.out / "results.md").write_text("\n".join(lines), encoding="utf-8")
     print("\n".join(lines))
     return results
+
+
+def _compute(args) -> dict:
+    from confidence.compare import compare, cross_validate
+
+    train = _table(args.out, args.size, args.train_seed, args.jobs)
+    results = {"size": args.size, "train_seed": args.train_seed, "threshold": THRESHOLD,
+               "cv_folds": args.cv,
+               "cv": cross_validate(train, THRESHOLD, args.cv, num_samples=args.bootstrap),
+               "test": {}}
+    for seed in args.test_seeds:
+        results["test"][str(seed)] = compare(train, _table(args.out, args.size, seed, args.jobs),
+                                             THRESHOLD, num_samples=args.bootstrap)
+    return results
+
+
+def render(results: dict) -> list[str]:
+    size, train_seed = results["size"], results["train_seed"]
+    chosen = chosen_model(results["cv"])
+    lines = print_result(f"{size} seed {train_seed}, grouped {results.get('cv_folds', 5)}-fold "
+                         "CV", results["cv"])
+    lines += [f"The targets are checked on `{chosen}`: the best new model of this "
+              "cross-validation, chosen before any test building is looked at.", ""]
+    for seed, result in results["test"].items():
+        lines += print_result(f"trained on {size} seed {train_seed}, tested on seed {seed}",
+                              result)
+        lines += [f"Targets on seed {seed} ({chosen}):", *targets(result, chosen), ""]
+    return lines
 
 
 if __name__ == "__main__":
