@@ -29,6 +29,39 @@ PAPER = {  # Ferranti et al. 2020 on InLoc (Table 1, Figs. 5-7): inliers, ours
 }
 
 
+CV_FOLDS = 5  # the report's intervals come from grouped 5-fold cross-validation
+
+
+def _verdict(name: str, row: dict) -> str:
+    """What a paired interval of a difference to the inlier count allows one to say."""
+    lo, hi = row["difference_interval"]
+    interval = (f"{100 * row['difference']:+.1f} points, 95% interval "
+                f"[{100 * lo:+.1f}, {100 * hi:+.1f}]")
+    if lo > 0:
+        return f"γ beats the inlier count on {name} ({interval})"
+    if hi < 0:
+        return f"γ is worse than the inlier count on {name} ({interval})"
+    return f"γ and the inlier count do not differ on {name} beyond noise ({interval})"
+
+
+def cv_section(cv: dict) -> list[str]:
+    """The cross-validated comparison, said only as far as its intervals allow."""
+    name = next(k for k in cv["ranking"] if k != "inliers")
+    r, base = cv["ranking"][name], cv["ranking"]["inliers"]
+    lines = ["", f"## Cross-validated ({cv['k']}-fold over {cv['num_queries']} queries, "
+             "every query tested once; 95% bootstrap intervals over queries)", "",
+             "| measure | inliers | γ | γ − inliers |", "| --- | --- | --- | --- |"]
+    for key, label in (("pr_auc_best", "PR-AUC, best candidates"),
+                       ("pr_auc_extended", "PR-AUC, extended"),
+                       ("accuracy", "accuracy after reranking")):
+        lo, hi = r[key]["difference_interval"]
+        lines.append(f"| {label} | {_pct(base[key]['value'])} | {_pct(r[key]['value'])} | "
+                     f"{100 * r[key]['difference']:+.1f} [{100 * lo:+.1f}, {100 * hi:+.1f}] |")
+    lines += ["", _verdict("the best candidates' PR-AUC", r["pr_auc_best"]) + "; "
+              + _verdict("accuracy", r["accuracy"]) + "."]
+    return lines
+
+
 def main(dataset: str | Path, out: str | Path, pv: bool = False, jobs: int = 1,
          conf: str = "default", generalize: list[tuple[str, Path, str]] | None = None,
          format: str | None = None) -> dict:  # noqa: A002
@@ -38,7 +71,7 @@ def main(dataset: str | Path, out: str | Path, pv: bool = False, jobs: int = 1,
     loc = localize.main(dataset, run, conf=conf, pv=pv, jobs=jobs, format=format)
     model_path = out / "model.json"
     train.main(run, model_path, features="full")
-    metrics = evaluate.main(run, model_path, out / "eval")
+    metrics = evaluate.main(run, model_path, out / "eval", cv=CV_FOLDS)
     metrics["localization"] = loc
     found = taxonomy.main(run, out / "taxonomy")
     metrics["taxonomy"] = {k: v for k, v in found.items() if k != "failures"}
@@ -130,6 +163,8 @@ def report(m: dict, dataset) -> str:
                          f"{_pct(g['auc_best']['confidence'])} | "
                          f"{_pct(g['accuracy']['inliers'])} | "
                          f"{_pct(g['accuracy']['confidence'])} |")
+    if "cross_validation" in m:
+        lines += cv_section(m["cross_validation"])
     if "taxonomy" in m:
         lines += ["", *taxonomy.report(m["taxonomy"]).splitlines()]
     timing = m.get("timing_s_per_query", {})
