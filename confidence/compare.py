@@ -81,8 +81,7 @@ def fit_pair(train: CandidateTable, features: str, kind: str,
     labels = chosen.labels(*threshold)
     if labels.all() or not labels.any():  # a gate needs both; fall back to the ranker
         return Fitted(features, ranker, ranker)
-    gate_kind = "logistic" if kind == "logistic" else kind
-    gate = fit_model(make_model(features, gate_kind, threshold, seed), chosen, features, threshold)
+    gate = fit_model(make_model(features, kind, threshold, seed), chosen, features, threshold)
     return Fitted(features, ranker, gate)
 
 
@@ -91,8 +90,9 @@ def _final_with_gate(table: CandidateTable, fitted: Fitted | None, threshold):
     if fitted is None:
         score = table.features["inliers"]
         return finals(table, score, threshold)
-    query, _, correct, unmapped = finals(table, fitted.rank_scores(table), threshold)
-    rows = rerank(table, fitted.rank_scores(table))
+    rank_scores = fitted.rank_scores(table)
+    query, _, correct, unmapped = finals(table, rank_scores, threshold)
+    rows = rerank(table, rank_scores)  # the rows `finals` chose
     gate = np.where(table.valid[rows], fitted.gate_scores(table)[rows], 0.0)
     return query, gate, correct, unmapped
 
