@@ -9,7 +9,6 @@ training queries' finals; the test queries only measure.
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -129,15 +128,11 @@ def cross_validate(table: CandidateTable, threshold: tuple[float, float], k: int
     scores = {"inliers": table.features["inliers"]}
     gate_scores = {}
     for name, (feats, kind) in models.items():
-        def fit(train, feats=feats, kind=kind) -> Callable:
-            return fit_pair(train, feats, kind, threshold, seed)
+        fold_models: list[Fitted] = []
 
-        fold_models: list = []
-
-        def fit_rank(train, fit=fit, fold_models=fold_models):
-            pair = fit(train)
-            fold_models.append(pair)
-            return pair.rank_scores
+        def fit_rank(train, feats=feats, kind=kind, fold_models=fold_models):
+            fold_models.append(fit_pair(train, feats, kind, threshold, seed))
+            return fold_models[-1].rank_scores
 
         scores[name], folds = out_of_fold(table, fit_rank, k, seed)
         gate_scores[name] = (fold_models, folds)

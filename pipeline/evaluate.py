@@ -17,6 +17,7 @@ from confidence.features import FEATURE_SETS
 from confidence.gate import check_target_precision, gate_for_precision
 from confidence.model import ConfidenceModel, load_model
 from confidence.table import CandidateTable, extended, gamma_of, held_out_queries, rerank
+from confidence.validation import finals
 from localizer.errors import DataError
 from localizer.jsonfile import write_json
 from localizer.pose import threshold_key
@@ -250,10 +251,8 @@ def _figures(out: Path, dataset, s: _Split, rel: dict, result: dict) -> None:
 
 def _finals(table: CandidateTable, threshold) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Each query's reranked choice: its γ, whether it is correct, whether it is unmapped."""
-    gamma = table.extra["gamma"]
-    rows = rerank(table, gamma)
-    correct = table.labels(*threshold)[rows] & table.valid[rows]
-    return gamma[rows], correct, table.extra["unmapped"][rows]
+    _, gamma, correct, unmapped = finals(table, table.extra["gamma"], threshold)
+    return gamma, correct, unmapped
 
 
 def _gate(full, test_full, train_q, threshold, target) -> dict:

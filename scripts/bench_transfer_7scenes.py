@@ -44,17 +44,13 @@ def _split_run(out: Path, jobs: int) -> Path:
 
 
 def _models(table, threshold):
-    from confidence.compare import fit_model, make_model
-    from confidence.table import extended, rerank
+    from confidence.table import extended
+    from pipeline.train import _gate_curve, fit_on
 
     out = {}
     for name, (features, kind) in MODELS.items():
-        model = fit_model(make_model(features, kind, threshold), extended(table), features,
-                          threshold)
-        gamma = model.gamma(table.matrix(model.features_), valid=table.valid)
-        rows = rerank(table, gamma)
-        model.set_gate_curve(gamma[rows], table.labels(*threshold)[rows] & table.valid[rows])
-        out[name] = model
+        out[name] = fit_on(extended(table), features, threshold, kind)
+        _gate_curve(out[name], table, threshold)
     return out
 
 
