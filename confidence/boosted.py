@@ -137,7 +137,7 @@ class BoostedConfidenceModel(TrainingRecord, ClassifierMixin, BaseEstimator):
     def save(self, path: str | Path) -> None:
         import skops.io
 
-        from localizer.atomic import atomic_path
+        from core.atomic import atomic_path
 
         check_is_fitted(self)
         path = Path(path)

@@ -25,9 +25,9 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from localizer.camera import Camera
+from core.camera import Camera
+from core.pose import Pose
 from localizer.candidate import Candidate
-from localizer.pose import Pose
 
 RIVAL = ("rival_ratio", "rival_margin")
 AGREEMENT = ("agree_count", "agree_inliers", "support_share")

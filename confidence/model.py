@@ -13,7 +13,7 @@ from sklearn.preprocessing import StandardScaler
 from sklearn.utils.multiclass import check_classification_targets
 from sklearn.utils.validation import check_is_fitted, validate_data
 
-from localizer.errors import DataError
+from core.errors import DataError
 
 from .features import resolve_features
 
@@ -253,7 +253,7 @@ class ConfidenceModel(TrainingRecord, ClassifierMixin, BaseEstimator):
                    if getattr(self, "recalibration_", None) else {})}
 
     def save(self, path: str | Path) -> None:
-        from localizer.jsonfile import write_json
+        from core.jsonfile import write_json
 
         write_json(path, self.to_dict())
 

@@ -9,8 +9,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from core.pose import Pose
 from localizer.candidate import Candidate
-from localizer.pose import Pose
 
 from .model import ConfidenceModel
 from .table import CandidateTable, gamma_of, rerank

@@ -9,10 +9,10 @@ from dataclasses import dataclass, field
 import numpy as np
 from tqdm import tqdm
 
-from localizer.camera import Camera
+from core.camera import Camera
+from core.errors import DataError
+from core.pose import Pose, pose_error
 from localizer.candidate import Candidate
-from localizer.errors import DataError
-from localizer.pose import Pose, pose_error
 
 from .candidate_set import SET_FEATURES, query_set_features
 from .features import query_features

@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 import h5py
 import numpy as np
 
-from .pose import Pose
+from core.pose import Pose
 
 
 @dataclass

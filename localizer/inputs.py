@@ -24,9 +24,9 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from .dataset import MapDataset
-from .errors import DataError
-from .jsonfile import read_json_object, write_json
+from core.dataset import MapDataset
+from core.errors import DataError
+from core.jsonfile import read_json_object, write_json
 
 logger = logging.getLogger("localizer")
 

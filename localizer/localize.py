@@ -6,7 +6,7 @@ and work already on disk is skipped (query features are computed afresh, not cac
 `retrieval.h5` (codebook and database descriptors), `candidates.journal/` (one atomic shard per
 finished query) merged into `candidates.h5` at the end of every run; `inputs.json` binds them
 to the inputs they were computed from (`inputs`).
-The dataset is any `localizer.dataset.MapDataset` (`pipeline.datasets.Dataset` is one). A
+The dataset is any `core.dataset.MapDataset` (`pipeline.datasets.Dataset` is one). A
 dataset whose `has_depth` is False (no per-pixel 3D, e.g. Cambridge Landmarks) gets the
 SfM-map variant: the database keypoints' 3D comes from `triangulation` at the known poses.
 """
@@ -24,17 +24,10 @@ import h5py
 import numpy as np
 from tqdm import tqdm
 
-from . import features as features_mod
-from . import inputs, triangulation
-from . import retrieval as retrieval_mod
-from .atomic import atomic_path
-from .candidate import Candidate, write_query
-from .dataset import MapDataset
-from .jsonfile import read_json_object, write_json
-from .lifting import lift_keypoints
-from .matching import mutual_nn_ratio
-from .pnp import estimate_pose
-from .store import (
+from core.atomic import atomic_path
+from core.dataset import MapDataset
+from core.jsonfile import read_json_object, write_json
+from core.store import (
     ShardedH5,
     batches,
     clean_temporaries,
@@ -45,6 +38,14 @@ from .store import (
     merge,
     write_shard,
 )
+
+from . import features as features_mod
+from . import inputs, triangulation
+from . import retrieval as retrieval_mod
+from .candidate import Candidate, write_query
+from .lifting import lift_keypoints
+from .matching import mutual_nn_ratio
+from .pnp import estimate_pose
 
 logger = logging.getLogger("localizer")
 

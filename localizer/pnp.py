@@ -7,8 +7,8 @@ from dataclasses import dataclass
 import numpy as np
 import pycolmap
 
-from .camera import Camera
-from .pose import Pose, PoseError
+from core.camera import Camera
+from core.pose import Pose, PoseError
 
 MIN_CORRESPONDENCES = 4  # P3P needs three, and one more to choose among its solutions
 

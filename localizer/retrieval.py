@@ -12,7 +12,7 @@ from collections.abc import Iterable, Iterator
 import numpy as np
 from sklearn.cluster import MiniBatchKMeans
 
-from .errors import DataError
+from core.errors import DataError
 
 confs = {
     "vlad64": {"num_words": 64, "sample_per_image": 300, "seed": 0},

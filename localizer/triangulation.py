@@ -27,12 +27,11 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from tqdm import tqdm
 
-from .atomic import atomic_path
-from .camera import Camera
-from .dataset import MapDataset
-from .matching import mutual_nn_ratio
-from .pose import Pose
-from .store import (
+from core.atomic import atomic_path
+from core.camera import Camera
+from core.dataset import MapDataset
+from core.pose import Pose
+from core.store import (
     ShardedH5,
     batches,
     clean_temporaries,
@@ -41,6 +40,8 @@ from .store import (
     is_current,
     write_shard,
 )
+
+from .matching import mutual_nn_ratio
 
 logger = logging.getLogger("localizer")
 

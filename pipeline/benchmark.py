@@ -12,8 +12,8 @@ from __future__ import annotations
 import logging
 from pathlib import Path
 
-from localizer.atomic import atomic_write_text
-from localizer.jsonfile import write_json
+from core.atomic import atomic_write_text
+from core.jsonfile import write_json
 
 from . import evaluate, localize, taxonomy, train
 

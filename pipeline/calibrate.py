@@ -21,7 +21,7 @@ from confidence import metrics as cm
 from confidence.model import load_model
 from confidence.table import gamma_of
 from confidence.validation import finals
-from localizer.errors import DataError
+from core.errors import DataError
 
 from .runs import run_table
 

@@ -9,7 +9,7 @@ import signal
 import sys
 from pathlib import Path
 
-from localizer.errors import DataError
+from core.errors import DataError
 from verification.model import DenseModelError
 
 logger = logging.getLogger("pipeline")

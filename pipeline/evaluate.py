@@ -18,9 +18,9 @@ from confidence.gate import check_target_precision, gate_for_precision
 from confidence.model import ConfidenceModel, load_model
 from confidence.table import CandidateTable, extended, gamma_of, held_out_queries, rerank
 from confidence.validation import finals
-from localizer.errors import DataError
-from localizer.jsonfile import write_json
-from localizer.pose import threshold_key
+from core.errors import DataError
+from core.jsonfile import write_json
+from core.pose import threshold_key
 
 from .run_folder import RUN_INFO
 from .runs import candidate_table, open_run, pv_scores, read_run_candidates

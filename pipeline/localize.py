@@ -18,8 +18,10 @@ import h5py
 from confidence.gate import check_gate, check_target_precision, resolve_gate
 from confidence.model import load_model
 from confidence.stage import FinalPose, final_poses
+from core.atomic import atomic_write_text
+from core.jsonfile import dumps, write_json
+from core.pose import write_poses
 from localizer import localize as localizer_stage
-from localizer.atomic import atomic_write_text
 from localizer.candidate import (
     Candidate,
     pick_by_inliers,
@@ -28,8 +30,6 @@ from localizer.candidate import (
     read_error,
     read_timings,
 )
-from localizer.jsonfile import dumps, write_json
-from localizer.pose import write_poses
 from verification import verify
 
 from .datasets import DatasetError, open_dataset

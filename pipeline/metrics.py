@@ -7,8 +7,8 @@ from collections.abc import Callable, Mapping, Sequence
 
 import numpy as np
 
+from core.pose import Pose, is_correct, pose_error, threshold_key
 from localizer.candidate import Candidate, pick_by_inliers
-from localizer.pose import Pose, is_correct, pose_error, threshold_key
 
 THRESHOLDS = ((0.05, 5.0), (0.25, 10.0), (0.5, 10.0), (1.0, 10.0), (1.5, 10.0))
 RELEVANT_DB = (3.0, 30.0)

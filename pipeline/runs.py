@@ -7,8 +7,8 @@ from pathlib import Path
 import h5py
 
 from confidence.table import CandidateTable, build_table
+from core.jsonfile import field, read_json_object
 from localizer.candidate import Candidate, read_candidates
-from localizer.jsonfile import field, read_json_object
 from localizer.localize import CANDIDATES, check_inputs
 from verification.verify import PV_FILE, read_scores
 

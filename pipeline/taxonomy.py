@@ -27,10 +27,10 @@ import numpy as np
 
 from confidence import metrics as cm
 from confidence.table import CandidateTable, extended, rerank
+from core.errors import DataError
+from core.jsonfile import write_json
+from core.pose import Pose, is_correct, pose_error
 from localizer.candidate import Candidate, pick_by_inliers
-from localizer.errors import DataError
-from localizer.jsonfile import write_json
-from localizer.pose import Pose, is_correct, pose_error
 
 from .runs import candidate_table, open_run, read_run_candidates
 

@@ -11,7 +11,7 @@ from confidence.boosted import SUFFIX as BOOSTED_SUFFIX
 from confidence.compare import MODEL_KINDS, fit_model, make_model
 from confidence.model import ConfidenceModel
 from confidence.table import extended, gamma_of, rerank, split_by_query
-from localizer.errors import DataError
+from core.errors import DataError
 
 from .runs import run_table
 

@@ -125,7 +125,7 @@ def main(argv: list[str] | None = None) -> dict:
                         help="only print OUT/results.json again (no computation)")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    from localizer.jsonfile import read_json_object, write_json
+    from core.jsonfile import read_json_object, write_json
 
     if args.report:
         results = read_json_object(args.out / "results.json", "benchmark results")

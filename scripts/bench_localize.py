@@ -75,7 +75,7 @@ print(json.dumps({"seconds": time.perf_counter() - start,
 def make_store(folder: Path, n: int, per_image: int = 1024, seed: int = 0) -> None:
     import numpy as np
 
-    from localizer.store import ShardedH5, write_shard
+    from core.store import ShardedH5, write_shard
 
     rng = np.random.default_rng(seed)
     with ShardedH5(folder) as store:

@@ -16,8 +16,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from core.pose import is_correct  # noqa: E402
 from localizer.candidate import pick_by_inliers  # noqa: E402
-from localizer.pose import is_correct  # noqa: E402
 from pipeline.runs import open_run, read_run_candidates  # noqa: E402
 from verification import densepv  # noqa: E402
 from verification.model import load_mesh  # noqa: E402

@@ -123,7 +123,7 @@ def main(argv: list[str] | None = None) -> dict:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     if not SEVEN_SCENES.is_dir():
         sys.exit(f"bench_transfer_7scenes: {SEVEN_SCENES} is missing")
-    from localizer.jsonfile import write_json
+    from core.jsonfile import write_json
     from pipeline.runs import run_table
 
     _, synthetic = run_table(args.synthetic_run)

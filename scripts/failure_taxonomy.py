@@ -29,7 +29,7 @@ def main(argv: list[str] | None = None) -> int:
                         metavar=("METRES", "DEGREES"), help="what a right pose is")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    from localizer.errors import DataError
+    from core.errors import DataError
     from pipeline import taxonomy
 
     try:

@@ -12,9 +12,9 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
+from core.pose import Pose
+from core.store import ShardedH5
 from localizer.lifting import lift_keypoints
-from localizer.pose import Pose
-from localizer.store import ShardedH5
 from localizer.triangulation import build_tracks, epipolar_inliers, pairs_from_poses
 from pipeline.cli import main as cli
 from pipeline.datasets import DatasetError, load_dataset

@@ -8,9 +8,9 @@ from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
 from confidence.candidate_set import SET_FEATURES, pnp_statistics, set_features
-from localizer.camera import Camera
+from core.camera import Camera
+from core.pose import Pose, rotation_angle_deg
 from localizer.candidate import Candidate
-from localizer.pose import Pose, rotation_angle_deg
 
 THRESHOLD = (1.0, 10.0)
 

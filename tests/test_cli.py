@@ -57,7 +57,7 @@ import_pyrender("osmesa")
 
 
 def test_localize_writes_results_and_metrics(tiny_run):
-    from localizer.pose import read_poses
+    from core.pose import read_poses
 
     run = tiny_run
     metrics = json.loads((run / "metrics.json").read_text())

@@ -8,7 +8,7 @@ import re
 import numpy as np
 import pytest
 
-from localizer.pose import read_poses
+from core.pose import read_poses
 from pipeline.cli import main as cli
 from pipeline.datasets import DatasetError, load_dataset
 

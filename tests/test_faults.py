@@ -16,12 +16,12 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from localizer.atomic import TEMPORARY_GLOB
-from localizer.camera import Camera, CameraError
+from core.atomic import TEMPORARY_GLOB
+from core.camera import Camera, CameraError
+from core.pose import ResultsFileError, read_poses, write_poses
+from core.store import KILL_AT_ENV, ShardedH5
 from localizer.candidate import read_candidates
 from localizer.pnp import estimate_pose
-from localizer.pose import ResultsFileError, read_poses, write_poses
-from localizer.store import KILL_AT_ENV, ShardedH5
 from pipeline.datasets import DatasetError, load_dataset
 from pipeline.datasets.layout import read_cameras, write_cameras
 from pipeline.datasets.sevenscenes import read_pose
@@ -247,7 +247,7 @@ def test_inf_and_nan_in_inloc_xyzcut_become_holes(tmp_path):
 def test_atomic_path_leaves_the_whole_file_or_nothing(tmp_path):
     """The one temporary-file-and-rename writer: a block that raises leaves no file and no
     temporary; the temporary keeps the target's extension; strays are cleaned up."""
-    from localizer.atomic import atomic_path, atomic_write_text, clean_temporaries
+    from core.atomic import atomic_path, atomic_write_text, clean_temporaries
 
     atomic_write_text(tmp_path / "a.txt", "héllo")
     assert (tmp_path / "a.txt").read_text(encoding="utf-8") == "héllo"

@@ -11,8 +11,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
-from localizer.camera import Camera, CameraError
-from localizer.pose import (
+from core.camera import Camera, CameraError
+from core.pose import (
     Pose,
     PoseError,
     ResultsFileError,

@@ -8,7 +8,7 @@ from PIL import Image
 from scipy.io import loadmat, savemat
 from scipy.spatial.transform import Rotation
 
-from localizer.pose import Pose, format_pose_line, pose_error
+from core.pose import Pose, format_pose_line, pose_error
 from pipeline.datasets import DatasetError, load_dataset
 from pipeline.datasets.inloc import CUTOUT_HFOV_DEG, query_camera_for
 

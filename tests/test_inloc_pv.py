@@ -14,7 +14,7 @@ import pytest
 from scipy.io import savemat
 from scipy.spatial.transform import Rotation
 
-from localizer.pose import Pose, pose_error, read_poses
+from core.pose import Pose, pose_error, read_poses
 from pipeline.cli import main as cli
 from pipeline.datasets import load_dataset
 from verification.densepv import DensePV, confs
@@ -155,7 +155,7 @@ def test_bad_scans_are_named(tmp_path):
 
 
 def test_point_splat_keeps_the_nearest_point():
-    from localizer.camera import Camera
+    from core.camera import Camera
 
     camera = Camera.pinhole(4, 4, 2.0)
     points = np.array([[0.0, 0.0, 2.0], [0.0, 0.0, 1.0], [0.0, 0.0, 3.0], [0.0, 0.0, -1.0]])

@@ -12,14 +12,14 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 from scipy.spatial.transform import Rotation
 
+from core.camera import Camera
+from core.pose import Pose, pose_error
 from localizer import localize
-from localizer.camera import Camera
 from localizer.candidate import read_candidates, read_error
 from localizer.features import SiftExtractor
 from localizer.lifting import lift_keypoints
 from localizer.matching import mutual_nn_ratio
 from localizer.pnp import estimate_pose
-from localizer.pose import Pose, pose_error
 from localizer.retrieval import top_k
 from pipeline.datasets.base import MapWithQueries
 

@@ -9,8 +9,8 @@ import h5py
 import numpy as np
 import pytest
 
+from core.pose import read_poses
 from localizer.candidate import read_candidates
-from localizer.pose import read_poses
 from pipeline import localize
 from pipeline.cli import main as cli
 from pipeline.datasets import DatasetError

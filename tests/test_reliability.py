@@ -22,9 +22,9 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from PIL import Image
 
+from core.jsonfile import dumps, write_json
+from core.pose import pose_error
 from localizer.candidate import read_candidates, read_error
-from localizer.jsonfile import dumps, write_json
-from localizer.pose import pose_error
 from pipeline.cli import main as cli
 from pipeline.datasets import load_dataset
 

@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 import pytest
 
-from localizer.pose import pose_error
+from core.pose import pose_error
 from pipeline.datasets import DatasetError, load_dataset
 from pipeline.datasets.sevenscenes import DEPTH_TO_RGB, register_depth
 

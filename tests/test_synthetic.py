@@ -10,7 +10,7 @@ import numpy as np
 import open3d as o3d
 import pytest
 
-from localizer.pose import Pose
+from core.pose import Pose
 from pipeline.datasets import load_dataset
 from pipeline.synthetic import generate
 from verification.model import load_mesh
@@ -141,7 +141,7 @@ def test_mesh_points_project_onto_rendered_depth(tiny_dataset, mesh_renderer):
 
 def test_repeated_posters_are_the_same_pixels_in_different_places(tiny_building,
                                                                    mesh_renderer):
-    from localizer.camera import Camera
+    from core.camera import Camera
 
     plan = json.loads((tiny_building / "model" / "building.json").read_text())
     by_texture: dict[str, list[dict]] = {}

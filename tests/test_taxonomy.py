@@ -12,8 +12,8 @@ import h5py
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from core.pose import Pose
 from localizer.candidate import read_candidates
-from localizer.pose import Pose
 from pipeline import taxonomy
 
 ROOT = Path(__file__).resolve().parents[1]

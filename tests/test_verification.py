@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from localizer.pose import Pose
+from core.pose import Pose
 from pipeline.cli import main as cli
 from verification.densepv import DensePV, dense_sift
 from verification.model import DenseModelError, load_mesh

@@ -14,9 +14,9 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from localizer.camera import Camera
+from core.camera import Camera
+from core.pose import Pose
 from localizer.features import root_sift
-from localizer.pose import Pose
 
 from .render import Renderer
 

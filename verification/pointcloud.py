@@ -18,8 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
-from localizer.camera import Camera
-from localizer.pose import Pose
+from core.camera import Camera
+from core.pose import Pose
 
 from .model import DenseModelError
 

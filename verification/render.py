@@ -13,8 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from localizer.camera import Camera
-from localizer.pose import Pose
+from core.camera import Camera
+from core.pose import Pose
 
 logger = logging.getLogger("verification")
 

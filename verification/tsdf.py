@@ -10,9 +10,9 @@ import numpy as np
 import open3d as o3d
 from tqdm import tqdm
 
-from localizer.atomic import atomic_path
-from localizer.camera import Camera
-from localizer.pose import Pose
+from core.atomic import atomic_path
+from core.camera import Camera
+from core.pose import Pose
 
 
 def _scene_box(frames: Iterable, camera: Camera, max_depth: float, margin: float = 0.3):

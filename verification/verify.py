@@ -20,7 +20,7 @@ import h5py
 import numpy as np
 from tqdm import tqdm
 
-from localizer.dataset import MapDataset
+from core.dataset import MapDataset
 
 from .densepv import DensePV, confs
 from .model import DenseModelError, load_mesh
@@ -127,7 +127,7 @@ def main(dataset: MapDataset, candidates: dict, out: str | Path, conf: str = "de
     Each finished query is journalled in an atomic shard (out/pv.journal), so an interrupted
     run loses no finished query; pv.h5 is merged from the journal at the end.
     """
-    from localizer.store import ShardedH5, clean_temporaries, merge, write_shard
+    from core.store import ShardedH5, clean_temporaries, merge, write_shard
 
     if conf not in confs:
         raise ValueError(f"unknown PV conf {conf!r}; choose one of {', '.join(confs)}")

@@ -20,8 +20,8 @@ from pathlib import Path, PurePosixPath
 
 import numpy as np
 
-from localizer.camera import Camera
-from localizer.pose import Pose
+from core.camera import Camera
+from core.pose import Pose
 
 from .base import Dataset, DatasetError, image_size, read_image
 from .colmap import is_model_dir, read_model

@@ -9,9 +9,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from localizer.camera import Camera
-from localizer.errors import DataError
-from localizer.pose import Pose
+from core.camera import Camera
+from core.errors import DataError
+from core.pose import Pose
 
 
 class DatasetError(DataError):
@@ -99,7 +99,7 @@ class Dataset(ABC):
 
     name: str = "dataset"
     root: Path
-    # The capabilities of `localizer.dataset.MapDataset`, declared by each loader:
+    # The capabilities of `core.dataset.MapDataset`, declared by each loader:
     has_depth: bool = True  # per-pixel 3D for database images; False: an SfM map is built
     poses_from_files: bool = False  # True: database poses come from the files themselves
     has_scans: bool = False  # True: PV renders each cutout's scan (`scan_for`)

@@ -23,11 +23,12 @@ from pathlib import Path, PurePosixPath
 
 import numpy as np
 
-from localizer.camera import Camera
-from localizer.pose import Pose
+from core.camera import Camera
+from core.pose import Pose
+from core.textfile import numbered_lines, parse_floats
 
 from .base import Dataset, DatasetError, image_size, read_image
-from .nvm import NvmCamera, nvm_camera, parse_floats, pose_from_center_quaternion, read_nvm
+from .nvm import NvmCamera, nvm_camera, pose_from_center_quaternion, read_nvm
 
 TRAIN, TEST, NVM = "dataset_train.txt", "dataset_test.txt", "reconstruction.nvm"
 HEADER_LINES = 3
@@ -44,20 +45,17 @@ def read_split(path: Path) -> dict[str, Pose]:
                            "dataset_test.txt (three header lines, then "
                            "`seqN/frameXXXXX.png X Y Z W P Q R`)")
     poses: dict[str, Pose] = {}
-    lines = path.read_text(errors="replace").splitlines()
-    for number, line in enumerate(lines[HEADER_LINES:], start=HEADER_LINES + 1):
-        tokens = line.split()
-        if not tokens:
-            continue
-        where = f"{path}:{number}"
+    for line in numbered_lines(path, "the split", DatasetError, skip=HEADER_LINES,
+                               comments=False, errors="replace"):
+        tokens = line.tokens
         if len(tokens) != 8:
-            raise DatasetError(f"{where}: expected `name X Y Z W P Q R`, got {len(tokens)} "
-                               "fields")
-        values = parse_floats(tokens[1:], where, "the centre and quaternion")
+            raise line.fault(f"expected `name X Y Z W P Q R`, got {len(tokens)} fields",
+                             DatasetError)
+        values = parse_floats(tokens[1:], line.where, "the centre and quaternion", DatasetError)
         name = PurePosixPath(tokens[0]).as_posix()
         if name in poses:
-            raise DatasetError(f"{where}: {name} is listed twice")
-        poses[name] = pose_from_center_quaternion(values[:3], values[3:], where)
+            raise line.fault(f"{name} is listed twice", DatasetError)
+        poses[name] = pose_from_center_quaternion(values[:3], values[3:], line.where)
     return poses
 
 

@@ -19,8 +19,9 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 
-from localizer.camera import Camera, CameraError
-from localizer.pose import Pose, PoseError
+from core.camera import Camera, CameraError
+from core.pose import Pose, PoseError
+from core.textfile import numbered_lines
 
 from .base import Dataset, DatasetError, read_image
 from .layout import read_cameras
@@ -43,27 +44,14 @@ def is_colmap(root: Path) -> bool:
         find_model(root) is not None)
 
 
-def _text_lines(path: Path) -> list[tuple[int, str]]:
-    """(line number, line) of a COLMAP text file, comments dropped, blank lines kept (an
-    empty POINTS2D line is COLMAP's own way to write an image without observations)."""
-    try:
-        text = path.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as err:
-        raise DatasetError(f"{path}: cannot read: {err}") from None
-    return [(n, line.strip()) for n, line in enumerate(text.splitlines(), start=1)
-            if not line.lstrip().startswith("#")]
-
-
 def read_text_cameras(path: Path) -> dict[int, Camera]:
     cameras = {}
-    for number, line in _text_lines(path):
-        if not line:
-            continue
-        tokens = line.split()
+    for line in numbered_lines(path, "the COLMAP cameras", DatasetError):
+        tokens = line.tokens
         try:
             cameras[int(tokens[0])] = Camera.from_tokens(tokens[1:])
         except (ValueError, CameraError) as err:
-            raise DatasetError(f"{path}:{number}: {err}") from None
+            raise line.fault(str(err), DatasetError) from None
     return cameras
 
 
@@ -83,23 +71,25 @@ def read_text_images(path: Path, cameras: dict[int, Camera]) -> dict[str, tuple[
     with the POINTS2D lines dropped (known-pose models found in the wild): a line of ten
     fields is a pose (a POINTS2D line has a multiple of three); trustloc needs poses only."""
     images = {}
-    for number, line in _text_lines(path):
-        tokens = line.split()
+    # blank lines kept: an empty POINTS2D line is COLMAP's way to write an image without
+    # observations
+    for line in numbered_lines(path, "the COLMAP images", DatasetError, blank=True):
+        tokens = line.tokens
         try:
             parsed = _pose_line(tokens)
         except PoseError as err:
-            raise DatasetError(f"{path}:{number}: {err}") from None
+            raise line.fault(str(err), DatasetError) from None
         if parsed is None:
             if len(tokens) % 3 == 0:
                 continue  # a POINTS2D line (X Y POINT3D_ID triples), or an empty one
-            raise DatasetError(f"{path}:{number}: expected 'IMAGE_ID QW QX QY QZ TX TY TZ "
-                               "CAMERA_ID NAME' or a POINTS2D line")
+            raise line.fault("expected 'IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME' or a "
+                             "POINTS2D line", DatasetError)
         _, pose, camera_id, name = parsed
         if camera_id not in cameras:
-            raise DatasetError(f"{path}:{number}: camera {camera_id} of {name} is not in "
-                               f"{path.with_name('cameras.txt')}")
+            raise line.fault(f"camera {camera_id} of {name} is not in "
+                             f"{path.with_name('cameras.txt')}", DatasetError)
         if name in images:
-            raise DatasetError(f"{path}:{number}: image {name} is listed twice")
+            raise line.fault(f"image {name} is listed twice", DatasetError)
         images[name] = (cameras[camera_id], pose)
     return images
 

@@ -27,9 +27,10 @@ from pathlib import Path
 
 import numpy as np
 
-from localizer.camera import Camera
+from core.camera import Camera
+from core.pose import Pose, PoseError
+from core.textfile import all_lines
 from localizer.pnp import estimate_pose
-from localizer.pose import Pose, PoseError
 
 from .base import Dataset, DatasetError, image_size, read_image
 
@@ -46,17 +47,18 @@ def read_alignment(path: Path) -> np.ndarray:
     if not path.is_file():
         raise DatasetError(f"{path}: alignment is missing (expected database/alignments/"
                            "<FLOOR>/transformations/<bldg>_trans_<scan>.txt)")
-    lines = path.read_text(encoding="utf-8").splitlines()
+    lines = all_lines(path, "the alignment", DatasetError)
     rows = []
     for number in range(8, 12):
         if number > len(lines):
             raise DatasetError(f"{path}:{number}: missing; P_after is on lines 8-11")
+        line = lines[number - 1]
         try:
-            row = [float(v) for v in lines[number - 1].split()]
+            row = [float(v) for v in line.tokens]
         except ValueError:
             row = []
         if len(row) != 4 or not np.all(np.isfinite(row)):
-            raise DatasetError(f"{path}:{number}: expected 4 finite numbers of P_after")
+            raise line.fault("expected 4 finite numbers of P_after", DatasetError)
         rows.append(row)
     matrix = np.array(rows)
     if not np.allclose(matrix[3], [0, 0, 0, 1]):

@@ -25,10 +25,11 @@ from pathlib import Path, PurePosixPath
 import cv2
 import numpy as np
 
-from localizer.atomic import atomic_write_text
-from localizer.camera import Camera, CameraError
-from localizer.jsonfile import field, read_json_object
-from localizer.pose import ResultsFileError, read_poses
+from core.atomic import atomic_write_text
+from core.camera import Camera, CameraError
+from core.jsonfile import field, read_json_object
+from core.pose import ResultsFileError, read_poses
+from core.textfile import UniqueNames, numbered_lines
 
 from .base import Dataset, DatasetError, decode_image_file, depth_to_world, read_image
 
@@ -53,26 +54,14 @@ def depth_name(image_name: str) -> str:
 
 def read_cameras(path: Path) -> dict[str, Camera]:
     """Parse `name MODEL w h params` lines; errors name the file and line."""
-    if not path.is_file():
-        raise DatasetError(f"{path}: camera list is missing (expected 'name MODEL w h params')")
-    cameras, first_line = {}, {}
-    try:
-        text = path.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as err:
-        raise DatasetError(f"{path}: cannot read the camera list: {err}") from None
-    for number, line in enumerate(text.splitlines(), start=1):
-        line = line.strip()
-        if not line or line.startswith("#"):
-            continue
-        tokens = line.split()
-        if tokens[0] in first_line:
-            raise DatasetError(f"{path}:{number}: {tokens[0]} is listed again (first on line "
-                               f"{first_line[tokens[0]]})")
+    cameras, names = {}, UniqueNames(DatasetError)
+    for line in numbered_lines(path, "the camera list ('name MODEL w h params')", DatasetError):
+        name, *params = line.tokens
+        names.add(name, line)
         try:
-            cameras[tokens[0]] = Camera.from_tokens(tokens[1:])
+            cameras[name] = Camera.from_tokens(params)
         except CameraError as err:
-            raise DatasetError(f"{path}:{number}: {err}") from None
-        first_line[tokens[0]] = number
+            raise line.fault(str(err), DatasetError) from None
     return cameras
 
 

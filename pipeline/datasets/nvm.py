@@ -14,8 +14,9 @@ from pathlib import Path
 
 import numpy as np
 
-from localizer.camera import Camera, CameraError
-from localizer.pose import Pose, PoseError
+from core.camera import Camera, CameraError
+from core.pose import Pose, PoseError
+from core.textfile import all_lines, parse_floats
 
 from .base import DatasetError
 
@@ -31,16 +32,6 @@ class NvmCamera:
     def camera(self, width: int, height: int) -> Camera:
         return Camera("SIMPLE_RADIAL", width, height,
                       (self.focal, width / 2, height / 2, -self.k))
-
-
-def parse_floats(tokens: list[str], where: str, what: str) -> np.ndarray:
-    try:
-        values = np.array([float(v) for v in tokens])
-    except ValueError:
-        raise DatasetError(f"{where}: {what} must be numbers, got {' '.join(tokens)!r}") from None
-    if not np.all(np.isfinite(values)):
-        raise DatasetError(f"{where}: {what} must be finite, got {' '.join(tokens)!r}")
-    return values
 
 
 def pose_from_center_quaternion(center: np.ndarray, qvec_wxyz: np.ndarray, where: str) -> Pose:
@@ -78,7 +69,8 @@ def read_nvm(path: Path) -> dict[str, NvmCamera]:
     if not path.is_file():
         raise DatasetError(f"{path}: NVM model is missing (NVM_V3, `name focal qw qx qy qz "
                            "cx cy cz k 0` per camera)")
-    lines = path.read_text(errors="replace").splitlines()
+    lines = [line.text for line in all_lines(path, "the NVM model", DatasetError,
+                                             errors="replace")]
     number, count = _camera_count(path, lines)
     cameras = {}
     for line_number in range(number + 2, number + count + 2):
@@ -86,7 +78,8 @@ def read_nvm(path: Path) -> dict[str, NvmCamera]:
         tokens = lines[line_number - 1].split()
         if len(tokens) < 10:
             raise DatasetError(f"{where}: expected `name focal qw qx qy qz cx cy cz k 0`")
-        values = parse_floats(tokens[1:10], where, "focal, quaternion, centre and distortion")
+        values = parse_floats(tokens[1:10], where, "focal, quaternion, centre and distortion",
+                              DatasetError)
         if values[0] <= 0:
             raise DatasetError(f"{where}: the focal length must be positive, got {values[0]}")
         pose = pose_from_center_quaternion(values[5:8], values[1:5], where)

@@ -13,7 +13,7 @@ from pathlib import Path
 
 from PIL import Image
 
-from localizer.camera import Camera
+from core.camera import Camera
 
 from .base import Dataset, DatasetError, MapWithQueries, read_image
 from .layout import read_cameras

@@ -25,8 +25,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from localizer.camera import Camera
-from localizer.pose import Pose, PoseError
+from core.camera import Camera
+from core.pose import Pose, PoseError
+from core.textfile import numbered_lines
 
 from .base import Dataset, DatasetError, decode_image_file, depth_to_world, read_image
 
@@ -82,8 +83,7 @@ def read_pose(path: Path) -> Pose:
 
 
 def _read_list(path: Path) -> list[str]:
-    names = [line.strip() for line in path.read_text(encoding="utf-8").splitlines()]
-    return [n for n in names if n and not n.startswith("#")]
+    return [line.text for line in numbered_lines(path, "the frame list", DatasetError)]
 
 
 def is_sevenscenes(root: Path) -> bool:

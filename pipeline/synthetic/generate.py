@@ -22,8 +22,8 @@ import trimesh
 from scipy.spatial.transform import Rotation
 from tqdm import tqdm
 
-from localizer.camera import Camera
-from localizer.pose import Pose, write_poses
+from core.camera import Camera
+from core.pose import Pose, write_poses
 from verification.render import Lighting, Renderer
 
 from ..datasets import layout

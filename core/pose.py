@@ -6,13 +6,13 @@ import math
 import os
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 import pycolmap
 
 from .atomic import atomic_write_text
 from .errors import DataError
+from .textfile import UniqueNames, numbered_lines
 
 ORTHONORMAL_TOLERANCE = 1e-2
 """Largest |RᵀR − I| entry accepted as a rotation; smaller deviations are projected onto SO(3)."""
@@ -173,31 +173,19 @@ class ResultsFileError(DataError):
 
 def read_poses(path: str | os.PathLike) -> dict[str, Pose]:
     """Read `name qw qx qy qz tx ty tz` lines (visuallocalization.net format)."""
-    path = Path(path)
     poses: dict[str, Pose] = {}
-    first_line: dict[str, int] = {}
-    try:
-        text = path.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as err:
-        raise ResultsFileError(f"{path}: cannot read poses: {err}") from None
-    for number, line in enumerate(text.splitlines(), start=1):
-        line = line.strip()
-        if not line or line.startswith("#"):
-            continue
-        tokens = line.split()
+    names = UniqueNames(ResultsFileError)
+    for line in numbered_lines(path, "poses", ResultsFileError):
+        tokens = line.tokens
         if len(tokens) != 8:
-            raise ResultsFileError(
-                f"{path}:{number}: expected 'name qw qx qy qz tx ty tz', got {len(tokens)} fields"
-            )
-        if tokens[0] in first_line:
-            raise ResultsFileError(f"{path}:{number}: {tokens[0]} is listed again (first on "
-                                   f"line {first_line[tokens[0]]})")
+            raise line.fault(f"expected 'name qw qx qy qz tx ty tz', got {len(tokens)} fields",
+                             ResultsFileError)
+        names.add(tokens[0], line)
         try:
             values = [float(v) for v in tokens[1:]]
             poses[tokens[0]] = Pose.from_qt(values[:4], values[4:])
         except (ValueError, PoseError) as err:
-            raise ResultsFileError(f"{path}:{number}: {err}") from None
-        first_line[tokens[0]] = number
+            raise line.fault(str(err), ResultsFileError) from None
     return poses
 
 

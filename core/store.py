@@ -19,7 +19,7 @@ import numpy as np
 
 from .atomic import atomic_path, clean_temporaries  # noqa: F401  (clean_temporaries: re-exported)
 
-logger = logging.getLogger("localizer")
+logger = logging.getLogger("core")
 
 # Crash tests: `TRUSTLOC_KILL_AT=STORE:N` makes the process SIGKILL itself right after it has
 # renamed shard N of the store folder named STORE into place, a deterministic kill point at

@@ -1,0 +1,84 @@
+"""The core package: it imports no other trustloc package, the others use it for file I/O,
+and its line-numbered reader numbers lines as an editor does."""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from core.errors import DataError
+from core.textfile import UniqueNames, all_lines, numbered_lines, parse_floats
+
+ROOT = Path(__file__).resolve().parents[1]
+PACKAGES = ("core", "localizer", "confidence", "verification", "pipeline")
+IO_MODULES = {"atomic", "jsonfile", "store", "textfile"}
+
+
+def _imports(package: str) -> set[str]:
+    """Every absolute module a package's files import."""
+    names = set()
+    for path in (ROOT / package).rglob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            if isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+                names.add(node.module)
+            elif isinstance(node, ast.Import):
+                names.update(alias.name for alias in node.names)
+    return names
+
+
+def test_core_imports_no_other_trustloc_package():
+    imported = {name.split(".")[0] for name in _imports("core")}
+    assert imported.isdisjoint(set(PACKAGES) - {"core"})
+
+
+@pytest.mark.parametrize("package", ["confidence", "verification"])
+def test_confidence_and_verification_take_file_io_from_core(package):
+    from_localizer = {n for n in _imports(package) if n.split(".")[0] == "localizer"}
+    assert not {n.split(".")[-1] for n in from_localizer} & IO_MODULES
+    assert {n.split(".")[0] for n in _imports(package)} & {"core"}
+
+
+lines_of_text = st.lists(st.one_of(
+    st.just(""), st.just("   "), st.just("# a comment"),
+    st.text(alphabet="ab 1.5\t", min_size=1, max_size=12)), max_size=20)
+
+
+@given(lines_of_text, st.integers(0, 3))
+def test_numbered_lines_against_enumerate(tmp_path_factory, lines, skip):
+    path = tmp_path_factory.mktemp("text") / "list.txt"
+    path.write_text("".join(line + "\n" for line in lines), encoding="utf-8")
+    expected = [(n, raw.strip()) for n, raw in enumerate(lines, start=1)
+                if n > skip and raw.strip() and not raw.strip().startswith("#")]
+    got = [(line.number, line.text) for line in numbered_lines(path, "a list", skip=skip)]
+    assert got == expected
+    every = all_lines(path, "a list")
+    assert [line.number for line in every] == list(range(1, len(lines) + 1))
+
+
+def test_errors_name_the_file_and_line(tmp_path):
+    path = tmp_path / "cameras.txt"
+    path.write_text("# header\na 1\n\nb 2\na 3\n", encoding="utf-8")
+    names = UniqueNames()
+    with pytest.raises(DataError, match=r"cameras.txt:5: a is listed again \(first on line 2\)"):
+        for line in numbered_lines(path, "cameras"):
+            names.add(line.tokens[0], line)
+    with pytest.raises(DataError, match=r"cameras.txt:2: focal must be numbers"):
+        line = next(numbered_lines(path, "cameras"))
+        parse_floats(line.tokens, line.where, "focal")
+    with pytest.raises(DataError, match=r"nothing.txt: the camera list is missing"):
+        list(numbered_lines(tmp_path / "nothing.txt", "the camera list"))
+    (tmp_path / "latin1.txt").write_bytes(b"caf\xe9 1\n")
+    with pytest.raises(DataError, match=r"latin1.txt: cannot read the camera list"):
+        list(numbered_lines(tmp_path / "latin1.txt", "the camera list"))
+    assert [line.text for line in numbered_lines(tmp_path / "latin1.txt", "x",
+                                                 errors="replace")] == ["caf\ufffd 1"]
+
+
+@pytest.mark.parametrize("tokens", [["1", "nan"], ["1", "inf"], ["x"]])
+def test_parse_floats_refuses_what_is_not_a_finite_number(tokens):
+    with pytest.raises(DataError, match="f.txt:3: the focal"):
+        parse_floats(tokens, "f.txt:3", "the focal")
