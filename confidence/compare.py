@@ -16,7 +16,7 @@ import numpy as np
 from .boosted import BoostedConfidenceModel
 from .features import resolve_features
 from .model import ConfidenceModel
-from .table import CandidateTable, extended, rerank
+from .table import CandidateTable, extended, gamma_of, rerank
 from .validation import bootstrap, finals, gate_metrics, out_of_fold
 
 # name: (feature set, model kind)
@@ -62,38 +62,46 @@ class Fitted:
     gate: object
 
     def rank_scores(self, table: CandidateTable) -> np.ndarray:
-        return self.ranker.gamma(table.matrix(self.ranker.features_), valid=table.valid)
+        return gamma_of(self.ranker, table)
 
     def gate_scores(self, table: CandidateTable) -> np.ndarray:
-        return self.gate.gamma(table.matrix(self.gate.features_), valid=table.valid)
+        return gamma_of(self.gate, table)
+
+
+def chosen_candidates(train: CandidateTable, ranker) -> CandidateTable:
+    """Each query's candidate with a pose chosen by the ranker: what the gate sees."""
+    rows = rerank(train, gamma_of(ranker, train))
+    return train.subset(rows[train.valid[rows]])
+
+
+def fit_gate_model(ranker, train: CandidateTable, kind: str, threshold: tuple[float, float],
+                   seed: int = 0):
+    """A model of the ranker's features fitted on the training queries' chosen candidates,
+    its gate curve set from them; None when those are all right or all wrong."""
+    chosen = chosen_candidates(train, ranker)
+    labels = chosen.labels(*threshold)
+    if labels.all() or not labels.any():
+        return None
+    gate = fit_model(make_model(ranker.features_, kind, threshold, seed), chosen,
+                     ranker.features_, threshold)
+    return gate.set_gate_curve(gamma_of(gate, chosen), labels)
 
 
 def fit_pair(train: CandidateTable, features: str, kind: str,
              threshold: tuple[float, float], seed: int = 0) -> Fitted:
-    """The ranker on the training queries' extended set, the gate model on their finals."""
+    """The ranker on the training queries' extended set, the gate model on their finals
+    (the ranker itself where those finals are all right or all wrong)."""
     ranker = fit_model(make_model(features, kind, threshold, seed), extended(train), features,
-                  threshold)
-    gamma = ranker.gamma(train.matrix(ranker.features_), valid=train.valid)
-    rows = rerank(train, gamma)
-    rows = rows[train.valid[rows]]
-    chosen = train.subset(rows)
-    labels = chosen.labels(*threshold)
-    if labels.all() or not labels.any():  # a gate needs both; fall back to the ranker
-        return Fitted(features, ranker, ranker)
-    gate = fit_model(make_model(features, kind, threshold, seed), chosen, features, threshold)
-    return Fitted(features, ranker, gate)
+                       threshold)
+    gate = fit_gate_model(ranker, train, kind, threshold, seed)
+    return Fitted(features, ranker, ranker if gate is None else gate)
 
 
 def _final_with_gate(table: CandidateTable, fitted: Fitted | None, threshold):
     """Finals chosen by the ranker (or by inliers), gated by the gate model's γ on them."""
     if fitted is None:
-        score = table.features["inliers"]
-        return finals(table, score, threshold)
-    rank_scores = fitted.rank_scores(table)
-    query, _, correct, unmapped = finals(table, rank_scores, threshold)
-    rows = rerank(table, rank_scores)  # the rows `finals` chose
-    gate = np.where(table.valid[rows], fitted.gate_scores(table)[rows], 0.0)
-    return query, gate, correct, unmapped
+        return finals(table, table.features["inliers"], threshold)
+    return finals(table, fitted.rank_scores(table), threshold, fitted.gate_scores(table))
 
 
 def compare(train: CandidateTable, test: CandidateTable, threshold: tuple[float, float],

@@ -315,6 +315,29 @@ def _recalibration(data: dict) -> dict:
     return out
 
 
+def file_digest(path: str | Path) -> str:
+    """SHA-256 of a model file: what binds a gate model to the ranker whose choices it was
+    fitted on."""
+    import hashlib
+
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def load_gate_model(path: str | Path, ranker_path: str | Path, ranker):
+    """A gate model (`trustloc train --gate-out`) checked to belong to the ranker in
+    `ranker_path`: fitted on that very model's choices, with its features."""
+    gate = load_model(path, ranker.features_)
+    digest = gate.training_.get("ranker_sha256")
+    if digest is None:
+        raise ModelFileError(f"{path}: not a gate model (write one with `trustloc train "
+                             "--gate-out`)")
+    if digest != file_digest(ranker_path):
+        raise ModelFileError(f"{path}: fitted on the choices of another model than "
+                             f"{ranker_path} (retrained or recalibrated since?); train both "
+                             "again with `trustloc train --out M --gate-out G`")
+    return gate
+
+
 def load_model(path: str | Path, features: tuple[str, ...] | None = None):
     """A confidence model of either kind from its file: the paper's logistic model (JSON) or
     the boosted one (skops, `confidence.boosted`), told apart by the file's content."""

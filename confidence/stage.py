@@ -18,12 +18,14 @@ from .table import CandidateTable, gamma_of, rerank
 
 @dataclass(frozen=True)
 class FinalPose:
-    """A query's final pose: the candidate with the largest γ, accepted when γ ≥ γ0."""
+    """A query's final pose: the candidate with the largest γ, accepted when its confidence
+    (γ, or a gate model's γ on it) reaches γ0."""
 
     query: str
     candidate: Candidate | None  # None when no candidate has a pose and an inlier
-    gamma: float  # the chosen candidate's γ (0 without one)
+    gamma: float  # the confidence the gate is held to: the gate model's γ where there is one
     gamma0: float  # the gate it was held to
+    rank_gamma: float = 0.0  # the ranker's γ that chose the candidate (0 without one)
 
     @property
     def accepted(self) -> bool:
@@ -39,18 +41,22 @@ class FinalPose:
 
 
 def final_poses(table: CandidateTable, candidates: Mapping[str, Sequence[Candidate]],
-                model: ConfidenceModel, gamma0: float) -> tuple[dict[str, FinalPose],
-                                                                np.ndarray]:
+                model: ConfidenceModel, gamma0: float,
+                gate_model: ConfidenceModel | None = None) -> tuple[dict[str, FinalPose],
+                                                                    np.ndarray]:
     """Each query's final pose (every query of `candidates`, also those without a row), and
-    γ of every row of `table`."""
+    γ of every row of `table`. The ranker `model` chooses; the gate holds the chosen
+    candidate's γ under `gate_model` (fitted on chosen candidates) to γ0, or the ranker's γ
+    without one."""
     gamma = gamma_of(model, table)
+    confidence = gamma if gate_model is None else gamma_of(gate_model, table)
     by_rank = {(query, c.rank): c for query, cands in candidates.items() for c in cands}
     finals = {}
     for row in rerank(table, gamma):
         query = str(table.query[row])
         chosen = by_rank[(query, int(table.rank[row]))] if table.valid[row] else None
-        finals[query] = FinalPose(query, chosen, float(gamma[row]) if chosen else 0.0,
-                                  gamma0)
+        finals[query] = FinalPose(query, chosen, float(confidence[row]) if chosen else 0.0,
+                                  gamma0, float(gamma[row]) if chosen else 0.0)
     for query in candidates:
         finals.setdefault(query, FinalPose(query, None, 0.0, gamma0))
     return finals, gamma

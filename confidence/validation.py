@@ -42,12 +42,15 @@ def out_of_fold(table: CandidateTable, fit: Callable[[CandidateTable], Callable]
     return scores, folds
 
 
-def finals(table: CandidateTable, score: np.ndarray,
-           threshold: tuple[float, float]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Each query's choice by `score`: (query, score, correct, unmapped), a row per query."""
+def finals(table: CandidateTable, score: np.ndarray, threshold: tuple[float, float],
+           value: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray,
+                                                     np.ndarray]:
+    """Each query's choice by `score`: (query, its `value` — the score itself unless a gate
+    model's γ is given —, correct, unmapped), a row per query."""
     rows = rerank(table, score)
+    value = score if value is None else value
     correct = table.labels(*threshold)[rows] & table.valid[rows]
-    return (table.query[rows], np.where(table.valid[rows], score[rows], 0.0), correct,
+    return (table.query[rows], np.where(table.valid[rows], value[rows], 0.0), correct,
             table.extra["unmapped"][rows])
 
 

@@ -104,6 +104,9 @@ def _add_localize(sub) -> None:
                    help="DensePV preset: render resolution and descriptor grid")
     p.add_argument("--model", type=Path, default=None, metavar="MODEL.json",
                    help="confidence model: rerank by γ and gate the final pose")
+    p.add_argument("--gate-model", type=Path, default=None, metavar="GATE",
+                   help="a gate model from `trustloc train --gate-out` for MODEL: the final "
+                        "pose is accepted on its γ (fitted on chosen candidates) and its γ0")
     gate = p.add_mutually_exclusive_group()
     gate.add_argument("--gate", type=float, default=None,
                       metavar="G",
@@ -142,6 +145,11 @@ def _add_confidence(sub) -> None:
                    help="logistic: the paper's model (OUT .json); boosted: gradient-boosted "
                         "trees with isotonic calibration on grouped folds (OUT .skops, "
                         "skops' secure format)")
+    p.add_argument("--gate-out", type=Path, default=None, metavar="GATE",
+                   help="also write a gate model (same features and kind) fitted on each "
+                        "training query's candidate chosen by the model, the population the "
+                        "gate sees; use it with `localize --gate-model` / `evaluate "
+                        "--gate-model`")
     p = _parser(sub, "evaluate", "confidence against the inlier count on a run",
                 "EVAL/metrics.json (PR-AUC, AP, ablation, accuracy, calibration, gate) and "
                 "PNG figures.")
@@ -155,6 +163,9 @@ def _add_confidence(sub) -> None:
                    help="correct at T_M metres and R_DEG degrees (default: the model's)")
     p.add_argument("--target-precision", type=float, default=0.95,
                    help="the gate's target precision, in (0, 1]")
+    p.add_argument("--gate-model", type=Path, default=None, metavar="GATE",
+                   help="the model's gate model (`train --gate-out`): the gate section holds "
+                        "its γ of the chosen candidates to its γ0 (metrics.json: gate_model)")
     p.add_argument("--overwrite", action="store_true",
                    help="write into OUT even if it is the run or holds other files")
     p.add_argument("--cv", type=int, default=None, metavar="K",
@@ -230,18 +241,20 @@ def _run(args) -> None:
                       model=args.model, gate=args.gate,
                       target_precision=args.target_precision, jobs=args.jobs,
                       dask_scheduler=args.dask_scheduler, queries=args.queries,
-                      recompute=args.recompute, exclude_database=args.exclude_database)
+                      recompute=args.recompute, exclude_database=args.exclude_database,
+                      gate_model=args.gate_model)
     elif args.command == "train":
         from . import train
 
         train.main(args.run, args.out, features=args.features,
-                   threshold=tuple(args.threshold), split_seed=args.split_seed, kind=args.kind)
+                   threshold=tuple(args.threshold), split_seed=args.split_seed, kind=args.kind,
+                   gate_out=args.gate_out)
     elif args.command == "evaluate":
         from . import evaluate
 
         evaluate.main(args.run, args.model, args.out, split=args.split,
                     threshold=args.threshold, target_precision=args.target_precision,
-                    overwrite=args.overwrite, cv=args.cv)
+                    overwrite=args.overwrite, cv=args.cv, gate_model=args.gate_model)
     elif args.command == "calibrate":
         from . import calibrate
 

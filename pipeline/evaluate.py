@@ -15,7 +15,7 @@ import numpy as np
 from confidence import metrics as cm
 from confidence.features import FEATURE_SETS
 from confidence.gate import check_target_precision, gate_for_precision
-from confidence.model import ConfidenceModel, load_model
+from confidence.model import ConfidenceModel, load_gate_model, load_model
 from confidence.table import CandidateTable, extended, gamma_of, held_out_queries, rerank
 from confidence.validation import finals
 from core.errors import DataError
@@ -204,15 +204,18 @@ def _cross_validation(full: CandidateTable, model, threshold, k: int) -> dict:
 
 def main(run: str | Path, model_path: str | Path, out: str | Path, split: str = "test",
          threshold: tuple[float, float] | None = None, target_precision: float = 0.95,
-         plots: bool = True, overwrite: bool = False, cv: int | None = None) -> dict:
+         plots: bool = True, overwrite: bool = False, cv: int | None = None,
+         gate_model: str | Path | None = None) -> dict:
     """Evaluate `model_path` on the run; writes OUT/metrics.json (and the figures). With
-    `cv`, also a grouped `cv`-fold cross-validation of the model's configuration."""
+    `cv`, also a grouped `cv`-fold cross-validation of the model's configuration; with
+    `gate_model`, also the gate held to that model's γ of the chosen candidates."""
     if split not in ("test", "all"):
         raise ValueError(f"--split must be 'test' or 'all', not {split!r}")
     check_target_precision(target_precision)
     run, out = Path(run), Path(out)
     check_output(out, run, overwrite)
     model = load_model(model_path)
+    gater = None if gate_model is None else load_gate_model(gate_model, model_path, model)
     _warn_if_trained_elsewhere(model, run, split)
     dataset, _ = open_run(run)
     queries = dataset.query_names()
@@ -220,6 +223,8 @@ def main(run: str | Path, model_path: str | Path, out: str | Path, split: str = 
     start = time.perf_counter()  # the confidence stage: features and γ of every candidate
     full = candidate_table(dataset, candidates, pv=pv_scores(run, queries))
     full.extra["gamma"] = gamma_of(model, full)
+    if gater is not None:
+        full.extra["gate_gamma"] = gamma_of(gater, full)
     confidence_s = (time.perf_counter() - start) / max(len(queries), 1)
     if full.t_err is None:
         raise DataError(f"{run}: the run's dataset has no ground truth to evaluate against")
@@ -227,6 +232,9 @@ def main(run: str | Path, model_path: str | Path, out: str | Path, split: str = 
                tuple(threshold) if threshold is not None else model.threshold_)
     rel = cm.reliability(s.scores()["confidence"], s.labels)
     result = _sections(s, model, split, target_precision, rel)
+    if gater is not None:
+        result["gate_model"] = _gate(s.full, s.test_full, s.train_queries, s.threshold,
+                                     target_precision, "gate_gamma")
     result["timing_s_per_query"] = {"confidence": confidence_s}
     if cv is not None:
         result["cross_validation"] = _cross_validation(full, model, s.threshold, cv)
@@ -249,19 +257,22 @@ def _figures(out: Path, dataset, s: _Split, rel: dict, result: dict) -> None:
     plot_mod.risk_coverage_figure(out / "risk_coverage.png", gamma, correct)
 
 
-def _finals(table: CandidateTable, threshold) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Each query's reranked choice: its γ, whether it is correct, whether it is unmapped."""
-    _, gamma, correct, unmapped = finals(table, table.extra["gamma"], threshold)
+def _finals(table: CandidateTable, threshold,
+            value: str = "gamma") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Each query's reranked choice: its γ (or the gate model's, `value="gate_gamma"`),
+    whether it is correct, whether it is unmapped."""
+    _, gamma, correct, unmapped = finals(table, table.extra["gamma"], threshold,
+                                         table.extra[value])
     return gamma, correct, unmapped
 
 
-def _gate(full, test_full, train_q, threshold, target) -> dict:
+def _gate(full, test_full, train_q, threshold, target, value: str = "gamma") -> dict:
     """γ0 for a target precision of the final (reranked) poses, chosen on the training
     queries when there are any (else on the evaluated ones, and said so)."""
     source = full.subset(np.isin(full.query, list(train_q))) if train_q else test_full
-    g_train, y_train, _ = _finals(source, threshold)
+    g_train, y_train, _ = _finals(source, threshold, value)
     gamma0 = gate_for_precision(g_train, y_train, target)
-    g, y, unmapped = _finals(test_full, threshold)
+    g, y, unmapped = _finals(test_full, threshold, value)
     report = cm.gate_report(g, y, gamma0, unmapped)
     report["target_precision"] = target
     report["chosen_on"] = "train" if train_q else "evaluated queries"

@@ -16,7 +16,7 @@ from pathlib import Path
 import h5py
 
 from confidence.gate import check_gate, check_target_precision, resolve_gate
-from confidence.model import load_model
+from confidence.model import load_gate_model, load_model
 from confidence.stage import FinalPose, final_poses
 from core.atomic import atomic_write_text
 from core.jsonfile import dumps, write_json
@@ -39,21 +39,24 @@ from .runs import candidate_table
 
 logger = logging.getLogger("pipeline")
 
-def _check_arguments(conf, model, pv, gate, target_precision):
-    """The model and its gate γ0 (None, None without a model), before any work."""
+def _check_arguments(conf, model, pv, gate, target_precision, gate_model=None):
+    """The ranker, the gate model (None without one) and γ0 (all None without a model),
+    before any work. With a gate model, γ0 is the gate model's."""
     check_gate(gate)
     check_target_precision(target_precision)
     if conf not in localizer_stage.confs:
         raise ValueError(f"unknown localizer conf {conf!r}; choose one of "
                          f"{', '.join(localizer_stage.confs)}")
-    if (gate is not None or target_precision is not None) and model is None:
-        raise ValueError("--gate and --target-precision need --model")
+    if (gate is not None or target_precision is not None or gate_model is not None) \
+            and model is None:
+        raise ValueError("--gate, --target-precision and --gate-model need --model")
     if model is None:
-        return None, None
+        return None, None, None
     loaded = load_model(model)
     if "pv" in loaded.features_ and not pv:
         raise ValueError(f"{model}: the model uses the PV score; run with --pv")
-    return loaded, resolve_gate(loaded, gate, target_precision)
+    gater = None if gate_model is None else load_gate_model(gate_model, model, loaded)
+    return loaded, gater, resolve_gate(gater or loaded, gate, target_precision)
 
 
 def main(dataset: str | Path, out: str | Path, top_k: int = 10, conf: str = "default",
@@ -62,11 +65,13 @@ def main(dataset: str | Path, out: str | Path, top_k: int = 10, conf: str = "def
          gate: float | None = None, target_precision: float | None = None,
          jobs: int = 1, dask_scheduler: str | None = None,
          queries: str | Path | None = None, recompute: bool = False,
-         exclude_database: list[str] | None = None) -> dict:
+         exclude_database: list[str] | None = None,
+         gate_model: str | Path | None = None) -> dict:
     """Localize all queries of `dataset` (or the images of the folder `queries`) into `out`;
     returns the metrics (empty without ground truth). The run folder is bound to its inputs:
     a changed database image or query is refused unless `recompute`."""
-    confidence_model, gamma0 = _check_arguments(conf, model, pv, gate, target_precision)
+    confidence_model, gater, gamma0 = _check_arguments(conf, model, pv, gate, target_precision,
+                                                       gate_model)
     data = open_dataset(dataset, format, queries, exclude_database)
     if pv:
         verify.load_dense_model(data)  # fail before any work
@@ -95,8 +100,8 @@ def main(dataset: str | Path, out: str | Path, top_k: int = 10, conf: str = "def
     pv_scores, by_pv = _verify(data, candidates, out, pv_conf, timings) if pv else (None, None)
     final = None
     if confidence_model is not None:
-        final = _confidence_stage(data, candidates, pv_scores, confidence_model, gamma0, out,
-                                  timings)
+        final = _confidence_stage(data, candidates, pv_scores, (confidence_model, gater),
+                                  gamma0, out, timings)
     _write_submission(data, out, final, by_pv, by_inliers)
     truth = {q: p for q in names if (p := data.query_pose(q)) is not None}
     metrics = _metrics(data, candidates, truth, timings, by_pv, final, failed)
@@ -182,12 +187,14 @@ def _verify(data, candidates, out, pv_conf, timings):
     return scores, by_pv
 
 
-def _confidence_stage(data, candidates: dict[str, list[Candidate]], pv_scores, model,
+def _confidence_stage(data, candidates: dict[str, list[Candidate]], pv_scores, models,
                       gamma0: float, out: Path, timings) -> dict[str, FinalPose]:
-    """Rerank every query's candidates by γ, gate the final pose, write the results."""
+    """Rerank every query's candidates by γ, gate the final pose, write the results.
+    `models`: the ranker and the gate model (or None)."""
     start = time.perf_counter()
     table = candidate_table(data, candidates, pv=pv_scores)
-    finals, gamma = final_poses(table, candidates, model, gamma0)
+    ranker, gater = models
+    finals, gamma = final_poses(table, candidates, ranker, gamma0, gater)
     per_query = (time.perf_counter() - start) / max(len(candidates), 1)
     for query in candidates:
         timings[query]["confidence"] = per_query
@@ -213,7 +220,8 @@ def _write_jsonl(path: Path, table, gamma, finals: dict[str, FinalPose], timings
         pose = final.pose
         lines.append(dumps({
             "query": query, "chosen_rank": final.rank, "gamma": final.gamma,
-            "accepted": final.accepted, "gamma0": final.gamma0,
+            "rank_gamma": final.rank_gamma, "accepted": final.accepted,
+            "gamma0": final.gamma0,
             "qvec": pose.qvec.tolist() if pose else None,
             "tvec": pose.t.tolist() if pose else None,
             "candidates": cands, "timing_s": timings.get(query, {})}, indent=None))

@@ -8,8 +8,8 @@ import logging
 from pathlib import Path
 
 from confidence.boosted import SUFFIX as BOOSTED_SUFFIX
-from confidence.compare import MODEL_KINDS, fit_model, make_model
-from confidence.model import ConfidenceModel
+from confidence.compare import MODEL_KINDS, fit_gate_model, fit_model, make_model
+from confidence.model import ConfidenceModel, file_digest
 from confidence.table import extended, gamma_of, rerank, split_by_query
 from core.errors import DataError
 
@@ -27,23 +27,43 @@ def load_extended(run: str | Path):
 
 def main(run: str | Path, out: str | Path, features: str = "full",
          threshold: tuple[float, float] = (1.0, 10.0), split_seed: int = 0,
-         test_share: float = 0.25, kind: str = "logistic") -> ConfidenceModel:
+         test_share: float = 0.25, kind: str = "logistic",
+         gate_out: str | Path | None = None) -> ConfidenceModel:
+    """Fit the ranker (OUT); with `gate_out`, also a gate model fitted on each training
+    query's candidate chosen by the ranker (what the gate sees), bound to OUT."""
     if kind not in MODEL_KINDS:
         raise ValueError(f"--kind must be one of {', '.join(MODEL_KINDS)}, not {kind!r}")
     suffix = BOOSTED_SUFFIX if kind == "boosted" else ".json"
-    if Path(out).suffix != suffix:
-        raise ValueError(f"--out {out}: a {kind} model is written as {suffix}")
+    for option, path in (("--out", out), ("--gate-out", gate_out)):
+        if path is not None and Path(path).suffix != suffix:
+            raise ValueError(f"{option} {path}: a {kind} model is written as {suffix}")
+    if gate_out is not None and Path(gate_out).resolve() == Path(out).resolve():
+        raise ValueError("--gate-out must be another file than --out")
     dataset, table = load_extended(run)
-    train, _ = split_by_query(table, test_share, split_seed, queries=dataset.query_names())
-    model = fit_on(table.subset(train), features, threshold, kind)
-    _gate_curve(model, table.subset(train), threshold)
-    model.describe_training(run=str(Path(run).resolve()), split_seed=split_seed,
-                            test_share=test_share,
-                            num_queries=int(len(table.subset(train).queries)))
+    rows, _ = split_by_query(table, test_share, split_seed, queries=dataset.query_names())
+    train = table.subset(rows)
+    where = {"run": str(Path(run).resolve()), "split_seed": split_seed,
+             "test_share": test_share, "num_queries": int(len(train.queries))}
+    model = fit_on(train, features, threshold, kind)
+    _gate_curve(model, train, threshold)
+    model.describe_training(**where)
+    gate = None
+    if gate_out is not None:  # fitted before anything is written: a failure leaves no file
+        gate = fit_gate_model(model, train, kind, threshold)
+        if gate is None:
+            raise DataError(f"{run}: the ranker's choices on the training queries are all "
+                            "right or all wrong; a gate model needs both")
     model.save(out)
     logger.info("trained %s on %d candidates of %d queries (%d correct); wrote %s",
                 "+".join(model.features_), model.training_["num_candidates"],
                 model.training_["num_queries"], model.training_["num_correct"], out)
+    if gate is not None:
+        gate.describe_training(**where, ranker=str(Path(out).resolve()),
+                               ranker_sha256=file_digest(out))
+        gate.save(gate_out)
+        logger.info("gate model fitted on the %d training queries' chosen candidates (%d "
+                    "right); wrote %s", gate.training_["num_candidates"],
+                    gate.training_["num_correct"], gate_out)
     return model
 
 

@@ -244,3 +244,68 @@ def test_train_boosted_through_the_cli_and_use_it(tiny_run, tmp_path):
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["auc"]["best"]["confidence"] is not None
     assert "all" in metrics["ablation"] and "full+rival" in metrics["ablation"]
+
+
+def test_gate_model_through_train_localize_and_evaluate(tiny_building, tiny_run, tmp_path,
+                                                         capsys):
+    """`train --gate-out` fits a gate model on the training queries' chosen candidates,
+    bound to its ranker; `localize --gate-model` accepts each final pose on that model's γ
+    of the ranker's choice against the gate model's own γ0; a gate model of another ranker
+    is refused in one line; `evaluate --gate-model` reports its gate."""
+    import shutil
+
+    from confidence.compare import chosen_candidates
+    from confidence.model import file_digest
+    from confidence.table import gamma_of, held_out_queries
+    from pipeline.cli import main
+    from pipeline.runs import run_table
+
+    ranker, gate = tmp_path / "m.json", tmp_path / "g.json"
+    assert main(["-q", "train", str(tiny_run), "--out", str(ranker), "--gate-out", str(gate),
+                 "--features", "full+rival"]) == 0
+    ranker_model, gate_model = load_model(ranker), load_model(gate)
+    assert gate_model.training_["ranker_sha256"] == file_digest(ranker)
+    dataset, table = run_table(tiny_run)
+    names = dataset.query_names()
+    train_queries = set(names) - held_out_queries(names, 0.25, 0)
+    train = table.subset(np.isin(table.query, sorted(train_queries)))
+    chosen = chosen_candidates(train, ranker_model)
+    assert gate_model.training_["num_candidates"] == len(chosen) == len(set(chosen.query))
+
+    run = tmp_path / "run"
+    shutil.copytree(tiny_run, run)
+    assert main(["-q", "localize", str(tiny_building), "--out", str(run), "--model",
+                 str(ranker), "--gate-model", str(gate), "--target-precision", "0.9"]) == 0
+    rank_gamma, gate_gamma = gamma_of(ranker_model, table), gamma_of(gate_model, table)
+    gamma0 = gate_model.gate_for_precision(0.9)
+    rows = {(str(q), int(r)): i for i, (q, r) in enumerate(zip(table.query, table.rank, strict=True))}
+    records = [json.loads(line) for line in (run / "queries.jsonl").read_text().splitlines()]
+    assert len(records) == len(names)
+    for record in records:
+        assert record["gamma0"] == pytest.approx(gamma0)
+        if record["chosen_rank"] is None:
+            assert not record["accepted"]
+            continue
+        row = rows[(record["query"], record["chosen_rank"])]
+        assert record["rank_gamma"] == pytest.approx(rank_gamma[row])
+        assert record["gamma"] == pytest.approx(gate_gamma[row])
+        assert record["accepted"] == (gate_gamma[row] >= gamma0)
+
+    other = tmp_path / "other.json"
+    data = json.loads(ranker.read_text())
+    data["training"]["note"] = "retrained"
+    other.write_text(json.dumps(data))
+    capsys.readouterr()
+    assert main(["-q", "localize", str(tiny_building), "--out", str(run), "--model",
+                 str(other), "--gate-model", str(gate)]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "fitted on the choices of another model" in err[0]
+    assert main(["-q", "localize", str(tiny_building), "--out", str(run), "--model",
+                 str(ranker), "--gate-model", str(ranker)]) == 1
+    assert "not a gate model" in capsys.readouterr().err
+
+    out = tmp_path / "eval"
+    assert main(["-q", "evaluate", str(tiny_run), "--model", str(ranker), "--gate-model",
+                 str(gate), "--out", str(out)]) == 0
+    report = json.loads((out / "metrics.json").read_text())["gate_model"]
+    assert report["target_precision"] == 0.95 and report["chosen_on"] == "train"
