@@ -30,9 +30,13 @@ $(STAMP): pyproject.toml | system-deps
 demo: setup
 	$(VENV)/bin/trustloc demo
 
+# Two pytest workers, one thread each: the tests are many small runs, so two processes keep
+# both cores busy, while BLAS/OpenMP threads per worker would only fight over them (measured:
+# 6 min 06 s in one process, 7 min 13 s with two threaded workers, 4 min 12 s like this).
+TEST_THREADS := OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 MKL_NUM_THREADS=1
 test: setup
 	$(VENV)/bin/ruff check .
-	$(VENV)/bin/python -m pytest -q
+	$(TEST_THREADS) $(VENV)/bin/python -m pytest -q -n 2 --dist worksteal
 
 lint: setup
 	$(VENV)/bin/ruff check .

@@ -106,9 +106,10 @@ def test_killed_benchmark_resumes_with_the_same_results(tiny_building, tiny_run,
     shutil.copytree(tiny_run, reference / "run")  # its localization is the session's run
     assert subprocess.run([sys.executable, "-m", "pipeline.cli", "-q", "benchmark",
                            str(tiny_building), "--out", str(reference)], cwd=ROOT).returncode == 0
-    run = tmp_path / "killed"
+    run = tmp_path / "killed"  # killed among the queries (kills in every store of the
+    # localizer are tested by the localize tests above)
     _kill_and_resume(["-q", "benchmark", str(tiny_building), "--out", str(run)],
-                     [("features", 3), ("candidates.journal", 9)])
+                     [("candidates.journal", 9)])
     a = json.loads((reference / "metrics.json").read_text())
     b = json.loads((run / "metrics.json").read_text())
     for key in ("auc", "average_precision", "ablation", "accuracy_test", "calibration"):

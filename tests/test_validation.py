@@ -278,7 +278,8 @@ def test_gate_model_through_train_localize_and_evaluate(tiny_building, tiny_run,
                  str(ranker), "--gate-model", str(gate), "--target-precision", "0.9"]) == 0
     rank_gamma, gate_gamma = gamma_of(ranker_model, table), gamma_of(gate_model, table)
     gamma0 = gate_model.gate_for_precision(0.9)
-    rows = {(str(q), int(r)): i for i, (q, r) in enumerate(zip(table.query, table.rank, strict=True))}
+    rows = {(str(q), int(r)): i
+            for i, (q, r) in enumerate(zip(table.query, table.rank, strict=True))}
     records = [json.loads(line) for line in (run / "queries.jsonl").read_text().splitlines()]
     assert len(records) == len(names)
     for record in records:
