@@ -15,6 +15,11 @@ can have the same inliers and coverage; what tells them apart is that the set ho
   reprojection error of the inliers, px), `depth_range` (10th–90th percentile of the inliers'
   depth in the camera, m), `extent_3d` (diagonal of the 10–90 percentile box of the inliers'
   3D points, m), `retrieval_rank`, `retrieval_score`.
+- Pose covariance (`COVARIANCE`, apart from `all` whose figures were measured before it):
+  `log_rot_std` and `log_t_std`, log10 of the rotation (°) and translation (m) standard
+  deviations of the refined pose for 1 px of reprojection noise (`localizer.pnp.pose_std`),
+  clipped to [1e-4, 1e3]; undefined (NaN) for a posed candidate of a run localized before
+  they were kept, which the table refuses to use.
 Candidates without a pose count in no rival or agreement; their own values are 0 where
 undefined (they get γ = 0 anyway). A query with one candidate has no rival: ratio 0.
 """
@@ -34,6 +39,8 @@ AGREEMENT = ("agree_count", "agree_inliers", "support_share")
 PNP = ("inlier_ratio", "reproj_median", "depth_range", "extent_3d", "retrieval_rank",
        "retrieval_score")
 SET_FEATURES = RIVAL + AGREEMENT + PNP
+COVARIANCE = ("log_rot_std", "log_t_std")
+STD_CLIP = (1e-4, 1e3)  # no pose is surer than 1e-4 °/m, none vaguer than 1000 °/m
 DEFAULT_THRESHOLD = (1.0, 10.0)  # the correctness threshold the models are trained at
 
 
@@ -112,4 +119,15 @@ def query_set_features(candidates: Sequence[Candidate], camera: Camera,
     stats = [pnp_statistics(c, camera) for c in candidates]
     for name in PNP:
         out[name] = np.array([s[name] for s in stats], np.float64)
+    out.update(covariance_features(candidates))
     return out
+
+
+def covariance_features(candidates: Sequence[Candidate]) -> dict[str, np.ndarray]:
+    """log10 of each candidate's rotation and translation std (0 without a pose, NaN for a
+    pose whose std was not kept)."""
+    values = np.zeros((len(candidates), 2))
+    for i, c in enumerate(candidates):
+        if c.pose is not None:
+            values[i] = np.log10(np.clip(c.pose_std, *STD_CLIP)) if c.pose_std else np.nan
+    return {"log_rot_std": values[:, 0], "log_t_std": values[:, 1]}

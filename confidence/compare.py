@@ -9,6 +9,7 @@ training queries' finals; the test queries only measure.
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 
 import numpy as np
@@ -19,6 +20,8 @@ from .model import ConfidenceModel
 from .table import CandidateTable, extended, gamma_of, rerank
 from .validation import bootstrap, finals, gate_metrics, out_of_fold
 
+logger = logging.getLogger("confidence")
+
 # name: (feature set, model kind)
 CANDIDATE_MODELS: dict[str, tuple[str, str]] = {
     "full": ("full", "logistic"),  # the paper's
@@ -27,6 +30,7 @@ CANDIDATE_MODELS: dict[str, tuple[str, str]] = {
     "full+pnp": ("full+pnp", "logistic"),
     "all": ("all", "logistic"),
     "all/boosted": ("all", "boosted"),
+    "all+covariance": ("all+covariance", "logistic"),
 }
 
 
@@ -104,13 +108,24 @@ def _final_with_gate(table: CandidateTable, fitted: Fitted | None, threshold):
     return finals(table, fitted.rank_scores(table), threshold, fitted.gate_scores(table))
 
 
+def usable(models: dict[str, tuple[str, str]], *tables: CandidateTable
+           ) -> dict[str, tuple[str, str]]:
+    """The models whose features every table defines; the others are left out, said once."""
+    kept = {name: spec for name, spec in models.items()
+            if all(t.defines(resolve_features(spec[0])) for t in tables)}
+    if len(kept) < len(models):
+        logger.warning("left out %s: features undefined on these runs (localized before "
+                       "they existed)", ", ".join(sorted(set(models) - set(kept))))
+    return kept
+
+
 def compare(train: CandidateTable, test: CandidateTable, threshold: tuple[float, float],
             models: dict[str, tuple[str, str]] | None = None, num_samples: int = 1000,
             seed: int = 0) -> dict:
     """Fit every model on `train`, measure it and the inlier count on `test`: the ranking
     metrics with bootstrap intervals and paired differences to the inlier count, and the
     gate at the target precisions (γ0 from `train`'s finals)."""
-    models = CANDIDATE_MODELS if models is None else models
+    models = usable(CANDIDATE_MODELS if models is None else models, train, test)
     fitted = {name: fit_pair(train, feats, kind, threshold, seed)
               for name, (feats, kind) in models.items()}
     scores = {"inliers": test.features["inliers"]}
@@ -132,7 +147,7 @@ def cross_validate(table: CandidateTable, threshold: tuple[float, float], k: int
     """Grouped K-fold over the queries of one table: every query's γ comes from the model of
     the fold that held it out; then the same metrics as `compare` on the pooled scores
     (the gate: γ0 chosen on each fold's training queries)."""
-    models = CANDIDATE_MODELS if models is None else models
+    models = usable(CANDIDATE_MODELS if models is None else models, table)
     scores = {"inliers": table.features["inliers"]}
     gate_scores = {}
     for name, (feats, kind) in models.items():

@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from .candidate_set import AGREEMENT, PNP, RIVAL, SET_FEATURES
+from .candidate_set import AGREEMENT, COVARIANCE, PNP, RIVAL, SET_FEATURES
 from .coverage import DEFAULT_FRACTION, coverage_scores
 
 PAPER_FEATURES = ("inliers", "query_coverage", "db_coverage")
-FEATURES = PAPER_FEATURES + SET_FEATURES + ("pv",)
+FEATURES = PAPER_FEATURES + SET_FEATURES + COVARIANCE + ("pv",)
 FEATURE_SETS: dict[str, tuple[str, ...]] = {
     # the paper's (Sec. 4 and Table III)
     "inliers": ("inliers",),
@@ -23,6 +23,9 @@ FEATURE_SETS: dict[str, tuple[str, ...]] = {
     "full+pnp": PAPER_FEATURES + PNP,
     "all": PAPER_FEATURES + SET_FEATURES,
     "all+pv": PAPER_FEATURES + SET_FEATURES + ("pv",),
+    # the PnP refinement's pose covariance, apart from `all` (measured before it existed)
+    "full+covariance": PAPER_FEATURES + COVARIANCE,
+    "all+covariance": PAPER_FEATURES + SET_FEATURES + COVARIANCE,
 }
 
 

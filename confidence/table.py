@@ -14,11 +14,11 @@ from core.errors import DataError
 from core.pose import Pose, pose_error
 from localizer.candidate import Candidate
 
-from .candidate_set import SET_FEATURES, query_set_features
+from .candidate_set import COVARIANCE, SET_FEATURES, query_set_features
 from .features import query_features
 
 MIN_CORRESPONDENCES = 3  # the paper drops pairs with fewer: trivially failed estimates
-FEATURE_COLUMNS = ("inliers", "query_coverage", "db_coverage") + SET_FEATURES
+FEATURE_COLUMNS = ("inliers", "query_coverage", "db_coverage") + SET_FEATURES + COVARIANCE
 
 
 @dataclass
@@ -48,13 +48,25 @@ class CandidateTable:
                               take(self.t_err), take(self.r_err),
                               {k: v[mask] for k, v in self.extra.items()})
 
+    def defines(self, names: tuple[str, ...]) -> bool:
+        """Whether every candidate has a finite value of each of `names` (a run made before a
+        feature existed lacks it)."""
+        return all(n in self.features and np.isfinite(self.features[n]).all() for n in names)
+
     def matrix(self, names: tuple[str, ...]) -> np.ndarray:
         missing = [n for n in names if n not in self.features]
         if missing:
             raise DataError(f"the candidates lack the feature(s) {', '.join(missing)}; they "
                              f"have {', '.join(sorted(self.features))}"
                              + (" (run localize with --pv for 'pv')" if "pv" in missing else ""))
-        return np.column_stack([np.asarray(self.features[n], np.float64) for n in names])
+        matrix = np.column_stack([np.asarray(self.features[n], np.float64) for n in names])
+        undefined = ~np.isfinite(matrix).all(axis=0)
+        if undefined.any():
+            bad = [n for n, u in zip(names, undefined, strict=True) if u]
+            hint = (" (the pose covariance: the run was localized before trustloc kept it; "
+                    "localize into a new folder)" if set(bad) & set(COVARIANCE) else "")
+            raise DataError(f"feature(s) {', '.join(bad)} undefined for some candidates{hint}")
+        return matrix
 
     def labels(self, max_t_m: float = 1.0, max_r_deg: float = 10.0) -> np.ndarray:
         if self.t_err is None or self.r_err is None:

@@ -26,6 +26,9 @@ class Candidate:
     inliers_query: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.float32))
     inliers_db: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.float32))
     inliers_points3d: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.float32))
+    # (rotation std °, translation std m) from PnP's refinement; None without a pose, when
+    # the refinement gave no covariance, or in a run made before it was kept
+    pose_std: tuple[float, float] | None = None
 
     def write(self, group: h5py.Group) -> None:
         group.attrs.update({
@@ -37,6 +40,8 @@ class Candidate:
         if self.pose is not None:
             group.attrs["qvec"] = self.pose.qvec
             group.attrs["tvec"] = self.pose.t
+        if self.pose_std is not None:
+            group.attrs["pose_std"] = np.asarray(self.pose_std, np.float64)
         group.create_dataset("inliers_query", data=np.asarray(self.inliers_query, np.float32))
         group.create_dataset("inliers_db", data=np.asarray(self.inliers_db, np.float32))
         group.create_dataset("inliers_points3d",
@@ -46,10 +51,12 @@ class Candidate:
     def read(cls, query: str, group: h5py.Group) -> Candidate:
         a = group.attrs
         pose = Pose.from_qt(a["qvec"], a["tvec"]) if a["has_pose"] else None
+        std = a.get("pose_std")
         return cls(query, str(a["db_name"]), int(a["rank"]), float(a["retrieval_score"]),
                    int(a["num_matches"]), int(a["num_correspondences"]), int(a["num_inliers"]),
                    pose, group["inliers_query"][()], group["inliers_db"][()],
-                   group["inliers_points3d"][()])
+                   group["inliers_points3d"][()],
+                   None if std is None else (float(std[0]), float(std[1])))
 
 
 def write_query(group: h5py.Group, candidates: list[Candidate],

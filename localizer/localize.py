@@ -277,7 +277,8 @@ class _Localizer:
             inl = corr[result.inlier_mask]
             candidates.append(Candidate(
                 query, db_name, rank, float(score), len(matches), len(corr), len(inl),
-                result.pose, kp[inl[:, 0]], db_kp[inl[:, 1]], db_xyz[inl[:, 1]]))
+                result.pose, kp[inl[:, 0]], db_kp[inl[:, 1]], db_xyz[inl[:, 1]],
+                result.pose_std))
         return candidates, timings, None
 
 

@@ -17,6 +17,26 @@ MIN_CORRESPONDENCES = 4  # P3P needs three, and one more to choose among its sol
 class PnPResult:
     pose: Pose | None
     inlier_mask: np.ndarray  # bool per correspondence
+    # (rotation, translation) standard deviations from the refinement's covariance, or None
+    pose_std: tuple[float, float] | None = None
+
+
+def pose_std(covariance) -> tuple[float, float] | None:
+    """(rotation std in degrees, translation std in metres) of a refined cam_from_world from
+    pycolmap's 6×6 covariance, ordered (rotation, translation) and scaled for a reprojection
+    noise of 1 px: the square roots of the two blocks' traces, the rotation's doubled (its
+    tangent is the quaternion's, half the rotation angle; checked against the spread of
+    repeated noisy estimates in the tests). None when the covariance is missing or not finite
+    (a degenerate refinement)."""
+    if covariance is None:
+        return None
+    cov = np.asarray(covariance, dtype=np.float64)
+    if cov.shape != (6, 6) or not np.all(np.isfinite(cov)):
+        return None
+    rotation, translation = np.trace(cov[:3, :3]), np.trace(cov[3:, 3:])
+    if rotation < 0 or translation < 0:
+        return None
+    return float(np.degrees(2.0 * np.sqrt(rotation))), float(np.sqrt(translation))
 
 
 def estimate_pose(points2d: np.ndarray, points3d: np.ndarray, camera: Camera,
@@ -33,12 +53,14 @@ def estimate_pose(points2d: np.ndarray, points3d: np.ndarray, camera: Camera,
     options.ransac.random_seed = int(seed)
     options.ransac.max_num_trials = int(max_iterations)
     options.ransac.confidence = float(confidence)
+    # the covariance costs ~0.3 ms and leaves the pose and inliers as they are (checked)
     result = pycolmap.estimate_and_refine_absolute_pose(points2d, points3d, camera.to_pycolmap(),
-                                                        options)
+                                                        options, return_covariance=True)
     if result is None:
         return none
     try:
         pose = Pose.from_rigid3d(result["cam_from_world"])
     except PoseError:
         return none
-    return PnPResult(pose, np.asarray(result["inlier_mask"], dtype=bool))
+    return PnPResult(pose, np.asarray(result["inlier_mask"], dtype=bool),
+                     pose_std(result.get("covariance")))

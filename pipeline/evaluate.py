@@ -136,8 +136,10 @@ def _ranking(s: _Split) -> dict:
 
 
 def _ablation(s: _Split) -> dict:
-    """PR-AUC of a model of each feature set without PV, trained on the training queries."""
+    """PR-AUC of a model of each feature set without PV, trained on the training queries
+    (None for a set the run does not define: localized before its features existed)."""
     return {name: cm.pr_auc(gamma_of(fit_on(s.train, feats, s.threshold), s.test), s.labels)
+            if s.full.defines(feats) else None
             for name, feats in FEATURE_SETS.items() if "pv" not in feats}
 
 

@@ -134,3 +134,76 @@ def test_a_twin_on_the_other_floor_is_a_rival_and_lowers_gamma(tiny_run):
     unrivalled[:, 3] = 0.0  # no rival ...
     unrivalled[:, 4] = unrivalled[:, 0]  # ... so the margin is the inlier count itself
     assert np.all(model.gamma(rivalled) < model.gamma(unrivalled))
+
+
+def test_pose_std_agrees_with_the_spread_of_repeated_noisy_estimates():
+    """The refinement's standard deviations against a brute-force reference: the spread of
+    the poses PnP finds for 200 draws of 1 px noise on the same points (the covariance is
+    scaled for 1 px). Fewer points, farther away, give a larger std."""
+    from localizer.pnp import estimate_pose
+
+    camera = Camera.pinhole(640, 480, 500.0)
+    truth = _pose([0.0, 0.0, 1.5], 30.0)
+    rng = np.random.default_rng(1)
+
+    def spread(num_points: int, far: float):
+        in_camera = np.column_stack([rng.uniform(-2, 2, num_points),
+                                     rng.uniform(-1.5, 1.5, num_points),
+                                     rng.uniform(3, far, num_points)])
+        world = truth.inverse().transform(in_camera)
+        pixels = camera.project(in_camera)
+        rotations, translations, stds = [], [], []
+        for seed in range(200):
+            noisy = pixels + rng.normal(0, 1.0, pixels.shape)
+            result = estimate_pose(noisy, world, camera, seed=seed)
+            rotations.append(Rotation.from_matrix(result.pose.R @ truth.R.T).as_rotvec())
+            translations.append(result.pose.t)
+            stds.append(result.pose_std)
+        rot_deg = np.degrees(np.sqrt(np.trace(np.cov(np.array(rotations).T))))
+        t_m = np.sqrt(np.trace(np.cov(np.array(translations).T)))
+        return np.array([rot_deg, t_m]), np.median(np.array(stds), axis=0)
+
+    empirical, predicted = spread(150, 8.0)
+    assert np.all(predicted / empirical > 0.75) and np.all(predicted / empirical < 1.5)
+    _, weaker = spread(12, 20.0)
+    assert np.all(weaker > 2 * predicted)
+
+
+def test_covariance_features_and_a_run_made_before_them():
+    """log10 of the std, 0 without a pose; a pose without a kept std (a run localized before
+    trustloc kept it) is NaN, which the table refuses to use with a hint."""
+    import pytest
+
+    from confidence.candidate_set import covariance_features
+    from confidence.table import CandidateTable
+    from core.errors import DataError
+
+    pose = _pose([0, 0, 0], 0)
+    cands = [Candidate("q", "a", 0, 0.5, 9, 9, 9, pose, pose_std=(0.1, 0.01)),
+             Candidate("q", "b", 1, 0.5, 9, 9, 9, None),
+             Candidate("q", "c", 2, 0.5, 9, 9, 9, pose)]
+    f = covariance_features(cands)
+    np.testing.assert_allclose(f["log_rot_std"][:2], [-1.0, 0.0])
+    np.testing.assert_allclose(f["log_t_std"][:2], [-2.0, 0.0])
+    assert np.isnan(f["log_rot_std"][2]) and np.isnan(f["log_t_std"][2])
+    table = CandidateTable(np.array(["q"] * 3), np.array(["a", "b", "c"]), np.arange(3),
+                           np.full(3, 9), np.array([True, False, True]),
+                           {"inliers": np.full(3, 9.0), **f})
+    assert table.defines(("inliers",)) and not table.defines(("inliers", "log_t_std"))
+    with pytest.raises(DataError, match="log_rot_std, log_t_std undefined.*localized before"):
+        table.matrix(("inliers", "log_rot_std", "log_t_std"))
+
+
+def test_pose_std_survives_the_candidates_file(tmp_path):
+    import h5py
+
+    from localizer.candidate import read_candidates, write_query
+
+    pose = _pose([1, 2, 0], 10)
+    cands = [Candidate("q", "a", 0, 0.5, 9, 9, 9, pose, pose_std=(0.25, 0.003)),
+             Candidate("q", "b", 1, 0.4, 3, 2, 0, None)]
+    with h5py.File(tmp_path / "c.h5", "w") as h5:
+        write_query(h5.create_group("q"), cands, {})
+    with h5py.File(tmp_path / "c.h5", "r") as h5:
+        back = read_candidates(h5, "q")
+    assert back[0].pose_std == (0.25, 0.003) and back[1].pose_std is None
