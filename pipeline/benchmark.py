@@ -62,6 +62,55 @@ def cv_section(cv: dict) -> list[str]:
     return lines
 
 
+def _interval(r: dict) -> str:
+    lo, hi = r["interval"]
+    return f"{_pct(r['value'])} [{_pct(lo)}, {_pct(hi)}]"
+
+
+def _difference(r: dict) -> str:
+    if r["difference"] is None:
+        return "—"
+    lo, hi = r["difference_interval"]
+    return f"{100 * r['difference']:+.1f} [{100 * lo:+.1f}, {100 * hi:+.1f}]"
+
+
+def comparison_section(title: str, result: dict) -> list[str]:
+    """Markdown tables of `confidence.compare.compare`/`cross_validate`: each model's ranking
+    metrics with intervals and paired differences to the inlier count, and its gate at each
+    target precision (mapped and unmapped queries accepted, realised precision)."""
+    lines = [f"## {title}", "",
+             "| model | best PR-AUC [95%] | Δ vs inliers [95%] | extended PR-AUC | "
+             "accuracy 1 m 10° | Δ accuracy | AURC |",
+             "| --- | --- | --- | --- | --- | --- | --- |"]
+    for name, r in result["ranking"].items():
+        aurc = r["aurc"]["value"]
+        lines.append(f"| {name} | {_interval(r['pr_auc_best'])} | "
+                     f"{_difference(r['pr_auc_best'])} | {_pct(r['pr_auc_extended']['value'])} | "
+                     f"{_interval(r['accuracy'])} | {_difference(r['accuracy'])} | "
+                     f"{'—' if aurc is None else f'{aurc:.3f}'} |")
+    lines += ["", "| model | target | γ0 (train) | accepted mapped | precision | "
+              "accepted unmapped |", "| --- | --- | --- | --- | --- | --- |"]
+    for name, by_target in result["gate"].items():
+        for target, g in by_target.items():
+            threshold = g.get("threshold")
+            lines.append(f"| {name} | {target} | "
+                         f"{'—' if threshold is None else f'{threshold:.3f}'} | "
+                         f"{_pct(g['accepted_mapped'])} | {_pct(g['precision'])} | "
+                         f"{_pct(g['accepted_unmapped'])} |")
+    return lines + [""]
+
+
+def _cross_building(run: Path, other_run: Path) -> dict:
+    """Every candidate model (`confidence.compare`) trained on all of `run`'s queries and
+    tested on `other_run`'s, beside the inlier count, with intervals."""
+    from confidence.candidate_set import DEFAULT_THRESHOLD
+    from confidence.compare import compare
+
+    from .runs import run_table
+
+    return compare(run_table(run)[1], run_table(other_run)[1], DEFAULT_THRESHOLD)
+
+
 def main(dataset: str | Path, out: str | Path, pv: bool = False, jobs: int = 1,
          conf: str = "default", generalize: list[tuple[str, Path, str]] | None = None,
          format: str | None = None) -> dict:  # noqa: A002
@@ -86,7 +135,8 @@ def main(dataset: str | Path, out: str | Path, pv: bool = False, jobs: int = 1,
                                  split="all")
             metrics["generalization"][name] = {
                 "auc_best": result["auc"]["best"], "auc_extended": result["auc"]["extended"],
-                "accuracy": result["accuracy_test"]["no_pv"]}
+                "accuracy": result["accuracy_test"]["no_pv"],
+                "compare": _cross_building(run, other_run)}
     write_json(out / "metrics.json", metrics)
     atomic_write_text(out / "report.md", report(metrics, dataset))
     logger.info("wrote %s", out / "report.md")
@@ -163,6 +213,12 @@ def report(m: dict, dataset) -> str:
                          f"{_pct(g['auc_best']['confidence'])} | "
                          f"{_pct(g['accuracy']['inliers'])} | "
                          f"{_pct(g['accuracy']['confidence'])} |")
+        for name, g in m["generalization"].items():
+            if "compare" in g:
+                lines += ["", *comparison_section(
+                    f"Generalization to {name}: every candidate model, trained on all of "
+                    "this dataset's queries (95% bootstrap intervals over the other's)",
+                    g["compare"])]
     if "cross_validation" in m:
         lines += cv_section(m["cross_validation"])
     if "taxonomy" in m:

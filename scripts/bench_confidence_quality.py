@@ -40,40 +40,6 @@ def _pct(v) -> str:
     return "—" if v is None else f"{100 * v:5.1f}"
 
 
-def _interval(r: dict) -> str:
-    lo, hi = r["interval"]
-    return f"{_pct(r['value'])} [{_pct(lo)}, {_pct(hi)}]"
-
-
-def _difference(r: dict) -> str:
-    if r["difference"] is None:
-        return "—"
-    lo, hi = r["difference_interval"]
-    return f"{100 * r['difference']:+5.1f} [{100 * lo:+5.1f}, {100 * hi:+5.1f}]"
-
-
-def print_result(title: str, result: dict) -> list[str]:
-    lines = [f"## {title}", "",
-             "| model | best PR-AUC [95%] | Δ vs inliers [95%] | extended PR-AUC | "
-             "accuracy 1 m 10° | Δ accuracy | AURC |",
-             "| --- | --- | --- | --- | --- | --- | --- |"]
-    for name, r in result["ranking"].items():
-        lines.append(f"| {name} | {_interval(r['pr_auc_best'])} | "
-                     f"{_difference(r['pr_auc_best'])} | {_pct(r['pr_auc_extended']['value'])} | "
-                     f"{_interval(r['accuracy'])} | {_difference(r['accuracy'])} | "
-                     f"{r['aurc']['value']:.3f} |")
-    lines += ["", "| model | target | γ0 (train) | accepted mapped | precision | "
-              "accepted unmapped |", "| --- | --- | --- | --- | --- | --- |"]
-    for name, by_target in result["gate"].items():
-        for target, g in by_target.items():
-            threshold = g.get("threshold")
-            lines.append(f"| {name} | {target} | "
-                         f"{'—' if threshold is None else f'{threshold:.3f}'} | "
-                         f"{_pct(g['accepted_mapped'])} | {_pct(g['precision'])} | "
-                         f"{_pct(g['accepted_unmapped'])} |")
-    return lines + [""]
-
-
 def chosen_model(cv: dict) -> str:
     """The new model the targets are checked on, chosen before any test building is looked
     at: the best best-candidate PR-AUC in the training building's cross-validation (ties: the
@@ -155,13 +121,15 @@ def _compute(args) -> dict:
 def render(results: dict) -> list[str]:
     size, train_seed = results["size"], results["train_seed"]
     chosen = chosen_model(results["cv"])
-    lines = print_result(f"{size} seed {train_seed}, grouped {results.get('cv_folds', 5)}-fold "
-                         "CV", results["cv"])
+    from pipeline.benchmark import comparison_section
+
+    lines = comparison_section(f"{size} seed {train_seed}, grouped "
+                               f"{results.get('cv_folds', 5)}-fold CV", results["cv"])
     lines += [f"The targets are checked on `{chosen}`: the best new model of this "
               "cross-validation, chosen before any test building is looked at.", ""]
     for seed, result in results["test"].items():
-        lines += print_result(f"trained on {size} seed {train_seed}, tested on seed {seed}",
-                              result)
+        lines += comparison_section(f"trained on {size} seed {train_seed}, tested on seed "
+                                    f"{seed}", result)
         lines += [f"Targets on seed {seed} ({chosen}):", *targets(result, chosen), ""]
     return lines
 

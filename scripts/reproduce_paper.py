@@ -1,12 +1,15 @@
 """Reproduce the paper's experiments on the synthetic `large` building, as one command:
 
     python scripts/reproduce_paper.py [--out outputs/paper] [--jobs 2] [--no-pv]
+        [--test-seeds 1 2 3]
 
 It makes the building (seed 0), runs `trustloc benchmark` on it with pose verification, and
-evaluates the trained model unchanged (Section 6.6) on a building of another seed, on the
-same building localized with a second localizer configuration (1k keypoints), and on the real
-7-Scenes frames (the dev-hard split) when ../shared/data holds them. The report is
-OUT/report.md, with OUT/metrics.json and the figures in OUT/eval/.
+evaluates the trained model unchanged (Section 6.6) on the buildings of other seeds
+(`--test-seeds`, default 1), on the same building localized with a second localizer
+configuration (1k keypoints), and on the real 7-Scenes frames (the dev-hard split) when
+../shared/data holds them; on each, every candidate model beside the inlier count, trained on
+all of seed 0's queries, with 95% intervals. The report is OUT/report.md, with
+OUT/metrics.json and the figures in OUT/eval/.
 """
 
 from __future__ import annotations
@@ -28,6 +31,8 @@ def main() -> None:
     parser.add_argument("--size", default="large")
     parser.add_argument("--jobs", type=int, default=1)
     parser.add_argument("--no-pv", action="store_true")
+    parser.add_argument("--test-seeds", type=int, nargs="+", default=[1],
+                        help="building seeds the model is tested on, unchanged")
     args = parser.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     from pipeline import benchmark
@@ -40,8 +45,8 @@ def main() -> None:
         return path
 
     main_building = building(0)
-    generalize = [("seed1", building(1), "default"),
-                  ("fast-localizer", main_building, "fast")]
+    generalize = [(f"seed{seed}", building(seed), "default") for seed in args.test_seeds]
+    generalize.append(("fast-localizer", main_building, "fast"))
     if SEVEN_SCENES.is_dir():
         import importlib.util
 

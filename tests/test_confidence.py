@@ -267,3 +267,35 @@ def test_plots_show_the_computed_curves(tmp_path):
     heights = [bar.get_height() for bar in fig.axes[0].patches]
     observed = np.array(rel["accuracy"])[np.array(rel["count"]) > 0]
     np.testing.assert_allclose(heights, observed)
+
+
+@pytest.mark.slow
+def test_benchmark_compares_every_model_on_another_dataset(tiny_building, tiny_run, tmp_path):
+    """`benchmark --generalize`: on the other dataset (the tiny building localized with the
+    `fast` conf), every candidate model trained on all of the benchmark's queries stands
+    beside the inlier count, whose figure is the one computed directly on that run."""
+    import shutil
+
+    from confidence import metrics as cm
+    from confidence.table import extended, rerank
+    from pipeline import benchmark
+    from pipeline.runs import run_table
+
+    out = tmp_path / "bench"
+    shutil.copytree(tiny_run, out / "run")
+    metrics = benchmark.main(tiny_building, out, generalize=[("fast", tiny_building, "fast")])
+    result = metrics["generalization"]["fast"]["compare"]
+    assert set(result["ranking"]) == {"inliers", "full", "full+rival", "full+agreement",
+                                      "full+pnp", "all", "all/boosted", "all+covariance"}
+    _, table = run_table(out / "generalization" / "fast" / "run")
+    ext = extended(table)
+    best = rerank(ext, ext.features["inliers"])
+    expected = cm.pr_auc(ext.features["inliers"][best], ext.labels()[best])
+    assert result["ranking"]["inliers"]["pr_auc_best"]["value"] == pytest.approx(expected)
+    for row in result["ranking"].values():
+        lo, hi = row["pr_auc_best"]["difference_interval"]
+        assert lo - 1e-9 <= row["pr_auc_best"]["difference"] <= hi + 1e-9
+    assert set(result["gate"]["all"]) == {"0.8", "0.9", "0.95"}
+    report = (out / "report.md").read_text()
+    assert "## Generalization to fast: every candidate model" in report
+    assert "| all+covariance |" in report
