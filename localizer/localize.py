@@ -272,7 +272,8 @@ class _Localizer:
             timings["matching"] += time.perf_counter() - t
             t = time.perf_counter()
             result = estimate_pose(kp[corr[:, 0]], db_xyz[corr[:, 1]], camera,
-                                   self.conf["max_error"], seed=self.conf["seed"])
+                                   self.conf["max_error"], seed=self.conf["seed"],
+                                   covariance=True)
             timings["pnp"] += time.perf_counter() - t
             inl = corr[result.inlier_mask]
             candidates.append(Candidate(

@@ -41,8 +41,10 @@ def pose_std(covariance) -> tuple[float, float] | None:
 
 def estimate_pose(points2d: np.ndarray, points3d: np.ndarray, camera: Camera,
                   max_error: float = 8.0, seed: int = 0, max_iterations: int = 10000,
-                  confidence: float = 0.9999) -> PnPResult:
-    """LO-RANSAC PnP; a pose of None (and no inliers) when it cannot be estimated."""
+                  confidence: float = 0.9999, covariance: bool = False) -> PnPResult:
+    """LO-RANSAC PnP; a pose of None (and no inliers) when it cannot be estimated. With
+    `covariance`, also the pose's standard deviations (`pose_std`), which cost 20–50% more
+    time and leave the pose and inliers as they are (checked)."""
     points2d = np.asarray(points2d, dtype=np.float64).reshape(-1, 2)
     points3d = np.asarray(points3d, dtype=np.float64).reshape(-1, 3)
     none = PnPResult(None, np.zeros(len(points2d), dtype=bool))
@@ -53,9 +55,8 @@ def estimate_pose(points2d: np.ndarray, points3d: np.ndarray, camera: Camera,
     options.ransac.random_seed = int(seed)
     options.ransac.max_num_trials = int(max_iterations)
     options.ransac.confidence = float(confidence)
-    # the covariance costs ~0.3 ms and leaves the pose and inliers as they are (checked)
     result = pycolmap.estimate_and_refine_absolute_pose(points2d, points3d, camera.to_pycolmap(),
-                                                        options, return_covariance=True)
+                                                        options, return_covariance=covariance)
     if result is None:
         return none
     try:

@@ -1,8 +1,13 @@
-"""Shared fixtures: one `tiny` synthetic building per test session."""
+"""Shared fixtures: one `tiny` synthetic building per test session, made once for all the
+pytest workers of a run (`make test` runs two) and read only by the tests."""
 
 from __future__ import annotations
 
+import fcntl
+import json
 import os
+import shutil
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -19,6 +24,24 @@ SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 SEVEN_SCENES = SHARED / "data" / "7scenes_redkitchen_0-499"
 
 
+def _shared(tmp_path_factory, name: str, make: Callable[[Path], None]) -> Path:
+    """A folder made once per test run by `make(folder)`, whichever worker asks first; the
+    others wait for it under a file lock (xdist gives each worker its own temporary folder,
+    inside one folder per run)."""
+    base = tmp_path_factory.getbasetemp()
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        base = base.parent
+    folder, done = base / f"shared-{name}", base / f"shared-{name}.done"
+    with open(base / f"shared-{name}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not done.exists():
+            shutil.rmtree(folder, ignore_errors=True)  # a worker that failed half-way
+            folder.mkdir()
+            make(folder)
+            done.touch()
+    return folder
+
+
 @pytest.fixture(scope="session")
 def tiny_building(tmp_path_factory) -> Path:
     """The tiny building of generator version 1 (seed 7): the one the end-to-end tests'
@@ -26,19 +49,22 @@ def tiny_building(tmp_path_factory) -> Path:
     use). Version 2, the default, has its own tests (`tiny_building_v2`)."""
     from pipeline.synthetic import generate
 
-    out = tmp_path_factory.mktemp("tiny") / "building"
-    generate.main(out, size="tiny", seed=7, version="1")
-    return out
+    return _shared(tmp_path_factory, "tiny", lambda folder: generate.main(
+        folder / "building", size="tiny", seed=7, version="1")) / "building"
+
+
+def _cli(*args: str) -> None:
+    from pipeline.cli import main
+
+    assert main(["-q", *args]) == 0
 
 
 @pytest.fixture(scope="session")
 def tiny_building_v2(tmp_path_factory) -> Path:
     """The tiny building of the default generator (version 2), seed 7, through the CLI."""
-    from pipeline.cli import main
-
-    out = tmp_path_factory.mktemp("tiny-v2") / "building"
-    assert main(["-q", "dataset", "synthetic", str(out), "--size", "tiny", "--seed", "7"]) == 0
-    return out
+    return _shared(tmp_path_factory, "tiny-v2", lambda folder: _cli(
+        "dataset", "synthetic", str(folder / "building"), "--size", "tiny", "--seed",
+        "7")) / "building"
 
 
 @pytest.fixture(scope="session")
@@ -62,12 +88,9 @@ def mesh_renderer(tiny_dataset):
 @pytest.fixture(scope="session")
 def other_building(tmp_path_factory) -> Path:
     """A second tiny building (seed 2, version 1 like `tiny_building`), through the CLI."""
-    from pipeline.cli import main
-
-    out = tmp_path_factory.mktemp("other") / "building"
-    assert main(["-q", "dataset", "synthetic", str(out), "--size", "tiny", "--seed", "2",
-                 "--generator-version", "1"]) == 0
-    return out
+    return _shared(tmp_path_factory, "other", lambda folder: _cli(
+        "dataset", "synthetic", str(folder / "building"), "--size", "tiny", "--seed", "2",
+        "--generator-version", "1")) / "building"
 
 
 @pytest.fixture(scope="session")
@@ -75,18 +98,19 @@ def cambridge(tiny_dataset, tmp_path_factory):
     """The tiny building written in Cambridge Landmarks' format: (root, {name: source})."""
     from .writers import write_cambridge
 
-    root = tmp_path_factory.mktemp("cambridge") / "KingsCollege"
-    return root, write_cambridge(tiny_dataset, root)
+    def make(folder: Path) -> None:
+        renamed = write_cambridge(tiny_dataset, folder / "KingsCollege")
+        (folder / "renamed.json").write_text(json.dumps(renamed), encoding="utf-8")
+
+    folder = _shared(tmp_path_factory, "cambridge", make)
+    return folder / "KingsCollege", json.loads((folder / "renamed.json").read_text())
 
 
 @pytest.fixture(scope="session")
 def cambridge_run(cambridge, tmp_path_factory) -> Path:
     """`cambridge` localized once (the SfM-map variant); read only."""
-    from pipeline.cli import main
-
-    run = tmp_path_factory.mktemp("cambridge-run") / "run"
-    assert main(["-q", "localize", str(cambridge[0]), "--out", str(run)]) == 0
-    return run
+    return _shared(tmp_path_factory, "cambridge-run", lambda folder: _cli(
+        "localize", str(cambridge[0]), "--out", str(folder / "run"))) / "run"
 
 
 @pytest.fixture(scope="session")
@@ -94,16 +118,14 @@ def tiny_run(tiny_building, tmp_path_factory) -> Path:
     """The tiny building localized once (default conf); tests copy it, never change it."""
     from pipeline import localize
 
-    run = tmp_path_factory.mktemp("tiny-run") / "run"
-    localize.main(tiny_building, run)
-    return run
+    return _shared(tmp_path_factory, "tiny-run",
+                   lambda folder: localize.main(tiny_building, folder / "run")) / "run"
 
 
 @pytest.fixture(scope="session")
-def tiny_model(tiny_run) -> Path:
+def tiny_model(tiny_run, tmp_path_factory) -> Path:
     """A confidence model trained on `tiny_run`."""
     from pipeline import train
 
-    path = tiny_run.parent / "model.json"
-    train.main(tiny_run, path)
-    return path
+    return _shared(tmp_path_factory, "tiny-model", lambda folder: train.main(
+        tiny_run, folder / "model.json")) / "model.json"

@@ -155,7 +155,7 @@ def test_pose_std_agrees_with_the_spread_of_repeated_noisy_estimates():
         rotations, translations, stds = [], [], []
         for seed in range(200):
             noisy = pixels + rng.normal(0, 1.0, pixels.shape)
-            result = estimate_pose(noisy, world, camera, seed=seed)
+            result = estimate_pose(noisy, world, camera, seed=seed, covariance=True)
             rotations.append(Rotation.from_matrix(result.pose.R @ truth.R.T).as_rotvec())
             translations.append(result.pose.t)
             stds.append(result.pose_std)
