@@ -4,14 +4,23 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 PIP := $(PY) -m pip
 DEB_PACKAGES := libosmesa6 libusb-1.0-0 libegl1 libgl1 libgl1-mesa-dri
+# the tests open `trustloc inspect`'s site in Debian's chromium (driven by playwright, which
+# downloads no browser of its own)
+DEB_TEST_PACKAGES := chromium
 STAMP := $(VENV)/.trustloc-installed
 
-.PHONY: setup system-deps demo test lint bench clean
+.PHONY: setup system-deps test-deps install-debs demo test lint bench clean
 
 setup: $(STAMP)
 
 system-deps:
-	@missing=""; for p in $(DEB_PACKAGES); do \
+	@$(MAKE) --no-print-directory install-debs DEBS="$(DEB_PACKAGES)"
+
+test-deps:
+	@$(MAKE) --no-print-directory install-debs DEBS="$(DEB_TEST_PACKAGES)"
+
+install-debs:
+	@missing=""; for p in $(DEBS); do \
 	  dpkg-query -W -f='$${Status}' $$p 2>/dev/null | grep -q "install ok installed" || missing="$$missing $$p"; \
 	done; \
 	if [ -n "$$missing" ]; then \
@@ -34,7 +43,7 @@ demo: setup
 # both cores busy, while BLAS/OpenMP threads per worker would only fight over them (measured:
 # 6 min 06 s in one process, 7 min 13 s with two threaded workers, 4 min 12 s like this).
 TEST_THREADS := OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 MKL_NUM_THREADS=1
-test: setup
+test: setup test-deps
 	$(VENV)/bin/ruff check .
 	$(TEST_THREADS) $(VENV)/bin/python -m pytest -q -n 2 --dist worksteal
 

@@ -30,6 +30,7 @@ PAPER = {  # Ferranti et al. 2020 on InLoc (Table 1, Figs. 5-7): inliers, ours
 
 
 CV_FOLDS = 5  # the report's intervals come from grouped 5-fold cross-validation
+TARGET_PRECISION = 0.95  # the gate of the report (evaluate's default) and of its site
 
 
 def _verdict(name: str, row: dict) -> str:
@@ -111,6 +112,19 @@ def _cross_building(run: Path, other_run: Path) -> dict:
     return compare(run_table(run)[1], run_table(other_run)[1], DEFAULT_THRESHOLD)
 
 
+def _site(run: Path, out: Path, model_path: Path, pv: bool) -> Path:
+    """`trustloc inspect` of the held-out queries, gated at the report's target precision."""
+    from confidence.table import held_out_queries
+
+    from . import inspection
+    from .runs import open_run
+
+    names = open_run(run)[0].query_names()
+    held_out = sorted(held_out_queries(names, 0.25, 0))  # train.main's defaults
+    return inspection.main(run, out, model=model_path, queries=held_out, pv=pv,
+                           target_precision=TARGET_PRECISION)
+
+
 def main(dataset: str | Path, out: str | Path, pv: bool = False, jobs: int = 1,
          conf: str = "default", generalize: list[tuple[str, Path, str]] | None = None,
          format: str | None = None) -> dict:  # noqa: A002
@@ -126,6 +140,7 @@ def main(dataset: str | Path, out: str | Path, pv: bool = False, jobs: int = 1,
     metrics["taxonomy"] = {k: v for k, v in found.items() if k != "failures"}
     metrics["timing_s_per_query"] = {**loc.get("timing_s_per_query", {}),
                                      **metrics.get("timing_s_per_query", {})}
+    metrics["site"] = str(_site(run, out / "site", model_path, pv))
     if generalize:
         metrics["generalization"] = {}
         for name, other, other_conf in generalize:
@@ -228,6 +243,9 @@ def report(m: dict, dataset) -> str:
         lines += ["", "## Time per query (the paper: PV 47 s, confidence milliseconds)", "",
                   "| stage | ms |", "| --- | --- |"]
         lines += [f"| {k} | {1000 * v:.1f} |" for k, v in timing.items()]
+    if "site" in m:
+        lines += ["", f"The held-out queries one by one (why each pose was chosen, accepted or "
+                  f"rejected): {m['site']}"]
     lines += ["", "Figures (in eval/): pr_extended.png, pr_best.png, accuracy_vs_threshold.png, "
               "feature_histograms.png, coverage_example.png, reliability.png, "
               "risk_coverage.png" + (", pv_feature.png" if "pv_feature" in m else "") + ".",

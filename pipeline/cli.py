@@ -193,6 +193,32 @@ def _add_calibrate(sub) -> None:
     p.add_argument("--seed", type=int, default=0, help="which queries --queries draws")
 
 
+def _add_inspect(sub) -> None:
+    p = _parser(sub, "inspect", "an HTML site of a run: why each pose was chosen and accepted "
+                "or rejected",
+                "DIR/index.html (every query, sortable and filterable) and a page per query "
+                "(its candidates, inlier matches, coverage maps, γ, with --pv the render and "
+                "DensePV's error map); static files, nothing loaded from the internet.")
+    p.add_argument("run", type=Path, help="a finished `trustloc localize` run")
+    p.add_argument("--out", type=Path, required=True, metavar="DIR",
+                   help="the site's folder (not the run; a rerun keeps the images it has)")
+    p.add_argument("--model", type=Path, default=None, metavar="MODEL",
+                   help="a model from `trustloc train`: γ, its choice and the gate (without "
+                        "it: the most inliers' choice, nothing gated)")
+    gate = p.add_mutually_exclusive_group()
+    gate.add_argument("--gate", type=float, default=None, metavar="G",
+                      help="γ0 in [0, 1] (default 0.5)")
+    gate.add_argument("--target-precision", type=float, default=None, metavar="P",
+                      help="γ0 reaching precision P on the model's training queries")
+    p.add_argument("--queries", nargs="+", default=None, metavar="NAME",
+                   help="only these queries (names as in the run)")
+    p.add_argument("--limit", type=int, default=None, metavar="N",
+                   help="only the first N queries (by name)")
+    p.add_argument("--pv", action="store_true",
+                   help="also render each candidate pose and DensePV's error map (needs the "
+                        "dataset's dense model; about 50 ms a candidate)")
+
+
 def _add_benchmark(sub) -> None:
     from .datasets import FORMATS
 
@@ -218,6 +244,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_localize(sub)
     _add_confidence(sub)
     _add_calibrate(sub)
+    _add_inspect(sub)
     _add_benchmark(sub)
     _add_demo(sub)
     return parser
@@ -255,6 +282,13 @@ def _run(args) -> None:
         evaluate.main(args.run, args.model, args.out, split=args.split,
                     threshold=args.threshold, target_precision=args.target_precision,
                     overwrite=args.overwrite, cv=args.cv, gate_model=args.gate_model)
+    elif args.command == "inspect":
+        from . import inspection
+
+        index = inspection.main(args.run, args.out, model=args.model, queries=args.queries,
+                                limit=args.limit, pv=args.pv, gate=args.gate,
+                                target_precision=args.target_precision)
+        print(index)
     elif args.command == "calibrate":
         from . import calibrate
 

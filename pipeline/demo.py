@@ -8,7 +8,7 @@ from __future__ import annotations
 import logging
 from pathlib import Path
 
-from . import benchmark
+from . import benchmark, localize
 from .datasets import load_dataset
 from .synthetic import generate
 
@@ -53,5 +53,11 @@ def main(out: str | Path = "outputs/demo", size: str = "default", seed: int = 0)
     total = sum(v for k, v in m["timing_s_per_query"].items() if k != "pv")
     print(f"  time per query: localization {1000 * total:.0f} ms, PV "
           f"{1000 * m['timing_s_per_query'].get('pv', 0):.0f} ms")
+    final = localize.main(data_dir, out / "run", pv=True, model=out / "model.json",
+                          target_precision=benchmark.TARGET_PRECISION)
+    print(f"  final gated poses (localize --model, every query): {out / 'run' / 'results.txt'}"
+          f" (accepted), results_all.txt, queries.jsonl; accuracy of γ's choice "
+          f"{pct(final['accuracy']['confidence']['1.0m_10deg'])}")
     print(f"\n  report: {out / 'report.md'}")
+    print(f"  the held-out queries one by one: {m['site']}")
     return m

@@ -8,6 +8,7 @@ import sys
 
 import pytest
 
+from core.pose import read_poses
 from pipeline.cli import main
 
 
@@ -92,6 +93,17 @@ def test_demo_runs_end_to_end_on_tiny(tiny_building, tiny_run, tmp_path, capsys)
     assert "oracle" in text and "PR-AUC" in text and "accuracy with PV" in text
     assert (tmp_path / "report.md").is_file() and (tmp_path / "run" / "metrics.json").is_file()
     assert metrics["localization"]["num_queries"] == 16
+    # what `localize --model` gives: the gated final poses of every query, and the site of
+    # the held-out ones (4 of 16)
+    records = [json.loads(line) for line in
+               (tmp_path / "run" / "queries.jsonl").read_text().splitlines()]
+    accepted = {r["query"] for r in records if r["accepted"]}
+    assert len(records) == 16
+    assert set(read_poses(tmp_path / "run" / "results.txt")) == accepted
+    assert len(read_poses(tmp_path / "run" / "results_all.txt")) == sum(
+        r["chosen_rank"] is not None for r in records)
+    assert str(tmp_path / "site" / "index.html") in text
+    assert len(list((tmp_path / "site" / "q").glob("*.html"))) == 4
 
 
 def test_every_option_and_positional_has_a_help_line():

@@ -1,0 +1,170 @@
+"""`trustloc inspect`: the site of the tiny run, looked at in a real browser (Debian's
+chromium driven by playwright; skipped where either is missing, as on a user's clone)."""
+
+from __future__ import annotations
+
+import dataclasses
+import shutil
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+
+
+@pytest.fixture(scope="module")
+def site(tiny_run, tiny_model, tmp_path_factory) -> Path:
+    from pipeline.cli import main
+
+    out = tmp_path_factory.mktemp("site")
+    assert main(["-q", "inspect", str(tiny_run), "--out", str(out), "--model",
+                 str(tiny_model)]) == 0
+    return out
+
+
+def _browser():
+    sync_api = pytest.importorskip("playwright.sync_api")
+    if CHROMIUM is None:
+        pytest.skip("Debian's chromium is not installed (`make test` installs it)")
+    return sync_api.sync_playwright()
+
+
+def _open(browser, url: str):
+    """A page at `url`, with every console error and uncaught exception collected."""
+    page = browser.new_page(viewport={"width": 1200, "height": 900})
+    page.errors = []
+    page.on("console", lambda m: page.errors.append(m.text) if m.type == "error" else None)
+    page.on("pageerror", lambda e: page.errors.append(str(e)))
+    page.goto(url)
+    return page
+
+
+def _broken_images(page) -> list[str]:
+    return page.evaluate("Array.from(document.images).filter(i => !i.complete || "
+                         "i.naturalWidth === 0).map(i => i.src)")
+
+
+def test_the_site_in_a_browser(site, tiny_run, tmp_path):
+    """Every query listed; a row's link opens its page; sorting by γ reorders the rows; no
+    broken image, no console error; screenshots of the index and a query page."""
+    from pipeline.runs import open_run
+
+    names = sorted(open_run(tiny_run)[0].query_names())
+    with _browser() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=["--no-sandbox"])
+        index = _open(browser, (site / "index.html").as_uri())
+        links = index.locator("a.query-link")
+        assert sorted(links.all_text_contents()) == names
+        assert not _broken_images(index)
+        def gammas() -> list[float]:
+            return [float(v) for v in index.locator("#queries tbody td.gamma").evaluate_all(
+                "cells => cells.map(c => c.dataset.value)")]
+
+        before = gammas()
+        index.click("th:has-text('γ')")
+        ascending = gammas()
+        assert ascending == sorted(before) and ascending != before
+        index.click("th:has-text('γ')")
+        assert gammas() == sorted(before, reverse=True)
+        index.select_option("#filter", "accepted")
+        shown = index.locator("#queries tbody tr:visible")
+        assert shown.count() == sum(1 for r in _records(site) if r == "accepted")
+        index.select_option("#filter", "all")
+        index.screenshot(path=str(tmp_path / "index.png"), full_page=True)
+        first = links.first
+        name = first.text_content()
+        first.click()
+        index.wait_for_load_state()
+        assert index.text_content("#query-name") == name
+        assert "γ0" in index.text_content("#reason")
+        assert not _broken_images(index)
+        index.screenshot(path=str(tmp_path / "query.png"))
+        assert not index.errors
+        browser.close()
+    assert (tmp_path / "index.png").stat().st_size > 0 and (tmp_path / "query.png").is_file()
+
+
+def _records(site: Path) -> list[str]:
+    """The gate column of the index as written (accepted/rejected per row)."""
+    import re
+
+    text = (site / "index.html").read_text(encoding="utf-8")
+    return re.findall(r'<span class="(accepted|rejected)">', text)
+
+
+def test_pages_hold_what_the_run_says(site, tiny_run, tiny_model):
+    """Each query's page shows its ten candidates; the chosen one is γ's largest and the
+    verdict follows γ0; images are at most 640 px wide."""
+    from confidence.model import load_model
+    from confidence.table import gamma_of
+    from pipeline.runs import run_table
+
+    dataset, table = run_table(tiny_run)
+    gamma = gamma_of(load_model(tiny_model), table)
+    names = sorted(dataset.query_names())
+    index = (site / "index.html").read_text(encoding="utf-8")
+    for i, name in enumerate(names):
+        page = (site / "q" / f"{i:04d}.html").read_text(encoding="utf-8")
+        assert f'<h1 id="query-name">{name}</h1>' in page and f'href="q/{i:04d}.html"' in index
+        rows = np.nonzero(table.query == name)[0]
+        assert page.count('<h2 id="c') == len(rows)
+        best = rows[np.argmax(np.where(table.valid[rows], gamma[rows], -1))]
+        assert f"rank {int(table.rank[best])} has the largest γ ({gamma[best]:.3f})" in page
+        assert ("; accepted:" in page) == bool(gamma[best] >= 0.5)
+    widths = [cv2.imread(str(p)).shape[1] for p in (site / "img").rglob("*.jpg")]
+    assert widths and max(widths) <= 640
+
+
+def test_names_from_the_dataset_are_escaped(tiny_run, tmp_path):
+    """A query named `<b>&"x'.png` is text on its pages, never markup."""
+    from pipeline import inspection
+    from pipeline.runs import candidate_table, open_run, read_run_candidates
+
+    dataset, _ = open_run(tiny_run)
+    names = sorted(dataset.query_names())[:2]
+    candidates = read_run_candidates(tiny_run, names)
+    views = inspection._query_views(dataset, candidate_table(dataset, candidates),
+                                    candidates, None, None)
+    for view in views:
+        inspection._write_images(tmp_path, dataset, view, candidates[view.name], None)
+    odd = "<b>&\"x'.png"
+    views[0] = dataclasses.replace(views[0], name=odd)
+    inspection._write_pages(tmp_path, tiny_run, views, inspection._summary(views, None, None),
+                            None)
+    for path in (tmp_path / "index.html", tmp_path / views[0].page):
+        text = path.read_text(encoding="utf-8")
+        assert odd not in text and "&lt;b&gt;&amp;&#34;x&#39;.png" in text
+    with _browser() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=["--no-sandbox"])
+        page = _open(browser, (tmp_path / views[0].page).as_uri())
+        assert page.text_content("#query-name") == odd
+        assert page.locator("#query-name b").count() == 0
+        assert not _broken_images(page) and not page.errors
+        browser.close()
+
+
+@pytest.mark.slow
+def test_pv_images_and_a_subset(tiny_run, tmp_path):
+    """`--pv --limit 2`: two pages, each candidate with a pose has its render and PV error
+    map; `--queries` names one query; an unknown name is a data error naming it."""
+    from pipeline.cli import main
+
+    assert main(["-q", "inspect", str(tiny_run), "--out", str(tmp_path / "a"), "--pv",
+                 "--limit", "2"]) == 0
+    pages = sorted((tmp_path / "a" / "q").glob("*.html"))
+    assert len(pages) == 2
+    renders = list((tmp_path / "a" / "img").rglob("*_render.jpg"))
+    errors = list((tmp_path / "a" / "img").rglob("*_pv_error.png"))
+    assert renders and len(renders) == len(errors)
+    render = cv2.imread(str(renders[0]))
+    assert render.std() > 5  # a view of the building, not a blank image
+    from pipeline.runs import open_run
+
+    name = sorted(open_run(tiny_run)[0].query_names())[3]
+    assert main(["-q", "inspect", str(tiny_run), "--out", str(tmp_path / "b"), "--queries",
+                 name]) == 0
+    assert len(list((tmp_path / "b" / "q").glob("*.html"))) == 1
+    assert main(["-q", "inspect", str(tiny_run), "--out", str(tmp_path / "c"), "--queries",
+                 "nope.jpg"]) == 1
