@@ -36,7 +36,8 @@ from .runs import candidate_table, open_run, pv_scores, read_run_candidates
 logger = logging.getLogger("pipeline")
 
 THUMB_WIDTH = 160  # index and candidate thumbnails
-IMAGE_WIDTH = 640  # the largest image the site holds (a match drawing: two of 320)
+IMAGE_WIDTH = 480  # a query on its page, a match drawing (two of 240); never over 640
+THREADS = 2  # image writing (OpenCV releases the GIL): a 360-query site in about a minute
 MAX_LINES = 150  # match lines drawn (evenly chosen); every inlier gets its dot
 JPEG_QUALITY = 75  # a 360-query site stays under ~200 MB
 THRESHOLD = (1.0, 10.0)  # right or wrong without a model (a model brings its own)
@@ -96,13 +97,21 @@ def main(run: str | Path, out: str | Path, model: str | Path | None = None,
     scores = pv_scores(run, names)
     table = candidate_table(dataset, candidates, pv=scores)
     views = _query_views(dataset, table, candidates, loaded, gamma0)
-    renderer = _PVImages(dataset) if pv else None
-    try:
-        for view in tqdm(views, desc="inspection site", unit="query"):
-            _write_images(out, dataset, view, candidates[view.name], renderer)
-    finally:
-        if renderer is not None:
+    if pv:  # one offscreen renderer: the pages are written one by one
+        renderer = _PVImages(dataset)
+        try:
+            for view in tqdm(views, desc="inspection site", unit="query"):
+                _write_images(out, dataset, view, candidates[view.name], renderer)
+        finally:
             renderer.close()
+    else:
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(THREADS) as pool:
+            jobs = [pool.submit(_write_images, out, dataset, view, candidates[view.name], None)
+                    for view in views]
+            for job in tqdm(jobs, desc="inspection site", unit="query"):
+                job.result()
     summary = _summary(views, loaded, gamma0)
     _figures(out, views)
     return _write_pages(out, run, views, summary, loaded)
@@ -200,14 +209,17 @@ def _resized(image: np.ndarray, width: int) -> np.ndarray:
 
 
 def _write(out: Path, relative: str, rgb: np.ndarray) -> str:
-    """An RGB image written once as JPEG (photos) or PNG (maps); returns its relative path."""
+    """An RGB image written once (atomically: two threads may write one database thumbnail)
+    as JPEG (photos) or PNG (maps); returns its relative path."""
+    from core.atomic import atomic_path
+
     path = out / relative
     if not path.is_file():
-        path.parent.mkdir(parents=True, exist_ok=True)
         bgr = cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2BGR)
         params = [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY] if path.suffix == ".jpg" else []
-        if not cv2.imwrite(str(path), bgr, params):
-            raise OSError(f"{path}: cannot write the image")
+        with atomic_path(path) as tmp:
+            if not cv2.imwrite(str(tmp), bgr, params):
+                raise OSError(f"{path}: cannot write the image")
     return relative
 
 
@@ -234,13 +246,21 @@ def match_image(query: np.ndarray, db: np.ndarray, inliers_query: np.ndarray,
     return canvas
 
 
-def coverage_image(image: np.ndarray, points: np.ndarray,
-                   width: int = IMAGE_WIDTH // 2) -> np.ndarray:
+def coverage_image(image: np.ndarray, points: np.ndarray, width: int = 320) -> np.ndarray:
     """The image darkened where the inliers' rectangles do not cover it (the paper's Fig. 4)."""
     h, w = image.shape[:2]
-    covered = coverage_map(np.asarray(points, np.float64), w, h)
-    shown = np.where(covered[..., None], image, (image * 0.25).astype(np.uint8))
-    return _resized(shown, width)
+    covered = coverage_map(np.asarray(points, np.float64), w, h).astype(np.uint8)
+    shown = _resized(image, width).copy()
+    mask = cv2.resize(covered, (shown.shape[1], shown.shape[0]),
+                      interpolation=cv2.INTER_NEAREST)
+    shown[mask == 0] //= 4
+    return shown
+
+
+def _digest(name: str) -> str:
+    import hashlib
+
+    return hashlib.sha1(name.encode("utf-8")).hexdigest()[:16]
 
 
 def _write_images(out: Path, dataset, view: QueryView, cands: list[Candidate],
@@ -252,7 +272,10 @@ def _write_images(out: Path, dataset, view: QueryView, cands: list[Candidate],
     for cv, c in zip(view.candidates, cands, strict=True):
         db = dataset.database_image(c.db_name)
         stem = f"{folder}/c{c.rank:02d}"
-        cv.images["db"] = _write(out, f"{stem}_db.jpg", _resized(db, THUMB_WIDTH))
+        # a database image's thumbnail is the same on every page: written once, named by
+        # the digest of its name (any characters a dataset uses)
+        cv.images["db"] = _write(out, f"img/db/{_digest(c.db_name)}.jpg",
+                                 _resized(db, THUMB_WIDTH))
         cv.images["matches"] = _write(out, f"{stem}_matches.jpg", match_image(
             query, db, c.inliers_query, c.inliers_db))
         cv.images["coverage_query"] = _write(out, f"{stem}_cov_query.jpg",
