@@ -15,7 +15,7 @@ from pathlib import Path
 from core.atomic import atomic_write_text
 from core.jsonfile import write_json
 
-from . import evaluate, localize, taxonomy, train
+from . import evaluate, localize, report_html, taxonomy, train
 
 logger = logging.getLogger("pipeline")
 
@@ -153,7 +153,9 @@ def main(dataset: str | Path, out: str | Path, pv: bool = False, jobs: int = 1,
                 "accuracy": result["accuracy_test"]["no_pv"],
                 "compare": _cross_building(run, other_run)}
     write_json(out / "metrics.json", metrics)
-    atomic_write_text(out / "report.md", report(metrics, dataset))
+    text = report(metrics, dataset)
+    atomic_write_text(out / "report.md", text)
+    report_html.write(out, text, f"trustloc benchmark: {dataset}")
     logger.info("wrote %s", out / "report.md")
     return metrics
 

@@ -348,7 +348,7 @@ def _figures(out: Path, views: list[QueryView]) -> None:
                              np.array([bool(v.correct) for v in rows]))
 
 
-def _environment():
+def environment():
     import jinja2
 
     env = jinja2.Environment(loader=jinja2.PackageLoader("pipeline", "templates"),
@@ -361,7 +361,7 @@ def _environment():
 def _write_pages(out: Path, run: Path, views: list[QueryView], summary: dict, model) -> Path:
     from core.atomic import atomic_write_text
 
-    env = _environment()
+    env = environment()
     figure = "risk_coverage.png" if (out / "risk_coverage.png").is_file() else None
     for i, view in enumerate(views):
         atomic_write_text(out / view.page, env.get_template("query.html").render(

@@ -299,3 +299,10 @@ def test_benchmark_compares_every_model_on_another_dataset(tiny_building, tiny_r
     report = (out / "report.md").read_text()
     assert "## Generalization to fast: every candidate model" in report
     assert "| all+covariance |" in report
+    # report.html: the same tables, its figures inline, the site of the held-out queries
+    html = (out / "report.html").read_text()
+    table_rows = sum(1 for line in report.splitlines()
+                     if line.startswith("|") and not line.startswith("| ---"))
+    assert html.count("<tr>") == table_rows
+    assert html.count('src="data:image/png;base64,') == len(list((out / "eval").glob("*.png")))
+    assert 'href="site/index.html"' in html and (out / "site" / "index.html").is_file()

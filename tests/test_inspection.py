@@ -168,3 +168,17 @@ def test_pv_images_and_a_subset(tiny_run, tmp_path):
     assert len(list((tmp_path / "b" / "q").glob("*.html"))) == 1
     assert main(["-q", "inspect", str(tiny_run), "--out", str(tmp_path / "c"), "--queries",
                  "nope.jpg"]) == 1
+
+
+def test_report_html_reads_the_reports_markdown_and_escapes_it(tmp_path):
+    from pipeline import report_html
+
+    markdown = ("# run `<x>`\n\nsome **bold** & <script>alert(1)</script>\n\n"
+                "| a | b |\n| --- | --- |\n| 1 | <i>2</i> |\n\n- one\n- `two`\n")
+    kinds = [b["kind"] for b in report_html.blocks(markdown)]
+    assert kinds == ["heading", "paragraph", "table", "list"]
+    (tmp_path / "eval").mkdir()
+    page = report_html.write(tmp_path, markdown, "t").read_text(encoding="utf-8")
+    assert "<script>" not in page and "&lt;script&gt;" in page
+    assert "<code>&lt;x&gt;</code>" in page and "<strong>bold</strong>" in page
+    assert "<td>&lt;i&gt;2&lt;/i&gt;</td>" in page and "<li><code>two</code></li>" in page
