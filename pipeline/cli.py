@@ -224,7 +224,8 @@ def _add_benchmark(sub) -> None:
 
     p = _parser(sub, "benchmark", "the paper's experiments on one dataset",
                 "OUT/run (localize), OUT/model.json (train), OUT/eval (evaluate), "
-                "OUT/metrics.json and OUT/report.md.")
+                "OUT/metrics.json, OUT/report.md and report.html, OUT/site (`inspect` of the "
+                "held-out queries).")
     p.add_argument("dataset", type=Path, help="the dataset folder (any supported format)")
     p.add_argument("--out", type=Path, required=True, help="the benchmark folder")
     p.add_argument("--pv", action="store_true", help="with pose verification")
@@ -298,8 +299,9 @@ def _run(args) -> None:
         from . import benchmark
 
         generalize = [(n, Path(d), c) for n, d, c in (args.generalize or [])]
-        benchmark.main(args.dataset, args.out, pv=args.pv, jobs=args.jobs,
-                       generalize=generalize, format=args.format)
+        metrics = benchmark.main(args.dataset, args.out, pv=args.pv, jobs=args.jobs,
+                                 generalize=generalize, format=args.format)
+        print(f"report: {args.out / 'report.html'}\nheld-out queries: {metrics['site']}")
     elif args.command == "demo":
         from . import demo
 

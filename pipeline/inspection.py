@@ -336,16 +336,24 @@ def _summary(views: list[QueryView], model, gamma0: float | None) -> dict:
     }
 
 
-def _figures(out: Path, views: list[QueryView]) -> None:
-    """The precision–coverage curve of the final poses (with a model and ground truth)."""
-    rows = [v for v in views if v.gamma is not None and v.correct is not None]
-    path = out / "risk_coverage.png"
-    path.unlink(missing_ok=True)
-    if rows:
-        from .plots import risk_coverage_figure
+FIGURES = ("risk_coverage.png", "pr_final.png")
 
-        risk_coverage_figure(path, np.array([v.gamma for v in rows]),
-                             np.array([bool(v.correct) for v in rows]))
+
+def _figures(out: Path, views: list[QueryView]) -> None:
+    """With a model and ground truth: the precision–coverage curve of the final poses and
+    their precision–recall curves by γ and by their inlier count."""
+    rows = [v for v in views if v.gamma is not None and v.correct is not None]
+    for name in FIGURES:
+        (out / name).unlink(missing_ok=True)
+    if rows:
+        from .plots import pr_figure, risk_coverage_figure
+
+        out.mkdir(parents=True, exist_ok=True)
+        correct = np.array([bool(v.correct) for v in rows])
+        gamma = np.array([v.gamma for v in rows])
+        risk_coverage_figure(out / FIGURES[0], gamma, correct)
+        pr_figure(out / FIGURES[1], {"inliers": np.array([float(v.inliers) for v in rows]),
+                                     "confidence": gamma}, correct, "final poses")
 
 
 def environment():
@@ -362,7 +370,7 @@ def _write_pages(out: Path, run: Path, views: list[QueryView], summary: dict, mo
     from core.atomic import atomic_write_text
 
     env = environment()
-    figure = "risk_coverage.png" if (out / "risk_coverage.png").is_file() else None
+    figures = [name for name in FIGURES if (out / name).is_file()]
     for i, view in enumerate(views):
         atomic_write_text(out / view.page, env.get_template("query.html").render(
             view=view, summary=summary, run=str(run),
@@ -370,7 +378,7 @@ def _write_pages(out: Path, run: Path, views: list[QueryView], summary: dict, mo
             next=views[i + 1].page[2:] if i + 1 < len(views) else None))
     index = out / "index.html"
     atomic_write_text(index, env.get_template("index.html").render(
-        views=views, summary=summary, run=str(run), figure=figure,
+        views=views, summary=summary, run=str(run), figures=figures,
         has_model=model is not None))
     logger.info("wrote the site of %d queries: %s", len(views), index)
     return index

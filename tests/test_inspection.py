@@ -58,6 +58,8 @@ def test_the_site_in_a_browser(site, tiny_run, tmp_path):
         links = index.locator("a.query-link")
         assert sorted(links.all_text_contents()) == names
         assert not _broken_images(index)
+        assert index.locator("img[src='pr_final.png']").count() == 1
+
         def gammas() -> list[float]:
             return [float(v) for v in index.locator("#queries tbody td.gamma").evaluate_all(
                 "cells => cells.map(c => c.dataset.value)")]
