@@ -266,7 +266,12 @@ def _digest(name: str) -> str:
 def _write_images(out: Path, dataset, view: QueryView, cands: list[Candidate],
                   pv_images: _PVImages | None) -> None:
     folder = f"img/{view.index:04d}"
-    query = dataset.query_image(view.name)
+    try:
+        query = dataset.query_image(view.name)
+    except ValueError as err:  # a query that failed in localize (its image is damaged)
+        logger.warning("query %s: %s", view.name, err)
+        query = np.full((120, 160, 3), 128, np.uint8)  # a grey stand-in on its pages
+        view.reason = f"its image could not be read ({err}); it has no candidates"
     _write(out, view.thumb, _resized(query, THUMB_WIDTH))
     _write(out, view.image, _resized(query, IMAGE_WIDTH))
     for cv, c in zip(view.candidates, cands, strict=True):

@@ -211,6 +211,11 @@ def test_truncated_query_fails_alone_and_is_retried_once_fixed(tiny_building, ti
     reference = _candidates(tiny_run / "candidates.h5")
     got = _candidates(run / "candidates.h5")
     assert got["broken.jpg"] == [] and got[good] == reference[good]
+    # the site of a run without ground truth, one of whose queries failed, names the failure
+    assert cli(["-q", "inspect", str(run), "--out", str(tmp_path / "site")]) == 0
+    pages = {p.read_text(encoding="utf-8") for p in (tmp_path / "site" / "q").glob("*.html")}
+    broken = [p for p in pages if '<h1 id="query-name">broken.jpg</h1>' in p]
+    assert len(pages) == 2 and len(broken) == 1 and "could not be read" in broken[0]
     (folder / "broken.jpg").write_bytes(whole)
     assert cli(args) == 0  # the failed query is tried again, not refused as changed
     assert _candidates(run / "candidates.h5")["broken.jpg"] == reference[source]
