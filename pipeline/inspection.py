@@ -14,8 +14,9 @@ query name.
 
 from __future__ import annotations
 
+import functools
 import logging
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -208,14 +209,15 @@ def _resized(image: np.ndarray, width: int) -> np.ndarray:
     return cv2.resize(image, (width, max(1, round(h * width / w))), interpolation=cv2.INTER_AREA)
 
 
-def _write(out: Path, relative: str, rgb: np.ndarray) -> str:
-    """An RGB image written once (atomically: two threads may write one database thumbnail)
-    as JPEG (photos) or PNG (maps); returns its relative path."""
+def _write(out: Path, relative: str, make: Callable[[], np.ndarray]) -> str:
+    """The RGB image `make()` written once (atomically: two threads may write one database
+    thumbnail) as JPEG (photos) or PNG (maps), made only when the file is not there yet;
+    returns its relative path."""
     from core.atomic import atomic_path
 
     path = out / relative
     if not path.is_file():
-        bgr = cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2BGR)
+        bgr = cv2.cvtColor(np.ascontiguousarray(make()), cv2.COLOR_RGB2BGR)
         params = [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY] if path.suffix == ".jpg" else []
         with atomic_path(path) as tmp:
             if not cv2.imwrite(str(tmp), bgr, params):
@@ -272,25 +274,25 @@ def _write_images(out: Path, dataset, view: QueryView, cands: list[Candidate],
         logger.warning("query %s: %s", view.name, err)
         query = np.full((120, 160, 3), 128, np.uint8)  # a grey stand-in on its pages
         view.reason = f"its image could not be read ({err}); it has no candidates"
-    _write(out, view.thumb, _resized(query, THUMB_WIDTH))
-    _write(out, view.image, _resized(query, IMAGE_WIDTH))
+    _write(out, view.thumb, lambda: _resized(query, THUMB_WIDTH))
+    _write(out, view.image, lambda: _resized(query, IMAGE_WIDTH))
     for cv, c in zip(view.candidates, cands, strict=True):
-        db = dataset.database_image(c.db_name)
+        db = functools.cache(lambda c=c: dataset.database_image(c.db_name))  # read if needed
         stem = f"{folder}/c{c.rank:02d}"
         # a database image's thumbnail is the same on every page: written once, named by
         # the digest of its name (any characters a dataset uses)
         cv.images["db"] = _write(out, f"img/db/{_digest(c.db_name)}.jpg",
-                                 _resized(db, THUMB_WIDTH))
-        cv.images["matches"] = _write(out, f"{stem}_matches.jpg", match_image(
-            query, db, c.inliers_query, c.inliers_db))
+                                 lambda db=db: _resized(db(), THUMB_WIDTH))
+        cv.images["matches"] = _write(out, f"{stem}_matches.jpg", lambda c=c, db=db: match_image(
+            query, db(), c.inliers_query, c.inliers_db))
         cv.images["coverage_query"] = _write(out, f"{stem}_cov_query.jpg",
-                                             coverage_image(query, c.inliers_query))
+                                             lambda c=c: coverage_image(query, c.inliers_query))
         cv.images["coverage_db"] = _write(out, f"{stem}_cov_db.jpg",
-                                          coverage_image(db, c.inliers_db))
+                                          lambda c=c, db=db: coverage_image(db(), c.inliers_db))
         if pv_images is not None and c.pose is not None:
             color, error, score = pv_images(view.name, query, c)
-            cv.images["render"] = _write(out, f"{stem}_render.jpg", color)
-            cv.images["pv_error"] = _write(out, f"{stem}_pv_error.png", error)
+            cv.images["render"] = _write(out, f"{stem}_render.jpg", lambda color=color: color)
+            cv.images["pv_error"] = _write(out, f"{stem}_pv_error.png", lambda error=error: error)
             cv.pv = score if cv.pv is None else cv.pv  # the run's own score where it has one
 
 
@@ -306,18 +308,17 @@ class _PVImages:
         self.pv = DensePV(**confs["default"])
 
     def __call__(self, query_name: str, query: np.ndarray, candidate: Candidate):
-        camera = self.dataset.query_camera(query_name)
-        renderer = self.model.renderer_for(candidate.db_name)
-        small = camera.scaled(self.pv.width / camera.width)
-        color, _ = renderer.render(small, candidate.pose, flat=True)
-        result = self.pv.score(query, camera, candidate.pose, renderer)
+        """(render, error map, PV score) from one DensePV pass (it keeps its render)."""
+        result = self.pv.score(query, self.dataset.query_camera(query_name), candidate.pose,
+                               self.model.renderer_for(candidate.db_name))
+        color = np.asarray(result.rendered, np.uint8)
         if result.error_map is None:
-            return np.asarray(color, np.uint8), np.zeros((8, 8, 3), np.uint8), result.score
+            return color, np.zeros((8, 8, 3), np.uint8), result.score
         error = result.error_map
         scaled = np.nan_to_num(error / max(float(np.nanmax(error)), 1e-9), nan=0.0)
         heat = cv2.applyColorMap((255 * scaled).astype(np.uint8), cv2.COLORMAP_INFERNO)
         heat[np.isnan(error)] = 0  # at the descriptor grid's resolution: the page scales it
-        return np.asarray(color, np.uint8), cv2.cvtColor(heat, cv2.COLOR_BGR2RGB), result.score
+        return color, cv2.cvtColor(heat, cv2.COLOR_BGR2RGB), result.score
 
     def close(self) -> None:
         self.model.close()

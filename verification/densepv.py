@@ -33,6 +33,7 @@ class PVResult:
     valid_fraction: float
     error_map: np.ndarray | None  # distances on the descriptor grid, NaN where invalid
     reason: str = ""
+    rendered: np.ndarray | None = None  # the RGB render at PV's resolution, where one was made
 
 
 def _normalised(gray: np.ndarray, valid: np.ndarray) -> np.ndarray:
@@ -98,7 +99,7 @@ class DensePV:
         color, depth = renderer.render(small, pose, flat=True)
         valid = depth > 0
         if valid.mean() < self.min_valid:
-            return PVResult(0.0, float(valid.mean()), None, "the model is not in view")
+            return PVResult(0.0, float(valid.mean()), None, "the model is not in view", color)
         query = cv2.resize(query_image, (small.width, small.height), interpolation=cv2.INTER_AREA)
         q_gray = cv2.cvtColor(query, cv2.COLOR_RGB2GRAY).astype(np.float32)
         r_gray = cv2.cvtColor(color, cv2.COLOR_RGB2GRAY).astype(np.float32)
@@ -107,7 +108,8 @@ class DensePV:
         grid = self._grid(small.width, small.height)
         grid_valid = valid[grid[:, 1], grid[:, 0]]
         if grid_valid.mean() < self.min_valid:
-            return PVResult(0.0, float(grid_valid.mean()), None, "too few valid grid points")
+            return PVResult(0.0, float(grid_valid.mean()), None, "too few valid grid points",
+                            color)
         d_query = dense_sift(_normalised(q_gray, np.ones_like(valid)), grid, self.bin_size)
         d_render = dense_sift(_normalised(r_gray, valid), grid, self.bin_size)
         dist = np.linalg.norm(d_query - d_render, axis=1)
@@ -115,4 +117,4 @@ class DensePV:
         median = float(np.nanmedian(dist))
         rows = len(np.unique(grid[:, 1]))
         return PVResult(1.0 / max(median, 1e-9), float(grid_valid.mean()),
-                        dist.reshape(rows, -1))
+                        dist.reshape(rows, -1), rendered=color)
