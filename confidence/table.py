@@ -96,6 +96,12 @@ def held_out_queries(queries, test_share: float = 0.25, seed: int = 0) -> set[st
     return set(shuffled[: int(round(test_share * len(names)))].tolist())
 
 
+def model_held_out(model, queries) -> set[str]:
+    """The queries `model` was not trained on: its training split's held-out share."""
+    return held_out_queries(queries, float(model.training_.get("test_share", 0.25)),
+                            int(model.training_.get("split_seed", 0)))
+
+
 def split_by_query(table: CandidateTable, test_share: float = 0.25, seed: int = 0,
                    queries=None) -> tuple[np.ndarray, np.ndarray]:
     """Boolean train/test masks; all candidates of one query fall on the same side. The split

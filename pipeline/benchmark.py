@@ -114,13 +114,13 @@ def _cross_building(run: Path, other_run: Path) -> dict:
 
 def _site(run: Path, out: Path, model_path: Path, pv: bool) -> Path:
     """`trustloc inspect` of the held-out queries, gated at the report's target precision."""
-    from confidence.table import held_out_queries
+    from confidence.model import load_model
+    from confidence.table import model_held_out
 
     from . import inspection
     from .runs import open_run
 
-    names = open_run(run)[0].query_names()
-    held_out = sorted(held_out_queries(names, 0.25, 0))  # train.main's defaults
+    held_out = sorted(model_held_out(load_model(model_path), open_run(run)[0].query_names()))
     return inspection.main(run, out, model=model_path, queries=held_out, pv=pv,
                            target_precision=TARGET_PRECISION)
 

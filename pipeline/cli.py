@@ -107,14 +107,7 @@ def _add_localize(sub) -> None:
     p.add_argument("--gate-model", type=Path, default=None, metavar="GATE",
                    help="a gate model from `trustloc train --gate-out` for MODEL: the final "
                         "pose is accepted on its γ (fitted on chosen candidates) and its γ0")
-    gate = p.add_mutually_exclusive_group()
-    gate.add_argument("--gate", type=float, default=None,
-                      metavar="G",
-                      help="accept a final pose when γ ≥ G, G in [0, 1] (without --gate and "
-                           "--target-precision: 0.5)")
-    gate.add_argument("--target-precision", type=float, default=None, metavar="P",
-                      help="γ0 reaching precision P, in (0, 1], on the model's training "
-                           "queries")
+    _add_gate_options(p)
     p.add_argument("--jobs", type=int, default=1, help="processes for per-query work")
     p.add_argument("--dask-scheduler", default=None, metavar="ADDR",
                    help="run per-query work on this Dask cluster (shared paths)")
@@ -125,6 +118,17 @@ def _add_localize(sub) -> None:
     p.add_argument("--recompute", action="store_true",
                    help="recompute what changed since OUT was made (database images, "
                         "queries) instead of refusing the run folder")
+
+
+def _add_gate_options(p) -> None:
+    """γ0 as given, or chosen for a target precision: one or the other (localize, inspect)."""
+    gate = p.add_mutually_exclusive_group()
+    gate.add_argument("--gate", type=float, default=None, metavar="G",
+                      help="accept a final pose when γ ≥ G, G in [0, 1] (without --gate and "
+                           "--target-precision: 0.5)")
+    gate.add_argument("--target-precision", type=float, default=None, metavar="P",
+                      help="γ0 reaching precision P, in (0, 1], on the model's training "
+                           "queries")
 
 
 def _add_confidence(sub) -> None:
@@ -205,11 +209,7 @@ def _add_inspect(sub) -> None:
     p.add_argument("--model", type=Path, default=None, metavar="MODEL",
                    help="a model from `trustloc train`: γ, its choice and the gate (without "
                         "it: the most inliers' choice, nothing gated)")
-    gate = p.add_mutually_exclusive_group()
-    gate.add_argument("--gate", type=float, default=None, metavar="G",
-                      help="γ0 in [0, 1] (default 0.5)")
-    gate.add_argument("--target-precision", type=float, default=None, metavar="P",
-                      help="γ0 reaching precision P on the model's training queries")
+    _add_gate_options(p)
     p.add_argument("--queries", nargs="+", default=None, metavar="NAME",
                    help="only these queries (names as in the run)")
     p.add_argument("--limit", type=int, default=None, metavar="N",

@@ -16,7 +16,7 @@ from confidence import metrics as cm
 from confidence.features import FEATURE_SETS
 from confidence.gate import check_target_precision, gate_for_precision
 from confidence.model import ConfidenceModel, load_gate_model, load_model
-from confidence.table import CandidateTable, extended, gamma_of, held_out_queries, rerank
+from confidence.table import CandidateTable, extended, gamma_of, model_held_out, rerank
 from confidence.validation import finals
 from core.errors import DataError
 from core.jsonfile import write_json
@@ -112,9 +112,7 @@ def _split(full: CandidateTable, dataset, model: ConfidenceModel, split: str,
     train_q: set[str] = set()
     if split == "test":
         names = dataset.query_names()
-        held_out = held_out_queries(names, float(model.training_.get("test_share", 0.25)),
-                                    int(model.training_.get("split_seed", 0)))
-        train_q = set(names) - held_out
+        train_q = set(names) - model_held_out(model, names)
     return _Split(full, threshold, train_q, np.array(sorted(set(full.query) - train_q)))
 
 
