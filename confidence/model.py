@@ -148,8 +148,13 @@ class TrainingRecord:
             return gamma
         if rec["method"] == "sigmoid":
             z = rec["a"] * logit(gamma) + rec["b"]
-            return np.exp(-np.logaddexp(0.0, -z))
+            return sigmoid(z)
         return np.interp(gamma, rec["x"], rec["y"])
+
+
+def sigmoid(z: np.ndarray) -> np.ndarray:
+    """1 / (1 + e^−z), stable for |z| ≫ 1; the inverse of `logit`."""
+    return np.exp(-np.logaddexp(0.0, -z))
 
 
 def logit(p: np.ndarray) -> np.ndarray:
@@ -235,7 +240,7 @@ class ConfidenceModel(TrainingRecord, ClassifierMixin, BaseEstimator):
 
     def probability(self, X) -> np.ndarray:  # noqa: N803
         z = self.decision_function(X)
-        return np.exp(-np.logaddexp(0.0, -z))  # logsig, stable for |z| ≫ 1
+        return sigmoid(z)
 
     def predict(self, X) -> np.ndarray:  # noqa: N803
         positive = self.decision_function(X) >= 0  # checks it is fitted first
