@@ -10,25 +10,24 @@ def mutual_nn_ratio(desc_a: np.ndarray, desc_b: np.ndarray, ratio: float = 0.8) 
     nearest is closer than `ratio` times its second nearest (distances, not squared).
 
     Descriptors are unit-norm (RootSIFT), so squared distance = 2 − 2·similarity.
+    One similarity product serves both directions: i is j's nearest when its similarity is
+    the column's maximum (a column-wise max is fast where a column-wise argmax over a C-ordered
+    matrix is ~15× slower than the product); of rows tied for a column's maximum the first
+    wins, as an argmax would choose, before the ratio test.
     """
     if len(desc_a) == 0 or len(desc_b) == 0:
         return np.zeros((0, 2), dtype=np.int64)
-    desc_a = np.asarray(desc_a, np.float32)
-    desc_b = np.asarray(desc_b, np.float32)
-    sim = desc_a @ desc_b.T
+    sim = np.asarray(desc_a, np.float32) @ np.asarray(desc_b, np.float32).T
+    rows = np.arange(len(sim))
     nn_ab = np.argmax(sim, axis=1)
-    # a column-wise argmax over a C-ordered matrix is ~30x slower than a second product
-    nn_ba = np.argmax(desc_b @ desc_a.T, axis=1)
-    rows = np.arange(len(desc_a))
-    mutual = nn_ba[nn_ab] == rows
+    best = sim[rows, nn_ab]
+    kept = rows[best == sim.max(axis=0)[nn_ab]]
+    _, first = np.unique(nn_ab[kept], return_index=True)  # rows tied for a column: the first
+    kept = kept[np.sort(first)]
     if sim.shape[1] >= 2:
-        best = sim[rows, nn_ab]
-        sim[rows, nn_ab] = -np.inf  # two argmax passes are much faster than a partition
-        second = sim.max(axis=1)
-        dist_best = np.sqrt(np.maximum(2.0 - 2.0 * best, 0.0))
+        sim[rows, nn_ab] = -np.inf  # two max passes are much faster than a partition
+        second = sim[kept].max(axis=1)
+        dist_best = np.sqrt(np.maximum(2.0 - 2.0 * best[kept], 0.0))
         dist_second = np.sqrt(np.maximum(2.0 - 2.0 * second, 0.0))
-        passes = dist_best < ratio * dist_second
-    else:
-        passes = np.ones(len(desc_a), dtype=bool)
-    keep = mutual & passes
-    return np.stack([rows[keep], nn_ab[keep]], axis=1).astype(np.int64)
+        kept = kept[dist_best < ratio * dist_second]
+    return np.stack([kept, nn_ab[kept]], axis=1).astype(np.int64)

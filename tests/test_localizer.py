@@ -325,3 +325,13 @@ def _query_error(candidates_file, query: str) -> str:
     with h5py.File(candidates_file, "r") as h5:
         assert read_candidates(h5, query) == []
         return read_error(h5, query)
+
+
+def test_mutual_nn_ratio_gives_a_tied_column_to_its_first_row():
+    """Two identical query descriptors tie for the same database descriptor: only the first
+    is its nearest neighbour (as an argmax chooses), and the second is not matched to it."""
+    rng = np.random.default_rng(0)
+    b = rng.normal(size=(6, 16)).astype(np.float32)
+    b /= np.linalg.norm(b, axis=1, keepdims=True)
+    a = np.stack([b[3], b[1], b[3], b[0]])
+    assert mutual_nn_ratio(a, b, 0.9).tolist() == [[0, 3], [1, 1], [3, 0]]
