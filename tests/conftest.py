@@ -122,6 +122,18 @@ def tiny_run(tiny_building, tmp_path_factory) -> Path:
                    lambda folder: localize.main(tiny_building, folder / "run")) / "run"
 
 
+def with_database_of(run: Path, out: Path) -> Path:
+    """A new run folder `out` holding `run`'s database stages (features, VLAD index and the
+    inputs record they are bound to) and no query yet: for the tests of the query stage,
+    which need not extract and index the database again. The conf is not copied, so a test
+    may localize with another conf of the same features and retrieval."""
+    out.mkdir(parents=True)
+    shutil.copytree(run / "features", out / "features")
+    for name in ("retrieval.h5", "inputs.json"):
+        shutil.copy2(run / name, out / name)
+    return out
+
+
 @pytest.fixture(scope="session")
 def tiny_model(tiny_run, tmp_path_factory) -> Path:
     """A confidence model trained on `tiny_run`."""

@@ -26,6 +26,8 @@ from pipeline.datasets import DatasetError, load_dataset
 from pipeline.datasets.layout import read_cameras, write_cameras
 from pipeline.datasets.sevenscenes import read_pose
 
+from .conftest import with_database_of
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -106,8 +108,10 @@ def test_killed_benchmark_resumes_with_the_same_results(tiny_building, tiny_run,
     shutil.copytree(tiny_run, reference / "run")  # its localization is the session's run
     assert subprocess.run([sys.executable, "-m", "pipeline.cli", "-q", "benchmark",
                            str(tiny_building), "--out", str(reference)], cwd=ROOT).returncode == 0
-    run = tmp_path / "killed"  # killed among the queries (kills in every store of the
-    # localizer are tested by the localize tests above)
+    # killed among the queries (kills in every store of the localizer are tested by the
+    # localize tests above), so its database stages are the session run's
+    run = tmp_path / "killed"
+    with_database_of(tiny_run, run / "run")
     _kill_and_resume(["-q", "benchmark", str(tiny_building), "--out", str(run)],
                      [("candidates.journal", 9)])
     a = json.loads((reference / "metrics.json").read_text())

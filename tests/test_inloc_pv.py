@@ -17,6 +17,7 @@ from scipy.spatial.transform import Rotation
 from core.pose import Pose, pose_error, read_poses
 from pipeline.cli import main as cli
 from pipeline.datasets import load_dataset
+from verification import verify
 from verification.densepv import DensePV, confs
 from verification.model import DenseModelError
 from verification.pointcloud import PointCloudRenderer, read_ptx_mat
@@ -82,11 +83,19 @@ def test_pv_on_the_scan_prefers_the_true_pose(inloc_scene):
 
 
 @pytest.mark.slow
-def test_localize_with_pv_on_inloc_renders_the_scans(inloc_scene, tmp_path):
+def test_localize_with_pv_on_inloc_renders_the_scans(inloc_scene, tmp_path, monkeypatch):
     root, truth = inloc_scene
     run = tmp_path / "run"
+    reads = []
+
+    def counted(path, p_after=None):
+        reads.append(path)
+        return read_ptx_mat(path, p_after)
+
+    monkeypatch.setattr(verify, "read_ptx_mat", counted)
     assert cli(["-q", "localize", str(root), "--out", str(run), "--pv", "--pv-conf",
                 "fast"]) == 0
+    assert reads and len(reads) == len(set(reads))  # the small scans all stay in memory
 
     def correct(path):
         poses = read_poses(path)
@@ -100,6 +109,28 @@ def test_localize_with_pv_on_inloc_renders_the_scans(inloc_scene, tmp_path):
     assert accuracy["pv"]["0.25m_10deg"] == pytest.approx(by_pv / len(truth))
     assert accuracy["inliers"]["0.25m_10deg"] == pytest.approx(by_inliers / len(truth))
     assert read_poses(run / "submission.txt").keys() == read_poses(run / "results_pv.txt").keys()
+
+
+def test_scan_model_renders_a_query_scan_by_scan_within_its_memory(inloc_scene):
+    """Candidates are rendered grouped by scan (each scan read once per query, however they
+    interleave), and past the memory budget only the scan in use stays loaded."""
+    root, _ = inloc_scene
+    data = load_dataset(root)
+    by_scan = {}
+    for name in data.database_names():
+        by_scan.setdefault(data.scan_for(name)[0], []).append(name)
+    (a1, a2), (b1, _) = list(by_scan.values())[0][:2], list(by_scan.values())[1][:2]
+    cands = [type("C", (), {"db_name": n})() for n in (a1, b1, a2, b1)]
+    model = verify.ScanModel(data, max_bytes=1)
+    assert model.render_order(cands) == [0, 2, 1, 3]
+    first = model.renderer_for(a1)
+    assert model.renderer_for(a2) is first and len(model._loaded) == 1
+    model.renderer_for(b1)
+    assert list(model._loaded) == [data.scan_for(b1)[0]]  # a1's scan left: over the budget
+    roomy = verify.ScanModel(data)
+    for name in (a1, b1, a2):
+        roomy.renderer_for(name)
+    assert len(roomy._loaded) == 2
 
 
 def test_inloc_without_scans_refuses_pv_before_any_work(tmp_path, capsys):

@@ -23,6 +23,8 @@ from localizer.pnp import estimate_pose
 from localizer.retrieval import top_k
 from pipeline.datasets.base import MapWithQueries
 
+from .conftest import with_database_of
+
 
 class WithQueries(MapWithQueries):
     """The tiny building's database with queries made by the test."""
@@ -53,7 +55,7 @@ def _near_pose(db_pose: Pose, offset, yaw_deg: float) -> Pose:
 
 
 @pytest.fixture(scope="module")
-def near_run(tiny_dataset, mesh_renderer, tmp_path_factory):
+def near_run(tiny_dataset, tiny_run, mesh_renderer, tmp_path_factory):
     rng = np.random.default_rng(3)
     camera = tiny_dataset.query_camera(tiny_dataset.query_names()[0])
     queries = {}
@@ -71,7 +73,7 @@ def near_run(tiny_dataset, mesh_renderer, tmp_path_factory):
     blank = np.full((camera.height, camera.width, 3), 128, np.uint8)
     queries["blank.png"] = (blank, camera, None)
     dataset = WithQueries(tiny_dataset, queries)
-    out = tmp_path_factory.mktemp("run")
+    out = with_database_of(tiny_run, tmp_path_factory.mktemp("near") / "run")
     path = localize.main(dataset, out)
     with h5py.File(path, "r") as h5:
         candidates = {q: read_candidates(h5, q) for q in dataset.query_names()}
@@ -123,9 +125,9 @@ def test_query_that_sees_nothing_gives_candidates_without_pose(near_run):
     assert all(c.pose is None and c.num_inliers == 0 for c in cands)
 
 
-def test_rerun_skips_finished_queries(near_run, tmp_path, tiny_dataset, monkeypatch):
+def test_rerun_skips_finished_queries(near_run, tiny_run, tmp_path, monkeypatch):
     dataset, _, _ = near_run
-    out = tmp_path / "resume"
+    out = with_database_of(tiny_run, tmp_path / "resume")
     localize.main(dataset, out, queries=["blank.png"])
     calls = []
     original = localize._Localizer.__call__
@@ -140,13 +142,14 @@ def test_rerun_skips_finished_queries(near_run, tmp_path, tiny_dataset, monkeypa
 
 
 @pytest.mark.slow
-def test_shortlist_rerank_orders_by_matches_and_keeps_top_k(near_run, tmp_path):
+def test_shortlist_rerank_orders_by_matches_and_keeps_top_k(near_run, tiny_run, tmp_path):
     """The candidates are the shortlist's best `top_k` by match count among the strongest
     keypoints, ranked 0..k−1; without a shortlist they are VLAD's top k in its order."""
     dataset, candidates, _ = near_run
     query = "near_0.png"
     conf = dict(localize.confs["default"], shortlist=20, top_k=5)
-    path = localize.main(dataset, tmp_path / "short", conf=conf, queries=[query])
+    path = localize.main(dataset, with_database_of(tiny_run, tmp_path / "short"), conf=conf,
+                         queries=[query])
     worker = localize._Localizer(dataset, tmp_path / "short", conf)
     try:
         _, desc, _ = worker.extractor(dataset.query_image(query))
@@ -164,7 +167,8 @@ def test_shortlist_rerank_orders_by_matches_and_keeps_top_k(near_run, tmp_path):
         reranked = read_candidates(h5, query)
     assert [c.rank for c in reranked] == list(range(5))
     assert [c.db_name for c in reranked] == expected
-    plain = localize.main(dataset, tmp_path / "plain", conf="vlad", queries=[query])
+    plain = localize.main(dataset, with_database_of(tiny_run, tmp_path / "plain"), conf="vlad",
+                          queries=[query])
     with h5py.File(plain, "r") as h5:
         by_vlad = read_candidates(h5, query)
     scores = [c.retrieval_score for c in by_vlad]

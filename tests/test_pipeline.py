@@ -15,6 +15,8 @@ from pipeline import localize
 from pipeline.cli import main as cli
 from pipeline.datasets import DatasetError
 
+from .conftest import with_database_of
+
 
 @pytest.fixture(scope="module")
 def trained_run(tiny_run, tiny_model):
@@ -82,7 +84,8 @@ def test_dask_local_cluster_gives_results_identical_to_serial(tiny_building, tra
     run, _ = trained_run
     with LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
                       dashboard_address=None) as cluster:
-        localize.main(tiny_building, tmp_path / "dask", dask_scheduler=cluster.scheduler_address)
+        localize.main(tiny_building, with_database_of(run, tmp_path / "dask"),
+                      dask_scheduler=cluster.scheduler_address)
     _same(_candidates(run), _candidates(tmp_path / "dask"))
 
 
@@ -105,7 +108,7 @@ def test_a_folder_of_query_images_without_ground_truth(tiny_building, tiny_datas
     exif = image.getexif()
     exif.get_ifd(0x8769)[41989] = 30
     image.save(folder / names[1], exif=exif)
-    out = tmp_path / "out"
+    out = with_database_of(run, tmp_path / "out")
     assert cli(["localize", str(tiny_building), "--out", str(out), "--queries", str(folder),
                 "--model", str(model)]) == 0
     assert "EXIF focal length" in caplog.text

@@ -28,6 +28,8 @@ from localizer.candidate import read_candidates, read_error
 from pipeline.cli import main as cli
 from pipeline.datasets import load_dataset
 
+from .conftest import with_database_of
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -557,7 +559,7 @@ def test_large_query_is_downscaled_to_the_database_size(tiny_building, tiny_run,
         lines.append(data.query_camera(name).scaled(4).to_line(name))
     (folder / "queries_with_intrinsics.txt").write_text("\n".join(lines) + "\n")
     caplog.set_level("INFO", logger="localizer")
-    run = tmp_path / "R"
+    run = with_database_of(tiny_run, tmp_path / "R")
     assert cli(["localize", str(tiny_building), "--out", str(run), "--queries",
                 str(folder)]) == 0
     said = [r for r in caplog.records if "downscaled" in r.getMessage()]

@@ -85,8 +85,9 @@ def test_missing_dense_model_is_named_with_how_to_build_it(tmp_path, tiny_buildi
 
 
 @pytest.mark.slow
-def test_localize_with_pv_writes_pv_results(tiny_building, tmp_path):
+def test_localize_with_pv_writes_pv_results(tiny_building, tiny_run, tmp_path):
     run = tmp_path / "run"
+    shutil.copytree(tiny_run, run)  # localized already: the rerun adds the PV stage
     assert cli(["-q", "localize", str(tiny_building), "--out", str(run), "--pv",
                 "--pv-conf", "fast"]) == 0
     metrics = json.loads((run / "metrics.json").read_text())

@@ -74,26 +74,44 @@ class MeshModel:
     def renderer_for(self, db_name: str) -> Renderer:
         return self.renderer
 
+    def render_order(self, candidates: list) -> list[int]:
+        return list(range(len(candidates)))
+
     def close(self) -> None:
         self.renderer.close()
 
 
-class ScanModel:
-    """The scan each candidate's database image came from (InLoc); the `keep` most recently
-    used scans stay in memory, as a query's candidates often share scans."""
+# InLoc's scans are tens of millions of points (15 bytes each here): a few fit in 2 GiB
+SCAN_CACHE_BYTES = 2 << 30
 
-    def __init__(self, dataset: MapDataset, keep: int = 2) -> None:
-        self.dataset, self.keep = dataset, keep
+
+class ScanModel:
+    """The scan each candidate's database image came from (InLoc). The most recently used
+    scans stay in memory up to `max_bytes` (at least one), and a query's candidates are
+    rendered grouped by scan, so each scan is read once per query at most (a read is ~50 ms
+    even for the tests' small scans)."""
+
+    def __init__(self, dataset: MapDataset, max_bytes: int = SCAN_CACHE_BYTES) -> None:
+        self.dataset, self.max_bytes = dataset, max_bytes
         self._loaded: dict[Path, PointCloudRenderer] = {}
 
     def renderer_for(self, db_name: str) -> PointCloudRenderer:
         path, p_after = self.dataset.scan_for(db_name)
         if path not in self._loaded:
-            if len(self._loaded) >= self.keep:
-                self._loaded.pop(next(iter(self._loaded)))
             self._loaded[path] = PointCloudRenderer(*read_ptx_mat(path, p_after))
         self._loaded[path] = self._loaded.pop(path)  # most recently used last
+        while len(self._loaded) > 1 and self.loaded_bytes() > self.max_bytes:
+            self._loaded.pop(next(iter(self._loaded)))
         return self._loaded[path]
+
+    def loaded_bytes(self) -> int:
+        return sum(r.points.nbytes + r.colors.nbytes for r in self._loaded.values())
+
+    def render_order(self, candidates: list) -> list[int]:
+        """Candidate indices grouped by scan (in order of first appearance)."""
+        scans = [str(self.dataset.scan_for(c.db_name)[0]) for c in candidates]
+        first = {scan: i for i, scan in reversed(list(enumerate(scans)))}
+        return sorted(range(len(candidates)), key=lambda i: (first[scans[i]], i))
 
     def close(self) -> None:
         self._loaded = {}
@@ -145,8 +163,10 @@ def main(dataset: MapDataset, candidates: dict, out: str | Path, conf: str = "de
             for query in tqdm(todo, desc="pose verification", unit="query"):
                 start = time.perf_counter()
                 image, camera = dataset.query_image(query), dataset.query_camera(query)
-                results = [pv.score(image, camera, c.pose, _renderer(model, c))
-                           for c in candidates[query]]
+                cands = candidates[query]
+                results = [None] * len(cands)
+                for i in model.render_order(cands):
+                    results[i] = pv.score(image, camera, cands[i].pose, _renderer(model, cands[i]))
                 write_shard(journal, {query: functools.partial(
                     _write_scores, scores=[r.score for r in results],
                     valid=[r.valid_fraction for r in results],
