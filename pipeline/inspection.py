@@ -306,11 +306,15 @@ class _PVImages:
         self.dataset = dataset
         self.model = open_dense_model(dataset)
         self.pv = DensePV(**confs["default"])
+        self._described: tuple[str, np.ndarray] | None = None  # the last query's descriptors
 
     def __call__(self, query_name: str, query: np.ndarray, candidate: Candidate):
         """(render, error map, PV score) from one DensePV pass (it keeps its render)."""
-        result = self.pv.score(query, self.dataset.query_camera(query_name), candidate.pose,
-                               self.model.renderer_for(candidate.db_name))
+        camera = self.dataset.query_camera(query_name)
+        if self._described is None or self._described[0] != query_name:
+            self._described = query_name, self.pv.query_descriptors(query, camera)
+        result = self.pv.score(query, camera, candidate.pose,
+                               self.model.renderer_for(candidate.db_name), self._described[1])
         color = np.asarray(result.rendered, np.uint8)
         if result.error_map is None:
             return color, np.zeros((8, 8, 3), np.uint8), result.score

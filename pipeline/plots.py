@@ -39,14 +39,23 @@ def pr_figure(path: Path, scores: dict, labels: np.ndarray, title: str) -> Figur
     return _save(fig, path)
 
 
+HISTOGRAM_COLUMNS = 4  # the feature sets reach 17 features: rows of four stay readable
+
+
 def histograms(path: Path, features: dict, labels: np.ndarray) -> Figure:
-    fig, axes = plt.subplots(1, len(features), figsize=(4 * len(features), 3.2))
-    for ax, (name, values) in zip(np.atleast_1d(axes), features.items(), strict=True):
+    """One histogram per feature, correct against incorrect candidates, four to a row
+    (filled outlines: one polygon each, not a patch per bin)."""
+    columns = min(HISTOGRAM_COLUMNS, len(features))
+    rows = -(-len(features) // columns)
+    fig, axes = plt.subplots(rows, columns, figsize=(4 * columns, 3.2 * rows), squeeze=False)
+    for ax, (name, values) in zip(axes.ravel(), features.items(), strict=False):
         bins = np.linspace(values.min(), values.max() + 1e-9, 30)
-        ax.hist(values[labels], bins, alpha=0.6, density=True, label="correct")
-        ax.hist(values[~labels], bins, alpha=0.6, density=True, label="incorrect")
+        for subset, label in ((values[labels], "correct"), (values[~labels], "incorrect")):
+            ax.hist(subset, bins, alpha=0.6, density=True, label=label, histtype="stepfilled")
         ax.set(title=name, xlabel=name)
         ax.legend()
+    for ax in axes.ravel()[len(features):]:
+        ax.set_visible(False)
     return _save(fig, path)
 
 

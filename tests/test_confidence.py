@@ -267,6 +267,17 @@ def test_plots_show_the_computed_curves(tmp_path):
     heights = [bar.get_height() for bar in fig.axes[0].patches]
     observed = np.array(rel["accuracy"])[np.array(rel["count"]) > 0]
     np.testing.assert_allclose(heights, observed)
+    rng = np.random.default_rng(0)
+    five = {f"f{k}": rng.normal(k, 1 + k, len(good)) for k in range(5)}
+    fig = plots.histograms(tmp_path / "hist.png", five, good)
+    shown = [ax for ax in fig.axes if ax.get_visible()]
+    assert [ax.get_title() for ax in shown] == list(five) and len(fig.axes) == 8  # 2 rows of 4
+    for ax, values in zip(shown, five.values(), strict=True):
+        bins = np.linspace(values.min(), values.max() + 1e-9, 30)
+        for outline, subset in zip(ax.patches, (values[good], values[~good]), strict=True):
+            density, _ = np.histogram(subset, bins, density=True)
+            tops = outline.get_xy()[:, 1]  # the outline's heights are the bins' densities
+            assert set(np.round(tops, 9)) - {0.0} == set(np.round(density, 9)) - {0.0}
 
 
 @pytest.mark.slow

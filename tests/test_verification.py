@@ -38,6 +38,19 @@ def test_ground_truth_beats_perturbed_poses(tiny_dataset, densepv):
     assert wins == 6
 
 
+def test_query_descriptors_computed_once_give_the_same_scores(tiny_dataset, mesh_renderer):
+    pv = DensePV(width=160)
+    name = tiny_dataset.query_names()[0]
+    image, camera, truth = (tiny_dataset.query_image(name), tiny_dataset.query_camera(name),
+                            tiny_dataset.query_pose(name))
+    described = pv.query_descriptors(image, camera)
+    for pose in (truth, Pose(truth.R, truth.t + 0.3)):
+        alone = pv.score(image, camera, pose, mesh_renderer)
+        reused = pv.score(image, camera, pose, mesh_renderer, described)
+        assert alone.score == reused.score > 0
+        np.testing.assert_array_equal(alone.error_map, reused.error_map)
+
+
 def test_render_at_a_database_pose_reproduces_the_image(tiny_dataset, mesh_renderer):
     for name in tiny_dataset.database_names()[:5]:
         camera, pose = tiny_dataset.database_camera(name), tiny_dataset.database_pose(name)

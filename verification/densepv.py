@@ -88,20 +88,32 @@ class DensePV:
             self._grids[key] = np.stack(np.meshgrid(xs, ys), -1).reshape(-1, 2)
         return self._grids[key]
 
+    def _small(self, camera: Camera) -> Camera:
+        return camera.scaled(self.width / camera.width)
+
+    def query_descriptors(self, query_image: np.ndarray, camera: Camera) -> np.ndarray:
+        """The query's dense descriptors at PV's resolution: the same for every candidate of
+        the query, so computed once and passed to `score`."""
+        small = self._small(camera)
+        query = cv2.resize(query_image, (small.width, small.height), interpolation=cv2.INTER_AREA)
+        q_gray = cv2.cvtColor(query, cv2.COLOR_RGB2GRAY).astype(np.float32)
+        everywhere = np.ones(q_gray.shape, bool)
+        return dense_sift(_normalised(q_gray, everywhere), self._grid(small.width, small.height),
+                          self.bin_size)
+
     def score(self, query_image: np.ndarray, camera: Camera, pose: Pose | None,
-              renderer: Renderer | None) -> PVResult:
+              renderer: Renderer | None, query_descriptors: np.ndarray | None = None
+              ) -> PVResult:
         """The score of `pose` rendered by `renderer` (anything with the renderer's
-        `render`; None only where there is no pose to render)."""
+        `render`; None only where there is no pose to render). `query_descriptors`, from
+        `query_descriptors(query_image, camera)`, saves recomputing them per candidate."""
         if pose is None or not (np.all(np.isfinite(pose.R)) and np.all(np.isfinite(pose.t))):
             return PVResult(0.0, 0.0, None, "no finite pose")
-        scale = self.width / camera.width
-        small = camera.scaled(scale)
+        small = self._small(camera)
         color, depth = renderer.render(small, pose, flat=True)
         valid = depth > 0
         if valid.mean() < self.min_valid:
             return PVResult(0.0, float(valid.mean()), None, "the model is not in view", color)
-        query = cv2.resize(query_image, (small.width, small.height), interpolation=cv2.INTER_AREA)
-        q_gray = cv2.cvtColor(query, cv2.COLOR_RGB2GRAY).astype(np.float32)
         r_gray = cv2.cvtColor(color, cv2.COLOR_RGB2GRAY).astype(np.float32)
         r_gray = cv2.inpaint(r_gray.astype(np.uint8), (~valid).astype(np.uint8), 3,
                              cv2.INPAINT_TELEA).astype(np.float32)
@@ -110,7 +122,8 @@ class DensePV:
         if grid_valid.mean() < self.min_valid:
             return PVResult(0.0, float(grid_valid.mean()), None, "too few valid grid points",
                             color)
-        d_query = dense_sift(_normalised(q_gray, np.ones_like(valid)), grid, self.bin_size)
+        d_query = (self.query_descriptors(query_image, camera) if query_descriptors is None
+                   else query_descriptors)
         d_render = dense_sift(_normalised(r_gray, valid), grid, self.bin_size)
         dist = np.linalg.norm(d_query - d_render, axis=1)
         dist[~grid_valid] = np.nan

@@ -163,10 +163,11 @@ def main(dataset: MapDataset, candidates: dict, out: str | Path, conf: str = "de
             for query in tqdm(todo, desc="pose verification", unit="query"):
                 start = time.perf_counter()
                 image, camera = dataset.query_image(query), dataset.query_camera(query)
-                cands = candidates[query]
+                cands, described = candidates[query], pv.query_descriptors(image, camera)
                 results = [None] * len(cands)
                 for i in model.render_order(cands):
-                    results[i] = pv.score(image, camera, cands[i].pose, _renderer(model, cands[i]))
+                    results[i] = pv.score(image, camera, cands[i].pose,
+                                          _renderer(model, cands[i]), described)
                 write_shard(journal, {query: functools.partial(
                     _write_scores, scores=[r.score for r in results],
                     valid=[r.valid_fraction for r in results],
