@@ -86,14 +86,6 @@ def mesh_renderer(tiny_dataset):
 
 
 @pytest.fixture(scope="session")
-def other_building(tmp_path_factory) -> Path:
-    """A second tiny building (seed 2, version 1 like `tiny_building`), through the CLI."""
-    return _shared(tmp_path_factory, "other", lambda folder: _cli(
-        "dataset", "synthetic", str(folder / "building"), "--size", "tiny", "--seed", "2",
-        "--generator-version", "1")) / "building"
-
-
-@pytest.fixture(scope="session")
 def cambridge(tiny_dataset, tmp_path_factory):
     """The tiny building written in Cambridge Landmarks' format: (root, {name: source})."""
     from .writers import write_cambridge

@@ -12,9 +12,10 @@ from core.pose import read_poses
 from pipeline.cli import main
 
 
-def test_dataset_synthetic_writes_a_dataset(other_building):
-    info = json.loads((other_building / "dataset.json").read_text())
-    assert info["size"] == "tiny" and info["seed"] == 2
+def test_dataset_synthetic_writes_a_dataset(tiny_building_v2):
+    """The session's version-2 building is made by `trustloc dataset synthetic`."""
+    info = json.loads((tiny_building_v2 / "dataset.json").read_text())
+    assert (info["size"], info["seed"], info["generator_version"]) == ("tiny", 7, "2")
 
 
 def test_busy_output_folder_is_a_data_error(tmp_path, capsys):

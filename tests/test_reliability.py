@@ -123,9 +123,9 @@ def test_changed_database_is_refused_and_recompute_equals_a_fresh_run(
         assert new in [n.decode() for n in h5["names"][()]]
 
 
-def test_another_building_into_a_copied_run_is_refused(other_building, tiny_run, tmp_path,
+def test_another_building_into_a_copied_run_is_refused(tiny_building_v2, tiny_run, tmp_path,
                                                         capsys):
-    other = other_building
+    other = tiny_building_v2  # the same size and seed, the other generator: another building
     run = _copy(tiny_run, tmp_path / "R")
     before = _snapshot(run)
     assert cli(["-q", "localize", str(other), "--out", str(run)]) == 1
