@@ -73,6 +73,10 @@ MAX_CODEBOOK_SAMPLES = 200_000
 # few hundred queries, large enough that opening the feature store is paid once per batch.
 QUERY_BATCH = 4
 DOWNSCALE_ABOVE = 1.5  # a query whose longer side exceeds this × the database's is downscaled
+# The rerank's descriptors (the strongest keypoints of each shortlisted database image) are
+# kept in memory up to this size per worker: a tiny or small building whole, ~500 images of a
+# large one (128 KiB each at 512 keypoints); reading one from HDF5 costs about half its match.
+RERANK_CACHE_BYTES = 64 << 20
 
 
 def _extractor(conf: dict) -> features_mod.SiftExtractor:
@@ -187,6 +191,8 @@ class _Localizer:
         self.max_side = int(self.retrieval.attrs.get("max_side", 0)
                             or database_max_side(dataset, self.db_names))
         self._said_downscaled = False
+        self._rerank_cache: dict[str, np.ndarray] = {}  # float16, most recently used last
+        self._rerank_bytes = 0
 
     def fit_to_database(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """A query much larger than the database images (a 6000×4000 photo against 1600 px
@@ -221,12 +227,22 @@ class _Localizer:
     def rerank(self, desc: np.ndarray, shortlist: np.ndarray) -> np.ndarray:
         """The shortlist's order by the number of matches among the strongest keypoints
         (both sides store them strongest first); ties keep VLAD's order."""
-        n = int(self.conf["rerank_keypoints"])
-        query = desc[:n]
-        counts = [len(mutual_nn_ratio(query, self.features[self.db_names[int(i)]]
-                                      ["descriptors"][:n].astype(np.float32),
+        query = desc[:int(self.conf["rerank_keypoints"])]
+        counts = [len(mutual_nn_ratio(query, self._rerank_descriptors(self.db_names[int(i)]),
                                       self.conf["ratio"])) for i in shortlist]
         return np.argsort(-np.asarray(counts), kind="stable")
+
+    def _rerank_descriptors(self, db_name: str) -> np.ndarray:
+        cache = self._rerank_cache
+        if db_name in cache:
+            cache[db_name] = cache.pop(db_name)
+        else:
+            cache[db_name] = self.features[db_name]["descriptors"][
+                :int(self.conf["rerank_keypoints"])]
+            self._rerank_bytes += cache[db_name].nbytes
+            while len(cache) > 1 and self._rerank_bytes > RERANK_CACHE_BYTES:
+                self._rerank_bytes -= cache.pop(next(iter(cache))).nbytes
+        return cache[db_name].astype(np.float32)
 
     def __call__(self, query: str) -> tuple[list[Candidate], dict[str, float], str | None]:
         """The query's candidates, its timings, and why it failed (None if it did not): a

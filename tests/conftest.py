@@ -24,6 +24,16 @@ SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 SEVEN_SCENES = SHARED / "data" / "7scenes_redkitchen_0-499"
 
 
+# The modules that need no synthetic building run first: `-n 2` gives each worker one half of
+# the collection, and while the second builds the session's building, the first has these to
+# do instead of waiting for it.
+WITHOUT_BUILDING = ("test_sevenscenes.py", "test_geometry.py", "test_core.py", "test_inloc.py")
+
+
+def pytest_collection_modifyitems(items: list) -> None:
+    items.sort(key=lambda item: item.path.name not in WITHOUT_BUILDING)  # stable: else as is
+
+
 def _shared(tmp_path_factory, name: str, make: Callable[[Path], None]) -> Path:
     """A folder made once per test run by `make(folder)`, whichever worker asks first; the
     others wait for it under a file lock (xdist gives each worker its own temporary folder,

@@ -142,7 +142,8 @@ def test_rerun_skips_finished_queries(near_run, tiny_run, tmp_path, monkeypatch)
 
 
 @pytest.mark.slow
-def test_shortlist_rerank_orders_by_matches_and_keeps_top_k(near_run, tiny_run, tmp_path):
+def test_shortlist_rerank_orders_by_matches_and_keeps_top_k(near_run, tiny_run, tmp_path,
+                                                            monkeypatch):
     """The candidates are the shortlist's best `top_k` by match count among the strongest
     keypoints, ranked 0..k−1; without a shortlist they are VLAD's top k in its order."""
     dataset, candidates, _ = near_run
@@ -167,6 +168,16 @@ def test_shortlist_rerank_orders_by_matches_and_keeps_top_k(near_run, tiny_run, 
         reranked = read_candidates(h5, query)
     assert [c.rank for c in reranked] == list(range(5))
     assert [c.db_name for c in reranked] == expected
+    # the rerank's descriptors come from its in-memory cache as they were read: the same
+    # order with a cache of one image, and the cache stays within its budget
+    monkeypatch.setattr(localize, "RERANK_CACHE_BYTES", 1)
+    worker = localize._Localizer(dataset, tmp_path / "short", conf)
+    try:
+        order = worker.rerank(desc, idx)
+        assert len(worker._rerank_cache) == 1
+    finally:
+        worker.close()
+    assert [worker.db_names[int(idx[j])] for j in order[:5]] == expected
     plain = localize.main(dataset, with_database_of(tiny_run, tmp_path / "plain"), conf="vlad",
                           queries=[query])
     with h5py.File(plain, "r") as h5:

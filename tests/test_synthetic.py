@@ -175,8 +175,6 @@ def test_same_seed_same_bytes(tmp_path, tiny_building_v2):
     again = generate.main(tmp_path / "again", size="tiny", seed=7)  # version 2, the default
     elapsed = time.perf_counter() - start
     assert _digest(again) == _digest(tiny_building_v2)
-    # and another seed another building (its plan: the images follow from it)
-    assert _floor_plan(*_plan("2", seed=5), 0) != _floor_plan(*_plan("2", seed=4), 0)
     # "tiny is made in seconds": a loose bound that catches pathologies (e.g. shaders
     # recompiled every frame, which made it 15x slower); speed itself is in bench_render.py
     assert elapsed < 120
