@@ -40,12 +40,15 @@ demo: setup
 	$(VENV)/bin/trustloc demo
 
 # Two pytest workers, one thread each: the tests are many small runs, so two processes keep
-# both cores busy, while BLAS/OpenMP threads per worker would only fight over them (measured:
-# 6 min 06 s in one process, 7 min 13 s with two threaded workers, 4 min 12 s like this).
+# both cores busy, while BLAS/OpenMP threads per worker would only fight over them (measured
+# before the suite was made faster: 6 min 06 s in one process, 7 min 13 s with two threaded
+# workers, 4 min 12 s like this). Whole modules go to a worker as it comes free, in the order
+# of tests/conftest.py's MODULE_ORDER (longest first): 2 min 56 s, against 3 min 06 s when
+# tests were stolen one by one (`--dist worksteal`) in the same hour.
 TEST_THREADS := OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 MKL_NUM_THREADS=1
 test: setup test-deps
 	$(VENV)/bin/ruff check .
-	$(TEST_THREADS) $(VENV)/bin/python -m pytest -q -n 2 --dist worksteal
+	$(TEST_THREADS) $(VENV)/bin/python -m pytest -q -n 2 --dist loadfile --no-loadscope-reorder
 
 lint: setup
 	$(VENV)/bin/ruff check .

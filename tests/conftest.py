@@ -24,14 +24,23 @@ SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 SEVEN_SCENES = SHARED / "data" / "7scenes_redkitchen_0-499"
 
 
-# The modules that need no synthetic building run first: `-n 2` gives each worker one half of
-# the collection, and while the second builds the session's building, the first has these to
-# do instead of waiting for it.
-WITHOUT_BUILDING = ("test_sevenscenes.py", "test_geometry.py", "test_core.py", "test_inloc.py")
+# The order of the modules for `make test`, which hands whole modules to two workers as they
+# come free (`--dist loadfile --no-loadscope-reorder`): first those that need no synthetic
+# building, then the generator's own (they build the version-2 building and regenerate both)
+# while the other worker builds the session's building and localizes it for the next ones,
+# then the longest first, so that no long module is left for the end while the other worker
+# idles. A module not listed runs last.
+MODULE_ORDER = (
+    "test_sevenscenes.py", "test_geometry.py", "test_core.py", "test_inloc.py",  # no building
+    "test_synthetic.py", "test_reliability.py", "test_faults.py", "test_cli.py",
+    "test_inspection.py", "test_colmap_aachen.py", "test_inloc_pv.py", "test_cambridge.py",
+    "test_pipeline.py", "test_confidence.py", "test_validation.py", "test_verification.py",
+    "test_localizer.py", "test_taxonomy.py", "test_candidate_set.py")
 
 
 def pytest_collection_modifyitems(items: list) -> None:
-    items.sort(key=lambda item: item.path.name not in WITHOUT_BUILDING)  # stable: else as is
+    rank = {name: k for k, name in enumerate(MODULE_ORDER)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable within a module
 
 
 def _shared(tmp_path_factory, name: str, make: Callable[[Path], None]) -> Path:
