@@ -4,7 +4,12 @@ keypoints, is the baseline). Each conf runs in its own process so peak memory is
 Prints a table and writes JSON.
 
     python scripts/bench_localize.py [--dataset DIR | --size small] [--queries 40]
+        [--baseline REV]
     python scripts/bench_localize.py --scale 500 1000 2000 5000
+
+`--baseline REV` also runs each conf with the code of git revision REV (exported to a
+temporary folder, the same dataset and queries, one after the other in this run), so a change
+is measured beside what it replaced; the rows are named `conf@REV`.
 
 `--scale` measures the retrieval index alone against the database size: a features store of
 N images (1024 random unit RootSIFT-like descriptors each: the index's cost does not depend
@@ -32,12 +37,10 @@ from localizer import localize
 from localizer.candidate import read_timings
 import h5py
 dataset, out, conf, n = load_dataset(sys.argv[1]), sys.argv[2], sys.argv[3], int(sys.argv[4])
-c = localize.confs[conf]
-t = time.perf_counter()
+assert localize.__file__.startswith(sys.argv[5]), (localize.__file__, sys.argv[5])
 from pathlib import Path
-Path(out).mkdir(parents=True, exist_ok=True)
-localize.extract_database(dataset, Path(out), c)
-localize.build_index(dataset, Path(out), c)
+t = time.perf_counter()
+localize.main(dataset, out, conf=conf, queries=[])  # the database stages alone
 index_s = time.perf_counter() - t
 queries = dataset.query_names()[:n]
 localize.main(dataset, out, conf=conf, queries=queries)
@@ -111,13 +114,22 @@ def scale(sizes: list[int]) -> dict:
     return results
 
 
-def run_conf(dataset: Path, conf: str, queries: int) -> dict:
+def run_conf(dataset: Path, conf: str, queries: int, code: Path = ROOT) -> dict:
+    """One conf localized in a fresh process that imports trustloc from `code`."""
     with tempfile.TemporaryDirectory() as out:
         result = subprocess.run([sys.executable, "-c", CHILD, str(dataset), out, conf,
-                                 str(queries)], capture_output=True, text=True, cwd=ROOT)
+                                 str(queries), str(code)], capture_output=True, text=True,
+                                cwd=code)
     if result.returncode != 0:
         raise RuntimeError(result.stderr.strip().splitlines()[-1])
     return json.loads(result.stdout.strip().splitlines()[-1])
+
+
+def export_revision(rev: str, folder: Path) -> Path:
+    """The tracked files of git revision `rev`, written under `folder`."""
+    archive = subprocess.run(["git", "archive", rev], cwd=ROOT, capture_output=True, check=True)
+    subprocess.run(["tar", "-x", "-C", str(folder)], input=archive.stdout, check=True)
+    return folder.resolve()
 
 
 def main() -> None:
@@ -126,6 +138,8 @@ def main() -> None:
     parser.add_argument("--size", default="small", help="synthetic size when no --dataset")
     parser.add_argument("--queries", type=int, default=40)
     parser.add_argument("--confs", nargs="*", default=["fast", "vlad", "default"])
+    parser.add_argument("--baseline", default=None, metavar="REV",
+                        help="also run every conf with the code of this git revision")
     parser.add_argument("--out", type=Path, default=Path("bench_localize.json"))
     parser.add_argument("--scale", type=int, nargs="*", default=None,
                         help="database sizes for the index memory benchmark")
@@ -143,16 +157,25 @@ def main() -> None:
             from pipeline.synthetic import generate
 
             dataset = generate.main(Path(tmp) / args.size, size=args.size, seed=0)
-        results = {conf: run_conf(dataset, conf, args.queries) for conf in args.confs}
+        results = {}
+        for conf in args.confs:
+            if args.baseline:
+                code = Path(tmp) / "baseline"
+                if not code.is_dir():
+                    code.mkdir()
+                    export_revision(args.baseline, code)
+                results[f"{conf}@{args.baseline}"] = run_conf(dataset, conf, args.queries,
+                                                              code.resolve())
+            results[conf] = run_conf(dataset, conf, args.queries)
     stages = ["features", "retrieval", "rerank", "matching", "pnp"]
-    print(f"{'conf':8s} {'index img/s':>11s} " + " ".join(f"{s + ' ms':>12s}" for s in stages)
+    print(f"{'conf':16s} {'index img/s':>11s} " + " ".join(f"{s + ' ms':>12s}" for s in stages)
           + f" {'total ms':>9s} {'peak MB':>8s}")
     for conf, r in results.items():
         cells = " ".join(f"{1000 * r['s_per_query'].get(s, 0.0):12.1f}" for s in stages)
-        print(f"{conf:8s} {r['index_images_per_s']:11.1f} {cells} "
+        print(f"{conf:16s} {r['index_images_per_s']:11.1f} {cells} "
               f"{1000 * r['total_s_per_query']:9.1f} {r['peak_rss_mb']:8.0f}")
     args.out.write_text(json.dumps({"dataset": str(args.dataset or args.size),
-                                    "results": results}, indent=1))
+                                    "baseline": args.baseline, "results": results}, indent=1))
     print(f"wrote {args.out}")
 
 
