@@ -120,6 +120,29 @@ def _add_localize(sub) -> None:
                         "queries) instead of refusing the run folder")
 
 
+def _add_track(sub) -> None:
+    from .track import FIXES
+
+    p = _parser(sub, "track", "a sequence of RGB-D frames: localization + odometry, fused",
+                "what localize --model writes into RUN, and odometry.jsonl, trajectory.txt "
+                "(TUM, camera-to-world), results_track.txt, frames.jsonl; track_metrics.json "
+                "where ground truth exists.")
+    p.add_argument("dataset", type=Path, help="a dataset whose queries have depth (7-Scenes)")
+    p.add_argument("--out", type=Path, required=True, metavar="RUN", help="the run folder")
+    p.add_argument("--model", type=Path, required=True, metavar="MODEL.json",
+                   help="confidence model: the γ that chooses and weights the fixes")
+    p.add_argument("--sequence", type=Path, default=None, metavar="LIST",
+                   help="the frames in time order, a name per line (default: the dataset's "
+                        "queries/sequence.txt, else its queries in their order)")
+    _add_gate_options(p)
+    p.add_argument("--fixes", default="gamma", choices=FIXES,
+                   help="which fixes the pose graph uses: every one, those on at least "
+                        "--min-inliers inliers, or those the gate accepts weighted by γ")
+    p.add_argument("--min-inliers", type=int, default=50,
+                   help="the inlier count a fix needs with --fixes inliers")
+    p.add_argument("--pv", action="store_true", help="pose verification of every candidate")
+
+
 def _add_gate_options(p) -> None:
     """γ0 as given, or chosen for a target precision: one or the other (localize, inspect)."""
     gate = p.add_mutually_exclusive_group()
@@ -243,6 +266,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
     _add_dataset(sub)
     _add_localize(sub)
+    _add_track(sub)
     _add_confidence(sub)
     _add_calibrate(sub)
     _add_inspect(sub)
@@ -271,6 +295,12 @@ def _run(args) -> None:
                       dask_scheduler=args.dask_scheduler, queries=args.queries,
                       recompute=args.recompute, exclude_database=args.exclude_database,
                       gate_model=args.gate_model)
+    elif args.command == "track":
+        from . import track
+
+        track.main(args.dataset, args.out, args.model, sequence=args.sequence, gate=args.gate,
+                   target_precision=args.target_precision, fixes=args.fixes,
+                   min_inliers=args.min_inliers, pv=args.pv)
     elif args.command == "train":
         from . import train
 

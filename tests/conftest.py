@@ -34,7 +34,8 @@ MODULE_ORDER = (
     "test_sevenscenes.py", "test_geometry.py", "test_core.py", "test_inloc.py",  # no building
     "test_synthetic.py", "test_reliability.py", "test_faults.py", "test_cli.py",
     "test_inspection.py", "test_colmap_aachen.py", "test_inloc_pv.py", "test_cambridge.py",
-    "test_pipeline.py", "test_confidence.py", "test_validation.py", "test_verification.py",
+    "test_pipeline.py", "test_track.py", "test_confidence.py", "test_validation.py",
+    "test_verification.py",
     "test_localizer.py", "test_taxonomy.py", "test_candidate_set.py")
 
 

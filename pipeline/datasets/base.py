@@ -103,6 +103,7 @@ class Dataset(ABC):
     has_depth: bool = True  # per-pixel 3D for database images; False: an SfM map is built
     poses_from_files: bool = False  # True: database poses come from the files themselves
     has_scans: bool = False  # True: PV renders each cutout's scan (`scan_for`)
+    has_query_depth: bool = False  # True: query frames have depth (`query_depth`; RGB-D)
 
     @abstractmethod
     def database_names(self) -> list[str]: ...
@@ -126,6 +127,11 @@ class Dataset(ABC):
         """The laser scan a database image was cut from and its 4×4 alignment; only for a
         dataset that `has_scans`."""
         raise DatasetError(f"{self.root}: {type(self).__name__} has no scans")
+
+    def query_depth(self, name: str) -> np.ndarray:
+        """A query frame's z-depth in metres, registered to its image (NaN where unknown);
+        only for a dataset that `has_query_depth` (what `trustloc track`'s odometry needs)."""
+        raise DatasetError(f"{self.root}: {type(self).__name__} has no depth for its queries")
 
     @abstractmethod
     def database_files(self, name: str) -> list[Path]:

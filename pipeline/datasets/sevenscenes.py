@@ -94,6 +94,8 @@ def is_sevenscenes(root: Path) -> bool:
 class SevenScenes(Dataset):
     """Database and query frames of one 7-Scenes scene, in either layout."""
 
+    has_query_depth = True  # every frame is RGB-D
+
     def __init__(self, root: str | Path, cache_dir: str | Path | None = None,
                  tsdf_voxel: float = 0.02) -> None:
         self.root = Path(root)
@@ -181,6 +183,9 @@ class SevenScenes(Dataset):
 
     def query_pose(self, name: str) -> Pose:
         return self._pose(name)
+
+    def query_depth(self, name: str) -> np.ndarray:
+        return self.registered_depth(name)
 
     @cached_property
     def dense_model(self) -> Path:

@@ -1,0 +1,231 @@
+"""`trustloc track DATASET --out RUN --model MODEL.json`: a sequence of frames localized one by
+one, joined by RGB-D odometry and fused in a pose graph whose absolute fixes are chosen (and
+weighted) by the confidence γ — the paper's motivating use: of the frames of a video, trust
+the ones whose pose is reliable.
+
+The frames: `--sequence LIST` (a frame name per line, in time order), else a trustloc-layout
+dataset's `queries/sequence.txt`, else the dataset's queries in their order (7-Scenes: its
+query list, frames in time order). Every frame needs depth (`has_query_depth`: 7-Scenes).
+
+Writes, beside what `localize --model` writes into RUN (the per-frame candidates, γ, gate):
+- `odometry.jsonl`: one edge per consecutive pair (inliers, matches, the relative motion or
+  why it failed); computed once, reused by a rerun over the same frames;
+- `trajectory.txt`: the fused trajectory in TUM format (`timestamp tx ty tz qx qy qz qw`,
+  camera-to-world, the frame's index as its timestamp, as evo reads it), and
+  `results_track.txt` the same poses in the results format (`name qw qx qy qz tx ty tz`,
+  cam_from_world); frames that cannot be placed (a segment without a fix) are left out;
+- `frames.jsonl`: per frame its γ, whether its fix was used, its odometry inliers, its pose;
+- with ground truth, `metrics.json`: ATE RMSE (no alignment: the map frame is known) and the
+  share of all frames within 0.25 m, 10° and 1 m, 10°, for localization alone, odometry alone
+  (chained from the first accepted fix of each segment), and fusion with every fix, with fixes
+  gated by inlier count, and with fixes gated and weighted by γ.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from core.atomic import atomic_write_text
+from core.errors import DataError
+from core.jsonfile import dumps, write_json
+from core.pose import Pose, pose_error, write_poses
+from core.textfile import numbered_lines
+from localizer.odometry import Edge, Frame, RGBDOdometry
+
+from . import localize
+from .datasets import open_dataset
+from .posegraph import Fix, chain, fuse, segments
+
+logger = logging.getLogger("pipeline")
+
+FIXES = ("all", "inliers", "gamma")
+ODOMETRY = "odometry.jsonl"
+THRESHOLDS = ((0.25, 10.0), (1.0, 10.0))
+
+
+@dataclass
+class FrameFix:
+    """What localization says of one frame: its final pose (None if none), γ, accepted, and
+    the chosen candidate's inlier count."""
+
+    pose: Pose | None
+    gamma: float
+    accepted: bool
+    inliers: int
+
+
+def read_sequence(dataset, listing: Path | None) -> list[str]:
+    """The frames in time order (see the module's docstring for where they come from)."""
+    path = listing or Path(dataset.root) / "queries" / "sequence.txt"
+    if listing is None and not path.is_file():
+        return dataset.query_names()
+    known = set(dataset.query_names())
+    names = []
+    for line in numbered_lines(path, "frame names in time order, one per line"):
+        if line.tokens[0] not in known:
+            raise line.fault(f"{line.tokens[0]!r} is not a query of the dataset")
+        names.append(line.tokens[0])
+    if len(names) < 2:
+        raise DataError(f"{path}: a sequence needs at least two frames, it lists {len(names)}")
+    return names
+
+
+def select_fixes(fixes: list[FrameFix], mode: str, min_inliers: int) -> dict[int, Fix]:
+    """The fixes the fusion uses: every pose (`all`), those on at least `min_inliers` inliers
+    (`inliers`), or those the gate accepts, weighted by their γ (`gamma`)."""
+    if mode not in FIXES:
+        raise ValueError(f"--fixes must be one of {', '.join(FIXES)}, not {mode!r}")
+    out = {}
+    for i, f in enumerate(fixes):
+        if f.pose is None:
+            continue
+        if mode == "all" or (mode == "inliers" and f.inliers >= min_inliers):
+            out[i] = Fix(f.pose)
+        elif mode == "gamma" and f.accepted:
+            out[i] = Fix(f.pose, max(f.gamma, 1e-3))
+    return out
+
+
+def odometry_alone(edges: list[Edge | None], fixes: list[FrameFix]) -> list[Pose | None]:
+    """Each segment chained by odometry from its first accepted fix (None before it)."""
+    out: list[Pose | None] = [None] * len(fixes)
+    for frames in segments(edges):
+        first = next((i for i in frames if fixes[i].accepted and fixes[i].pose), None)
+        if first is None:
+            continue
+        poses = chain(edges, range(first, frames.stop), first, fixes[first].pose)
+        for i, pose in poses.items():
+            out[i] = pose
+    return out
+
+
+def trajectory_metrics(estimates: list[Pose | None], truth: list[Pose]) -> dict:
+    """ATE RMSE (camera centres, no alignment) over the placed frames, the share placed, and
+    the share of all frames within each threshold."""
+    errors = [pose_error(p, t) if p is not None else None for p, t in zip(estimates, truth,
+                                                                          strict=True)]
+    placed = [e for e in errors if e is not None]
+    out = {"placed": len(placed) / len(truth),
+           "ate_rmse_m": float(np.sqrt(np.mean([e[0] ** 2 for e in placed]))) if placed
+           else None}
+    for t_max, r_max in THRESHOLDS:
+        out[f"within_{t_max}m_{r_max:g}deg"] = sum(
+            e is not None and e[0] <= t_max and e[1] <= r_max for e in errors) / len(truth)
+    return out
+
+
+def _edge_record(edge: Edge) -> dict:
+    rel = edge.relative
+    return {"inliers": edge.inliers, "matches": edge.matches, "reason": edge.reason,
+            "qvec": rel.qvec.tolist() if rel else None, "tvec": rel.t.tolist() if rel else None}
+
+
+def _edge_from(record: dict) -> Edge:
+    rel = (Pose.from_qt(record["qvec"], record["tvec"]) if record["qvec"] is not None
+           else None)
+    return Edge(rel, record["inliers"], record["matches"], record["reason"])
+
+
+def compute_odometry(dataset, names: list[str], out: Path, conf: str = "default"
+                     ) -> list[Edge]:
+    """The edges between consecutive frames, from `out/odometry.jsonl` when it holds exactly
+    these frames (in this order, with this conf), else computed and written there."""
+    path = out / ODOMETRY
+    key = {"frames": names, "conf": conf}
+    if path.is_file():
+        lines = path.read_text(encoding="utf-8").splitlines()
+        if lines and json.loads(lines[0]) == key and len(lines) == len(names):
+            return [_edge_from(json.loads(line)) for line in lines[1:]]
+    odometry = RGBDOdometry(conf)
+    edges, previous = [], None
+    for name in tqdm(names, desc="odometry", unit="frame"):
+        frame = Frame(dataset.query_image(name), dataset.query_camera(name),
+                      dataset.query_depth(name))
+        if previous is not None:
+            edges.append(odometry(previous, frame))
+        previous = frame
+    atomic_write_text(path, "".join(dumps(r, indent=None) + "\n" for r in
+                                    [key, *map(_edge_record, edges)]))
+    return edges
+
+
+def _frame_fixes(out: Path, names: list[str]) -> list[FrameFix]:
+    records = {}
+    for line in (out / "queries.jsonl").read_text(encoding="utf-8").splitlines():
+        r = json.loads(line)
+        records[r["query"]] = r
+    fixes = []
+    for name in names:
+        r = records[name]
+        chosen = [c for c in r["candidates"] if c["rank"] == r["chosen_rank"]]
+        pose = Pose.from_qt(r["qvec"], r["tvec"]) if r["qvec"] is not None else None
+        fixes.append(FrameFix(pose, float(r["gamma"]), bool(r["accepted"]),
+                              int(chosen[0]["inliers"]) if chosen else 0))
+    return fixes
+
+
+def write_trajectory(path: Path, poses: list[Pose | None]) -> None:
+    """TUM format: `timestamp tx ty tz qx qy qz qw`, camera-to-world, placed frames only."""
+    lines = []
+    for i, pose in enumerate(poses):
+        if pose is None:
+            continue
+        world = pose.inverse()
+        qw, qx, qy, qz = world.qvec
+        lines.append(" ".join(f"{v:.9g}" for v in (float(i), *world.t, qx, qy, qz, qw)))
+    atomic_write_text(path, "".join(line + "\n" for line in lines))
+
+
+def main(dataset: str | Path, out: str | Path, model: str | Path,
+         sequence: str | Path | None = None, gate: float | None = None,
+         target_precision: float | None = None, fixes: str = "gamma",
+         min_inliers: int = 50, pv: bool = False, conf: str = "default") -> dict:
+    """Track the sequence into `out`; returns the metrics (empty without ground truth)."""
+    if fixes not in FIXES:
+        raise ValueError(f"--fixes must be one of {', '.join(FIXES)}, not {fixes!r}")
+    data = open_dataset(dataset)
+    if not data.has_query_depth:
+        raise DataError(f"{dataset}: its frames have no depth, which the odometry needs "
+                        "(7-Scenes has it)")
+    names = read_sequence(data, Path(sequence) if sequence else None)
+    out = Path(out)
+    localize.main(dataset, out, model=model, gate=gate, target_precision=target_precision,
+                  pv=pv, conf=conf)
+    frame_fixes = _frame_fixes(out, names)
+    start = time.perf_counter()
+    edges = compute_odometry(data, names, out)
+    odometry_s = time.perf_counter() - start
+    start = time.perf_counter()
+    fused = {mode: fuse(edges, select_fixes(frame_fixes, mode, min_inliers)) for mode in FIXES}
+    fusion_s = (time.perf_counter() - start) / len(FIXES)
+    write_trajectory(out / "trajectory.txt", fused[fixes])
+    write_poses(out / "results_track.txt",
+                {n: p for n, p in zip(names, fused[fixes], strict=True) if p is not None})
+    used = select_fixes(frame_fixes, fixes, min_inliers)
+    atomic_write_text(out / "frames.jsonl", "".join(dumps({
+        "frame": name, "gamma": f.gamma, "accepted": f.accepted, "fix_used": i in used,
+        "fix_inliers": f.inliers,
+        "odometry_inliers": edges[i - 1].inliers if i else None,
+        "placed": fused[fixes][i] is not None}, indent=None) + "\n"
+        for i, (name, f) in enumerate(zip(names, frame_fixes, strict=True))))
+    truth = [data.query_pose(n) for n in names]
+    if any(t is None for t in truth):
+        return {}
+    metrics = {"frames": len(names), "fixes": fixes, "min_inliers": min_inliers,
+               "segments": len(segments(edges)),
+               # beyond localization: odometry (0 when read back from odometry.jsonl) and one
+               # fusion, per frame
+               "s_per_frame": {"odometry": odometry_s / len(names),
+                               "fusion": fusion_s / len(names)},
+               "localization": trajectory_metrics([f.pose for f in frame_fixes], truth),
+               "odometry": trajectory_metrics(odometry_alone(edges, frame_fixes), truth),
+               **{f"fusion_{mode}": trajectory_metrics(fused[mode], truth) for mode in FIXES}}
+    write_json(out / "track_metrics.json", metrics)
+    return metrics

@@ -1,0 +1,185 @@
+"""Sequence mode: RGB-D odometry on rendered frames, the pose graph, `trustloc track`."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from core.pose import Pose, pose_error
+from localizer.odometry import Edge, Frame, RGBDOdometry
+from pipeline import posegraph, track
+from pipeline.cli import main as cli
+
+from .conftest import SEVEN_SCENES
+
+
+def _turned(pose: Pose, offset, yaw_deg: float) -> Pose:
+    turn = Rotation.from_euler("y", yaw_deg, degrees=True).as_matrix()
+    return Pose(turn @ pose.R, turn @ pose.t + np.asarray(offset, float))
+
+
+def test_odometry_on_consecutive_rendered_frames(tiny_dataset, mesh_renderer):
+    """Consecutive renders (10 cm and 3° apart) with their depth: the odometry's motion is
+    the true one; a blank frame breaks the chain instead of failing."""
+    camera = tiny_dataset.query_camera(tiny_dataset.query_names()[0])
+    odometry = RGBDOdometry()
+    checked = 0
+    for name in tiny_dataset.database_names()[::30]:
+        first = tiny_dataset.database_pose(name)
+        second = _turned(first, [0.06, 0.0, -0.08], 3.0)
+        frames = [Frame(color, camera, depth) for color, depth in
+                  (mesh_renderer.render(camera, p) for p in (first, second))]
+        edge = odometry(*frames)
+        if edge.inliers < 100:  # a view of a bare wall: too little texture to test on
+            continue
+        t_err, r_err = pose_error(edge.relative, second * first.inverse())
+        assert t_err < 0.01 and r_err < 0.3, (name, t_err, r_err)
+        checked += 1
+    assert checked >= 3
+    blank = Frame(np.full((camera.height, camera.width, 3), 128, np.uint8), camera,
+                  np.ones((camera.height, camera.width)))
+    edge = odometry(frames[1], blank)
+    assert not edge.ok and edge.relative is None and "inliers" in edge.reason
+
+
+def _walk(n: int = 30) -> list[Pose]:
+    """A camera walking 10 cm a frame and turning 2° a frame (cam_from_world poses)."""
+    poses = []
+    for i in range(n):
+        rotation = Rotation.from_euler("y", 2 * i, degrees=True).as_matrix()
+        poses.append(Pose.from_center(rotation, np.array([0.1 * i, 0.0, 0.02 * i])))
+    return poses
+
+
+def _edges(poses: list[Pose], noise: float = 0.0, seed: int = 0) -> list[Edge]:
+    rng = np.random.default_rng(seed)
+    edges = []
+    for a, b in zip(poses, poses[1:], strict=False):
+        relative = b * a.inverse()
+        if noise:
+            relative = Pose(Rotation.from_rotvec(rng.normal(0, noise / 10, 3)).as_matrix()
+                            @ relative.R, relative.t + rng.normal(0, noise, 3))
+        edges.append(Edge(relative, 100, 200))
+    return edges
+
+
+def _errors(estimates, truth):
+    return [pose_error(e, t)[0] for e, t in zip(estimates, truth, strict=True)]
+
+
+def test_pose_graph_with_perfect_fixes_returns_them():
+    truth = _walk()
+    edges = _edges(truth)
+    every = posegraph.fuse(edges, {i: posegraph.Fix(p) for i, p in enumerate(truth)})
+    assert max(_errors(every, truth)) < 1e-6
+    one = posegraph.fuse(edges, {7: posegraph.Fix(truth[7])})  # exact odometry carries it
+    assert max(_errors(one, truth)) < 1e-6
+
+
+def _wrong(pose: Pose, offset: float = 1.0) -> track.FrameFix:
+    """A fix `offset` metres off, at γ 0.2 (the gate rejects it), on 80 inliers."""
+    return track.FrameFix(Pose.from_center(pose.R, pose.center + [offset, 0, 0]), 0.2, False,
+                          80)
+
+
+def test_one_wrong_fix_with_low_gamma_does_not_pull_the_trajectory():
+    """A segment (after a broken edge) with two fixes: one 1 m off at γ 0.2, one right at
+    γ 0.9. With the γ-gated fixes the segment is where the truth is; with every fix it is
+    pulled towards the wrong one (two priors of equal weight disagree); by inlier count (80
+    against the threshold 100) the wrong one is left out too."""
+    truth = _walk(20)
+    edges = _edges(truth, noise=0.002)
+    edges[9] = Edge(None, 5, 30, "broken")
+    fixes = [track.FrameFix(None, 0.0, False, 0) for _ in truth]
+    for i in (2, 18):
+        fixes[i] = track.FrameFix(truth[i], 0.9, True, 120)
+    fixes[12] = _wrong(truth[12])
+    gamma = _errors(posegraph.fuse(edges, track.select_fixes(fixes, "gamma", 100)), truth)
+    every = _errors(posegraph.fuse(edges, track.select_fixes(fixes, "all", 100)), truth)
+    by_inliers = _errors(posegraph.fuse(edges, track.select_fixes(fixes, "inliers", 100)),
+                         truth)
+    assert max(gamma[10:]) < 0.03 and max(by_inliers[10:]) < 0.03
+    assert min(every[10:]) > 0.2
+
+
+def test_a_wrong_fix_among_many_right_ones_is_outvoted_even_when_used():
+    """The fixes' Cauchy kernel: one fix 1 m off among 29 right ones moves the fused
+    trajectory by centimetres even with --fixes all."""
+    truth = _walk()
+    edges = _edges(truth, noise=0.005)
+    fixes = [track.FrameFix(p, 0.9, True, 120) for p in truth]
+    fixes[15] = _wrong(truth[15])
+    every = _errors(posegraph.fuse(edges, track.select_fixes(fixes, "all", 100)), truth)
+    assert max(every) < 0.03
+
+
+def test_a_broken_odometry_edge_splits_the_sequence():
+    truth = _walk(20)
+    edges = _edges(truth)
+    edges[9] = Edge(None, 3, 40, "3 inliers of 40 matches (under 30)")
+    assert posegraph.segments(edges) == [range(0, 10), range(10, 20)]
+    fused = posegraph.fuse(edges, {2: posegraph.Fix(truth[2])})  # fixes in the first only
+    assert all(p is not None for p in fused[:10]) and all(p is None for p in fused[10:])
+    metrics = track.trajectory_metrics(fused, truth)
+    assert metrics["placed"] == 0.5 and metrics["ate_rmse_m"] < 1e-6
+    assert metrics["within_1.0m_10deg"] == 0.5
+    fixes = [track.FrameFix(p, 0.9, i in (4, 12), 100) for i, p in enumerate(truth)]
+    alone = track.odometry_alone(edges, fixes)  # chained from each segment's first fix
+    placed = [4 <= i < 10 or i >= 12 for i in range(20)]
+    assert [p is not None for p in alone] == placed
+    assert max(e for e, p in zip(_errors(alone, truth), placed, strict=True) if p) < 1e-6
+
+
+def test_trajectory_reads_back_in_evo_with_the_same_ate(tmp_path):
+    """TUM output as evo reads it, and evo's APE (translation, no alignment) equals ours."""
+    from evo.core import metrics, sync
+    from evo.tools import file_interface
+
+    truth = _walk(12)
+    estimate = [Pose.from_center(p.R, p.center + [0.05 * (i % 3), 0.0, 0.01]) if i != 4
+                else None for i, p in enumerate(truth)]
+    track.write_trajectory(tmp_path / "est.txt", estimate)
+    track.write_trajectory(tmp_path / "gt.txt", truth)
+    est = file_interface.read_tum_trajectory_file(str(tmp_path / "est.txt"))
+    gt = file_interface.read_tum_trajectory_file(str(tmp_path / "gt.txt"))
+    placed = [p for p in estimate if p is not None]
+    np.testing.assert_allclose(est.positions_xyz, [p.center for p in placed], atol=1e-6)
+    np.testing.assert_allclose(est.timestamps, [i for i in range(12) if i != 4])
+    gt, est = sync.associate_trajectories(gt, est)
+    ape = metrics.APE(metrics.PoseRelation.translation_part)
+    ape.process_data((gt, est))
+    ours = track.trajectory_metrics(estimate, truth)["ate_rmse_m"]
+    assert ape.get_statistic(metrics.StatisticsType.rmse) == pytest.approx(ours, rel=1e-6)
+
+
+needs_shared = pytest.mark.skipif(not SEVEN_SCENES.is_dir(),
+                                  reason="../shared/data/7scenes_redkitchen_0-499 is absent")
+
+
+@needs_shared
+@pytest.mark.slow
+def test_track_on_real_kitchen_frames(tiny_model, tmp_path):
+    """`trustloc track` on 8 consecutive 7-Scenes frames against every tenth database frame:
+    every odometry edge works, the outputs are written, and the fused trajectory is
+    placed and close to the truth."""
+    split = tmp_path / "kitchen"
+    split.mkdir()
+    db, frames = list(range(0, 250, 10)), list(range(250, 258))
+    for f in db + frames:
+        for path in SEVEN_SCENES.glob(f"frame-{f:06d}.*"):
+            (split / path.name).symlink_to(path)
+    (split / "database.txt").write_text("".join(f"frame-{f:06d}\n" for f in db))
+    (split / "queries.txt").write_text("".join(f"frame-{f:06d}\n" for f in frames))
+    run = tmp_path / "run"
+    assert cli(["-q", "track", str(split), "--out", str(run), "--model", str(tiny_model),
+                "--fixes", "all"]) == 0
+    lines = [json.loads(line) for line in (run / "frames.jsonl").read_text().splitlines()]
+    assert len(lines) == 8 and all(r["odometry_inliers"] >= 30 for r in lines[1:])
+    metrics = json.loads((run / "track_metrics.json").read_text())
+    assert metrics["segments"] == 1 and metrics["fusion_all"]["placed"] == 1.0
+    assert metrics["fusion_all"]["ate_rmse_m"] < 0.25
+    assert len((run / "trajectory.txt").read_text().splitlines()) == 8
+    assert len((run / "results_track.txt").read_text().splitlines()) == 8
