@@ -183,3 +183,22 @@ def test_track_on_real_kitchen_frames(tiny_model, tmp_path):
     assert metrics["fusion_all"]["ate_rmse_m"] < 0.25
     assert len((run / "trajectory.txt").read_text().splitlines()) == 8
     assert len((run / "results_track.txt").read_text().splitlines()) == 8
+
+
+def test_bad_sequences_are_named(tiny_building, tiny_model, tmp_path, capsys):
+    """Frames without depth, a sequence list naming an unknown frame or a single frame: one
+    error naming the file (and line), exit code 1, nothing localized."""
+    run = tmp_path / "run"
+    assert cli(["-q", "track", str(tiny_building), "--out", str(run), "--model",
+                str(tiny_model)]) == 1
+    assert "no depth" in capsys.readouterr().err and not run.exists()
+    from pipeline.datasets import load_dataset
+
+    data = load_dataset(tiny_building)
+    listing = tmp_path / "sequence.txt"
+    listing.write_text(f"{data.query_names()[0]}\nnope.jpg\n")
+    with pytest.raises(track.DataError, match=r"sequence.txt:2: 'nope.jpg' is not a query"):
+        track.read_sequence(data, listing)
+    listing.write_text(f"# one frame\n{data.query_names()[0]}\n")
+    with pytest.raises(track.DataError, match="at least two frames"):
+        track.read_sequence(data, listing)
