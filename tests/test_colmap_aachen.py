@@ -45,8 +45,15 @@ def colmap_scene(tiny_dataset, tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def aachen_scene(tiny_dataset, tmp_path_factory):
+    """The tiny building in Aachen Day-Night's layout, with a third of its database images
+    (what these tests check is the format and the submission, not accuracy: a smaller SfM
+    map costs a third of the time)."""
+    from pipeline.datasets.base import WithoutDatabaseImages
+
+    names = tiny_dataset.database_names()
+    third = WithoutDatabaseImages(tiny_dataset, [n for i, n in enumerate(names) if i % 3])
     root = tmp_path_factory.mktemp("aachen") / "aachen"
-    return root, write_aachen(tiny_dataset, root)
+    return root, write_aachen(third, root)
 
 
 @pytest.mark.parametrize("binary", [True, False])

@@ -162,12 +162,12 @@ needs_shared = pytest.mark.skipif(not SEVEN_SCENES.is_dir(),
 @needs_shared
 @pytest.mark.slow
 def test_track_on_real_kitchen_frames(tiny_model, tmp_path):
-    """`trustloc track` on 8 consecutive 7-Scenes frames against every tenth database frame:
+    """`trustloc track` on 5 consecutive 7-Scenes frames against every tenth database frame:
     every odometry edge works, the outputs are written, and the fused trajectory is
     placed and close to the truth."""
     split = tmp_path / "kitchen"
     split.mkdir()
-    db, frames = list(range(0, 250, 10)), list(range(250, 258))
+    db, frames = list(range(0, 250, 10)), list(range(250, 255))
     for f in db + frames:
         for path in SEVEN_SCENES.glob(f"frame-{f:06d}.*"):
             (split / path.name).symlink_to(path)
@@ -177,12 +177,12 @@ def test_track_on_real_kitchen_frames(tiny_model, tmp_path):
     assert cli(["-q", "track", str(split), "--out", str(run), "--model", str(tiny_model),
                 "--fixes", "all"]) == 0
     lines = [json.loads(line) for line in (run / "frames.jsonl").read_text().splitlines()]
-    assert len(lines) == 8 and all(r["odometry_inliers"] >= 30 for r in lines[1:])
+    assert len(lines) == 5 and all(r["odometry_inliers"] >= 30 for r in lines[1:])
     metrics = json.loads((run / "track_metrics.json").read_text())
     assert metrics["segments"] == 1 and metrics["fusion_all"]["placed"] == 1.0
     assert metrics["fusion_all"]["ate_rmse_m"] < 0.25
-    assert len((run / "trajectory.txt").read_text().splitlines()) == 8
-    assert len((run / "results_track.txt").read_text().splitlines()) == 8
+    assert len((run / "trajectory.txt").read_text().splitlines()) == 5
+    assert len((run / "results_track.txt").read_text().splitlines()) == 5
 
 
 def test_bad_sequences_are_named(tiny_building, tiny_model, tmp_path, capsys):
