@@ -147,6 +147,20 @@ def with_database_of(run: Path, out: Path) -> Path:
 
 
 @pytest.fixture(scope="session")
+def tiny_benchmark(tiny_building, tiny_run, tmp_path_factory) -> Path:
+    """`benchmark` of the tiny building on the session's run, generalizing to the same
+    building localized with the `fast` conf; read only (its folder: report, metrics.json)."""
+    from pipeline import benchmark
+
+    def make(folder: Path) -> None:
+        shutil.copytree(tiny_run, folder / "bench" / "run")
+        benchmark.main(tiny_building, folder / "bench",
+                       generalize=[("fast", tiny_building, "fast")])
+
+    return _shared(tmp_path_factory, "tiny-benchmark", make) / "bench"
+
+
+@pytest.fixture(scope="session")
 def tiny_model(tiny_run, tmp_path_factory) -> Path:
     """A confidence model trained on `tiny_run`."""
     from pipeline import train

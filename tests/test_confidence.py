@@ -281,20 +281,16 @@ def test_plots_show_the_computed_curves(tmp_path):
 
 
 @pytest.mark.slow
-def test_benchmark_compares_every_model_on_another_dataset(tiny_building, tiny_run, tmp_path):
+def test_benchmark_compares_every_model_on_another_dataset(tiny_benchmark):
     """`benchmark --generalize`: on the other dataset (the tiny building localized with the
     `fast` conf), every candidate model trained on all of the benchmark's queries stands
     beside the inlier count, whose figure is the one computed directly on that run."""
-    import shutil
-
     from confidence import metrics as cm
     from confidence.table import extended, rerank
-    from pipeline import benchmark
     from pipeline.runs import run_table
 
-    out = tmp_path / "bench"
-    shutil.copytree(tiny_run, out / "run")
-    metrics = benchmark.main(tiny_building, out, generalize=[("fast", tiny_building, "fast")])
+    out = tiny_benchmark
+    metrics = json.loads((out / "metrics.json").read_text())
     result = metrics["generalization"]["fast"]["compare"]
     assert set(result["ranking"]) == {"inliers", "full", "full+rival", "full+agreement",
                                       "full+pnp", "all", "all/boosted", "all+covariance"}

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import signal
 import subprocess
 import sys
@@ -103,11 +102,11 @@ def test_killed_sfm_localize_resumes_and_matches_an_uninterrupted_run(cambridge,
 
 
 @pytest.mark.slow
-def test_killed_benchmark_resumes_with_the_same_results(tiny_building, tiny_run, tmp_path):
-    reference = tmp_path / "reference"
-    shutil.copytree(tiny_run, reference / "run")  # its localization is the session's run
-    assert subprocess.run([sys.executable, "-m", "pipeline.cli", "-q", "benchmark",
-                           str(tiny_building), "--out", str(reference)], cwd=ROOT).returncode == 0
+def test_killed_benchmark_resumes_with_the_same_results(tiny_building, tiny_run,
+                                                        tiny_benchmark, tmp_path):
+    """Killed among the queries, the rerun's report has the figures of the session's
+    uninterrupted benchmark (on the session's run; its generalization section aside)."""
+    reference = tiny_benchmark
     # killed among the queries (kills in every store of the localizer are tested by the
     # localize tests above), so its database stages are the session run's
     run = tmp_path / "killed"
