@@ -138,8 +138,10 @@ def _add_track(sub) -> None:
     p.add_argument("--fixes", default="gamma", choices=FIXES,
                    help="which fixes the pose graph uses: every one, those on at least "
                         "--min-inliers inliers, or those the gate accepts weighted by γ")
-    p.add_argument("--min-inliers", type=int, default=50,
-                   help="the inlier count a fix needs with --fixes inliers")
+    p.add_argument("--min-inliers", type=int, default=None,
+                   help="the inlier count a fix needs with --fixes inliers (default: chosen "
+                        "on the model's training queries at --target-precision; 50 with "
+                        "--gate)")
     p.add_argument("--pv", action="store_true", help="pose verification of every candidate")
 
 

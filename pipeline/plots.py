@@ -137,3 +137,45 @@ def pv_feature_figure(path: Path, pv_feature: dict) -> Figure:
     ax.set(ylabel="PR-AUC (%)", ylim=(0, 100), title="PV score as a feature")
     ax.legend()
     return _save(fig, path)
+
+
+FLOOR_GAP_M = 2.0  # camera heights further apart than this are on different floors
+
+
+def _top_view(up: np.ndarray) -> np.ndarray:
+    """Rows: two horizontal axes (the floor, seen from above) and the vertical `up`."""
+    up = np.asarray(up, float) / np.linalg.norm(up)
+    helper = np.eye(3)[np.argmin(np.abs(up))]  # any axis not along up
+    first = np.cross(up, helper)
+    first /= np.linalg.norm(first)
+    return np.stack([first, np.cross(up, first), up])
+
+
+def _floors(height: np.ndarray) -> list[np.ndarray]:
+    """Masks of the frames per floor: heights split where they jump by over FLOOR_GAP_M."""
+    order = np.argsort(height)
+    cuts = np.flatnonzero(np.diff(height[order]) > FLOOR_GAP_M) + 1
+    return [np.isin(np.arange(len(height)), group) for group in np.split(order, cuts)]
+
+
+def trajectory_figure(path: Path, truth: np.ndarray, fused: np.ndarray, fixes: np.ndarray,
+                      accepted: np.ndarray, up: np.ndarray) -> Figure:
+    """The trajectories seen from above (`up`: the world's vertical), one panel per floor:
+    ground truth, the fused one (NaN rows: frames not placed) and each frame's own fix, green
+    where the gate accepted it and red where it rejected it. All arrays are N×3 camera
+    centres (NaN where none)."""
+    view = _top_view(up)
+    floors = _floors(truth @ view[2])
+    fig, axes = plt.subplots(1, len(floors), figsize=(5 * len(floors), 4.5), squeeze=False)
+    for k, (ax, floor) in enumerate(zip(axes.ravel(), floors, strict=True)):
+        t, f, x = (np.where(floor[:, None], a, np.nan) @ view[:2].T
+                   for a in (truth, fused, fixes))
+        ax.plot(t[:, 0], t[:, 1], "k-", lw=1.5, label="ground truth")
+        ax.plot(f[:, 0], f[:, 1], "b-", lw=1.0, label="fused")
+        for mask, colour, label in ((accepted, "tab:green", "fix, accepted"),
+                                    (~accepted, "tab:red", "fix, rejected")):
+            ax.scatter(x[mask, 0], x[mask, 1], s=8, c=colour, label=label)
+        ax.set(title=f"floor {k}" if len(floors) > 1 else "seen from above", aspect="equal",
+               xlabel="m", ylabel="m")
+        ax.legend(loc="best", fontsize=7)
+    return _save(fig, path)

@@ -15,10 +15,12 @@ Writes, beside what `localize --model` writes into RUN (the per-frame candidates
   `results_track.txt` the same poses in the results format (`name qw qx qy qz tx ty tz`,
   cam_from_world); frames that cannot be placed (a segment without a fix) are left out;
 - `frames.jsonl`: per frame its γ, whether its fix was used, its odometry inliers, its pose;
-- with ground truth, `metrics.json`: ATE RMSE (no alignment: the map frame is known) and the
-  share of all frames within 0.25 m, 10° and 1 m, 10°, for localization alone, odometry alone
-  (chained from the first accepted fix of each segment), and fusion with every fix, with fixes
-  gated by inlier count, and with fixes gated and weighted by γ.
+- with ground truth, `track_metrics.json` (the run's `metrics.json` stays localize's) and
+  `trajectory.png` (the trajectories seen from above per floor: ground truth, fused, and the
+  frames' fixes coloured by accepted or rejected): ATE RMSE (no alignment: the map frame is
+  known) and the share of all frames within 0.25 m, 10° and 1 m, 10°, for localization
+  alone, odometry alone (chained from the first accepted fix of each segment), and fusion
+  with every fix, with fixes gated by inlier count, and with fixes gated and weighted by γ.
 """
 
 from __future__ import annotations
@@ -48,6 +50,7 @@ logger = logging.getLogger("pipeline")
 FIXES = ("all", "inliers", "gamma")
 ODOMETRY = "odometry.jsonl"
 THRESHOLDS = ((0.25, 10.0), (1.0, 10.0))
+DEFAULT_MIN_INLIERS = 50  # the `inliers` fusion's gate when γ0 is given, not a precision
 
 
 @dataclass
@@ -77,7 +80,7 @@ def read_sequence(dataset, listing: Path | None) -> list[str]:
     return names
 
 
-def select_fixes(fixes: list[FrameFix], mode: str, min_inliers: int) -> dict[int, Fix]:
+def select_fixes(fixes: list[FrameFix], mode: str, min_inliers: float) -> dict[int, Fix]:
     """The fixes the fusion uses: every pose (`all`), those on at least `min_inliers` inliers
     (`inliers`), or those the gate accepts, weighted by their γ (`gamma`)."""
     if mode not in FIXES:
@@ -91,6 +94,25 @@ def select_fixes(fixes: list[FrameFix], mode: str, min_inliers: int) -> dict[int
         elif mode == "gamma" and f.accepted:
             out[i] = Fix(f.pose, max(f.gamma, 1e-3))
     return out
+
+
+def inlier_gate(model_path: str | Path, target_precision: float) -> float:
+    """The inlier count at which the most-inliers poses of the model's training queries (on
+    the run it was trained on) reach `target_precision`: the inlier-count gate that the γ
+    gate is compared with (+inf where no count reaches it)."""
+    from confidence.gate import gate_for_precision
+    from confidence.model import load_model
+    from confidence.table import model_held_out
+    from confidence.validation import finals
+
+    from .runs import run_table
+
+    model = load_model(model_path)
+    _, table = run_table(model.training_["run"])
+    held_out = model_held_out(model, table.queries)
+    train = table.subset(~np.isin(table.query, sorted(held_out)))
+    _, inliers, correct, _ = finals(train, train.features["inliers"], tuple(model.threshold_))
+    return gate_for_precision(inliers, correct, target_precision)
 
 
 def odometry_alone(edges: list[Edge | None], fixes: list[FrameFix]) -> list[Pose | None]:
@@ -186,8 +208,10 @@ def write_trajectory(path: Path, poses: list[Pose | None]) -> None:
 def main(dataset: str | Path, out: str | Path, model: str | Path,
          sequence: str | Path | None = None, gate: float | None = None,
          target_precision: float | None = None, fixes: str = "gamma",
-         min_inliers: int = 50, pv: bool = False, conf: str = "default") -> dict:
-    """Track the sequence into `out`; returns the metrics (empty without ground truth)."""
+         min_inliers: float | None = None, pv: bool = False, conf: str = "default") -> dict:
+    """Track the sequence into `out`; returns the metrics (empty without ground truth).
+    `min_inliers` (the `inliers` fusion's gate): by default chosen on the model's training
+    queries at `target_precision` (`inlier_gate`), or DEFAULT_MIN_INLIERS with `gate`."""
     if fixes not in FIXES:
         raise ValueError(f"--fixes must be one of {', '.join(FIXES)}, not {fixes!r}")
     data = open_dataset(dataset)
@@ -199,6 +223,10 @@ def main(dataset: str | Path, out: str | Path, model: str | Path,
     localize.main(dataset, out, model=model, gate=gate, target_precision=target_precision,
                   pv=pv, conf=conf)
     frame_fixes = _frame_fixes(out, names)
+    if min_inliers is None:
+        min_inliers = (DEFAULT_MIN_INLIERS if target_precision is None
+                       else inlier_gate(model, target_precision))
+        logger.info("fixes by inlier count: at least %s inliers", min_inliers)
     start = time.perf_counter()
     edges = compute_odometry(data, names, out)
     odometry_s = time.perf_counter() - start
@@ -228,4 +256,19 @@ def main(dataset: str | Path, out: str | Path, model: str | Path,
                "odometry": trajectory_metrics(odometry_alone(edges, frame_fixes), truth),
                **{f"fusion_{mode}": trajectory_metrics(fused[mode], truth) for mode in FIXES}}
     write_json(out / "track_metrics.json", metrics)
+    _figure(out / "trajectory.png", truth, fused[fixes], frame_fixes)
     return metrics
+
+
+def _figure(path: Path, truth: list[Pose], fused: list[Pose | None],
+            fixes: list[FrameFix]) -> None:
+    from . import plots
+
+    def centres(poses):
+        return np.array([p.center if p is not None else [np.nan] * 3 for p in poses])
+
+    # the vertical: the mean of the cameras' up directions (−y of an upright camera)
+    up = -np.mean([p.R[1] for p in truth], axis=0)
+    plots.trajectory_figure(path, centres(truth), centres(fused),
+                            centres([f.pose for f in fixes]),
+                            np.array([f.accepted for f in fixes]), up)

@@ -183,6 +183,7 @@ def test_track_on_real_kitchen_frames(tiny_model, tmp_path):
     assert metrics["fusion_all"]["ate_rmse_m"] < 0.25
     assert len((run / "trajectory.txt").read_text().splitlines()) == 5
     assert len((run / "results_track.txt").read_text().splitlines()) == 5
+    assert (run / "trajectory.png").stat().st_size > 0
 
 
 def test_bad_sequences_are_named(tiny_building, tiny_model, tmp_path, capsys):
@@ -202,3 +203,57 @@ def test_bad_sequences_are_named(tiny_building, tiny_model, tmp_path, capsys):
     listing.write_text(f"# one frame\n{data.query_names()[0]}\n")
     with pytest.raises(track.DataError, match="at least two frames"):
         track.read_sequence(data, listing)
+
+
+def test_trajectory_figure_draws_each_floor_from_above(tmp_path):
+    """Two floors 3 m apart: two panels, each drawing its own frames' ground truth and the
+    fused centres in the plane of the walk; fixes coloured by the gate."""
+    from pipeline import plots
+
+    rng = np.random.default_rng(0)
+    walk = np.column_stack([np.linspace(0, 8, 40), np.zeros(40), np.sin(np.linspace(0, 6, 40))])
+    truth = np.vstack([walk, walk + [0, 3.0, 0]])  # the second floor: 3 m higher (y)
+    fused = truth + rng.normal(0, 0.02, truth.shape)
+    fused[5] = np.nan  # not placed
+    accepted = np.arange(80) % 4 != 0
+    fig = plots.trajectory_figure(tmp_path / "t.png", truth, fused, truth, accepted,
+                                  up=np.array([0.0, 1.0, 0.0]))
+    assert len(fig.axes) == 2 and (tmp_path / "t.png").is_file()
+    for ax, rows in zip(fig.axes, (slice(0, 40), slice(40, 80)), strict=True):
+        drawn = ax.lines[0].get_xydata()
+        kept = np.isfinite(drawn).all(axis=1)
+        assert kept.sum() == 40  # this floor's frames, the other floor's left out
+        spread = np.ptp(drawn[kept], axis=0)
+        assert max(spread) == pytest.approx(8.0, abs=0.05)  # the walk's 8 m, seen from above
+        green, red = ax.collections
+        assert len(green.get_offsets()) + len(red.get_offsets()) == 80
+        assert np.isfinite(green.get_offsets()).all(axis=1).sum() == accepted[rows].sum()
+
+
+def test_inlier_gate_is_chosen_on_the_models_training_queries(tiny_model, tiny_run):
+    """The `inliers` fusion's gate: the smallest inlier count at which the most-inliers poses
+    of the model's training queries reach the target precision, as a brute force finds it."""
+    import h5py
+
+    from confidence.model import load_model
+    from confidence.table import model_held_out
+    from core.pose import is_correct
+    from localizer.candidate import read_candidates
+    from pipeline.datasets import load_dataset
+
+    model = load_model(tiny_model)
+    data = load_dataset(json.loads((tiny_run / "run.json").read_text())["dataset"])
+    held_out = model_held_out(model, data.query_names())
+    picks = []
+    with h5py.File(tiny_run / "candidates.h5", "r") as h5:
+        for q in sorted(set(data.query_names()) - held_out):
+            posed = [c for c in read_candidates(h5, q) if c.pose is not None]
+            if posed:
+                best = max(posed, key=lambda c: (c.num_inliers, -c.rank))
+                picks.append((best.num_inliers, is_correct(best.pose, data.query_pose(q),
+                                                           *model.threshold_)))
+    for target in (0.8, 0.9):
+        reaching = [n for n, _ in picks
+                    if np.mean([ok for m, ok in picks if m >= n]) >= target]
+        expected = min(reaching) if reaching else np.inf
+        assert track.inlier_gate(tiny_model, target) == expected
