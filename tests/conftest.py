@@ -126,6 +126,32 @@ def cambridge_run(cambridge, tmp_path_factory) -> Path:
 
 
 @pytest.fixture(scope="session")
+def aachen_scene(tiny_dataset, tmp_path_factory):
+    """The tiny building in Aachen Day-Night's layout with a third of its database images
+    (the SfM-map variant at a third of the cost: its tests check the format, the submission
+    and resuming, not accuracy): (root, {Aachen name: source name})."""
+    from pipeline.datasets.base import WithoutDatabaseImages
+
+    from .writers import write_aachen
+
+    def make(folder: Path) -> None:
+        names = tiny_dataset.database_names()
+        third = WithoutDatabaseImages(tiny_dataset, [n for i, n in enumerate(names) if i % 3])
+        renamed = write_aachen(third, folder / "aachen")
+        (folder / "renamed.json").write_text(json.dumps(renamed), encoding="utf-8")
+
+    folder = _shared(tmp_path_factory, "aachen", make)
+    return folder / "aachen", json.loads((folder / "renamed.json").read_text())
+
+
+@pytest.fixture(scope="session")
+def aachen_run(aachen_scene, tmp_path_factory) -> Path:
+    """`aachen_scene` localized once, uninterrupted; read only."""
+    return _shared(tmp_path_factory, "aachen-run", lambda folder: _cli(
+        "localize", str(aachen_scene[0]), "--out", str(folder / "run"))) / "run"
+
+
+@pytest.fixture(scope="session")
 def tiny_run(tiny_building, tmp_path_factory) -> Path:
     """The tiny building localized once (default conf); tests copy it, never change it."""
     from pipeline import localize

@@ -43,19 +43,6 @@ def colmap_scene(tiny_dataset, tmp_path_factory):
     return root, renamed
 
 
-@pytest.fixture(scope="module")
-def aachen_scene(tiny_dataset, tmp_path_factory):
-    """The tiny building in Aachen Day-Night's layout, with a third of its database images
-    (what these tests check is the format and the submission, not accuracy: a smaller SfM
-    map costs a third of the time)."""
-    from pipeline.datasets.base import WithoutDatabaseImages
-
-    names = tiny_dataset.database_names()
-    third = WithoutDatabaseImages(tiny_dataset, [n for i, n in enumerate(names) if i % 3])
-    root = tmp_path_factory.mktemp("aachen") / "aachen"
-    return root, write_aachen(third, root)
-
-
 @pytest.mark.parametrize("binary", [True, False])
 def test_colmap_model_poses_and_cameras_survive(tiny_dataset, tmp_path, binary):
     renamed = write_colmap(tiny_dataset, tmp_path / "scene", binary=binary)
@@ -122,10 +109,8 @@ def test_aachen_without_intrinsics_uses_the_nvm_focal(tiny_dataset, tmp_path):
 
 
 @pytest.mark.slow
-def test_aachen_run_writes_the_benchmark_submission(aachen_scene, tmp_path):
-    root, _ = aachen_scene
-    run = tmp_path / "run"
-    assert cli(["-q", "localize", str(root), "--out", str(run)]) == 0
+def test_aachen_run_writes_the_benchmark_submission(aachen_run):
+    run = aachen_run
     submitted = read_poses(run / "submission.txt")
     inliers = read_poses(run / "results_inliers.txt")
     assert submitted and all("/" not in name for name in submitted)

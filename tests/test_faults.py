@@ -83,14 +83,14 @@ def test_killed_localize_resumes_and_matches_an_uninterrupted_run(tiny_building,
 
 
 @pytest.mark.slow
-def test_killed_sfm_localize_resumes_and_matches_an_uninterrupted_run(cambridge, cambridge_run,
+def test_killed_sfm_localize_resumes_and_matches_an_uninterrupted_run(aachen_scene, aachen_run,
                                                                       tmp_path):
-    """The SfM-map variant (Cambridge): map matching shards and the triangulation survive
-    kills; the rerun ends with the candidates of an uninterrupted run."""
-    scene, reference = cambridge[0], cambridge_run
+    """The SfM-map variant (Aachen's layout): map matching shards and the triangulation
+    survive kills; the rerun ends with the candidates of an uninterrupted run."""
+    scene, reference = aachen_scene[0], aachen_run
     run = tmp_path / "killed"
     _kill_and_resume(["localize", str(scene), "--out", str(run)],
-                     [("sfm_matches", 2), ("candidates.journal", 1)])
+                     [("sfm_matches", 1), ("candidates.journal", 1)])
     _same_candidates(reference / "candidates.h5", run / "candidates.h5",
                      load_dataset(scene).query_names())
     with h5py.File(reference / "triangulation.h5", "r") as a, \

@@ -488,11 +488,12 @@ def test_corrupt_mesh_is_refused_before_any_work(tiny_building, tmp_path, capsys
 # --- 12. interrupts ---------------------------------------------------------------------------
 
 @pytest.mark.slow
-def test_interrupt_prints_one_line_and_the_rerun_resumes(tiny_building, tiny_run, tmp_path):
+def test_interrupt_prints_one_line_and_the_rerun_resumes(aachen_scene, aachen_run, tmp_path):
     """SIGINT during database features, SIGTERM during the queries: one line each, exit 130
-    and 143, and the last rerun ends with an uninterrupted run's candidates."""
+    and 143, and the last rerun ends with an uninterrupted run's candidates (on the small
+    Aachen-layout scene: the signals' handling is the same for every dataset)."""
     run = tmp_path / "R"
-    args = [sys.executable, "-m", "pipeline.cli", "-q", "localize", str(tiny_building),
+    args = [sys.executable, "-m", "pipeline.cli", "-q", "localize", str(aachen_scene[0]),
             "--out", str(run)]
     for signum, code, store, word in ((signal.SIGINT, 130, "features", "interrupted"),
                                       (signal.SIGTERM, 143, "candidates.journal", "terminated")):
@@ -507,7 +508,7 @@ def test_interrupt_prints_one_line_and_the_rerun_resumes(tiny_building, tiny_run
         assert err.strip().splitlines() == [
             f"trustloc: {word}; rerun the same command to resume"], err[-2000:]
     assert subprocess.run(args, cwd=ROOT).returncode == 0
-    assert _candidates(run / "candidates.h5") == _candidates(tiny_run / "candidates.h5")
+    assert _candidates(run / "candidates.h5") == _candidates(aachen_run / "candidates.h5")
 
 
 # --- 13. minor ------------------------------------------------------------------------------
