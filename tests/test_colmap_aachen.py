@@ -32,9 +32,14 @@ def _assert_same_views(data, source, renamed, names, is_db):
 @pytest.fixture(scope="module")
 def colmap_scene(tiny_dataset, tmp_path_factory):
     """The tiny building as a COLMAP text model found in the wild (ETH3D-style): images.txt
-    holds the pose lines only, points3D.txt is empty; trustloc needs the poses alone."""
+    holds the pose lines only, points3D.txt is empty; trustloc needs the poses alone. Half
+    its database images (every other one): the SfM map at half the cost."""
+    from pipeline.datasets.base import WithoutDatabaseImages
+
+    names = tiny_dataset.database_names()
+    half = WithoutDatabaseImages(tiny_dataset, names[1::2])
     root = tmp_path_factory.mktemp("colmap") / "scene"
-    renamed = write_colmap(tiny_dataset, root, binary=False)
+    renamed = write_colmap(half, root, binary=False)
     model = root / "sparse" / "0"
     lines = (model / "images.txt").read_text().splitlines()
     (model / "images.txt").write_text("\n".join(line for line in lines

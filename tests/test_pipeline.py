@@ -70,10 +70,27 @@ def _same(a, b):
 
 
 @pytest.mark.slow
-def test_jobs_2_gives_results_identical_to_serial(tiny_building, trained_run, tmp_path):
+def test_jobs_2_gives_results_identical_to_serial(tiny_building, tiny_dataset, trained_run,
+                                                  tmp_path):
+    """Two processes: the queries' candidates (from the session run's database stages) and
+    the database features (of 24 images) are those of the serial run."""
+    from core.store import ShardedH5
+    from localizer import localize as localizer_stage
+    from pipeline.datasets.base import WithoutDatabaseImages
+
     run, _ = trained_run
-    localize.main(tiny_building, tmp_path / "par", jobs=2)
+    localize.main(tiny_building, with_database_of(run, tmp_path / "par"), jobs=2)
     _same(_candidates(run), _candidates(tmp_path / "par"))
+    names = tiny_dataset.database_names()
+    some = WithoutDatabaseImages(tiny_dataset, [n for i, n in enumerate(names) if i % 5])
+    localizer_stage.extract_database(some, tmp_path / "db", localizer_stage.confs["default"],
+                                     jobs=2)
+    with ShardedH5(tmp_path / "db" / "features") as par, \
+            ShardedH5(run / "features") as serial:
+        assert sorted(par.names()) == sorted(some.database_names())
+        for name in some.database_names():
+            for key in ("keypoints", "descriptors", "points3d"):
+                np.testing.assert_array_equal(par[name][key][()], serial[name][key][()])
 
 
 @pytest.mark.slow
