@@ -8,8 +8,10 @@ dataset's `queries/sequence.txt`, else the dataset's queries in their order (7-S
 query list, frames in time order). Every frame needs depth (`has_query_depth`: 7-Scenes).
 
 Writes, beside what `localize --model` writes into RUN (the per-frame candidates, γ, gate):
-- `odometry.jsonl`: one edge per consecutive pair (inliers, matches, the relative motion or
-  why it failed); computed once, reused by a rerun over the same frames;
+- `odometry.journal/`: the edges in atomic shards keyed by their two frames (a killed run
+  resumes; a rerun computes only edges it has not seen) and `odometry.jsonl`, their plain
+  text: one edge per consecutive pair (inliers, matches, the relative motion or why it
+  failed);
 - `trajectory.txt`: the fused trajectory in TUM format (`timestamp tx ty tz qx qy qz qw`,
   camera-to-world, the frame's index as its timestamp, as evo reads it), and
   `results_track.txt` the same poses in the results format (`name qw qx qy qz tx ty tz`,
@@ -25,6 +27,8 @@ Writes, beside what `localize --model` writes into RUN (the per-frame candidates
 
 from __future__ import annotations
 
+import functools
+import hashlib
 import json
 import logging
 import time
@@ -38,6 +42,7 @@ from core.atomic import atomic_write_text
 from core.errors import DataError
 from core.jsonfile import dumps, write_json
 from core.pose import Pose, pose_error, write_poses
+from core.store import ShardedH5, batches, clean_temporaries, write_shard
 from core.textfile import numbered_lines
 from localizer.odometry import Edge, Frame, RGBDOdometry
 
@@ -48,7 +53,8 @@ from .posegraph import Fix, chain, fuse, segments
 logger = logging.getLogger("pipeline")
 
 FIXES = ("all", "inliers", "gamma")
-ODOMETRY = "odometry.jsonl"
+ODOMETRY, ODOMETRY_JOURNAL = "odometry.jsonl", "odometry.journal"
+EDGE_BATCH = 16  # edges per journal shard: a kill loses at most this many
 THRESHOLDS = ((0.25, 10.0), (1.0, 10.0))
 DEFAULT_MIN_INLIERS = 50  # the `inliers` fusion's gate when γ0 is given, not a precision
 
@@ -149,32 +155,58 @@ def _edge_record(edge: Edge) -> dict:
             "qvec": rel.qvec.tolist() if rel else None, "tvec": rel.t.tolist() if rel else None}
 
 
-def _edge_from(record: dict) -> Edge:
-    rel = (Pose.from_qt(record["qvec"], record["tvec"]) if record["qvec"] is not None
-           else None)
-    return Edge(rel, record["inliers"], record["matches"], record["reason"])
+def edge_key(previous: str, current: str, conf: str) -> str:
+    """An edge's name in the journal: its two frames and the odometry conf (a digest, as
+    frame names may hold any character)."""
+    return hashlib.sha1(json.dumps([previous, current, conf]).encode()).hexdigest()
+
+
+def _write_edge(group, edge: Edge) -> None:
+    group.attrs.update(inliers=edge.inliers, matches=edge.matches, reason=edge.reason)
+    if edge.relative is not None:
+        group.create_dataset("qvec", data=edge.relative.qvec)
+        group.create_dataset("tvec", data=edge.relative.t)
+
+
+def _read_edge(group) -> Edge:
+    relative = (Pose.from_qt(group["qvec"][()], group["tvec"][()]) if "qvec" in group
+                else None)
+    return Edge(relative, int(group.attrs["inliers"]), int(group.attrs["matches"]),
+                str(group.attrs["reason"]))
 
 
 def compute_odometry(dataset, names: list[str], out: Path, conf: str = "default"
                      ) -> list[Edge]:
-    """The edges between consecutive frames, from `out/odometry.jsonl` when it holds exactly
-    these frames (in this order, with this conf), else computed and written there."""
-    path = out / ODOMETRY
-    key = {"frames": names, "conf": conf}
-    if path.is_file():
-        lines = path.read_text(encoding="utf-8").splitlines()
-        if lines and json.loads(lines[0]) == key and len(lines) == len(names):
-            return [_edge_from(json.loads(line)) for line in lines[1:]]
-    odometry = RGBDOdometry(conf)
-    edges, previous = [], None
-    for name in tqdm(names, desc="odometry", unit="frame"):
-        frame = Frame(dataset.query_image(name), dataset.query_camera(name),
-                      dataset.query_depth(name))
-        if previous is not None:
-            edges.append(odometry(previous, frame))
-        previous = frame
-    atomic_write_text(path, "".join(dumps(r, indent=None) + "\n" for r in
-                                    [key, *map(_edge_record, edges)]))
+    """The edges between consecutive frames. Each batch of edges is journalled in an atomic
+    shard (`out/odometry.journal`, keyed by the two frames and the conf), so a killed run
+    loses at most the batch in progress and a rerun computes only the edges not yet there;
+    `out/odometry.jsonl` is their plain-text copy, one line per edge after a header."""
+    journal = out / ODOMETRY_JOURNAL
+    clean_temporaries(journal)
+    keys = [edge_key(a, b, conf) for a, b in zip(names, names[1:], strict=False)]
+    with ShardedH5(journal) as done:
+        todo = [i for i, k in enumerate(keys) if k not in done]
+    odometry, loaded = RGBDOdometry(conf), {}
+
+    def frame(i: int) -> Frame:  # the last two frames stay loaded (an edge and the next)
+        if i not in loaded:
+            for old in [k for k in loaded if k != i - 1]:
+                del loaded[old]
+            name = names[i]
+            loaded[i] = Frame(dataset.query_image(name), dataset.query_camera(name),
+                              dataset.query_depth(name))
+        return loaded[i]
+
+    with tqdm(total=len(todo), desc="odometry", unit="edge") as bar:
+        for batch in batches(todo, EDGE_BATCH):
+            write_shard(journal, {keys[i]: functools.partial(
+                _write_edge, edge=odometry(frame(i), frame(i + 1))) for i in batch})
+            bar.update(len(batch))
+    with ShardedH5(journal) as done:
+        edges = [_read_edge(done[k]) for k in keys]
+    atomic_write_text(out / ODOMETRY, "".join(
+        dumps(r, indent=None) + "\n"
+        for r in [{"frames": names, "conf": conf}, *map(_edge_record, edges)]))
     return edges
 
 

@@ -257,3 +257,40 @@ def test_inlier_gate_is_chosen_on_the_models_training_queries(tiny_model, tiny_r
                     if np.mean([ok for m, ok in picks if m >= n]) >= target]
         expected = min(reaching) if reaching else np.inf
         assert track.inlier_gate(tiny_model, target) == expected
+
+
+def test_odometry_is_journalled_and_a_rerun_computes_only_new_edges(tiny_dataset, mesh_renderer,
+                                                                    tmp_path, monkeypatch):
+    """Rendered frames with depth: the edges are journalled by frame pair; a rerun over the
+    same frames computes nothing, and one frame more computes the one new edge."""
+    camera = tiny_dataset.query_camera(tiny_dataset.query_names()[0])
+    start = tiny_dataset.database_pose(tiny_dataset.database_names()[30])
+    poses = {f"f{k}.png": _turned(start, [0.03 * k, 0.0, 0.0], 1.0 * k) for k in range(4)}
+    rendered = {n: mesh_renderer.render(camera, p) for n, p in poses.items()}
+
+    class Frames:
+        def query_image(self, name):
+            return rendered[name][0]
+
+        def query_camera(self, name):
+            return camera
+
+        def query_depth(self, name):
+            return rendered[name][1]
+
+    calls = []
+    original = RGBDOdometry.__call__
+    monkeypatch.setattr(RGBDOdometry, "__call__",
+                        lambda self, a, b: calls.append(1) or original(self, a, b))
+    names = sorted(poses)
+    edges = track.compute_odometry(Frames(), names[:3], tmp_path)
+    assert len(calls) == 2 and all(e.ok for e in edges)
+    for edge, (a, b) in zip(edges, zip(names[:2], names[1:3], strict=True), strict=True):
+        t_err, r_err = pose_error(edge.relative, poses[b] * poses[a].inverse())
+        assert t_err < 0.01 and r_err < 0.3
+    again = track.compute_odometry(Frames(), names[:3], tmp_path)
+    assert len(calls) == 2 and [e.inliers for e in again] == [e.inliers for e in edges]
+    longer = track.compute_odometry(Frames(), names, tmp_path)
+    assert len(calls) == 3 and len(longer) == 3
+    header = json.loads((tmp_path / "odometry.jsonl").read_text().splitlines()[0])
+    assert header["frames"] == names
