@@ -265,23 +265,15 @@ def main(dataset: str | Path, out: str | Path, model: str | Path,
     start = time.perf_counter()
     fused = {mode: fuse(edges, select_fixes(frame_fixes, mode, min_inliers)) for mode in FIXES}
     fusion_s = (time.perf_counter() - start) / len(FIXES)
-    write_trajectory(out / "trajectory.txt", fused[fixes])
-    write_poses(out / "results_track.txt",
-                {n: p for n, p in zip(names, fused[fixes], strict=True) if p is not None})
-    used = select_fixes(frame_fixes, fixes, min_inliers)
-    atomic_write_text(out / "frames.jsonl", "".join(dumps({
-        "frame": name, "gamma": f.gamma, "accepted": f.accepted, "fix_used": i in used,
-        "fix_inliers": f.inliers,
-        "odometry_inliers": edges[i - 1].inliers if i else None,
-        "placed": fused[fixes][i] is not None}, indent=None) + "\n"
-        for i, (name, f) in enumerate(zip(names, frame_fixes, strict=True))))
+    _write_outputs(out, names, fused[fixes], frame_fixes, edges,
+                   select_fixes(frame_fixes, fixes, min_inliers))
     truth = [data.query_pose(n) for n in names]
     if any(t is None for t in truth):
         return {}
     metrics = {"frames": len(names), "fixes": fixes, "min_inliers": min_inliers,
                "segments": len(segments(edges)),
-               # beyond localization: odometry (0 when read back from odometry.jsonl) and one
-               # fusion, per frame
+               # beyond localization, per frame: odometry (≈ 0 where the journal had the
+               # edges) and one fusion
                "s_per_frame": {"odometry": odometry_s / len(names),
                                "fusion": fusion_s / len(names)},
                "localization": trajectory_metrics([f.pose for f in frame_fixes], truth),
@@ -290,6 +282,19 @@ def main(dataset: str | Path, out: str | Path, model: str | Path,
     write_json(out / "track_metrics.json", metrics)
     _figure(out / "trajectory.png", truth, fused[fixes], frame_fixes)
     return metrics
+
+
+def _write_outputs(out: Path, names: list[str], fused: list[Pose | None],
+                   frame_fixes: list[FrameFix], edges: list[Edge], used: dict[int, Fix]) -> None:
+    """trajectory.txt (TUM), results_track.txt and frames.jsonl of the chosen fusion."""
+    write_trajectory(out / "trajectory.txt", fused)
+    write_poses(out / "results_track.txt",
+                {n: p for n, p in zip(names, fused, strict=True) if p is not None})
+    atomic_write_text(out / "frames.jsonl", "".join(dumps({
+        "frame": name, "gamma": f.gamma, "accepted": f.accepted, "fix_used": i in used,
+        "fix_inliers": f.inliers, "odometry_inliers": edges[i - 1].inliers if i else None,
+        "placed": fused[i] is not None}, indent=None) + "\n"
+        for i, (name, f) in enumerate(zip(names, frame_fixes, strict=True))))
 
 
 def _figure(path: Path, truth: list[Pose], fused: list[Pose | None],
