@@ -105,24 +105,43 @@ def mesh_renderer(tiny_dataset):
     renderer.close()
 
 
+def every_nth_database_image(dataset, n: int):
+    """`dataset` with only every `n`-th of its database images (its queries all there)."""
+    from pipeline.datasets.base import WithoutDatabaseImages
+
+    names = dataset.database_names()
+    return WithoutDatabaseImages(dataset, [name for i, name in enumerate(names) if i % n])
+
+
+def _written_scene(tmp_path_factory, name: str, write: Callable[[Path], dict]):
+    """(root, {its name: source name}) of a scene `write(root)` makes in another format."""
+    def make(folder: Path) -> None:
+        renamed = write(folder / "scene")
+        (folder / "renamed.json").write_text(json.dumps(renamed), encoding="utf-8")
+
+    folder = _shared(tmp_path_factory, name, make)
+    return folder / "scene", json.loads((folder / "renamed.json").read_text())
+
+
+def _localized(tmp_path_factory, name: str, root: Path) -> Path:
+    """`root` localized once through the CLI, uninterrupted; read only."""
+    return _shared(tmp_path_factory, name, lambda folder: _cli(
+        "localize", str(root), "--out", str(folder / "run"))) / "run"
+
+
 @pytest.fixture(scope="session")
 def cambridge(tiny_dataset, tmp_path_factory):
     """The tiny building written in Cambridge Landmarks' format: (root, {name: source})."""
     from .writers import write_cambridge
 
-    def make(folder: Path) -> None:
-        renamed = write_cambridge(tiny_dataset, folder / "KingsCollege")
-        (folder / "renamed.json").write_text(json.dumps(renamed), encoding="utf-8")
-
-    folder = _shared(tmp_path_factory, "cambridge", make)
-    return folder / "KingsCollege", json.loads((folder / "renamed.json").read_text())
+    return _written_scene(tmp_path_factory, "cambridge",
+                          lambda root: write_cambridge(tiny_dataset, root))
 
 
 @pytest.fixture(scope="session")
 def cambridge_run(cambridge, tmp_path_factory) -> Path:
-    """`cambridge` localized once (the SfM-map variant); read only."""
-    return _shared(tmp_path_factory, "cambridge-run", lambda folder: _cli(
-        "localize", str(cambridge[0]), "--out", str(folder / "run"))) / "run"
+    """`cambridge` localized once (the SfM-map variant)."""
+    return _localized(tmp_path_factory, "cambridge-run", cambridge[0])
 
 
 @pytest.fixture(scope="session")
@@ -130,25 +149,16 @@ def aachen_scene(tiny_dataset, tmp_path_factory):
     """The tiny building in Aachen Day-Night's layout with a third of its database images
     (the SfM-map variant at a third of the cost: its tests check the format, the submission
     and resuming, not accuracy): (root, {Aachen name: source name})."""
-    from pipeline.datasets.base import WithoutDatabaseImages
-
     from .writers import write_aachen
 
-    def make(folder: Path) -> None:
-        names = tiny_dataset.database_names()
-        third = WithoutDatabaseImages(tiny_dataset, [n for i, n in enumerate(names) if i % 3])
-        renamed = write_aachen(third, folder / "aachen")
-        (folder / "renamed.json").write_text(json.dumps(renamed), encoding="utf-8")
-
-    folder = _shared(tmp_path_factory, "aachen", make)
-    return folder / "aachen", json.loads((folder / "renamed.json").read_text())
+    return _written_scene(tmp_path_factory, "aachen", lambda root: write_aachen(
+        every_nth_database_image(tiny_dataset, 3), root))
 
 
 @pytest.fixture(scope="session")
 def aachen_run(aachen_scene, tmp_path_factory) -> Path:
-    """`aachen_scene` localized once, uninterrupted; read only."""
-    return _shared(tmp_path_factory, "aachen-run", lambda folder: _cli(
-        "localize", str(aachen_scene[0]), "--out", str(folder / "run"))) / "run"
+    """`aachen_scene` localized once."""
+    return _localized(tmp_path_factory, "aachen-run", aachen_scene[0])
 
 
 @pytest.fixture(scope="session")

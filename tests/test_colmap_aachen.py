@@ -12,6 +12,7 @@ from core.pose import read_poses
 from pipeline.cli import main as cli
 from pipeline.datasets import DatasetError, load_dataset
 
+from .conftest import every_nth_database_image
 from .writers import write_aachen, write_colmap
 
 POINTS = np.random.default_rng(0).uniform([-1, -1, 2], [1, 1, 6], (50, 3))
@@ -34,12 +35,8 @@ def colmap_scene(tiny_dataset, tmp_path_factory):
     """The tiny building as a COLMAP text model found in the wild (ETH3D-style): images.txt
     holds the pose lines only, points3D.txt is empty; trustloc needs the poses alone. Half
     its database images (every other one): the SfM map at half the cost."""
-    from pipeline.datasets.base import WithoutDatabaseImages
-
-    names = tiny_dataset.database_names()
-    half = WithoutDatabaseImages(tiny_dataset, names[1::2])
     root = tmp_path_factory.mktemp("colmap") / "scene"
-    renamed = write_colmap(half, root, binary=False)
+    renamed = write_colmap(every_nth_database_image(tiny_dataset, 2), root, binary=False)
     model = root / "sparse" / "0"
     lines = (model / "images.txt").read_text().splitlines()
     (model / "images.txt").write_text("\n".join(line for line in lines

@@ -15,7 +15,7 @@ from pipeline import localize
 from pipeline.cli import main as cli
 from pipeline.datasets import DatasetError
 
-from .conftest import with_database_of
+from .conftest import every_nth_database_image, with_database_of
 
 
 @pytest.fixture(scope="module")
@@ -76,13 +76,11 @@ def test_jobs_2_gives_results_identical_to_serial(tiny_building, tiny_dataset, t
     the database features (of 24 images) are those of the serial run."""
     from core.store import ShardedH5
     from localizer import localize as localizer_stage
-    from pipeline.datasets.base import WithoutDatabaseImages
 
     run, _ = trained_run
     localize.main(tiny_building, with_database_of(run, tmp_path / "par"), jobs=2)
     _same(_candidates(run), _candidates(tmp_path / "par"))
-    names = tiny_dataset.database_names()
-    some = WithoutDatabaseImages(tiny_dataset, [n for i, n in enumerate(names) if i % 5])
+    some = every_nth_database_image(tiny_dataset, 5)
     localizer_stage.extract_database(some, tmp_path / "db", localizer_stage.confs["default"],
                                      jobs=2)
     with ShardedH5(tmp_path / "db" / "features") as par, \
