@@ -44,7 +44,7 @@ demo: setup
 # before the suite was made faster: 6 min 06 s in one process, 7 min 13 s with two threaded
 # workers, 4 min 12 s like this). Whole modules go to a worker as it comes free, in the order
 # of tests/conftest.py's MODULE_ORDER (longest first): 2 min 56 s, against 3 min 06 s when
-# tests were stolen one by one (`--dist worksteal`) in the same hour (2 min 45 s from a clean
+# tests were stolen one by one (`--dist worksteal`) in the same hour (2 min 43 s from a clean
 # clone after the tests shared more of their runs).
 TEST_THREADS := OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 MKL_NUM_THREADS=1
 test: setup test-deps
