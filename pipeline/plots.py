@@ -175,7 +175,13 @@ def trajectory_figure(path: Path, truth: np.ndarray, fused: np.ndarray, fixes: n
         for mask, colour, label in ((accepted, "tab:green", "fix, accepted"),
                                     (~accepted, "tab:red", "fix, rejected")):
             ax.scatter(x[mask, 0], x[mask, 1], s=8, c=colour, label=label)
+        # framed on the trajectories (1 m around them): a fix far off is counted, not drawn
+        seen = np.vstack([t, f])
+        low, high = np.nanmin(seen, axis=0) - 1.0, np.nanmax(seen, axis=0) + 1.0
+        inside = np.all((x >= low) & (x <= high), axis=1)
+        off = int((np.isfinite(x).all(axis=1) & ~inside).sum())
         ax.set(title=f"floor {k}" if len(floors) > 1 else "seen from above", aspect="equal",
-               xlabel="m", ylabel="m")
-        ax.legend(loc="best", fontsize=7)
+               xlabel="m", ylabel="m", xlim=(low[0], high[0]), ylim=(low[1], high[1]))
+        ax.legend(loc="best", fontsize=7,
+                  title=f"{off} fixes over 1 m outside" if off else None, title_fontsize=7)
     return _save(fig, path)
