@@ -100,7 +100,7 @@ def main(dataset: str | Path, out: str | Path, top_k: int = 10, conf: str = "def
     pv_scores, by_pv = _verify(data, candidates, out, pv_conf, timings) if pv else (None, None)
     final = None
     if confidence_model is not None:
-        final = _confidence_stage(data, candidates, pv_scores, (confidence_model, gater),
+        final = _confidence_stage(data, candidates, pv_scores, confidence_model, gater,
                                   gamma0, out, timings)
     _write_submission(data, out, final, by_pv, by_inliers)
     truth = {q: p for q in names if (p := data.query_pose(q)) is not None}
@@ -187,13 +187,12 @@ def _verify(data, candidates, out, pv_conf, timings):
     return scores, by_pv
 
 
-def _confidence_stage(data, candidates: dict[str, list[Candidate]], pv_scores, models,
-                      gamma0: float, out: Path, timings) -> dict[str, FinalPose]:
-    """Rerank every query's candidates by γ, gate the final pose, write the results.
-    `models`: the ranker and the gate model (or None)."""
+def _confidence_stage(data, candidates: dict[str, list[Candidate]], pv_scores, ranker,
+                      gater, gamma0: float, out: Path, timings) -> dict[str, FinalPose]:
+    """Rerank every query's candidates by the ranker's γ, gate the final pose (on the gate
+    model's γ where there is one, `gater`, else the ranker's), write the results."""
     start = time.perf_counter()
     table = candidate_table(data, candidates, pv=pv_scores)
-    ranker, gater = models
     finals, gamma = final_poses(table, candidates, ranker, gamma0, gater)
     per_query = (time.perf_counter() - start) / max(len(candidates), 1)
     for query in candidates:
