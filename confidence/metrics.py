@@ -3,11 +3,15 @@
 from __future__ import annotations
 
 import numpy as np
-from sklearn.metrics import auc, average_precision_score, precision_recall_curve, roc_auc_score
+
+# sklearn.metrics is imported where it is used: it takes a second to import, and commands
+# that compute no metric (localize without a model, --help) should not pay for it
 
 
 def pr_curve(scores: np.ndarray, labels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(precision, recall) of the PR curve, recall decreasing from 1 to 0."""
+    from sklearn.metrics import precision_recall_curve
+
     precision, recall, _ = precision_recall_curve(np.asarray(labels, bool),
                                                   np.asarray(scores, np.float64))
     return precision, recall
@@ -18,11 +22,15 @@ def pr_auc(scores: np.ndarray, labels: np.ndarray) -> float | None:
     labels = np.asarray(labels, bool)
     if labels.sum() == 0:
         return None
+    from sklearn.metrics import auc
+
     precision, recall = pr_curve(scores, labels)
     return float(auc(recall, precision))
 
 
 def average_precision(scores: np.ndarray, labels: np.ndarray) -> float | None:
+    from sklearn.metrics import average_precision_score
+
     labels = np.asarray(labels, bool)
     return float(average_precision_score(labels, scores)) if labels.sum() else None
 
@@ -31,6 +39,8 @@ def roc_auc(scores: np.ndarray, labels: np.ndarray) -> float | None:
     labels = np.asarray(labels, bool)
     if labels.all() or not labels.any():
         return None
+    from sklearn.metrics import roc_auc_score
+
     return float(roc_auc_score(labels, scores))
 
 

@@ -6,13 +6,15 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from core.pose import Pose
 from localizer.candidate import Candidate
 
-from .model import ConfidenceModel
+if TYPE_CHECKING:  # the model's module imports scikit-learn; the stage only calls it
+    from .model import ConfidenceModel
 from .table import CandidateTable, gamma_of, rerank
 
 

@@ -10,7 +10,6 @@ from __future__ import annotations
 from collections.abc import Iterable, Iterator
 
 import numpy as np
-from sklearn.cluster import MiniBatchKMeans
 
 from core.errors import DataError
 
@@ -31,6 +30,8 @@ class VladIndex:
         if len(samples) < self.num_words:
             raise DataError(f"need at least {self.num_words} descriptors to learn the "
                              f"codebook, got {len(samples)}")
+        from sklearn.cluster import MiniBatchKMeans  # a second to import: only here
+
         kmeans = MiniBatchKMeans(n_clusters=self.num_words, random_state=self.seed,
                                  n_init=3, batch_size=4096, max_iter=100)
         kmeans.fit(np.asarray(samples, dtype=np.float32))

@@ -16,7 +16,6 @@ from pathlib import Path
 import h5py
 
 from confidence.gate import check_gate, check_target_precision, resolve_gate
-from confidence.model import load_gate_model, load_model
 from confidence.stage import FinalPose, final_poses
 from core.atomic import atomic_write_text
 from core.jsonfile import dumps, write_json
@@ -52,6 +51,8 @@ def _check_arguments(conf, model, pv, gate, target_precision, gate_model=None):
         raise ValueError("--gate, --target-precision and --gate-model need --model")
     if model is None:
         return None, None, None
+    from confidence.model import load_gate_model, load_model  # scikit-learn: only with a model
+
     loaded = load_model(model)
     if "pv" in loaded.features_ and not pv:
         raise ValueError(f"{model}: the model uses the PV score; run with --pv")

@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import trimesh
+if TYPE_CHECKING:  # trimesh takes half a second to import: only loading a mesh needs it
+    import trimesh
 
 
 class DenseModelError(FileNotFoundError):
@@ -13,6 +15,8 @@ class DenseModelError(FileNotFoundError):
 
 def load_mesh(path: str | Path) -> list[trimesh.Trimesh]:
     """The textured meshes of a PLY/GLB/OBJ dense model, in world coordinates."""
+    import trimesh
+
     path = Path(path)
     hint = ("make one with `trustloc dataset synthetic` (synthetic buildings ship "
             "model/mesh.glb)")
