@@ -44,8 +44,9 @@ demo: setup
 # before the suite was made faster: 6 min 06 s in one process, 7 min 13 s with two threaded
 # workers, 4 min 12 s like this). Whole modules go to a worker as it comes free, in the order
 # of tests/conftest.py's MODULE_ORDER (longest first): 2 min 56 s, against 3 min 06 s when
-# tests were stolen one by one (`--dist worksteal`) in the same hour (2 min 43 s from a clean
-# clone after the tests shared more of their runs).
+# tests were stolen one by one (`--dist worksteal`) in the same hour (2 min 36 s from a clean
+# clone after the tests shared more of their runs; 2 min 43 s–3 min 01 s in other runs of
+# the same hour: the machine's speed drifts).
 TEST_THREADS := OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 MKL_NUM_THREADS=1
 test: setup test-deps
 	$(VENV)/bin/ruff check .
