@@ -46,7 +46,7 @@ def _parser(sub, name: str, summary: str, writes: str) -> argparse.ArgumentParse
 
 
 def _add_dataset(sub) -> None:
-    from .synthetic.generate import GENERATOR_VERSION, GENERATOR_VERSIONS, SIZES
+    from .synthetic.presets import GENERATOR_VERSION, GENERATOR_VERSIONS, SIZES
 
     p = sub.add_parser("dataset", help="make a dataset",
                        description="Make a dataset in trustloc's layout.")
