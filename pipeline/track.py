@@ -263,10 +263,10 @@ def main(dataset: str | Path, out: str | Path, model: str | Path,
     edges = compute_odometry(data, names, out)
     odometry_s = time.perf_counter() - start
     start = time.perf_counter()
-    fused = {mode: fuse(edges, select_fixes(frame_fixes, mode, min_inliers)) for mode in FIXES}
+    selected = {mode: select_fixes(frame_fixes, mode, min_inliers) for mode in FIXES}
+    fused = {mode: fuse(edges, used) for mode, used in selected.items()}
     fusion_s = (time.perf_counter() - start) / len(FIXES)
-    _write_outputs(out, names, fused[fixes], frame_fixes, edges,
-                   select_fixes(frame_fixes, fixes, min_inliers))
+    _write_outputs(out, names, fused[fixes], frame_fixes, edges, selected[fixes])
     truth = [data.query_pose(n) for n in names]
     if any(t is None for t in truth):
         return {}
