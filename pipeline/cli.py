@@ -67,6 +67,13 @@ def _add_dataset(sub) -> None:
                           "radiator, whiteboard, accent wall); both keep the repeated ceiling "
                           "grid and posters, textureless walls, query-time lighting, moved "
                           "furniture, people and the unmapped wing")
+    syn.add_argument("--trajectory", action="store_true",
+                     help="the queries are a continuous RGB-D walk (queries/depth/, "
+                          "queries/sequence.txt: ~0.1 m and at most 4° a frame, both floors "
+                          "and the unmapped wing, for `trustloc track`) instead of the "
+                          "scattered queries; the database and model are the same bytes")
+    syn.add_argument("--trajectory-stride", type=int, default=1, metavar="K",
+                     help="keep every K-th frame of the walk (K × 0.1 m apart)")
     syn.add_argument("--overwrite", action="store_true", help="replace a non-empty OUT")
     syn.add_argument("--gl", choices=["osmesa", "egl"], default=None,
                      help="offscreen GL platform (default: osmesa, or $TRUSTLOC_GL)")
@@ -282,7 +289,8 @@ def _run(args) -> None:
         from .synthetic import generate
 
         generate.main(args.out, size=args.size, seed=args.seed, overwrite=args.overwrite,
-                      platform=args.gl, version=args.generator_version)
+                      platform=args.gl, version=args.generator_version,
+                      trajectory=args.trajectory, trajectory_stride=args.trajectory_stride)
     elif args.command == "localize":
         from . import localize
 

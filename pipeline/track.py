@@ -5,7 +5,8 @@ the ones whose pose is reliable.
 
 The frames: `--sequence LIST` (a frame name per line, in time order), else a trustloc-layout
 dataset's `queries/sequence.txt`, else the dataset's queries in their order (7-Scenes: its
-query list, frames in time order). Every frame needs depth (`has_query_depth`: 7-Scenes).
+query list, frames in time order). Every frame needs depth (`has_query_depth`: 7-Scenes,
+and the synthetic building made with `--trajectory`).
 
 Writes, beside what `localize --model` writes into RUN (the per-frame candidates, γ, gate):
 - `odometry.journal/`: the edges in atomic shards keyed by their two frames (a killed run
@@ -249,7 +250,7 @@ def main(dataset: str | Path, out: str | Path, model: str | Path,
     data = open_dataset(dataset)
     if not data.has_query_depth:
         raise DataError(f"{dataset}: its frames have no depth, which the odometry needs "
-                        "(7-Scenes has it)")
+                        "(7-Scenes has it, and `trustloc dataset synthetic --trajectory`)")
     names = read_sequence(data, Path(sequence) if sequence else None)
     out = Path(out)
     localize.main(dataset, out, model=model, gate=gate, target_precision=target_precision,

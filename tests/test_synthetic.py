@@ -335,3 +335,73 @@ def test_version_2_model_renders_what_the_database_images_show(tiny_building_v2)
             both = (depth > 0) & np.isfinite(stored[..., 2])
             assert both.mean() > 0.9
             assert np.median(np.abs(depth[both] - stored[..., 2][both])) < 0.002, name
+
+
+@pytest.mark.parametrize(("size", "seed", "version"), [("tiny", 7, "1"), ("small", 2, "2")])
+def test_the_walk_is_continuous_and_stays_in_free_space(size, seed, version):
+    """Every step of the walk against brute force: at most 0.1 m and 4° within a leg, at eye
+    height, clear of the walls (inside a space or a door's opening) and of the query-time
+    furniture by a body's margin; floor 0 then floor 1, through the unmapped wing; the same
+    stream gives the same walk."""
+    from pipeline.synthetic import walk
+    from pipeline.synthetic.building import FLOOR_HEIGHT
+    from pipeline.synthetic.plan import PlanSettings, PlanSettingsV2, make_plan, make_plan_v2
+    from pipeline.synthetic.presets import SIZES
+
+    rng = np.random.default_rng(seed)
+    make, settings = (make_plan, PlanSettings) if version == "1" else (make_plan_v2,
+                                                                       PlanSettingsV2)
+    building, doors = make(int(rng.integers(2**31)),
+                           settings(rooms_per_side=SIZES[size].rooms_per_side))
+    frames = walk.plan_walk(building, doors, np.random.default_rng([seed, 1]))
+    again = walk.plan_walk(building, doors, np.random.default_rng([seed, 1]))
+    assert [f.view[0].tolist() for f in frames] == [f.view[0].tolist() for f in again]
+    legs = [f.leg for f in frames]
+    assert legs == sorted(legs) and set(legs) == {0, 1} and len(frames) > 200
+    slack = walk.GRID_M / 2 + 1e-9  # a cell's centre may lie half a cell inside the margin
+    for a, b in zip(frames, frames[1:], strict=False):
+        if a.leg != b.leg:
+            continue
+        assert np.linalg.norm(b.view[0][:2] - a.view[0][:2]) <= walk.WALK_STEP_M + 1e-9
+        assert abs((b.view[1] - a.view[1] + 180) % 360 - 180) <= walk.WALK_TURN_DEG + 1e-9
+    for f in frames:
+        x, y, z = f.view[0]
+        assert abs(z - f.leg * FLOOR_HEIGHT - walk.EYE_HEIGHT) <= 0.021
+        margin = walk.BODY_MARGIN_M - slack
+        in_space = any(s.floor == f.leg and s.contains(x, y, margin) for s in building.spaces)
+        in_door = any(d["floor"] == f.leg and d["s0"] + 0.25 - slack <= (x if d["axis"] == "x"
+                      else y) <= d["s1"] - 0.25 + slack for d in doors
+                      if d["a"] - 0.6 <= (y if d["axis"] == "x" else x) <= d["b"] + 0.6)
+        assert in_space or in_door, (x, y)
+        for box in building.query_furniture:
+            if building.space(box.space).floor == f.leg:
+                assert not box.footprint_overlaps(x, y, margin), (box.name, x, y)
+    spaces = {f.space: f.mapped for f in frames}
+    assert not all(spaces.values()) and sum(not f.mapped for f in frames) < len(frames) / 2
+    assert {building.space(s).floor for s in spaces} == {0, 1}
+
+
+def test_the_trajectory_dataset(tiny_walk, tiny_building, mesh_renderer):
+    """`--trajectory`: the database and model are the building's own bytes; the queries are
+    the walk's frames, listed in time order in queries/sequence.txt, each with a depth map
+    that is the true depth with a structured-light sensor's noise (σ = 1.425e-3 z²) and
+    nothing beyond its range."""
+    for part in ("database", "model"):
+        assert _digest(tiny_walk / part) == _digest(tiny_building / part)
+    data = load_dataset(tiny_walk)
+    names = (tiny_walk / "queries" / "sequence.txt").read_text().split()
+    assert names == data.query_names() == [f"walk/frame_{k:04d}.jpg" for k in range(len(names))]
+    info = json.loads((tiny_walk / "dataset.json").read_text())
+    assert info["trajectory"]["step_m"] == pytest.approx(0.4)
+    assert 0 < len(info["unmapped_queries"]) < len(names) / 2
+    assert data.has_query_depth and not load_dataset(tiny_building).has_query_depth
+    ratios = []
+    for name in names[::15]:
+        camera, pose = data.query_camera(name), data.query_pose(name)
+        depth = data.query_depth(name)
+        _, exact = mesh_renderer.render(camera, pose)
+        assert np.nanmax(depth) <= generate.KINECT_RANGE_M[1] + 0.1
+        both = np.isfinite(depth) & (exact > 0)
+        ratios.append(np.abs(depth[both] - exact[both]) / (1.425e-3 * exact[both] ** 2))
+    # the half-normal's median is 0.674 σ; furniture the map does not have only adds outliers
+    assert 0.55 < np.median(np.concatenate(ratios)) < 0.85

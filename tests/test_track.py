@@ -13,7 +13,7 @@ from localizer.odometry import Edge, Frame, RGBDOdometry
 from pipeline import posegraph, track
 from pipeline.cli import main as cli
 
-from .conftest import SEVEN_SCENES
+from .conftest import SEVEN_SCENES, with_database_of
 
 
 def _turned(pose: Pose, offset, yaw_deg: float) -> Pose:
@@ -184,6 +184,35 @@ def test_track_on_real_kitchen_frames(tiny_model, tmp_path):
     assert len((run / "trajectory.txt").read_text().splitlines()) == 5
     assert len((run / "results_track.txt").read_text().splitlines()) == 5
     assert (run / "trajectory.png").stat().st_size > 0
+
+
+def test_track_on_a_synthetic_walk(tiny_walk, tiny_run, tiny_model, tmp_path):
+    """`trustloc track` on the tiny building's walk (its database stages from the session's
+    run, the same bytes): the floor change breaks the odometry (the building has no stairs);
+    the wing's wrong fixes have a low γ and are not used, while the fusion with every fix is
+    pulled by them; an odometry edge that holds has the true relative motion."""
+    run = with_database_of(tiny_run, tmp_path / "run")
+    assert cli(["-q", "track", str(tiny_walk), "--out", str(run), "--model", str(tiny_model),
+                "--fixes", "gamma"]) == 0
+    info = json.loads((tiny_walk / "dataset.json").read_text())["queries"]
+    frames = [json.loads(line) for line in (run / "frames.jsonl").read_text().splitlines()]
+    legs = [info[f["frame"]]["leg"] for f in frames]
+    first_upstairs = legs.index(1)
+    assert not (frames[first_upstairs]["odometry_inliers"] or 0) >= 30
+    assert all(f["fix_used"] == f["accepted"] for f in frames)
+    wing = [f for f in frames if not info[f["frame"]]["mapped"]]
+    assert len(wing) >= 10 and not any(f["accepted"] for f in wing)
+    metrics = json.loads((run / "track_metrics.json").read_text())
+    assert metrics["segments"] >= 2
+    assert metrics["fusion_gamma"]["ate_rmse_m"] < metrics["fusion_all"]["ate_rmse_m"] / 1.5
+    data = track.open_dataset(tiny_walk)
+    names = data.query_names()
+    edges = [json.loads(line) for line in (run / "odometry.jsonl").read_text().splitlines()[1:]]
+    errors = [pose_error(Pose.from_qt(e["qvec"], e["tvec"]),
+                         data.query_pose(b) * data.query_pose(a).inverse())
+              for e, a, b in zip(edges, names, names[1:], strict=False) if e["qvec"] is not None]
+    assert len(errors) > len(edges) / 2
+    assert np.median([t for t, _ in errors]) < 0.03 and np.median([r for _, r in errors]) < 1.0
 
 
 def test_bad_sequences_are_named(tiny_building, tiny_model, tmp_path, capsys):

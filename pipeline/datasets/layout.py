@@ -11,6 +11,9 @@ ROOT/
   queries/images/<name>
   queries/queries_with_intrinsics.txt  `name MODEL w h params`
   queries/poses_gt.txt               optional ground truth, same format as database/poses.txt
+  queries/depth/<name>.png           optional: the queries' depth, as database/depth (RGB-D
+                                     frames, what `trustloc track`'s odometry needs)
+  queries/sequence.txt               optional: the frames of a recording in time order
   model/mesh.glb                     optional dense model (textured mesh) for pose verification
 ```
 """
@@ -43,6 +46,8 @@ DB_POSES = Path("database/poses.txt")
 QUERY_IMAGES = Path("queries/images")
 QUERY_CAMERAS = Path("queries/queries_with_intrinsics.txt")
 QUERY_POSES = Path("queries/poses_gt.txt")
+QUERY_DEPTH = Path("queries/depth")
+QUERY_SEQUENCE = Path("queries/sequence.txt")
 DENSE_MODEL = Path("model/mesh.glb")
 BUILDING = Path("model/building.json")
 DEPTH_SCALE = 0.001  # metres per depth unit
@@ -134,14 +139,24 @@ class LayoutDataset(Dataset):
         return read_image(self.root / DB_IMAGES / name, self._db_cameras[name])
 
     def database_depth(self, name: str) -> np.ndarray:
-        path = self.root / DB_DEPTH / depth_name(name)
+        return self._read_depth(self.root / DB_DEPTH / depth_name(name),
+                                self._db_cameras[name], f"database image {name}")
+
+    @property
+    def has_query_depth(self) -> bool:
+        return (self.root / QUERY_DEPTH).is_dir()
+
+    def query_depth(self, name: str) -> np.ndarray:
+        return self._read_depth(self.root / QUERY_DEPTH / depth_name(name),
+                                self._query_cameras[name], f"query {name}")
+
+    def _read_depth(self, path: Path, camera: Camera, what: str) -> np.ndarray:
         if not path.is_file():
-            raise DatasetError(f"{path}: depth map of database image {name} is missing")
+            raise DatasetError(f"{path}: depth map of {what} is missing")
         raw = decode_image_file(path, cv2.IMREAD_UNCHANGED)
         if raw.ndim != 2 or raw.dtype != np.uint16:
             raise DatasetError(f"{path}: expected a single-channel 16-bit depth PNG "
                                f"(millimetres), got {raw.ndim} channel(s) of {raw.dtype}")
-        camera = self._db_cameras[name]
         if raw.shape != (camera.height, camera.width):
             raise DatasetError(f"{path}: depth is {raw.shape[1]}x{raw.shape[0]} but the camera "
                                f"is {camera.width}x{camera.height}")
@@ -157,7 +172,8 @@ class LayoutDataset(Dataset):
         return [self.root / DB_IMAGES / name, self.root / DB_DEPTH / depth_name(name)]
 
     def query_files(self, name: str) -> list[Path]:
-        return [self.root / QUERY_IMAGES / name]
+        depth = self.root / QUERY_DEPTH / depth_name(name)
+        return [self.root / QUERY_IMAGES / name, *([depth] if depth.is_file() else [])]
 
     def query_names(self) -> list[str]:
         return sorted(self._query_cameras)

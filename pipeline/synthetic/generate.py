@@ -22,6 +22,7 @@ import trimesh
 from scipy.spatial.transform import Rotation
 from tqdm import tqdm
 
+from core.atomic import atomic_write_text
 from core.camera import Camera
 from core.pose import Pose, write_poses
 from verification.render import Lighting, Renderer
@@ -30,6 +31,7 @@ from ..datasets import layout
 from .building import Building, Space, furniture_meshes, structure_builder
 from .plan import PlanSettings, PlanSettingsV2, make_plan, make_plan_v2
 from .presets import GENERATOR_VERSION, GENERATOR_VERSIONS, SIZES, SizePreset
+from .walk import WALK_STEP_M, WALK_TURN_DEG, WalkFrame, plan_walk
 
 logger = logging.getLogger("pipeline")
 
@@ -37,6 +39,8 @@ DB_HFOV_DEG = 60.0  # InLoc's cutouts: 60° horizontal field of view
 QUERY_HFOV_DEG = 68.0
 SCAN_HEIGHT = 1.5
 UNMAPPED_SHARE = 0.1
+WALK_STREAM = 7919  # the walk's random stream, beside the building's
+KINECT_RANGE_M = (0.5, 4.5)
 
 
 class DatasetExistsError(FileExistsError):
@@ -165,20 +169,26 @@ def _prepare_output(out: Path, overwrite: bool) -> Path:
 
 
 def main(out: str | Path, size: str = "default", seed: int = 0, overwrite: bool = False,
-         platform: str | None = None, version: str = GENERATOR_VERSION) -> Path:
+         platform: str | None = None, version: str = GENERATOR_VERSION,
+         trajectory: bool = False, trajectory_stride: int = 1) -> Path:
     """Render the synthetic building `size` from `seed` into `out` with generator `version`;
-    returns `out`."""
+    returns `out`. With `trajectory` the queries are a continuous RGB-D walk (`walk.py`;
+    every `trajectory_stride`-th frame of it) instead of the scattered queries: the database
+    and the model are the same bytes as without it."""
     if size not in SIZES:
         raise ValueError(f"unknown size {size!r}; valid sizes: {', '.join(SIZES)}")
     version = str(version)
     if version not in GENERATOR_VERSIONS:
         raise ValueError(f"unknown generator version {version!r}; valid versions: "
                          f"{', '.join(GENERATOR_VERSIONS)}")
+    if trajectory_stride < 1:
+        raise ValueError(f"the trajectory's stride must be at least 1, got {trajectory_stride}")
     preset = SIZES[size]
     out = Path(out)
     tmp = _prepare_output(out, overwrite)
     try:
-        _generate(tmp, size, preset, seed, platform, version)
+        _generate(tmp, size, preset, seed, platform, version,
+                  trajectory_stride if trajectory else None)
         if out.exists():
             shutil.rmtree(out)
         tmp.rename(out)
@@ -189,8 +199,41 @@ def main(out: str | Path, size: str = "default", seed: int = 0, overwrite: bool 
     return out
 
 
+def structured_light_depth(depth: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """A Kinect-v1-like depth map (the sensor of 7-Scenes) from an exact one: axial noise
+    σ = 1.425e-3 · z² m (Khoshelham & Elberink, Sensors 2012) and no depth outside the
+    sensor's range (KINECT_RANGE_M); 0 stays 0 (no surface)."""
+    noisy = depth + rng.normal(size=depth.shape).astype(np.float32) * 1.425e-3 * depth ** 2
+    near, far = KINECT_RANGE_M
+    return np.where((depth >= near) & (depth <= far), noisy, 0.0).astype(np.float32)
+
+
+def _render_walk(root: Path, renderer: Renderer, camera: Camera, frames: list[WalkFrame],
+                 seed: int) -> tuple[dict[str, Pose], dict[str, dict]]:
+    """The walk's frames as queries, with a structured-light sensor's depth: one lighting per
+    leg (a recording's light does not change frame to frame), sensor noise and an occasional
+    motion blur per frame."""
+    rng = np.random.default_rng([seed, WALK_STREAM, 1])
+    conditions = {leg: query_conditions(rng) for leg in sorted({f.leg for f in frames})}
+    poses, meta = {}, {}
+    for k, frame in enumerate(tqdm(frames, desc="walk", unit="frame")):
+        name = f"walk/frame_{k:04d}.jpg"
+        pose = pose_from_angles(*frame.view)
+        cond = {**conditions[frame.leg],
+                "blur_px": float(rng.uniform(1.5, 4.0)) if rng.random() < 0.2 else 0.0}
+        color, depth = renderer.render(camera, pose, cond["lighting"])
+        _write_jpeg(root / layout.QUERY_IMAGES / name, apply_sensor(color, cond, rng))
+        _write_depth(root / layout.QUERY_DEPTH / layout.depth_name(name),
+                     structured_light_depth(depth, rng))
+        poses[name] = pose
+        meta[name] = {"space": frame.space, "mapped": frame.mapped, "leg": frame.leg,
+                      **{k2: v for k2, v in cond.items() if k2 != "lighting"},
+                      "lighting": asdict(cond["lighting"])}
+    return poses, meta
+
+
 def _generate(root: Path, size: str, preset: SizePreset, seed: int, platform: str | None,
-              version: str) -> None:
+              version: str, walk_stride: int | None) -> None:
     rng = np.random.default_rng(seed)
     if version == "1":
         settings = PlanSettings(rooms_per_side=preset.rooms_per_side)
@@ -225,7 +268,13 @@ def _generate(root: Path, size: str, preset: SizePreset, seed: int, platform: st
         renderer.add_meshes(query_furniture)
         query_poses: dict[str, Pose] = {}
         query_meta: dict[str, dict] = {}
-        for k, (space, center) in enumerate(tqdm(queries, desc="queries", unit="img")):
+        if walk_stride is not None:  # drawn from a stream of its own: the rest is unchanged
+            frames = plan_walk(building, doors, np.random.default_rng([seed, WALK_STREAM]))
+            queries = []
+            query_poses, query_meta = _render_walk(root, renderer, query_camera,
+                                                   frames[::walk_stride], seed)
+        for k, (space, center) in enumerate(tqdm(queries, desc="queries", unit="img",
+                                                 disable=not queries)):
             name = f"query_{k:04d}.jpg"
             pose = pose_from_angles(center, rng.uniform(0, 360), rng.uniform(-20, 20),
                                     rng.uniform(-5, 5))
@@ -246,6 +295,8 @@ def _generate(root: Path, size: str, preset: SizePreset, seed: int, platform: st
     model.write_bytes(trimesh.Scene(structure + map_furniture).export(file_type="glb"))
     (root / layout.BUILDING).write_text(
         json.dumps(building.summary(), indent=1, sort_keys=True), encoding="utf-8")
+    if walk_stride is not None:
+        atomic_write_text(root / layout.QUERY_SEQUENCE, "".join(f"{n}\n" for n in query_poses))
     info = {
         "format": layout.FORMAT, "layout_version": layout.LAYOUT_VERSION,
         "generator": "trustloc.synthetic", "generator_version": version,
@@ -254,5 +305,8 @@ def _generate(root: Path, size: str, preset: SizePreset, seed: int, platform: st
         "unmapped_queries": sorted(n for n, m in query_meta.items() if not m["mapped"]),
         "queries": query_meta, "depth_scale": layout.DEPTH_SCALE,
         "dense_model": str(layout.DENSE_MODEL),
+        **({"trajectory": {"stride": walk_stride, "step_m": WALK_STEP_M * walk_stride,
+                           "max_turn_deg": WALK_TURN_DEG * walk_stride}}
+           if walk_stride is not None else {}),
     }
     (root / layout.INFO).write_text(json.dumps(info, indent=1, sort_keys=True), encoding="utf-8")
