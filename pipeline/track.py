@@ -271,15 +271,21 @@ def main(dataset: str | Path, out: str | Path, model: str | Path,
     truth = [data.query_pose(n) for n in names]
     if any(t is None for t in truth):
         return {}
+    estimates = {"localization": [f.pose for f in frame_fixes],
+                 "odometry": odometry_alone(edges, frame_fixes),
+                 **{f"fusion_{mode}": fused[mode] for mode in FIXES}}
     metrics = {"frames": len(names), "fixes": fixes, "min_inliers": min_inliers,
                "segments": len(segments(edges)),
                # beyond localization, per frame: odometry (≈ 0 where the journal had the
                # edges) and one fusion
                "s_per_frame": {"odometry": odometry_s / len(names),
                                "fusion": fusion_s / len(names)},
-               "localization": trajectory_metrics([f.pose for f in frame_fixes], truth),
-               "odometry": trajectory_metrics(odometry_alone(edges, frame_fixes), truth),
-               **{f"fusion_{mode}": trajectory_metrics(fused[mode], truth) for mode in FIXES}}
+               **{key: trajectory_metrics(poses, truth) for key, poses in estimates.items()},
+               # per trajectory, each frame's error [m, °] (None: not placed), in time
+               # order: what paired comparisons of two trajectories resample
+               "errors": {key: [None if p is None else list(pose_error(p, t))
+                                for p, t in zip(poses, truth, strict=True)]
+                          for key, poses in estimates.items()}}
     write_json(out / "track_metrics.json", metrics)
     _figure(out / "trajectory.png", truth, fused[fixes], frame_fixes)
     return metrics

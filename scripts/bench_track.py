@@ -1,12 +1,18 @@
-"""Sequence mode on a dataset with RGB-D queries (7-Scenes): `trustloc track` once, then the
-trajectory error of localization alone, odometry alone and the three fusions side by side,
-with the time per frame beyond localization. Prints a table and writes JSON.
+"""Sequence mode on datasets with RGB-D queries (7-Scenes; the synthetic building made with
+`--trajectory`): `trustloc track` on each, then the trajectory error of localization alone,
+odometry alone and the three fusions side by side, the time per frame beyond localization,
+and paired comparisons with 95% block-bootstrap intervals (blocks of consecutive frames, so
+that the frames' correlation along the walk is kept). Prints a table and writes JSON.
 
-    python scripts/bench_track.py DATASET --model MODEL.json --out RUN
+    python scripts/bench_track.py DATASET [DATASET ...] --model MODEL.json --out DIR
         [--target-precision 0.95] [--json bench_track.json]
 
-RUN is a run folder (a rerun reuses its candidates and its odometry.jsonl; remove
-odometry.jsonl to time the odometry again).
+Each dataset's run folder is DIR/<dataset folder's name> (a rerun reuses its candidates and
+its odometry journal; remove odometry.journal/ to time the odometry again).
+
+The comparisons: the ATE of two fusions on the frames both place (γ against every fix: the
+relative reduction; γ against the inlier-count gate: the difference), and the share of all
+frames within 1 m, 10° of the γ fusion against localization alone.
 """
 
 from __future__ import annotations
@@ -16,6 +22,8 @@ import json
 import sys
 from pathlib import Path
 
+import numpy as np
+
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
@@ -24,12 +32,71 @@ from pipeline import track  # noqa: E402
 ROWS = {"localization": "localization alone", "odometry": "odometry alone (first fix)",
         "fusion_all": "fusion, every fix", "fusion_inliers": "fusion, fixes by inliers",
         "fusion_gamma": "fusion, fixes by γ"}
+BLOCK = 25  # frames per bootstrap block (2.5 m of walk)
+RESAMPLES = 2000
+
+
+def _blocks(n: int) -> list[np.ndarray]:
+    return [np.arange(i, min(i + BLOCK, n)) for i in range(0, n, BLOCK)]
+
+
+def _interval(statistic, n: int, seed: int = 0) -> tuple[float, float, float]:
+    """statistic(frame indices) on all frames, and its 95% block-bootstrap interval."""
+    rng, blocks = np.random.default_rng(seed), _blocks(n)
+    values = [statistic(np.concatenate([blocks[k] for k in
+                                        rng.integers(len(blocks), size=len(blocks))]))
+              for _ in range(RESAMPLES)]
+    low, high = np.nanpercentile(values, [2.5, 97.5])
+    return float(statistic(np.arange(n))), float(low), float(high)
+
+
+def comparisons(errors: dict[str, list], within: tuple[float, float] = (1.0, 10.0)) -> dict:
+    """The paired comparisons of one run's per-frame errors ([m, °] or None; see the
+    docstring)."""
+    def common(a: str, b: str) -> tuple[np.ndarray, np.ndarray]:
+        both = [(x[0], y[0]) for x, y in zip(errors[a], errors[b], strict=True)
+                if x is not None and y is not None]
+        return np.array(both, float).reshape(-1, 2).T
+
+    def ate(e: np.ndarray, idx: np.ndarray) -> float:
+        return float(np.sqrt(np.mean(e[idx] ** 2)))
+
+    out = {}
+    g, a = common("fusion_gamma", "fusion_all")
+    if len(g):
+        out["gamma_vs_all_ate_reduction"] = _interval(
+            lambda i: 1.0 - ate(g, i) / ate(a, i), len(g))
+    g, b = common("fusion_gamma", "fusion_inliers")
+    if len(g):
+        out["gamma_minus_inliers_ate_m"] = _interval(lambda i: ate(g, i) - ate(b, i), len(g))
+    inside = {k: np.array([e is not None and e[0] <= within[0] and e[1] <= within[1]
+                           for e in errors[k]], float)
+              for k in ("fusion_gamma", "localization")}
+    out["gamma_minus_localization_within_1m"] = _interval(
+        lambda i: inside["fusion_gamma"][i].mean() - inside["localization"][i].mean(),
+        len(inside["localization"]))
+    return out
+
+
+def _print_run(name: str, metrics: dict, paired: dict) -> None:
+    print(f"\n{name}: {metrics['frames']} frames, {metrics['segments']} segment(s); per frame "
+          f"beyond localization: odometry {1000 * metrics['s_per_frame']['odometry']:.0f} ms, "
+          f"fusion {1000 * metrics['s_per_frame']['fusion']:.1f} ms; inlier gate "
+          f"{metrics['min_inliers']:g}")
+    print(f"{'trajectory':28s} {'ATE m':>7s} {'placed':>7s} {'≤0.25m,10°':>11s} {'≤1m,10°':>8s}")
+    for key, label in ROWS.items():
+        m = metrics[key]
+        ate = "—" if m["ate_rmse_m"] is None else f"{m['ate_rmse_m']:.3f}"
+        print(f"{label:28s} {ate:>7s} {100 * m['placed']:6.1f}% "
+              f"{100 * m['within_0.25m_10deg']:10.1f}% {100 * m['within_1.0m_10deg']:7.1f}%")
+    for key, (value, low, high) in paired.items():
+        print(f"  {key}: {value:+.3f} [{low:+.3f}, {high:+.3f}]")
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("dataset", type=Path)
+    parser.add_argument("datasets", type=Path, nargs="+")
     parser.add_argument("--model", type=Path, required=True)
     parser.add_argument("--out", type=Path, required=True)
     parser.add_argument("--target-precision", type=float, default=0.95)
@@ -37,22 +104,20 @@ def main() -> None:
                         help="default: chosen on the model's training queries")
     parser.add_argument("--json", type=Path, default=Path("bench_track.json"))
     args = parser.parse_args()
-    metrics = track.main(args.dataset, args.out, args.model,
-                         target_precision=args.target_precision, min_inliers=args.min_inliers)
-    if not metrics:
-        raise SystemExit(f"{args.dataset}: no ground truth, nothing to measure")
-    print(f"{metrics['frames']} frames, {metrics['segments']} segment(s); per frame beyond "
-          f"localization: odometry {1000 * metrics['s_per_frame']['odometry']:.0f} ms, fusion "
-          f"{1000 * metrics['s_per_frame']['fusion']:.1f} ms")
-    print(f"{'trajectory':28s} {'ATE m':>7s} {'placed':>7s} {'≤0.25m,10°':>11s} {'≤1m,10°':>8s}")
-    for key, label in ROWS.items():
-        m = metrics[key]
-        ate = "—" if m["ate_rmse_m"] is None else f"{m['ate_rmse_m']:.3f}"
-        print(f"{label:28s} {ate:>7s} {100 * m['placed']:6.1f}% "
-              f"{100 * m['within_0.25m_10deg']:10.1f}% {100 * m['within_1.0m_10deg']:7.1f}%")
-    args.json.write_text(json.dumps({"dataset": str(args.dataset), "model": str(args.model),
-                                     "target_precision": args.target_precision,
-                                     "metrics": metrics}, indent=1))
+    report = {"model": str(args.model), "target_precision": args.target_precision,
+              "block_frames": BLOCK, "resamples": RESAMPLES, "runs": {}}
+    for dataset in args.datasets:
+        metrics = track.main(dataset, args.out / dataset.name, args.model,
+                             target_precision=args.target_precision,
+                             min_inliers=args.min_inliers)
+        if not metrics:
+            raise SystemExit(f"{dataset}: no ground truth, nothing to measure")
+        paired = comparisons(metrics["errors"])
+        _print_run(dataset.name, metrics, paired)
+        report["runs"][dataset.name] = {
+            "dataset": str(dataset), "paired": paired,
+            "metrics": {k: v for k, v in metrics.items() if k != "errors"}}
+    args.json.write_text(json.dumps(report, indent=1))
     print(f"wrote {args.json}")
 
 
