@@ -9,7 +9,7 @@ leg starts elsewhere, and the odometry has to find that break itself):
 Each leg is planned on an occupancy grid (walls, door openings and the query-time furniture,
 with a body's margin), walked at WALK_STEP_M a frame with the heading looking ahead along the
 path, turning at most WALK_TURN_DEG a frame, with a head bob in height, pitch and roll.
-About 330–490 frames on the default building (seeds 0–3), depending on its plan.
+About 385–485 frames on the default building (seeds 0–3), depending on its plan.
 """
 
 from __future__ import annotations
