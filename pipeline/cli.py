@@ -134,7 +134,8 @@ def _add_track(sub) -> None:
                 "what localize --model writes into RUN, and odometry.jsonl, trajectory.txt "
                 "(TUM, camera-to-world), results_track.txt, frames.jsonl; track_metrics.json "
                 "where ground truth exists.")
-    p.add_argument("dataset", type=Path, help="a dataset whose queries have depth (7-Scenes)")
+    p.add_argument("dataset", type=Path, help="a dataset whose queries have depth (7-Scenes, "
+                                              "`dataset synthetic --trajectory`)")
     p.add_argument("--out", type=Path, required=True, metavar="RUN", help="the run folder")
     p.add_argument("--model", type=Path, required=True, metavar="MODEL.json",
                    help="confidence model: the γ that chooses and weights the fixes")
@@ -153,7 +154,8 @@ def _add_track(sub) -> None:
 
 
 def _add_gate_options(p) -> None:
-    """γ0 as given, or chosen for a target precision: one or the other (localize, inspect)."""
+    """γ0 as given, or chosen for a target precision: one or the other (localize, track,
+    inspect)."""
     gate = p.add_mutually_exclusive_group()
     gate.add_argument("--gate", type=float, default=None, metavar="G",
                       help="accept a final pose when γ ≥ G, G in [0, 1] (without --gate and "

@@ -48,7 +48,7 @@ from core.textfile import numbered_lines
 from localizer.odometry import Edge, Frame, RGBDOdometry
 
 from . import localize
-from .datasets import open_dataset
+from .datasets import layout, open_dataset
 from .posegraph import Fix, chain, fuse, segments
 
 logger = logging.getLogger("pipeline")
@@ -73,7 +73,7 @@ class FrameFix:
 
 def read_sequence(dataset, listing: Path | None) -> list[str]:
     """The frames in time order (see the module's docstring for where they come from)."""
-    path = listing or Path(dataset.root) / "queries" / "sequence.txt"
+    path = listing or Path(dataset.root) / layout.QUERY_SEQUENCE
     if listing is None and not path.is_file():
         return dataset.query_names()
     known = set(dataset.query_names())
@@ -135,18 +135,28 @@ def odometry_alone(edges: list[Edge | None], fixes: list[FrameFix]) -> list[Pose
     return out
 
 
+def frame_errors(estimates: list[Pose | None], truth: list[Pose]
+                 ) -> list[tuple[float, float] | None]:
+    """Each frame's (metres, degrees) error, None where it is not placed."""
+    return [pose_error(p, t) if p is not None else None
+            for p, t in zip(estimates, truth, strict=True)]
+
+
 def trajectory_metrics(estimates: list[Pose | None], truth: list[Pose]) -> dict:
     """ATE RMSE (camera centres, no alignment) over the placed frames, the share placed, and
     the share of all frames within each threshold."""
-    errors = [pose_error(p, t) if p is not None else None for p, t in zip(estimates, truth,
-                                                                          strict=True)]
+    return error_metrics(frame_errors(estimates, truth))
+
+
+def error_metrics(errors: list[tuple[float, float] | None]) -> dict:
+    """`trajectory_metrics` of the frames' errors (`frame_errors`)."""
     placed = [e for e in errors if e is not None]
-    out = {"placed": len(placed) / len(truth),
+    out = {"placed": len(placed) / len(errors),
            "ate_rmse_m": float(np.sqrt(np.mean([e[0] ** 2 for e in placed]))) if placed
            else None}
     for t_max, r_max in THRESHOLDS:
         out[f"within_{t_max}m_{r_max:g}deg"] = sum(
-            e is not None and e[0] <= t_max and e[1] <= r_max for e in errors) / len(truth)
+            e is not None and e[0] <= t_max and e[1] <= r_max for e in errors) / len(errors)
     return out
 
 
@@ -274,18 +284,18 @@ def main(dataset: str | Path, out: str | Path, model: str | Path,
     estimates = {"localization": [f.pose for f in frame_fixes],
                  "odometry": odometry_alone(edges, frame_fixes),
                  **{f"fusion_{mode}": fused[mode] for mode in FIXES}}
+    errors = {key: frame_errors(poses, truth) for key, poses in estimates.items()}
     metrics = {"frames": len(names), "fixes": fixes, "min_inliers": min_inliers,
                "segments": len(segments(edges)),
                # beyond localization, per frame: odometry (≈ 0 where the journal had the
                # edges) and one fusion
                "s_per_frame": {"odometry": odometry_s / len(names),
                                "fusion": fusion_s / len(names)},
-               **{key: trajectory_metrics(poses, truth) for key, poses in estimates.items()},
+               **{key: error_metrics(e) for key, e in errors.items()},
                # per trajectory, each frame's error [m, °] (None: not placed), in time
                # order: what paired comparisons of two trajectories resample
-               "errors": {key: [None if p is None else list(pose_error(p, t))
-                                for p, t in zip(poses, truth, strict=True)]
-                          for key, poses in estimates.items()}}
+               "errors": {key: [None if x is None else list(x) for x in e]
+                          for key, e in errors.items()}}
     write_json(out / "track_metrics.json", metrics)
     _figure(out / "trajectory.png", truth, fused[fixes], frame_fixes)
     return metrics

@@ -199,6 +199,12 @@ def main(out: str | Path, size: str = "default", seed: int = 0, overwrite: bool 
     return out
 
 
+def _conditions_record(cond: dict) -> dict:
+    """A query's conditions as dataset.json lists them (the lighting as a plain dict)."""
+    return {**{k: v for k, v in cond.items() if k != "lighting"},
+            "lighting": asdict(cond["lighting"])}
+
+
 def structured_light_depth(depth: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """A Kinect-v1-like depth map (the sensor of 7-Scenes) from an exact one: axial noise
     σ = 1.425e-3 · z² m (Khoshelham & Elberink, Sensors 2012) and no depth outside the
@@ -227,8 +233,7 @@ def _render_walk(root: Path, renderer: Renderer, camera: Camera, frames: list[Wa
                      structured_light_depth(depth, rng))
         poses[name] = pose
         meta[name] = {"space": frame.space, "mapped": frame.mapped, "leg": frame.leg,
-                      **{k2: v for k2, v in cond.items() if k2 != "lighting"},
-                      "lighting": asdict(cond["lighting"])}
+                      **_conditions_record(cond)}
     return poses, meta
 
 
@@ -283,8 +288,7 @@ def _generate(root: Path, size: str, preset: SizePreset, seed: int, platform: st
             _write_jpeg(root / layout.QUERY_IMAGES / name, apply_sensor(color, cond, rng))
             query_poses[name] = pose
             query_meta[name] = {"space": space.name, "mapped": space.mapped,
-                                **{k2: v for k2, v in cond.items() if k2 != "lighting"},
-                                "lighting": asdict(cond["lighting"])}
+                                **_conditions_record(cond)}
 
     layout.write_cameras(root / layout.DB_CAMERAS, {n: db_camera for n in db_poses})
     write_poses(root / layout.DB_POSES, db_poses)

@@ -14,6 +14,7 @@ About 385–485 frames on the default building (seeds 0–3), depending on its p
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -76,6 +77,24 @@ class _FloorGrid:
         sizes[0] = 0
         self.free = labels == int(np.argmax(sizes))
 
+    @functools.cached_property
+    def _graph(self) -> tuple[np.ndarray, object]:
+        """The free cells' indices on the grid (−1: not free) and their 8-connected graph,
+        edges weighted by length."""
+        index = -np.ones(self.shape, int)
+        index[self.free] = np.arange(int(self.free.sum()))
+        rows, cols, weights = [], [], []
+        for di, dj in ((1, 0), (0, 1), (1, 1), (1, -1)):
+            a, b = _shifted_pairs(index, di, dj)
+            both = (a >= 0) & (b >= 0)
+            rows.append(a[both])
+            cols.append(b[both])
+            weights.append(np.full(int(both.sum()), math.hypot(di, dj)))
+        n = int(self.free.sum())
+        return index, coo_matrix((np.concatenate(weights),
+                                  (np.concatenate(rows), np.concatenate(cols))),
+                                 shape=(n, n)).tocsr()
+
     def centres(self) -> tuple[np.ndarray, np.ndarray]:
         i, j = np.meshgrid(np.arange(self.shape[0]), np.arange(self.shape[1]), indexing="ij")
         return self.origin[0] + (i + 0.5) * GRID_M, self.origin[1] + (j + 0.5) * GRID_M
@@ -105,18 +124,7 @@ class _FloorGrid:
 
     def path(self, start, goal) -> np.ndarray:
         """The shortest 8-connected path of free cells from `start` to `goal` (points)."""
-        index = -np.ones(self.shape, int)
-        index[self.free] = np.arange(int(self.free.sum()))
-        rows, cols, weights = [], [], []
-        for di, dj in ((1, 0), (0, 1), (1, 1), (1, -1)):
-            a, b = _shifted_pairs(index, di, dj)
-            both = (a >= 0) & (b >= 0)
-            rows.append(a[both])
-            cols.append(b[both])
-            weights.append(np.full(int(both.sum()), math.hypot(di, dj)))
-        n = int(self.free.sum())
-        graph = coo_matrix((np.concatenate(weights), (np.concatenate(rows), np.concatenate(cols))),
-                           shape=(n, n)).tocsr()
+        index, graph = self._graph
         s, g = index[self.cell(start)], index[self.cell(goal)]
         _, previous = dijkstra(graph, directed=False, indices=s, return_predecessors=True)
         if previous[g] < 0 and g != s:
