@@ -218,13 +218,29 @@ def test_loader_reports_bad_files(tiny_building, tmp_path):
 # 2 existed: version 1 must stay byte for byte what every number measured on it was made from
 V1_TINY_SEED7 = {
     "database/cameras.txt": "c52bdbdc5628dd96acb4c008f86b7db0340022054ae282bb5749b521711bf8aa",
-    "database/poses.txt": "36e4f1732c1a1ececed2ab08d2a5727e414fdc9a0d307416b06ff184cd0c5370",
     "dataset.json": "135b167bb7b268c9785f1f498eeebeb45796944f01d3ede36ecc5c8977c9aeb0",
     "model/building.json": "3f01ffcac32daa06222c9d4c11cd863c4347f004b63eec6d415393023deba7f0",
-    "queries/poses_gt.txt": "9d08097c6934add856f214372fca74cd9dc83adaf8ab30b024e476ad0d834167",
     "queries/queries_with_intrinsics.txt":
         "a161ff75f63935167759c5c6a989f69656e3bb6d4011124d6aa4fc0f1faf5f05",
 }
+# The poses' last bits depend on the CPU: numpy computes sin/cos and small products with the
+# SIMD code the CPU offers (an AVX-512 machine wrote the digests above, an AVX2 one writes
+# other last digits; `NPY_DISABLE_CPU_FEATURES=X86_V3` changes them too). Their pins are of
+# the values rounded to 9 decimals.
+V1_TINY_SEED7_POSES = {
+    "database/poses.txt": "bd657d47aaa7be41dc1063dcb545dd5c749cf0fadbb2adbdabf9bf1be35196e4",
+    "queries/poses_gt.txt": "e36d82d54de642d1283d847ffc3261a0acfc203902928479d4925d97170f960f",
+}
+
+
+def _rounded_digest(path) -> str:
+    """sha256 of a poses file (`name` then numbers per line) with the numbers rounded to 9
+    decimals (and −0 written as 0)."""
+    lines = []
+    for line in path.read_text().splitlines():
+        name, *numbers = line.split()
+        lines.append(" ".join([name] + [f"{round(float(x), 9) + 0.0:.9f}" for x in numbers]))
+    return hashlib.sha256("\n".join(lines).encode()).hexdigest()
 
 
 def test_version_1_is_what_it_always_was(tmp_path, tiny_building, tiny_building_v2):
@@ -232,6 +248,8 @@ def test_version_1_is_what_it_always_was(tmp_path, tiny_building, tiny_building_
     assert _digest(out) == _digest(tiny_building)  # the same bytes again, images included
     for name, digest in V1_TINY_SEED7.items():  # and the plan and poses it always had
         assert hashlib.sha256((out / name).read_bytes()).hexdigest() == digest, name
+    for name, digest in V1_TINY_SEED7_POSES.items():
+        assert _rounded_digest(out / name) == digest, name
     assert json.loads((out / "dataset.json").read_text())["generator_version"] == "1"
     info = json.loads((tiny_building_v2 / "dataset.json").read_text())
     assert info["generator_version"] == "2"
