@@ -7,12 +7,16 @@ import shutil
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
+from core.camera import Camera
 from core.pose import Pose
 from pipeline.cli import main as cli
 from verification.densepv import DensePV, dense_sift
 from verification.model import DenseModelError, load_mesh
+from verification.render import NEAR_M, Renderer, box_corners, boxes_in_view
 
 
 @pytest.fixture(scope="module")
@@ -49,6 +53,46 @@ def test_query_descriptors_computed_once_give_the_same_scores(tiny_dataset, mesh
         reused = pv.score(image, camera, pose, mesh_renderer, described)
         assert alone.score == reused.score > 0
         np.testing.assert_array_equal(alone.error_map, reused.error_map)
+
+
+def test_frustum_culling_draws_fewer_meshes_and_the_same_pixels(tiny_dataset, mesh_renderer):
+    everything = Renderer(load_mesh(tiny_dataset.dense_model), cull=False)
+    camera = tiny_dataset.query_camera(tiny_dataset.query_names()[0]).scaled(0.5)
+    drawn = []
+    try:
+        for name in tiny_dataset.database_names()[::7] + tiny_dataset.query_names()[:4]:
+            pose = tiny_dataset.database_pose(name) if name in tiny_dataset.database_names() \
+                else tiny_dataset.query_pose(name)
+            culled, full = mesh_renderer.render(camera, pose), everything.render(camera, pose)
+            drawn.append(mesh_renderer.drawn)
+            assert everything.drawn == len(mesh_renderer._meshes)
+            np.testing.assert_array_equal(culled[0], full[0])
+            np.testing.assert_array_equal(culled[1], full[1])
+    finally:
+        everything.close()
+    assert max(drawn) < len(mesh_renderer._meshes) and min(drawn) > 0
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.integers(0, 2**32 - 1))
+def test_boxes_in_view_never_culls_a_box_with_a_point_in_the_image(seed):
+    """Brute force: sample points in each box; one that projects into the image in front of
+    the near plane means the box must be kept."""
+    rng = np.random.default_rng(seed)
+    camera = Camera("PINHOLE", 64, 48, (rng.uniform(30, 90), rng.uniform(30, 90),
+                                         rng.uniform(20, 44), rng.uniform(14, 34)))
+    pose = Pose(Rotation.random(random_state=rng).as_matrix(), rng.normal(0, 2, 3))
+    low = rng.normal(0, 3, (40, 3))
+    bounds = np.stack([low, low + rng.exponential(1.0, (40, 3))], axis=1)
+    kept = boxes_in_view(box_corners(bounds), camera, pose)
+    points = bounds[:, :1] + rng.random((40, 400, 3)) * (bounds[:, 1:] - bounds[:, :1])
+    cam = points @ pose.R.T + pose.t
+    (fx, fy), (cx, cy) = camera.focal_lengths, camera.principal_point
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u, v = fx * cam[..., 0] / cam[..., 2] + cx, fy * cam[..., 1] / cam[..., 2] + cy
+    seen = ((cam[..., 2] > NEAR_M) & (u >= 0) & (u <= camera.width) & (v >= 0)
+            & (v <= camera.height)).any(axis=1)
+    assert not np.any(seen & ~kept)
 
 
 def test_render_at_a_database_pose_reproduces_the_image(tiny_dataset, mesh_renderer):

@@ -1,5 +1,10 @@
 """Offscreen rendering of a textured mesh with pyrender (OSMesa by default, EGL selectable).
 
+Each frame draws only the meshes whose bounding box meets the camera's view frustum: pyrender
+spends ~0.2 ms of Python per drawn primitive whatever its size, and a view inside the
+building sees a fifth of its meshes. A mesh wholly outside the frustum puts no fragment in
+the image, so the pixels are those of drawing everything.
+
 pyrender reads `PYOPENGL_PLATFORM` when it is first imported, so the platform is fixed by the
 first `Renderer` a process creates; asking for another one later is an error.
 """
@@ -108,6 +113,30 @@ class Lighting:
     headlight_color: tuple[float, float, float] = (1.0, 1.0, 1.0)
 
 
+NEAR_M, FAR_M = 0.05, 200.0  # the clipping planes of every render
+_BOX_CORNERS = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)])
+
+
+def box_corners(bounds: np.ndarray) -> np.ndarray:
+    """The 8 corners (N×8×3) of axis-aligned boxes given as N×2×3 (min, max) bounds."""
+    bounds = np.asarray(bounds, np.float64)
+    return np.stack([bounds[:, _BOX_CORNERS[:, axis], axis] for axis in range(3)], axis=-1)
+
+
+def boxes_in_view(corners: np.ndarray, camera: Camera, pose: Pose,
+                  near: float = NEAR_M) -> np.ndarray:
+    """Which boxes (N×8×3 corners, world) may be seen by `camera` at `pose`: False only where
+    all 8 corners lie outside one plane of the view frustum (near, or an image border one
+    pixel out), so a box reported False is certainly out of view (the test is conservative:
+    a box near a frustum edge may be reported True without being seen)."""
+    x, y, z = np.moveaxis(np.asarray(corners, np.float64) @ pose.R.T + pose.t, -1, 0)
+    (fx, fy), (cx, cy) = camera.focal_lengths, camera.principal_point
+    w, h = camera.width + 1.0, camera.height + 1.0
+    outside_planes = (z < near, fx * x + (cx + 1.0) * z < 0, fx * x - (w - cx) * z > 0,
+                      fy * y + (cy + 1.0) * z < 0, fy * y - (h - cy) * z > 0)
+    return ~np.any([plane.all(axis=1) for plane in outside_planes], axis=0)
+
+
 def _look_along(direction: Sequence[float]) -> np.ndarray:
     """A pose (object-to-world) whose −Z axis points along `direction`."""
     z = -np.asarray(direction, dtype=np.float64)
@@ -127,12 +156,18 @@ class Renderer:
     GL context is the slow part.
     """
 
-    def __init__(self, meshes: Sequence, platform: str | None = None) -> None:
+    def __init__(self, meshes: Sequence, platform: str | None = None,
+                 cull: bool = True) -> None:
         self._pyrender = import_pyrender(platform)
         pr = self._pyrender
         self.scene = pr.Scene(bg_color=np.zeros(4), ambient_light=np.array(Lighting().ambient))
+        self.cull = cull  # draw only the meshes in the view frustum (same pixels, faster)
+        self._meshes: list = []  # every pyrender mesh of the scene, in the order added
+        self._corners = np.zeros((0, 8, 3))  # their bounding boxes' corners
+        self._map_count = self.drawn = 0
         for index, mesh in enumerate(meshes):
-            self.scene.add(self._to_pyrender(mesh), name=f"map_{index:05d}")
+            self._add(mesh, f"map_{index:05d}")
+        self._map_count = len(self._meshes)
         self._camera_node = None
         self._sun = self.scene.add(pr.DirectionalLight(), name="light_0_sun", pose=np.eye(4))
         self._headlight = self.scene.add(pr.DirectionalLight(), name="light_1_head",
@@ -144,8 +179,14 @@ class Renderer:
     def add_meshes(self, meshes: Sequence) -> None:
         """Add meshes that `clear_extra()` removes again (e.g. query-time furniture)."""
         for mesh in meshes:
-            name = f"extra_{len(self._extra_nodes):05d}"
-            self._extra_nodes.append(self.scene.add(self._to_pyrender(mesh), name=name))
+            self._extra_nodes.append(self._add(mesh, f"extra_{len(self._extra_nodes):05d}"))
+
+    def _add(self, mesh, name: str):
+        """Add a mesh (trimesh or pyrender, world coordinates) to the scene; its node."""
+        mesh = self._to_pyrender(mesh)
+        self._meshes.append(mesh)
+        self._corners = np.concatenate([self._corners, box_corners(mesh.bounds[None])])
+        return self.scene.add(mesh, name=name)
 
     def _to_pyrender(self, mesh):
         """A pyrender mesh with an opaque, double-sided, diffuse material.
@@ -171,6 +212,16 @@ class Renderer:
         for node in self._extra_nodes:
             self.scene.remove_node(node)
         self._extra_nodes = []
+        del self._meshes[self._map_count:]
+        self._corners = self._corners[: self._map_count]
+
+    def _cull(self, camera: Camera, pose: Pose) -> None:
+        """Show only the meshes that may be in view (all of them with `cull` off)."""
+        shown = (boxes_in_view(self._corners, camera, pose) if self.cull
+                 else np.ones(len(self._meshes), bool))
+        for mesh, visible in zip(self._meshes, shown.tolist(), strict=True):
+            mesh.is_visible = visible
+        self.drawn = int(shown.sum())  # how many meshes the last frame drew
 
     def _ensure_renderer(self, width: int, height: int) -> None:
         if self._renderer is not None and self._size == (width, height):
@@ -206,13 +257,14 @@ class Renderer:
         """
         pr = self._pyrender
         (fx, fy), (cx, cy) = camera.focal_lengths, camera.principal_point
-        intrinsics = pr.IntrinsicsCamera(fx, fy, cx, cy, znear=0.05, zfar=200.0)
+        intrinsics = pr.IntrinsicsCamera(fx, fy, cx, cy, znear=NEAR_M, zfar=FAR_M)
         gl_pose = pose.gl_pose()
         if self._camera_node is not None:
             self.scene.remove_node(self._camera_node)
         self._camera_node = self.scene.add(intrinsics, pose=gl_pose)
         self.set_lighting(lighting or Lighting(), gl_pose)
         self._ensure_renderer(camera.width, camera.height)
+        self._cull(camera, pose)
         flags = pr.RenderFlags.DEPTH_ONLY if depth_only else pr.RenderFlags.NONE
         if flat:
             flags |= pr.RenderFlags.FLAT
