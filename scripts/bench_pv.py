@@ -1,35 +1,42 @@
-"""Pose-verification speed and accuracy: render, descriptor and total time per candidate, and
-the accuracy at (1 m, 10°) of ranking a run's candidates by PV, at each verification
-resolution (PV confs), beside the inlier count in the same run; each conf twice, with the
-query's dense descriptors computed per candidate (the old path) and once per query (the
-current one). Prints a table, writes JSON.
+"""Pose-verification speed and accuracy: render, descriptor and total time per candidate and
+per query, and the accuracy at (1 m, 10°) of ranking a run's candidates by PV, at each
+verification resolution (PV confs), beside the inlier count. Each conf is measured in a fresh
+process; with `--baseline REV` also with the code of git revision REV (rows `conf@REV`, the
+same run, queries and candidates), so a change is measured beside what it replaced. Prints a
+table, writes JSON.
 
-    python scripts/bench_pv.py RUN [--queries 40]
+    python scripts/bench_pv.py RUN [--queries 40] [--confs fast default] [--baseline REV]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import subprocess
 import sys
-import time
+import tempfile
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from core.pose import is_correct  # noqa: E402
-from localizer.candidate import pick_by_inliers  # noqa: E402
-from pipeline.runs import open_run, read_run_candidates  # noqa: E402
-from verification import densepv  # noqa: E402
-from verification.model import load_mesh  # noqa: E402
-from verification.render import Renderer  # noqa: E402
+from bench_localize import export_revision  # noqa: E402
+
+# one conf, measured with the trustloc found at sys.argv[4]
+CHILD = """
+import json, sys, time
+sys.path.insert(0, sys.argv[4])
+from core.pose import is_correct
+from pipeline.runs import open_run, read_run_candidates
+from verification import densepv
+from verification.model import load_mesh
+from verification.render import Renderer
+
+run, conf, limit = sys.argv[1], sys.argv[2], int(sys.argv[3])
 
 
 class TimedRenderer:
-    """Wraps a renderer to add up the time spent rendering."""
-
-    def __init__(self, renderer: Renderer) -> None:
+    def __init__(self, renderer):
         self.renderer, self.seconds = renderer, 0.0
 
     def render(self, *args, **kwargs):
@@ -39,35 +46,52 @@ class TimedRenderer:
         return out
 
 
-def _measure(dataset, names, candidates, renderer, conf: str, reuse: bool) -> dict:
-    """PV of every posed candidate of `names`; with `reuse`, the query's dense descriptors
-    are computed once per query (as `verify` does) instead of once per candidate (the path
-    before they were shared; the scores are the same)."""
-    timed = TimedRenderer(renderer)
-    pv = densepv.DensePV(**densepv.confs[conf])
-    count, total, correct = 0, 0.0, 0
-    for q in names:
-        image, camera, truth = (dataset.query_image(q), dataset.query_camera(q),
-                                dataset.query_pose(q))
-        start = time.perf_counter()
-        described = pv.query_descriptors(image, camera) if reuse else None
-        total += time.perf_counter() - start
-        scored = []
-        for c in candidates[q]:
-            if c.pose is None:
-                continue
-            start = time.perf_counter()
-            scored.append((pv.score(image, camera, c.pose, timed, described).score, -c.rank, c))
-            total += time.perf_counter() - start
-            count += 1
-        best = max(scored, key=lambda s: s[:2])[2] if scored else None
-        correct += best is not None and is_correct(best.pose, truth, 1.0, 10.0)
-    return {"width": densepv.confs[conf]["width"],
-            "render_ms": 1000 * timed.seconds / max(count, 1),
-            "descriptor_ms": 1000 * (total - timed.seconds) / max(count, 1),
-            "total_ms": 1000 * total / max(count, 1),
-            "ms_per_query": 1000 * total / max(len(names), 1),
-            "accuracy_1m_10deg": correct / len(names)}
+dataset, _ = open_run(run)
+names = [q for q in dataset.query_names() if dataset.query_pose(q) is not None][:limit]
+candidates = read_run_candidates(run, names)
+timed = TimedRenderer(Renderer(load_mesh(dataset.dense_model)))
+pv = densepv.DensePV(**densepv.confs[conf])
+count, total, correct = 0, 0.0, 0
+for q in names:
+    image, camera, truth = dataset.query_image(q), dataset.query_camera(q), dataset.query_pose(q)
+    start = time.perf_counter()
+    described = pv.query_descriptors(image, camera)
+    scored = [(pv.score(image, camera, c.pose, timed, described).score, -c.rank, c)
+              for c in candidates[q] if c.pose is not None]
+    total += time.perf_counter() - start
+    count += len(scored)
+    best = max(scored, key=lambda s: s[:2])[2] if scored else None
+    correct += best is not None and is_correct(best.pose, truth, 1.0, 10.0)
+timed.renderer.close()
+print(json.dumps({"width": densepv.confs[conf]["width"],
+                  "render_ms": 1000 * timed.seconds / max(count, 1),
+                  "descriptor_ms": 1000 * (total - timed.seconds) / max(count, 1),
+                  "total_ms": 1000 * total / max(count, 1),
+                  "ms_per_query": 1000 * total / max(len(names), 1),
+                  "accuracy_1m_10deg": correct / len(names)}))
+"""
+
+
+def measure(run: Path, conf: str, queries: int, code: Path = ROOT) -> dict:
+    result = subprocess.run([sys.executable, "-c", CHILD, str(run.resolve()), conf,
+                             str(queries), str(code)], capture_output=True, text=True, cwd=code)
+    if result.returncode != 0:
+        raise RuntimeError(result.stderr.strip().splitlines()[-1])
+    return json.loads([line for line in result.stdout.splitlines() if line.startswith("{")][-1])
+
+
+def inlier_accuracy(run: Path, queries: int) -> tuple[float, int]:
+    """The most-inliers choice's accuracy at (1 m, 10°) on the queries measured, and their
+    number."""
+    from core.pose import is_correct
+    from localizer.candidate import pick_by_inliers
+    from pipeline.runs import open_run, read_run_candidates
+
+    dataset, _ = open_run(run)
+    names = [q for q in dataset.query_names() if dataset.query_pose(q) is not None][:queries]
+    candidates = read_run_candidates(run, names)
+    return sum(is_correct(c.pose, dataset.query_pose(q), 1.0, 10.0)
+               for q in names if (c := pick_by_inliers(candidates[q]))) / len(names), len(names)
 
 
 def main() -> None:
@@ -75,21 +99,19 @@ def main() -> None:
     parser.add_argument("run", type=Path)
     parser.add_argument("--queries", type=int, default=40)
     parser.add_argument("--confs", nargs="*", default=["fast", "default"])
+    parser.add_argument("--baseline", default=None, metavar="REV",
+                        help="also measure every conf with the code of this git revision")
     parser.add_argument("--out", type=Path, default=Path("bench_pv.json"))
     args = parser.parse_args()
-    dataset, _ = open_run(args.run)
-    names = [q for q in dataset.query_names() if dataset.query_pose(q) is not None]
-    names = names[: args.queries]
-    candidates = read_run_candidates(args.run, names)
-    renderer = Renderer(load_mesh(dataset.dense_model))
     results = {}
-    for conf in args.confs:
-        for reuse in (False, True):
-            key = f"{conf}, query once" if reuse else conf
-            results[key] = _measure(dataset, names, candidates, renderer, conf, reuse)
-    inliers = sum(is_correct(c.pose, dataset.query_pose(q), 1.0, 10.0)
-                  for q in names if (c := pick_by_inliers(candidates[q]))) / len(names)
-    renderer.close()
+    with tempfile.TemporaryDirectory() as tmp:
+        baseline = export_revision(args.baseline, Path(tmp)) if args.baseline else None
+        for conf in args.confs:
+            if baseline is not None:
+                results[f"{conf}@{args.baseline}"] = measure(args.run, conf, args.queries,
+                                                             baseline)
+            results[conf] = measure(args.run, conf, args.queries)
+    inliers, count = inlier_accuracy(args.run, args.queries)
     print(f"{'PV conf':21s} {'width':>6s} {'render ms':>10s} {'descr. ms':>10s} "
           f"{'total ms':>9s} {'ms/query':>9s} {'acc @1m,10°':>12s}")
     for conf, r in results.items():
@@ -97,9 +119,9 @@ def main() -> None:
               f"{r['total_ms']:9.1f} {r['ms_per_query']:9.1f} "
               f"{100 * r['accuracy_1m_10deg']:11.1f}%")
     print(f"{'inliers':21s} {'':6s} {'':10s} {'':10s} {'':9s} {'':9s} {100 * inliers:11.1f}%")
-    args.out.write_text(json.dumps({"run": str(args.run), "queries": len(names),
-                                    "pv": results, "inliers_accuracy_1m_10deg": inliers},
-                                   indent=1))
+    args.out.write_text(json.dumps({"run": str(args.run), "queries": count,
+                                    "baseline": args.baseline, "pv": results,
+                                    "inliers_accuracy_1m_10deg": inliers}, indent=1))
     print(f"wrote {args.out}")
 
 

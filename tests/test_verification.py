@@ -126,6 +126,42 @@ def test_dense_sift_is_rootsift_and_shift_equivariant():
     np.testing.assert_allclose(dense_sift(shifted, grid + [8, 4]), desc, atol=1e-5)
 
 
+@settings(max_examples=20, deadline=None)
+@given(st.integers(0, 2**32 - 1))
+def test_dense_sift_matches_a_pixel_by_pixel_reference(seed):
+    """vl_dsift's definition summed pixel by pixel: each gradient's magnitude split between
+    its two nearest of 8 orientations, weighted by the triangular spatial kernel of each of
+    the 4×4 bins (points away from the border, where replicated borders play no part)."""
+    import cv2
+
+    from localizer.features import root_sift
+
+    rng = np.random.default_rng(seed)
+    gray = cv2.GaussianBlur(rng.random((48, 56)).astype(np.float32), (0, 0), 1.5) * 10
+    bin_size = 4
+    grid = rng.integers(2 * bin_size + 1, [56 - 2 * bin_size - 1, 48 - 2 * bin_size - 1],
+                        size=(6, 2))
+    g = cv2.GaussianBlur(gray, (0, 0), bin_size / 6.0)
+    gx, gy = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=1), cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=1)
+    magnitude = np.hypot(gx, gy).astype(np.float64)
+    angle = np.mod(np.arctan2(gy, gx).astype(np.float64), 2 * np.pi) * 8 / (2 * np.pi)
+    vs, us = np.mgrid[: gray.shape[0], : gray.shape[1]]
+    reference = np.zeros((len(grid), 4, 4, 8))
+    for n, (x, y) in enumerate(grid):
+        for a in range(4):
+            for b in range(4):
+                bx, by = x + (b - 1.5) * bin_size, y + (a - 1.5) * bin_size
+                spatial = (np.clip(1 - np.abs(us - bx) / bin_size, 0, None)
+                           * np.clip(1 - np.abs(vs - by) / bin_size, 0, None))
+                for k in range(8):
+                    share = np.clip(1 - np.abs((angle - k + 4) % 8 - 4), 0, None)
+                    reference[n, a, b, k] = (spatial * magnitude * share).sum()
+    reference = reference.reshape(len(grid), 128)
+    reference /= np.linalg.norm(reference, axis=1, keepdims=True)
+    reference = root_sift(np.minimum(reference, 0.2))
+    np.testing.assert_allclose(dense_sift(gray, grid, bin_size), reference, atol=1e-6)
+
+
 def test_missing_dense_model_is_named_with_how_to_build_it(tmp_path, tiny_building, capsys):
     with pytest.raises(DenseModelError, match="missing.*trustloc dataset synthetic"):
         load_mesh(tmp_path / "mesh.glb")

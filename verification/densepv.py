@@ -45,25 +45,33 @@ def _normalised(gray: np.ndarray, valid: np.ndarray) -> np.ndarray:
 def dense_sift(gray: np.ndarray, grid: np.ndarray, bin_size: int = 8) -> np.ndarray:
     """SIFT descriptors (4×4 spatial bins of `bin_size` px, 8 orientations) at integer grid
     points, computed densely as vl_dsift does: orientation channels with linear binning,
-    a separable triangular spatial filter, then sampling. Returns RootSIFT, N×128."""
+    a separable triangular spatial filter, then sampling. Returns RootSIFT, N×128.
+
+    The 8 channels are built in one scatter and sampled in one gather (the same values as
+    channel by channel, to float rounding, in 0.7 of the time); each is filtered as its own
+    contiguous plane, as OpenCV gives the same bits for that whatever the buffer's
+    alignment (an interleaved H×W×8 image did not: scores differed in the 8th digit between
+    two calls on the same image)."""
     g = cv2.GaussianBlur(gray.astype(np.float32), (0, 0), bin_size / 6.0)
     gx = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=1)
     gy = cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=1)
-    magnitude = np.sqrt(gx * gx + gy * gy)
-    orientation = (np.arctan2(gy, gx) % (2 * np.pi)) * (8 / (2 * np.pi))
-    low = np.floor(orientation).astype(np.int32) % 8
-    frac = orientation - np.floor(orientation)
+    magnitude = cv2.magnitude(gx, gy).ravel()
+    orientation = np.arctan2(gy, gx).ravel() * np.float32(8 / (2 * np.pi))  # in [-4, 4]
+    orientation[orientation < 0] += 8
+    floor = np.floor(orientation)
+    low = floor.astype(np.intp) % 8
+    upper = magnitude * (orientation - floor)  # the share of the next orientation bin
+    pixel = np.arange(len(low))
+    channels = np.zeros((8, len(low)), np.float32)
+    channels[low, pixel] = magnitude - upper
+    channels[(low + 1) % 8, pixel] = upper
     kernel = (1.0 - np.abs(np.arange(-bin_size + 1, bin_size)) / bin_size).astype(np.float32)
-    offsets = ((np.arange(4) - 1.5) * bin_size).astype(np.int32)
+    smooth = np.stack([cv2.sepFilter2D(plane.reshape(gray.shape), -1, kernel, kernel,
+                                       borderType=cv2.BORDER_REPLICATE) for plane in channels])
+    offsets = ((np.arange(4) - 1.5) * bin_size).astype(np.intp)
     xs = grid[:, 0][:, None] + offsets[None, :]  # N×4
     ys = grid[:, 1][:, None] + offsets[None, :]
-    desc = np.empty((len(grid), 4, 4, 8), np.float32)
-    for k in range(8):
-        channel = magnitude * ((low == k) * (1 - frac) + (((low + 1) % 8) == k) * frac)
-        smooth = cv2.sepFilter2D(channel.astype(np.float32), -1, kernel, kernel,
-                                 borderType=cv2.BORDER_REPLICATE)
-        desc[..., k] = smooth[ys[:, :, None], xs[:, None, :]]
-    desc = desc.reshape(len(grid), 128)
+    desc = np.moveaxis(smooth[:, ys[:, :, None], xs[:, None, :]], 0, -1).reshape(len(grid), 128)
     desc /= np.maximum(np.linalg.norm(desc, axis=1, keepdims=True), 1e-12)
     np.minimum(desc, 0.2, out=desc)  # SIFT's clamp against large gradient magnitudes
     return root_sift(desc)
@@ -125,7 +133,10 @@ class DensePV:
         d_query = (self.query_descriptors(query_image, camera) if query_descriptors is None
                    else query_descriptors)
         d_render = dense_sift(_normalised(r_gray, valid), grid, self.bin_size)
-        dist = np.linalg.norm(d_query - d_render, axis=1)
+        # summed in float64 and rounded to float32: a float32 sum's last bit depends on where
+        # numpy's SIMD loop starts in the buffer, i.e. on the allocation
+        dist = np.sqrt(np.square(d_query - d_render, dtype=np.float64).sum(axis=1))
+        dist = dist.astype(np.float32)
         dist[~grid_valid] = np.nan
         median = float(np.nanmedian(dist))
         rows = len(np.unique(grid[:, 1]))

@@ -61,11 +61,13 @@ def import_pyrender(platform: str | None = None):
 
 
 def _patch_pyrender(pyrender) -> None:
-    """Two fixes to pyrender 0.1.45, applied once per process.
+    """Three fixes to pyrender 0.1.45, applied once per process.
 
     Speed: pyrender keys its shader cache by the GL context object; under OSMesa each lookup
     returns a new pointer object that compares unequal, so every primitive recompiled its
     shaders on every frame (~7x slower). The cache is keyed by the context's address instead.
+    And it asks GL for a uniform's location each time it sets one (nine a primitive): each
+    program keeps its own.
 
     Determinism: pyrender draws meshes and sums lights in the order of Python sets, i.e. of
     memory addresses, so pixels where two surfaces tie in depth changed between runs. Meshes
@@ -98,7 +100,31 @@ def _patch_pyrender(pyrender) -> None:
             return context
 
     module.OpenGL = types.SimpleNamespace(contextdata=types.SimpleNamespace(getContext=context_id))
+    _keep_uniform_locations(module)
     module._trustloc_patched = True
+
+
+def _keep_uniform_locations(module) -> None:
+    """`module.glGetUniformLocation` answered from the locations of the program last bound
+    (pyrender binds a program before it sets its uniforms); any other program, GL answers."""
+    ask_gl, bound = module.glGetUniformLocation, [None]
+    bind = module.ShaderProgram._bind
+
+    def bind_and_remember(self):
+        bind(self)
+        bound[0] = self
+
+    def location(program_id, name):
+        program = bound[0]
+        if program is None or program._program_id != program_id:
+            return ask_gl(program_id, name)
+        cache = program.__dict__.setdefault("_trustloc_locations", {})
+        if name not in cache:
+            cache[name] = ask_gl(program_id, name)
+        return cache[name]
+
+    module.ShaderProgram._bind = bind_and_remember
+    module.glGetUniformLocation = location
 
 
 @dataclass(frozen=True)
