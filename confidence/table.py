@@ -58,7 +58,9 @@ class CandidateTable:
         if missing:
             raise DataError(f"the candidates lack the feature(s) {', '.join(missing)}; they "
                              f"have {', '.join(sorted(self.features))}"
-                             + (" (run localize with --pv for 'pv')" if "pv" in missing else ""))
+                             + (" (run localize with --pv for 'pv'; a --pv cascade run's "
+                                "scores cover only the candidates it verified)"
+                                if "pv" in missing else ""))
         matrix = np.column_stack([np.asarray(self.features[n], np.float64) for n in names])
         undefined = ~np.isfinite(matrix).all(axis=0)
         if undefined.any():

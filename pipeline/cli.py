@@ -105,12 +105,23 @@ def _add_localize(sub) -> None:
     p.add_argument("--conf", default="default", choices=list(confs),
                    help="localizer preset (README: Localizer confs)")
     p.add_argument("--format", default=None, choices=FORMATS, help=FORMATS_HELP)
-    p.add_argument("--pv", action="store_true",
-                   help="pose verification (DensePV) of every candidate; needs a dense model")
+    p.add_argument("--pv", nargs="?", const="full", default=None, choices=["full", "cascade"],
+                   help="pose verification (DensePV; needs a dense model): of every "
+                        "candidate (--pv), or only where γ without PV is unsure (--pv "
+                        "cascade, with --model and --pv-model)")
     p.add_argument("--pv-conf", default="default", choices=["default", "fast", "inloc"],
                    help="DensePV preset: render resolution and descriptor grid")
     p.add_argument("--model", type=Path, default=None, metavar="MODEL.json",
                    help="confidence model: rerank by γ and gate the final pose")
+    p.add_argument("--pv-model", type=Path, default=None, metavar="PV_MODEL",
+                   help="--pv cascade: the model with PV that chooses among the verified "
+                        "candidates and gates them (at its own γ0)")
+    p.add_argument("--pv-margin", type=float, default=None, metavar="M",
+                   help="--pv cascade: verify the candidates whose γ is within M of the "
+                        "query's best (default 0.2, confidence.cascade.DEFAULT_MARGIN)")
+    p.add_argument("--pv-rival-ratio", type=float, default=None, metavar="R",
+                   help="--pv cascade: also verify the candidates whose pose is far from the "
+                        "best one's with at least R of its inliers (default 0.7)")
     p.add_argument("--gate-model", type=Path, default=None, metavar="GATE",
                    help="a gate model from `trustloc train --gate-out` for MODEL: the final "
                         "pose is accepted on its γ (fitted on chosen candidates) and its γ0")
@@ -306,7 +317,10 @@ def _run(args) -> None:
                       target_precision=args.target_precision, jobs=args.jobs,
                       dask_scheduler=args.dask_scheduler, queries=args.queries,
                       recompute=args.recompute, exclude_database=args.exclude_database,
-                      gate_model=args.gate_model)
+                      gate_model=args.gate_model, pv_model=args.pv_model,
+                      **{k: v for k, v in (("pv_margin", args.pv_margin),
+                                           ("pv_rival_ratio", args.pv_rival_ratio))
+                         if v is not None})
     elif args.command == "track":
         from . import track
 

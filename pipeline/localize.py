@@ -1,5 +1,6 @@
 """`trustloc localize DATASET --out RUN`: the top-k candidates of every query, InLoc's
-inlier-count choice, optionally pose verification (`--pv`), and with `--model` the final pose
+inlier-count choice, optionally pose verification (`--pv`: of every candidate; `--pv cascade`:
+only where γ without PV is unsure, `confidence.cascade`), and with `--model` the final pose
 of every query after reranking by γ, its γ, and whether it is accepted.
 
 Writes RUN/candidates.h5, RUN/results_inliers.txt, RUN/results_pv.txt (with --pv), and with
@@ -15,6 +16,7 @@ from pathlib import Path
 
 import h5py
 
+from confidence.cascade import DEFAULT_MARGIN, DEFAULT_RIVAL_RATIO
 from confidence.gate import check_gate, check_target_precision, resolve_gate
 from confidence.stage import FinalPose, final_poses
 from core.atomic import atomic_write_text
@@ -37,6 +39,48 @@ from .run_folder import RESULTS, RUN_INFO
 from .runs import candidate_table
 
 logger = logging.getLogger("pipeline")
+
+PV_MODES = ("full", "cascade")
+
+
+def _pv_mode(pv: bool | str | None) -> str | None:
+    """None (no PV), 'full' (every candidate; also `True`) or 'cascade'."""
+    if pv is None or pv is False:
+        return None
+    if pv is True:
+        return "full"
+    if pv not in PV_MODES:
+        raise ValueError(f"--pv must be one of {', '.join(PV_MODES)}, got {pv!r}")
+    return pv
+
+
+def _check_cascade(pv_mode, loaded, pv_model, gate_model, gate, target_precision, rule):
+    """The PV model and its γ0 for `--pv cascade` (None, None otherwise), before any work;
+    `rule` is (margin, rival ratio)."""
+    from confidence.cascade import check_cascade
+
+    check_cascade(*rule)
+    if pv_mode != "cascade":
+        if pv_model is not None:
+            raise ValueError("--pv-model is for --pv cascade")
+        return None, None
+    if loaded is None or pv_model is None:
+        raise ValueError("--pv cascade needs --model (a model without PV, which decides what "
+                         "to verify) and --pv-model (a model with PV, which chooses among the "
+                         "verified candidates)")
+    if gate_model is not None:
+        raise ValueError("--gate-model is not used with --pv cascade")
+    if "pv" in loaded.features_:
+        raise ValueError("--pv cascade: --model must be a model without PV (features "
+                         f"{'+'.join(loaded.features_)})")
+    from confidence.model import load_model
+
+    checked = load_model(pv_model)
+    if "pv" not in checked.features_:
+        raise ValueError(f"{pv_model}: --pv-model must use the PV score (e.g. features "
+                         "full+pv or all+pv)")
+    return checked, resolve_gate(checked, gate, target_precision)
+
 
 def _check_arguments(conf, model, pv, gate, target_precision, gate_model=None):
     """The ranker, the gate model (None without one) and γ0 (all None without a model),
@@ -67,12 +111,18 @@ def main(dataset: str | Path, out: str | Path, top_k: int = 10, conf: str = "def
          jobs: int = 1, dask_scheduler: str | None = None,
          queries: str | Path | None = None, recompute: bool = False,
          exclude_database: list[str] | None = None,
-         gate_model: str | Path | None = None) -> dict:
+         gate_model: str | Path | None = None, pv_model: str | Path | None = None,
+         pv_margin: float = DEFAULT_MARGIN,
+         pv_rival_ratio: float = DEFAULT_RIVAL_RATIO) -> dict:
     """Localize all queries of `dataset` (or the images of the folder `queries`) into `out`;
     returns the metrics (empty without ground truth). The run folder is bound to its inputs:
-    a changed database image or query is refused unless `recompute`."""
+    a changed database image or query is refused unless `recompute`. `pv`: False, True or
+    'full' (verify every candidate), 'cascade' (with `model` and `pv_model`)."""
+    pv = _pv_mode(pv)
     confidence_model, gater, gamma0 = _check_arguments(conf, model, pv, gate, target_precision,
                                                        gate_model)
+    pv_ranker, pv_gamma0 = _check_cascade(pv, confidence_model, pv_model, gate_model, gate,
+                                          target_precision, (pv_margin, pv_rival_ratio))
     data = open_dataset(dataset, format, queries, exclude_database)
     if pv:
         verify.load_dense_model(data)  # fail before any work
@@ -87,7 +137,7 @@ def main(dataset: str | Path, out: str | Path, top_k: int = 10, conf: str = "def
         if client is not None:
             client.close()
     run_info = {"dataset": str(Path(dataset).resolve()), "format": format, "conf": conf,
-                "top_k": top_k, "pv": pv,
+                "top_k": top_k, "pv": pv is not None, "pv_mode": pv,
                 "queries": str(Path(queries).resolve()) if queries is not None else None,
                 "exclude_database": sorted(exclude_database or [])}
     write_json(out / RUN_INFO, run_info)
@@ -98,14 +148,23 @@ def main(dataset: str | Path, out: str | Path, top_k: int = 10, conf: str = "def
         failed = {q: error for q in names if (error := read_error(h5, q))}
     by_inliers = {q: c.pose for q in names if (c := pick_by_inliers(candidates[q]))}
     write_poses(out / "results_inliers.txt", by_inliers)
-    pv_scores, by_pv = _verify(data, candidates, out, pv_conf, timings) if pv else (None, None)
-    final = None
-    if confidence_model is not None:
-        final = _confidence_stage(data, candidates, pv_scores, confidence_model, gater,
-                                  gamma0, out, timings)
+    final, cascade_info = None, None
+    if pv == "cascade":
+        final, by_pv, cascade_info = _cascade(data, candidates, out, pv_conf, timings,
+                                              (confidence_model, gamma0),
+                                              (pv_ranker, pv_gamma0),
+                                              (pv_margin, pv_rival_ratio))
+    else:
+        pv_scores, by_pv = (_verify(data, candidates, out, pv_conf, timings) if pv
+                            else (None, None))
+        if confidence_model is not None:
+            final = _confidence_stage(data, candidates, pv_scores, confidence_model, gater,
+                                      gamma0, out, timings)
     _write_submission(data, out, final, by_pv, by_inliers)
     truth = {q: p for q in names if (p := data.query_pose(q)) is not None}
     metrics = _metrics(data, candidates, truth, timings, by_pv, final, failed)
+    if metrics and cascade_info:
+        metrics["pv_cascade"] = cascade_info
     if metrics:
         write_json(out / "metrics.json", metrics)
     if failed:
@@ -198,15 +257,64 @@ def _confidence_stage(data, candidates: dict[str, list[Candidate]], pv_scores, r
     per_query = (time.perf_counter() - start) / max(len(candidates), 1)
     for query in candidates:
         timings[query]["confidence"] = per_query
-    write_poses(out / "results_all.txt", {q: f.pose for q, f in finals.items() if f.pose})
-    write_poses(out / "results.txt", {q: f.pose for q, f in finals.items() if f.accepted})
-    _write_jsonl(out / "queries.jsonl", table, gamma, finals, timings)
-    accepted = sum(f.accepted for f in finals.values())
-    logger.info("γ0 = %.3f: accepted %d of %d queries", gamma0, accepted, len(finals))
+    _write_finals(out, table, gamma, finals, timings)
+    logger.info("γ0 = %.3f: accepted %d of %d queries", gamma0,
+                sum(f.accepted for f in finals.values()), len(finals))
     return finals
 
 
-def _write_jsonl(path: Path, table, gamma, finals: dict[str, FinalPose], timings) -> None:
+def _cascade(data, candidates: dict[str, list[Candidate]], out: Path, pv_conf: str, timings,
+             without_pv, with_pv, rule: tuple[float, float]):
+    """The PV cascade (`confidence.cascade`): γ without PV, PV of the candidates it is unsure
+    of, the final poses. `without_pv` and `with_pv` are (model, γ0), `rule` (margin, rival
+    ratio). Returns the final poses, PV's choice per query (γ's without PV where nothing was
+    verified) and what it did."""
+    from confidence import cascade
+    from confidence.table import gamma_of
+
+    start = time.perf_counter()
+    table = candidate_table(data, candidates)
+    gamma = gamma_of(without_pv[0], table)
+    plan = cascade.to_verify(table, gamma, candidates, without_pv[1], *rule)
+    chosen = {q: [c for c in candidates[q] if c.rank in set(plan[q])] for q in candidates}
+    seconds = time.perf_counter() - start
+    scores, pv_seconds = verify.read_scores(
+        verify.main(data, chosen, out, conf=pv_conf, cascade=True), list(candidates),
+        partial=True)
+    start = time.perf_counter()
+    table = cascade.with_pv(table, scores)
+    finals, decided, verified = cascade.cascade_final_poses(
+        table, candidates, gamma, without_pv[1], with_pv[0], with_pv[1], plan)
+    per_query = (seconds + time.perf_counter() - start) / max(len(candidates), 1)
+    for query in candidates:
+        timings[query].update(pv=pv_seconds[query], confidence=per_query)
+    _write_finals(out, table, decided, finals, timings, verified)
+    by_rank = {(q, c.rank): c for q, cands in candidates.items() for c in cands}
+    by_pv = {q: c.pose for q, rank in cascade.best_without_pv(table, gamma).items()
+             if not plan[q] and (c := by_rank[(q, rank)]).pose is not None}
+    by_pv.update({q: c.pose for q in candidates
+                  if plan[q] and (c := pick_by_score(chosen[q], scores[q]))})
+    write_poses(out / "results_pv.txt", by_pv)
+    info = {"margin": rule[0], "rival_ratio": rule[1], "gamma0_without_pv": without_pv[1],
+            "gamma0_with_pv": with_pv[1],
+            "queries": len(candidates), "queries_verified": sum(bool(p) for p in plan.values()),
+            "renders_per_query": sum(map(len, plan.values())) / max(len(candidates), 1)}
+    logger.info("PV cascade: verified %d of %d queries, %.2f candidates a query",
+                info["queries_verified"], len(candidates), info["renders_per_query"])
+    return finals, by_pv, info
+
+
+def _write_finals(out: Path, table, gamma, finals: dict[str, FinalPose], timings,
+                  verified=None) -> None:
+    write_poses(out / "results_all.txt", {q: f.pose for q, f in finals.items() if f.pose})
+    write_poses(out / "results.txt", {q: f.pose for q, f in finals.items() if f.accepted})
+    _write_jsonl(out / "queries.jsonl", table, gamma, finals, timings, verified)
+
+
+def _write_jsonl(path: Path, table, gamma, finals: dict[str, FinalPose], timings,
+                 verified=None) -> None:
+    """One line per query: its final pose, γ, the gate, every candidate's features and γ
+    (with the cascade, whether it was verified: its γ is then the PV model's)."""
     rows_of: dict[str, list[int]] = {}
     for i, q in enumerate(table.query):
         rows_of.setdefault(str(q), []).append(i)
@@ -216,7 +324,9 @@ def _write_jsonl(path: Path, table, gamma, finals: dict[str, FinalPose], timings
         cands = [{"db_name": str(table.db_name[i]), "rank": int(table.rank[i]),
                   "has_pose": bool(table.has_pose[i]),
                   **{k: float(v[i]) for k, v in table.features.items()},
-                  "gamma": float(gamma[i])} for i in rows_of.get(query, [])]
+                  "gamma": float(gamma[i]),
+                  **({} if verified is None else {"verified": bool(verified[i])})}
+                 for i in rows_of.get(query, [])]
         pose = final.pose
         lines.append(dumps({
             "query": query, "chosen_rank": final.rank, "gamma": final.gamma,

@@ -123,6 +123,20 @@ def _renderer(model, candidate):
     return model.renderer_for(candidate.db_name) if candidate.pose is not None else None
 
 
+def _score_query(pv: DensePV, model, dataset: MapDataset, query: str, cands: list) -> list:
+    """The PV result of each of a query's candidates (the query's image is not even read
+    when there are none, as for a query the PV cascade skips)."""
+    if not cands:
+        return []
+    image, camera = dataset.query_image(query), dataset.query_camera(query)
+    described = pv.query_descriptors(image, camera)
+    results = [None] * len(cands)
+    for i in model.render_order(cands):
+        results[i] = pv.score(image, camera, cands[i].pose, _renderer(model, cands[i]),
+                              described)
+    return results
+
+
 def open_dense_model(dataset: MapDataset, platform: str | None = None):
     path = check_dense_model(dataset)
     if dataset.has_scans:
@@ -130,8 +144,9 @@ def open_dense_model(dataset: MapDataset, platform: str | None = None):
     return MeshModel(path, platform)
 
 
-def _write_scores(group, scores, valid, ranks, seconds, key) -> None:
+def _write_scores(group, scores, valid, ranks, seconds, key, cascade) -> None:
     group.attrs["key"] = key
+    group.attrs["cascade"] = cascade  # scores of the candidates the cascade chose only
     group.create_dataset("score", data=np.asarray(scores, np.float64))
     group.create_dataset("valid_fraction", data=np.asarray(valid, np.float64))
     group.create_dataset("rank", data=np.asarray(ranks, np.int64))
@@ -139,8 +154,11 @@ def _write_scores(group, scores, valid, ranks, seconds, key) -> None:
 
 
 def main(dataset: MapDataset, candidates: dict, out: str | Path, conf: str = "default",
-         platform: str | None = None) -> Path:
-    """Score `candidates` ({query: [Candidate]}) into out/pv.h5; returns its path.
+         platform: str | None = None, cascade: bool = False) -> Path:
+    """Score `candidates` ({query: [Candidate]}) into out/pv.h5; returns its path. With
+    `cascade`, `candidates` are those the PV cascade chose (some of each query's, or none),
+    and pv.h5 says so: `read_scores` gives them only to a caller that asks for partial
+    scores.
 
     Each finished query is journalled in an atomic shard (out/pv.journal), so an interrupted
     run loses no finished query; pv.h5 is merged from the journal at the end.
@@ -152,7 +170,8 @@ def main(dataset: MapDataset, candidates: dict, out: str | Path, conf: str = "de
     out = Path(out)
     journal = out / PV_JOURNAL
     clean_temporaries(journal)
-    keys = {q: candidates_key(candidates[q], conf) for q in candidates}
+    keys = {q: candidates_key(candidates[q], conf + ("+cascade" if cascade else ""))
+            for q in candidates}
     with ShardedH5(journal) as done:
         todo = [q for q in sorted(candidates) if q not in done or
                 done[q].attrs.get("key") != keys[q]]
@@ -162,28 +181,30 @@ def main(dataset: MapDataset, candidates: dict, out: str | Path, conf: str = "de
             pv = DensePV(**confs[conf])
             for query in tqdm(todo, desc="pose verification", unit="query"):
                 start = time.perf_counter()
-                image, camera = dataset.query_image(query), dataset.query_camera(query)
-                cands, described = candidates[query], pv.query_descriptors(image, camera)
-                results = [None] * len(cands)
-                for i in model.render_order(cands):
-                    results[i] = pv.score(image, camera, cands[i].pose,
-                                          _renderer(model, cands[i]), described)
+                results = _score_query(pv, model, dataset, query, candidates[query])
                 write_shard(journal, {query: functools.partial(
                     _write_scores, scores=[r.score for r in results],
                     valid=[r.valid_fraction for r in results],
                     ranks=[c.rank for c in candidates[query]],
-                    seconds=time.perf_counter() - start, key=keys[query])})
+                    seconds=time.perf_counter() - start, key=keys[query],
+                    cascade=cascade)})
         finally:
             model.close()
     merge(journal, out / PV_FILE)
     return out / PV_FILE
 
 
-def read_scores(path: str | Path, queries) -> tuple[dict[str, dict[int, float]],
-                                                   dict[str, float]] | None:
-    """Per query, rank → PV score, and the seconds PV took; None if a query is missing."""
+def read_scores(path: str | Path, queries, partial: bool = False
+                ) -> tuple[dict[str, dict[int, float]], dict[str, float]] | None:
+    """Per query, rank → PV score, and the seconds PV took; None if a query is missing, or
+    if the scores are a PV cascade's (some candidates only) and `partial` is not asked for:
+    a model must not learn a score of 0 for the candidates the cascade did not verify."""
     with h5py.File(path, "r") as h5:
         if not all(q in h5 for q in queries):
+            return None
+        if not partial and any(h5[q].attrs.get("cascade", False) for q in queries):
+            logger.warning("%s: the scores of a PV cascade (some candidates only) are not "
+                           "used as a feature; localize with --pv for every candidate's", path)
             return None
         scores = {q: dict(zip(h5[q]["rank"][()].tolist(), h5[q]["score"][()].tolist(),
                               strict=True)) for q in queries}

@@ -1,0 +1,157 @@
+"""The PV cascade against full PV: renders (PV calls) per query, PV time per query, and the
+accuracy at (1 m, 10°), ROC AUC and AP of the final γ, the share of queries accepted and the
+precision realised, for γ without PV, γ with full PV and the cascade at several margins and
+rival ratios (`confidence.cascade`). Prints a table, writes JSON.
+
+    python scripts/bench_pv_cascade.py --train RUN0 --test RUN2 RUN3 --out DIR
+        [--margins 0.1 0.2 0.3] [--rival-ratios 0.5 0.7 1] [--target-precision 0.9]
+
+Every run must be localized with `--pv` (every candidate verified). Two models are fitted on
+RUN0's training split, one without PV (`--features`, default `all`) and one with (`+pv`),
+each with its γ0 for the target precision on its training queries. On each test run the
+cascade's choices follow from the scores full PV already computed (a candidate's PV score does
+not depend on which others are verified); with the default rule the cascade is also run for
+real (`localize --pv cascade` on a copy of the run without its PV scores), its PV time
+measured and its final poses checked to be the simulated ones.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import shutil
+import sys
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from confidence import cascade  # noqa: E402
+from confidence.metrics import average_precision, roc_auc  # noqa: E402
+from confidence.model import load_model  # noqa: E402
+from confidence.stage import final_poses  # noqa: E402
+from confidence.table import gamma_of  # noqa: E402
+from pipeline import localize, train  # noqa: E402
+from pipeline.runs import read_run_candidates, run_table  # noqa: E402
+from verification.verify import read_scores  # noqa: E402
+
+
+def _models(train_run: Path, out: Path, features: str, target: float):
+    paths = {"without": out / "model.json", "with": out / "model_pv.json"}
+    for key, feats in (("without", features), ("with", features + "+pv")):
+        if not paths[key].is_file():
+            train.main(train_run, paths[key], features=feats)
+    models = {k: load_model(p) for k, p in paths.items()}
+    return paths, models, {k: m.gate_for_precision(target) for k, m in models.items()}
+
+
+def _summary(finals, table, renders: float, pv_seconds: float | None) -> dict:
+    """Accuracy, AUC/AP of the final γ, accepted share and precision over every query."""
+    right = table.labels()
+    row_of = {(str(q), int(r)): i for i, (q, r) in enumerate(zip(table.query, table.rank,
+                                                                 strict=True))}
+    correct = np.array([f.candidate is not None and bool(right[row_of[(q, f.rank)]])
+                        for q, f in sorted(finals.items())])
+    gamma = np.array([f.gamma for _, f in sorted(finals.items())])
+    accepted = np.array([f.accepted for _, f in sorted(finals.items())])
+    return {"renders_per_query": renders, "pv_s_per_query": pv_seconds,
+            "correct": int(correct.sum()), "queries": len(correct),
+            "accuracy_1m_10deg": float(correct.mean()), "roc_auc": roc_auc(gamma, correct),
+            "ap": average_precision(gamma, correct), "accepted": float(accepted.mean()),
+            "precision": float(correct[accepted].mean()) if accepted.any() else None}
+
+
+def _real_cascade(run: Path, out: Path, paths, target: float, rule: tuple[float, float]):
+    """`localize --pv cascade` on a copy of `run` without its PV scores: its final poses
+    (query → rank) and its PV seconds per query."""
+    info = json.loads((run / "run.json").read_text())
+    shutil.rmtree(out, ignore_errors=True)
+    shutil.copytree(run, out, ignore=shutil.ignore_patterns("pv.h5", "pv.journal"))
+    metrics = localize.main(info["dataset"], out, conf=info["conf"], pv="cascade",
+                            model=paths["without"], pv_model=paths["with"],
+                            target_precision=target, pv_margin=rule[0],
+                            pv_rival_ratio=rule[1])
+    chosen = {}
+    for line in (out / "queries.jsonl").read_text().splitlines():
+        record = json.loads(line)
+        chosen[record["query"]] = record["chosen_rank"]
+    return chosen, metrics["timing_s_per_query"]["pv"], metrics["pv_cascade"]
+
+
+def bench_run(run: Path, out: Path, paths, models, gamma0, rules, target):
+    table = run_table(run)[1]
+    names = sorted(set(table.query.tolist()))
+    candidates = read_run_candidates(run, names)
+    scores, seconds = read_scores(run / "pv.h5", names)
+    gamma = gamma_of(models["without"], table)
+    posed = float(table.has_pose.sum()) / len(names)
+    full_seconds = float(np.mean([seconds[q] for q in names]))
+    rows = {"γ without PV": _summary(final_poses(table, candidates, models["without"],
+                                                 gamma0["without"])[0], table, 0.0, 0.0),
+            "γ with full PV": _summary(final_poses(table, candidates, models["with"],
+                                                   gamma0["with"])[0], table, posed,
+                                       full_seconds)}
+    default = (cascade.DEFAULT_MARGIN, cascade.DEFAULT_RIVAL_RATIO)
+    for rule in rules:
+        plan = cascade.to_verify(table, gamma, candidates, gamma0["without"], *rule)
+        partial = {q: {r: scores[q][r] for r in plan[q]} for q in names}
+        finals, _, _ = cascade.cascade_final_poses(
+            cascade.with_pv(table, partial), candidates, gamma, gamma0["without"],
+            models["with"], gamma0["with"], plan)
+        renders = sum(map(len, plan.values())) / len(names)
+        row = _summary(finals, table, renders, None)
+        if rule == default:
+            chosen, pv_time, _ = _real_cascade(run, out / "cascade", paths, target, rule)
+            row["pv_s_per_query"] = pv_time
+            row["real_run_identical"] = chosen == {q: f.rank for q, f in finals.items()}
+        rows[f"cascade m={rule[0]:g} r={rule[1]:g}"] = row
+    return rows
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--train", type=Path, required=True)
+    parser.add_argument("--test", type=Path, nargs="+", required=True)
+    parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument("--features", default="all")
+    parser.add_argument("--margins", type=float, nargs="+", default=[0.1, 0.2, 0.3])
+    parser.add_argument("--rival-ratios", type=float, nargs="+", default=[0.5, 0.7, 1.0])
+    parser.add_argument("--target-precision", type=float, default=0.9)
+    args = parser.parse_args()
+    logging.disable(logging.WARNING)
+    args.out.mkdir(parents=True, exist_ok=True)
+    paths, models, gamma0 = _models(args.train, args.out, args.features, args.target_precision)
+    rules = sorted({(m, r) for m in args.margins for r in args.rival_ratios}
+                   | {(cascade.DEFAULT_MARGIN, cascade.DEFAULT_RIVAL_RATIO)})
+    results = {run.name: bench_run(run, args.out / run.name, paths, models, gamma0, rules,
+                                   args.target_precision) for run in args.test}
+    print(f"γ0 without PV {gamma0['without']:.3f}, with PV {gamma0['with']:.3f} "
+          f"(target precision {args.target_precision} on {args.train.name}'s training queries)")
+    print(f"{'run':16s} {'path':20s} {'renders/q':>9s} {'PV s/q':>7s} {'acc':>6s} "
+          f"{'right':>7s} {'ROC AUC':>8s} {'AP':>6s} {'accepted':>9s} {'precision':>9s}")
+    for run, rows in results.items():
+        for path, r in rows.items():
+            seconds = "" if r["pv_s_per_query"] is None else f"{r['pv_s_per_query']:.3f}"
+            cells = [f"{100 * r['accuracy_1m_10deg']:5.1f}%",
+                     f"{r['correct']:3d}/{r['queries']:<3d}",
+                     "   -" if r["roc_auc"] is None else f"{r['roc_auc']:8.3f}",
+                     "   -" if r["ap"] is None else f"{r['ap']:6.3f}",
+                     f"{100 * r['accepted']:8.1f}%",
+                     "   -" if r["precision"] is None else f"{100 * r['precision']:8.1f}%"]
+            print(f"{run:16s} {path:20s} {r['renders_per_query']:9.2f} {seconds:>7s} "
+                  + " ".join(cells)
+                  + ("" if "real_run_identical" not in r else
+                     f"  real run {'identical' if r['real_run_identical'] else 'DIFFERS'}"))
+    (args.out / "bench_pv_cascade.json").write_text(json.dumps(
+        {"train": str(args.train), "features": args.features,
+         "target_precision": args.target_precision, "gamma0": gamma0,
+         "results": results}, indent=1))
+    print(f"wrote {args.out / 'bench_pv_cascade.json'}")
+
+
+if __name__ == "__main__":
+    main()

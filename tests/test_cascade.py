@@ -1,0 +1,152 @@
+"""The PV cascade: what it verifies against a brute-force reading of its rule, and a real run
+on the tiny building beside full PV."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+from scipy.spatial.transform import Rotation
+
+from confidence.cascade import cascade_final_poses, to_verify, with_pv
+from confidence.table import CandidateTable
+from core.pose import Pose, rotation_angle_deg
+from localizer.candidate import Candidate
+from pipeline.cli import main as cli
+
+THRESHOLD = (1.0, 10.0)
+
+queries = st.lists(st.lists(st.tuples(
+    st.integers(0, 50),  # inliers (0: not valid)
+    st.one_of(st.none(), st.tuples(st.sampled_from([0.0, 0.5, 3.0]),
+                                   st.sampled_from([0.0, 5.0, 90.0]))),
+    st.floats(0.0, 1.0)), min_size=1, max_size=6), min_size=1, max_size=4)
+
+
+def _pose(x: float, yaw: float) -> Pose:
+    return Pose.from_center(Rotation.from_euler("z", yaw, degrees=True).as_matrix().T,
+                            np.array([x, 0.0, 1.5]))
+
+
+def _run(spec):
+    """Candidates and their table from [[(inliers, (x, yaw) | None, γ), ...] per query]."""
+    candidates, rows, gamma = {}, [], []
+    for q, cands in enumerate(spec):
+        name = f"q{q}"
+        candidates[name] = [Candidate(name, f"db{r}", r, 1.0, 10, 10, n,
+                                      None if p is None else _pose(*p))
+                            for r, (n, p, _) in enumerate(cands)]
+        for c, (_, _, g) in zip(candidates[name], cands, strict=True):
+            rows.append((name, c.db_name, c.rank, c.num_inliers, c.pose is not None))
+            gamma.append(g)
+    q, db, rank, inliers, posed = (np.array(col) for col in zip(*rows, strict=True))
+    table = CandidateTable(q.astype(str), db.astype(str), rank.astype(int),
+                           np.full(len(q), 10), posed.astype(bool),
+                           {"inliers": inliers.astype(float)})
+    return candidates, table, np.array(gamma)
+
+
+def _brute_force(cands, gammas, gamma0, margin, ratio):
+    valid = [(g, -c.rank, c) for c, g in zip(cands, gammas, strict=True)
+             if c.pose is not None and c.num_inliers > 0]
+    if not valid:
+        return []
+    best_g, _, best = max(valid, key=lambda v: v[:2])
+
+    def far(c):
+        return (np.linalg.norm(c.pose.center - best.pose.center) > THRESHOLD[0]
+                or rotation_angle_deg(c.pose.R @ best.pose.R.T) > THRESHOLD[1])
+
+    contenders = [c for g, _, c in valid if g >= best_g - margin]
+    rivals = [c for _, _, c in valid if far(c) and c.num_inliers >= ratio * best.num_inliers]
+    if best_g >= gamma0 and not any(far(c) for c in contenders) and not rivals:
+        return []
+    return sorted({c.rank for c in contenders + rivals})
+
+
+@given(queries, st.floats(0.0, 1.0), st.sampled_from([0.0, 0.1, 0.3, 1.0]),
+       st.sampled_from([0.0, 0.5, 0.7, 1.0]))
+def test_what_the_cascade_verifies_matches_its_rule(spec, gamma0, margin, ratio):
+    candidates, table, gamma = _run(spec)
+    plan = to_verify(table, gamma, candidates, gamma0, margin, ratio, THRESHOLD)
+    assert set(plan) == set(candidates)
+    for q, cands in candidates.items():
+        rows = table.query == q
+        assert sorted(plan[q]) == _brute_force(cands, gamma[rows], gamma0, margin, ratio)
+
+
+class _PVOnly:
+    """A stand-in for a model with PV whose γ is its PV score (the final choice among verified
+    candidates must follow it)."""
+
+    features_ = ("pv",)
+
+    def gamma(self, matrix, valid):
+        return np.where(valid, matrix[:, 0], 0.0)
+
+
+@given(queries, st.floats(0.0, 1.0))
+def test_the_final_pose_is_the_pv_choice_among_the_verified_or_gamma_without_pv(spec, gamma0):
+    candidates, table, gamma = _run(spec)
+    plan = to_verify(table, gamma, candidates, gamma0, 0.2, 0.7, THRESHOLD)
+    rng = np.random.default_rng(len(table))
+    scores = {q: {r: float(rng.random()) for r in ranks} for q, ranks in plan.items()}
+    finals, decided, verified = cascade_final_poses(
+        with_pv(table, scores), candidates, gamma, gamma0, _PVOnly(), 0.7, plan)
+    for q, cands in candidates.items():
+        final = finals[q]
+        if plan[q]:
+            best = max(plan[q], key=lambda r: (scores[q][r], -r))
+            assert final.rank == best and final.gamma0 == 0.7
+            assert final.gamma == pytest.approx(scores[q][best])
+        else:
+            valid = [(g, -c.rank, c) for c, g in zip(cands, gamma[table.query == q],
+                                                     strict=True)
+                     if c.pose is not None and c.num_inliers > 0]
+            assert final.rank == (max(valid, key=lambda v: v[:2])[2].rank if valid else None)
+            assert final.gamma0 == gamma0
+            assert not valid or final.accepted  # skipped: its γ already reached γ0
+    assert verified.sum() == sum(map(len, plan.values()))
+
+
+def _jsonl(path):
+    return {(d := json.loads(line))["query"]: d for line in path.read_text().splitlines()}
+
+
+@pytest.mark.slow
+def test_cascade_verifies_fewer_candidates_with_the_scores_of_full_pv(
+        tiny_building, tiny_run, tiny_model, tmp_path):
+    full, cascade = tmp_path / "full", tmp_path / "cascade"
+    shutil.copytree(tiny_run, full)
+    assert cli(["-q", "localize", str(tiny_building), "--out", str(full), "--pv",
+                "--pv-conf", "fast"]) == 0
+    pv_model = tmp_path / "pv_model.json"
+    assert cli(["-q", "train", str(full), "--out", str(pv_model), "--features",
+                "full+pv"]) == 0
+    shutil.copytree(tiny_run, cascade)
+    args = ["-q", "localize", str(tiny_building), "--out", str(cascade), "--pv", "cascade",
+            "--pv-conf", "fast", "--model", str(tiny_model)]
+    assert cli(args) == 2  # no --pv-model: refused before any work
+    assert cli(args + ["--pv-model", str(pv_model), "--pv-margin", "0.3"]) == 0
+    info = json.loads((cascade / "metrics.json").read_text())["pv_cascade"]
+    lines, full_pv = _jsonl(cascade / "queries.jsonl"), json.loads(
+        (full / "metrics.json").read_text())
+    posed = sum(c["has_pose"] for d in lines.values() for c in d["candidates"]) / len(lines)
+    assert 0 < info["renders_per_query"] < posed and info["margin"] == 0.3
+    assert "pv" in full_pv["accuracy"]
+    with_scores = json.loads(json.dumps([  # the same PV score as full PV where verified
+        (q, c["rank"], c["pv"]) for q, d in lines.items() for c in d["candidates"]
+        if c["verified"]]))
+    from verification.verify import read_scores
+
+    full_scores, _ = read_scores(full / "pv.h5", list(lines))
+    assert with_scores and all(s == pytest.approx(full_scores[q][r]) for q, r, s in with_scores)
+    assert all(c["pv"] == 0 for d in lines.values() for c in d["candidates"]
+               if not c["verified"])
+    # a model must not learn from the cascade's partial scores
+    assert cli(["-q", "train", str(cascade), "--out", str(tmp_path / "m.json"),
+                "--features", "full+pv"]) != 0
