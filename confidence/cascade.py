@@ -23,8 +23,8 @@ import numpy as np
 from localizer.candidate import Candidate
 
 from .candidate_set import DEFAULT_THRESHOLD, pose_distances
-from .stage import FinalPose
-from .table import CandidateTable, best_per_query, gamma_of, rerank
+from .stage import FinalPose, finals_of
+from .table import CandidateTable, gamma_of, rerank
 
 # chosen on the default building, seeds 0 and 1 (scripts/bench_pv_cascade.py)
 DEFAULT_MARGIN = 0.2
@@ -37,12 +37,6 @@ def check_cascade(margin: float, rival_ratio: float) -> None:
             raise ValueError(f"{option} must be a number in [0, 1], got {value!r}")
 
 
-def _rows_by_query(table: CandidateTable) -> dict[str, np.ndarray]:
-    order = np.argsort(table.query, kind="stable")
-    queries, starts = np.unique(table.query[order], return_index=True)
-    return dict(zip(queries.tolist(), np.split(order, starts[1:]), strict=True))
-
-
 def to_verify(table: CandidateTable, gamma: np.ndarray,
               candidates: Mapping[str, Sequence[Candidate]], gamma0: float,
               margin: float = DEFAULT_MARGIN, rival_ratio: float = DEFAULT_RIVAL_RATIO,
@@ -50,7 +44,7 @@ def to_verify(table: CandidateTable, gamma: np.ndarray,
     """Per query of `candidates`, the retrieval ranks of the candidates to verify (empty: the
     query is skipped), best γ first. `gamma` is γ without PV of every row of `table`."""
     check_cascade(margin, rival_ratio)
-    rows_of = _rows_by_query(table)
+    rows_of = table.rows_by_query()
     poses = {(q, c.rank): c.pose for q, cands in candidates.items() for c in cands}
     plan: dict[str, list[int]] = {}
     for query in candidates:
@@ -92,20 +86,6 @@ def cascade_final_poses(table: CandidateTable, candidates: Mapping[str, Sequence
     query_verified = np.array([bool(verified_sets.get(str(q))) for q in table.query], bool)
     decided = np.where(row_verified, pv_gamma, gamma)
     rows = rerank(table, np.where(query_verified & ~row_verified, -np.inf, decided))
-    by_rank = {(q, c.rank): c for q, cands in candidates.items() for c in cands}
-    finals = {}
-    for row in rows:
-        query = str(table.query[row])
-        chosen = by_rank[(query, int(table.rank[row]))] if table.valid[row] else None
-        g = float(decided[row]) if chosen else 0.0
-        finals[query] = FinalPose(query, chosen, g,
-                                  pv_gamma0 if query_verified[row] else gamma0, g)
-    for query in candidates:
-        finals.setdefault(query, FinalPose(query, None, 0.0, gamma0))
+    finals = finals_of(table, candidates, rows, decided, decided,
+                       np.where(query_verified, pv_gamma0, gamma0), gamma0)
     return finals, decided, row_verified
-
-
-def best_without_pv(table: CandidateTable, gamma: np.ndarray) -> dict[str, int]:
-    """Each query's choice by γ without PV (its retrieval rank), where it has a valid one."""
-    rows = best_per_query(table, np.where(table.valid, gamma, -np.inf))
-    return {str(table.query[r]): int(table.rank[r]) for r in rows if table.valid[r]}

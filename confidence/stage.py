@@ -52,13 +52,25 @@ def final_poses(table: CandidateTable, candidates: Mapping[str, Sequence[Candida
     without one."""
     gamma = gamma_of(model, table)
     confidence = gamma if gate_model is None else gamma_of(gate_model, table)
+    rows = rerank(table, gamma)
+    return finals_of(table, candidates, rows, confidence, gamma,
+                     np.full(len(table), gamma0), gamma0), gamma
+
+
+def finals_of(table: CandidateTable, candidates: Mapping[str, Sequence[Candidate]],
+              rows: np.ndarray, confidence: np.ndarray, rank_gamma: np.ndarray,
+              gamma0: np.ndarray, default_gamma0: float) -> dict[str, FinalPose]:
+    """The final pose of each query whose chosen row is in `rows` (one per query, from
+    `rerank`): its candidate where the row is valid, the row's `confidence` held to the row's
+    `gamma0`, the `rank_gamma` that chose it; every other query of `candidates` gets no pose
+    (held to `default_gamma0`)."""
     by_rank = {(query, c.rank): c for query, cands in candidates.items() for c in cands}
     finals = {}
-    for row in rerank(table, gamma):
+    for row in rows:
         query = str(table.query[row])
         chosen = by_rank[(query, int(table.rank[row]))] if table.valid[row] else None
         finals[query] = FinalPose(query, chosen, float(confidence[row]) if chosen else 0.0,
-                                  gamma0, float(gamma[row]) if chosen else 0.0)
+                                  float(gamma0[row]), float(rank_gamma[row]) if chosen else 0.0)
     for query in candidates:
-        finals.setdefault(query, FinalPose(query, None, 0.0, gamma0))
-    return finals, gamma
+        finals.setdefault(query, FinalPose(query, None, 0.0, default_gamma0))
+    return finals

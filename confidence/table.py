@@ -75,6 +75,12 @@ class CandidateTable:
             raise DataError("these candidates have no ground truth to label them")
         return (self.t_err <= max_t_m) & (self.r_err <= max_r_deg)
 
+    def rows_by_query(self) -> dict[str, np.ndarray]:
+        """Each query's row indices, in table order."""
+        order = np.argsort(self.query, kind="stable")
+        queries, starts = np.unique(self.query[order], return_index=True)
+        return dict(zip(queries.tolist(), np.split(order, starts[1:]), strict=True))
+
     @property
     def queries(self) -> np.ndarray:
         return np.unique(self.query)

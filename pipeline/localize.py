@@ -276,7 +276,7 @@ def _cascade(data, candidates: dict[str, list[Candidate]], out: Path, pv_conf: s
     table = candidate_table(data, candidates)
     gamma = gamma_of(without_pv[0], table)
     plan = cascade.to_verify(table, gamma, candidates, without_pv[1], *rule)
-    chosen = {q: [c for c in candidates[q] if c.rank in set(plan[q])] for q in candidates}
+    chosen = {q: [c for c in candidates[q] if c.rank in plan[q]] for q in candidates}
     seconds = time.perf_counter() - start
     scores, pv_seconds = verify.read_scores(
         verify.main(data, chosen, out, conf=pv_conf, cascade=True), list(candidates),
@@ -289,9 +289,8 @@ def _cascade(data, candidates: dict[str, list[Candidate]], out: Path, pv_conf: s
     for query in candidates:
         timings[query].update(pv=pv_seconds[query], confidence=per_query)
     _write_finals(out, table, decided, finals, timings, verified)
-    by_rank = {(q, c.rank): c for q, cands in candidates.items() for c in cands}
-    by_pv = {q: c.pose for q, rank in cascade.best_without_pv(table, gamma).items()
-             if not plan[q] and (c := by_rank[(q, rank)]).pose is not None}
+    # a query not verified keeps γ's choice without PV, which is its final pose
+    by_pv = {q: f.pose for q, f in finals.items() if not plan[q] and f.pose is not None}
     by_pv.update({q: c.pose for q in candidates
                   if plan[q] and (c := pick_by_score(chosen[q], scores[q]))})
     write_poses(out / "results_pv.txt", by_pv)
@@ -315,9 +314,7 @@ def _write_jsonl(path: Path, table, gamma, finals: dict[str, FinalPose], timings
                  verified=None) -> None:
     """One line per query: its final pose, γ, the gate, every candidate's features and γ
     (with the cascade, whether it was verified: its γ is then the PV model's)."""
-    rows_of: dict[str, list[int]] = {}
-    for i, q in enumerate(table.query):
-        rows_of.setdefault(str(q), []).append(i)
+    rows_of = table.rows_by_query()
     lines = []
     for query in sorted(finals):
         final = finals[query]

@@ -60,7 +60,7 @@ class _FloorGrid:
         y1 = max(s.y1 for s in self.spaces) + 1.0
         self.origin = np.array([x0, y0])
         self.shape = (int(math.ceil((x1 - x0) / GRID_M)), int(math.ceil((y1 - y0) / GRID_M)))
-        xs, ys = self.centres()
+        xs, ys = self.centres
         free = np.zeros(self.shape, bool)
         for space in self.spaces:
             free |= self._inside(space, xs, ys)
@@ -78,9 +78,9 @@ class _FloorGrid:
         self.free = labels == int(np.argmax(sizes))
 
     @functools.cached_property
-    def _graph(self) -> tuple[np.ndarray, object]:
-        """The free cells' indices on the grid (−1: not free) and their 8-connected graph,
-        edges weighted by length."""
+    def _graph(self) -> tuple[np.ndarray, object, np.ndarray]:
+        """The free cells' indices on the grid (−1: not free), their 8-connected graph
+        (edges weighted by length) and each free cell's (i, j)."""
         index = -np.ones(self.shape, int)
         index[self.free] = np.arange(int(self.free.sum()))
         rows, cols, weights = [], [], []
@@ -93,9 +93,11 @@ class _FloorGrid:
         n = int(self.free.sum())
         return index, coo_matrix((np.concatenate(weights),
                                   (np.concatenate(rows), np.concatenate(cols))),
-                                 shape=(n, n)).tocsr()
+                                 shape=(n, n)).tocsr(), np.argwhere(self.free)
 
+    @functools.cached_property
     def centres(self) -> tuple[np.ndarray, np.ndarray]:
+        """The x and y of every cell's centre."""
         i, j = np.meshgrid(np.arange(self.shape[0]), np.arange(self.shape[1]), indexing="ij")
         return self.origin[0] + (i + 0.5) * GRID_M, self.origin[1] + (j + 0.5) * GRID_M
 
@@ -114,7 +116,7 @@ class _FloorGrid:
 
     def cell(self, xy) -> tuple[int, int]:
         """The free cell nearest to `xy`."""
-        xs, ys = self.centres()
+        xs, ys = self.centres
         d = np.where(self.free, (xs - xy[0]) ** 2 + (ys - xy[1]) ** 2, np.inf)
         i, j = np.unravel_index(int(np.argmin(d)), self.shape)
         return int(i), int(j)
@@ -124,12 +126,11 @@ class _FloorGrid:
 
     def path(self, start, goal) -> np.ndarray:
         """The shortest 8-connected path of free cells from `start` to `goal` (points)."""
-        index, graph = self._graph
+        index, graph, cells_of = self._graph
         s, g = index[self.cell(start)], index[self.cell(goal)]
         _, previous = dijkstra(graph, directed=False, indices=s, return_predecessors=True)
         if previous[g] < 0 and g != s:
             raise RuntimeError(f"the walk cannot get from {start} to {goal}")
-        cells_of = np.argwhere(self.free)
         chain = [g]
         while chain[-1] != s:
             chain.append(previous[chain[-1]])
