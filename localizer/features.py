@@ -24,6 +24,14 @@ def to_gray(image: np.ndarray) -> np.ndarray:
     return cv2.cvtColor(image, cv2.COLOR_RGB2GRAY) if image.ndim == 3 else image
 
 
+def make_extractor(name: str):
+    """The extractor of a features preset: a callable image → (keypoints N×2 in COLMAP
+    pixels, unit descriptors N×D float32, strengths N), strongest first."""
+    params = dict(confs[name])
+    kind = params.pop("extractor", "sift")
+    return EXTRACTORS[kind](**params)
+
+
 class SiftExtractor:
     """SIFT keypoints (strongest first, at most `max_keypoints`) with RootSIFT descriptors.
 
@@ -54,3 +62,6 @@ class SiftExtractor:
         response = np.array([k.response for k in keypoints], dtype=np.float32)
         order = np.argsort(-response, kind="stable")[: self.max_keypoints]
         return xy[order], root_sift(descriptors[order]), response[order]
+
+
+EXTRACTORS = {"sift": SiftExtractor}  # a preset's "extractor" names one (default "sift")

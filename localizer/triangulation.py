@@ -9,9 +9,10 @@ correspondence graph), and each track is triangulated robustly with pycolmap's L
 (`estimate_triangulation`, reprojection error, minimum triangulation angle). A keypoint gets
 its track's 3D point only where its own observation is an inlier of that point.
 
-Cached like the other stages: `sfm_matches/` (atomic shards keyed by database image name, so
-a killed run keeps the pairs already matched) and `triangulation.h5` (each image's N×3
-points, NaN where untriangulated), written whole and renamed.
+Cached like the other stages, named by the features preset: `sfm_matches-{features}/` (atomic
+shards keyed by database image name, so a killed run keeps the pairs already matched) and
+`triangulation-{features}.h5` (each image's N×3 points, NaN where untriangulated), written
+whole and renamed.
 """
 
 from __future__ import annotations
@@ -52,6 +53,16 @@ confs = {
 }
 
 MATCHES, TRIANGULATION = "sfm_matches", "triangulation.h5"
+
+
+def matches_folder(out: Path, features: str) -> Path:
+    """The map matches of a features preset's keypoints (`sfm_matches-sift/`)."""
+    return Path(out) / f"{MATCHES}-{features}"
+
+
+def triangulation_file(out: Path, features: str) -> Path:
+    """The triangulated 3D of a features preset's keypoints (`triangulation-sift.h5`)."""
+    return Path(out) / f"{Path(TRIANGULATION).stem}-{features}.h5"
 
 
 def pairs_from_poses(poses: list[Pose], num_neighbours: int,
@@ -117,7 +128,7 @@ def _match_image(dataset: MapDataset, features: ShardedH5, names: list[str], i: 
     return out_names, out_matches
 
 
-def match_database(dataset: MapDataset, out: Path, conf: dict, features_dir: Path,
+def match_database(dataset: MapDataset, folder: Path, conf: dict, features_dir: Path,
                    shard_size: int = 16) -> None:
     """Match every database image with its pose neighbours (each pair once), in shards."""
     names = dataset.database_names()
@@ -127,7 +138,6 @@ def match_database(dataset: MapDataset, out: Path, conf: dict, features_dir: Pat
     for i, near in enumerate(neighbours):  # each unordered pair once, under its smaller index
         for j in near:
             pairs[min(i, j)].add(max(i, j))
-    folder = out / MATCHES
     clean_temporaries(folder)
     with ShardedH5(folder) as done:
         todo = [i for i in range(len(names)) if names[i] not in done]
@@ -206,22 +216,25 @@ def _read_edges(matches: ShardedH5, names: list[str], offsets: np.ndarray) -> np
     return np.concatenate(edges) if edges else np.zeros((0, 2), np.int64)
 
 
-def main(dataset: MapDataset, out: str | Path, features_dir: str | Path,
+def main(dataset: MapDataset, out: str | Path, features: str = "sift",
          conf: dict | str = "default") -> Path:
-    """Triangulate the database's keypoints (features already in `features_dir`); returns
-    the triangulation file. Skips the work when it is already on disk for these images."""
+    """Triangulate the database's keypoints of features preset `features` (already
+    extracted into RUN); returns the triangulation file. Skips the work when it is already
+    on disk for these images."""
+    from .stages import database_features
+
     conf = dict(confs[conf] if isinstance(conf, str) else conf)
-    out, features_dir = Path(out), Path(features_dir)
+    out, features_dir = Path(out), database_features(out, features)
     names = dataset.database_names()
-    path = out / TRIANGULATION
+    path = triangulation_file(out, features)
     if is_current(path, names):
         return path
-    match_database(dataset, out, conf, features_dir)
-    with ShardedH5(features_dir) as features:
-        all_kp = [features[n]["keypoints"][()] for n in names]
+    match_database(dataset, matches_folder(out, features), conf, features_dir)
+    with ShardedH5(features_dir) as store:
+        all_kp = [store[n]["keypoints"][()] for n in names]
     counts = [len(k) for k in all_kp]
     offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
-    with ShardedH5(out / MATCHES) as matches:
+    with ShardedH5(matches_folder(out, features)) as matches:
         edges = _read_edges(matches, names, offsets)
     labels = build_tracks(counts, edges)
     image_of = np.repeat(np.arange(len(names)), counts)

@@ -95,9 +95,11 @@ def _add_localize(sub) -> None:
 
     p = _parser(sub, "localize", "top-k candidate poses of every query",
                 "RUN/candidates.h5, results_inliers.txt, run.json, inputs.json, "
-                "localizer_conf.json and the caches; with --pv pv.h5 and results_pv.txt; with "
-                "--model results.txt (accepted poses), results_all.txt and queries.jsonl; "
-                "metrics.json where ground truth exists.")
+                "localizer_conf.json and each stage's files (features-*, retrieval-*.h5, "
+                "pairs-*.txt, matches-*, candidates-*.journal: several confs side by side, a "
+                "conf change reruns only the stages it changes); with --pv pv.h5 and "
+                "results_pv.txt; with --model results.txt (accepted poses), results_all.txt "
+                "and queries.jsonl; metrics.json where ground truth exists.")
     p.add_argument("dataset", type=Path, help="the dataset folder (any supported format)")
     p.add_argument("--out", type=Path, required=True, metavar="RUN",
                    help="the run folder (a rerun resumes; bound to the inputs it was made from)")

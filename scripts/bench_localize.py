@@ -59,7 +59,7 @@ print(json.dumps({"database_images": len(dataset.database_names()),
 SCALE_CHILD = """
 import json, resource, sys, time
 from pathlib import Path
-from localizer import localize
+from localizer import localize, pairs_from_retrieval
 
 class Names:  # build_index needs only the database's names
     def __init__(self, names):
@@ -69,7 +69,8 @@ class Names:  # build_index needs only the database's names
 
 out, n = Path(sys.argv[1]), int(sys.argv[2])
 start = time.perf_counter()
-localize.build_index(Names([f"img{i:05d}" for i in range(n)]), out, localize.confs["default"])
+pairs_from_retrieval.build_index(Names([f"img{i:05d}" for i in range(n)]), out,
+                                 localize.confs["default"])
 print(json.dumps({"seconds": time.perf_counter() - start,
                   "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
 """
@@ -99,8 +100,8 @@ def scale(sizes: list[int]) -> dict:
     results = {}
     with tempfile.TemporaryDirectory() as tmp:
         for n in sorted(sizes):
-            make_store(Path(tmp) / "features", n)
-            (Path(tmp) / "retrieval.h5").unlink(missing_ok=True)
+            make_store(Path(tmp) / "features-sift-database", n)
+            (Path(tmp) / "retrieval-sift-vlad64.h5").unlink(missing_ok=True)
             child = subprocess.run([sys.executable, "-c", SCALE_CHILD, tmp, str(n)],
                                    capture_output=True, text=True, cwd=ROOT)
             if child.returncode != 0:

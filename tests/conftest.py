@@ -36,7 +36,8 @@ MODULE_ORDER = (
     "test_inspection.py", "test_colmap_aachen.py", "test_inloc_pv.py", "test_cambridge.py",
     "test_pipeline.py", "test_track.py", "test_confidence.py", "test_validation.py",
     "test_verification.py",
-    "test_localizer.py", "test_cascade.py", "test_taxonomy.py", "test_candidate_set.py")
+    "test_localizer.py", "test_stages.py", "test_cascade.py", "test_taxonomy.py",
+    "test_candidate_set.py")
 
 
 def pytest_collection_modifyitems(items: list) -> None:
@@ -184,15 +185,35 @@ def tiny_run(tiny_building, tmp_path_factory) -> Path:
                    lambda folder: localize.main(tiny_building, folder / "run")) / "run"
 
 
+@pytest.fixture()
+def spies(monkeypatch) -> dict[str, list[str]]:
+    """Which queries each per-query stage of the localizer computes, by stage (its class
+    name), while the test runs."""
+    from localizer import extract_features, localize, match_features, pairs_from_retrieval
+
+    calls: dict[str, list[str]] = {}
+    for stage in (extract_features._QueryExtractor, pairs_from_retrieval._Retriever,
+                  match_features._Matcher, localize._PoseEstimator):
+        original = stage.__call__
+
+        def spy(self, query, original=original, name=stage.__name__):
+            calls.setdefault(name, []).append(query)
+            return original(self, query)
+
+        monkeypatch.setattr(stage, "__call__", spy)
+    return calls
+
+
 def with_database_of(run: Path, out: Path) -> Path:
     """A new run folder `out` holding `run`'s database stages (features, VLAD index and the
-    inputs record they are bound to) and no query yet: for the tests of the query stage,
+    inputs record they are bound to) and no query yet: for the tests of the query stages,
     which need not extract and index the database again. The conf is not copied, so a test
     may localize with another conf of the same features and retrieval."""
     out.mkdir(parents=True)
-    shutil.copytree(run / "features", out / "features")
-    for name in ("retrieval.h5", "inputs.json"):
-        shutil.copy2(run / name, out / name)
+    for folder in run.glob("features-*-database"):
+        shutil.copytree(folder, out / folder.name)
+    for path in [*run.glob("retrieval-*.h5"), run / "inputs.json"]:
+        shutil.copy2(path, out / path.name)
     return out
 
 

@@ -104,8 +104,8 @@ def test_triangulated_points_lie_on_the_surface(cambridge, cambridge_run, tiny_d
     """The SfM map agrees with the building's true depth (what the synthetic data knows)."""
     root, renamed = cambridge
     errors, share = [], []
-    with h5py.File(cambridge_run / "triangulation.h5", "r") as tri, \
-            ShardedH5(cambridge_run / "features") as features:
+    with h5py.File(cambridge_run / "triangulation-sift.h5", "r") as tri, \
+            ShardedH5(cambridge_run / "features-sift-database") as features:
         for name in sorted(tri["points3d/seq1"]):
             key = f"seq1/{name}"
             points = tri["points3d"][key][()]
@@ -130,7 +130,7 @@ def test_sfm_run_refuses_pv_before_any_work(cambridge, tmp_path, capsys):
     root, _ = cambridge
     assert cli(["-q", "localize", str(root), "--out", str(tmp_path / "run"), "--pv"]) == 1
     assert "dense model" in capsys.readouterr().err
-    assert not (tmp_path / "run" / "features").exists()
+    assert not list((tmp_path / "run").glob("features-*"))
 
 
 def test_pairs_from_poses_are_the_nearest_that_look_the_same_way():

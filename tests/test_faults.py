@@ -19,6 +19,7 @@ from core.atomic import TEMPORARY_GLOB
 from core.camera import Camera, CameraError
 from core.pose import ResultsFileError, read_poses, write_poses
 from core.store import KILL_AT_ENV, ShardedH5
+from localizer import localize, stages
 from localizer.candidate import read_candidates
 from localizer.pnp import estimate_pose
 from pipeline.datasets import DatasetError, load_dataset
@@ -62,24 +63,37 @@ def _same_candidates(a: Path, b: Path, queries: list[str] | None = None) -> None
 @pytest.mark.slow
 def test_killed_localize_resumes_and_matches_an_uninterrupted_run(tiny_building, tiny_dataset,
                                                                    tiny_run, tmp_path):
+    """Killed in every stage's store in turn: database features (after 3 shards of 16
+    images), query features, retrieval pairs, matches (after some queries each), then after
+    4 queries' candidates; the rerun resumes and ends with an uninterrupted run's files."""
     reference = tiny_run
     run = tmp_path / "killed"
+    conf = localize.confs["default"]
+    stores = [stages.database_features(run, "sift"), stages.query_features(run, "sift"),
+              stages.pairs_journal(run, conf), stages.matches_store(run, conf),
+              stages.candidates_journal(run, "default")]
     finished = {}
 
     def count_finished():
-        with ShardedH5(run / "candidates.journal") as journal, ShardedH5(
-                run / "features") as features:
+        with ShardedH5(stores[-1]) as journal, ShardedH5(stores[0]) as features:
             finished["queries"], finished["images"] = len(journal), len(features)
 
-    # killed during database features (after 3 shards of 16 images), then after 4 queries
     log = _kill_and_resume(["localize", str(tiny_building), "--out", str(run)],
-                           [("features", 2), ("candidates.journal", 3)],
+                           [(s.name, i) for s, i in zip(stores, (2, 5, 6, 7, 3), strict=True)],
                            before_final=count_finished)
     _same_candidates(reference / "candidates.h5", run / "candidates.h5")
     assert finished == {"queries": 4, "images": len(tiny_dataset.database_names())}
     assert any("4 of 16 queries already localized" in line for line in log), log[-5:]
-    for folder in (run / "features", run / "candidates.journal"):  # every shard is whole
+    for folder in stores:  # every shard is whole
         assert not list(folder.glob(TEMPORARY_GLOB)) and not list(folder.glob("damaged-*"))
+    for store in stores[1:4]:  # every stage's file as the uninterrupted run's
+        with ShardedH5(store) as a, ShardedH5(reference / store.name) as b:
+            assert a.names() == b.names()
+            for name in a.names():
+                for key in a[name]:
+                    np.testing.assert_array_equal(a[name][key][()], b[name][key][()])
+    pairs = stages.pairs_file(run, conf)
+    assert pairs.read_text() == (reference / pairs.name).read_text()
 
 
 @pytest.mark.slow
@@ -90,15 +104,15 @@ def test_killed_sfm_localize_resumes_and_matches_an_uninterrupted_run(aachen_sce
     scene, reference = aachen_scene[0], aachen_run
     run = tmp_path / "killed"
     _kill_and_resume(["localize", str(scene), "--out", str(run)],
-                     [("sfm_matches", 1), ("candidates.journal", 1)])
+                     [("sfm_matches-sift", 1), ("candidates-default.journal", 1)])
     _same_candidates(reference / "candidates.h5", run / "candidates.h5",
                      load_dataset(scene).query_names())
-    with h5py.File(reference / "triangulation.h5", "r") as a, \
-            h5py.File(run / "triangulation.h5", "r") as b:
+    with h5py.File(reference / "triangulation-sift.h5", "r") as a, \
+            h5py.File(run / "triangulation-sift.h5", "r") as b:
         for name in a["names"][()]:
             key = f"points3d/{name.decode()}"
             np.testing.assert_array_equal(a[key][()], b[key][()])
-    assert not list((run / "sfm_matches").glob(TEMPORARY_GLOB))
+    assert not list((run / "sfm_matches-sift").glob(TEMPORARY_GLOB))
 
 
 @pytest.mark.slow
@@ -112,7 +126,7 @@ def test_killed_benchmark_resumes_with_the_same_results(tiny_building, tiny_run,
     run = tmp_path / "killed"
     with_database_of(tiny_run, run / "run")
     _kill_and_resume(["-q", "benchmark", str(tiny_building), "--out", str(run)],
-                     [("candidates.journal", 9)])
+                     [("candidates-default.journal", 9)])
     a = json.loads((reference / "metrics.json").read_text())
     b = json.loads((run / "metrics.json").read_text())
     for key in ("auc", "average_precision", "ablation", "accuracy_test", "calibration"):

@@ -141,7 +141,7 @@ def test_inloc_without_scans_refuses_pv_before_any_work(tmp_path, capsys):
     run = tmp_path / "run"
     assert cli(["-q", "localize", str(root), "--out", str(run), "--pv"]) == 1
     assert "database/scans/<FLOOR>/<bldg>_scan_<scan>.ptx.mat" in capsys.readouterr().err
-    assert not (run / "features").exists()
+    assert not list(run.glob("features-*"))
 
 
 def _cells(n=5):

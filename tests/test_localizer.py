@@ -14,13 +14,13 @@ from scipy.spatial.transform import Rotation
 
 from core.camera import Camera
 from core.pose import Pose, pose_error
-from localizer import localize
+from localizer import localize, pairs_from_retrieval
 from localizer.candidate import read_candidates, read_error
-from localizer.features import SiftExtractor
+from localizer.features import SiftExtractor, make_extractor
 from localizer.lifting import lift_keypoints
 from localizer.matching import mutual_nn_ratio
 from localizer.pnp import estimate_pose
-from localizer.retrieval import top_k
+from localizer.retrieval import chunks, top_k
 from pipeline.datasets.base import MapWithQueries
 
 from .conftest import with_database_of
@@ -125,20 +125,16 @@ def test_query_that_sees_nothing_gives_candidates_without_pose(near_run):
     assert all(c.pose is None and c.num_inliers == 0 for c in cands)
 
 
-def test_rerun_skips_finished_queries(near_run, tiny_run, tmp_path, monkeypatch):
+def test_rerun_skips_finished_queries(near_run, tiny_run, tmp_path, spies):
     dataset, _, _ = near_run
     out = with_database_of(tiny_run, tmp_path / "resume")
     localize.main(dataset, out, queries=["blank.png"])
-    calls = []
-    original = localize._Localizer.__call__
-
-    def spy(self, query):
-        calls.append(query)
-        return original(self, query)
-
-    monkeypatch.setattr(localize._Localizer, "__call__", spy)
+    spies.clear()
     localize.main(dataset, out)
-    assert sorted(calls) == [q for q in dataset.query_names() if q != "blank.png"]
+    rest = [q for q in dataset.query_names() if q != "blank.png"]
+    assert {stage: sorted(queries) for stage, queries in spies.items()} == {
+        stage: rest for stage in ("_QueryExtractor", "_Retriever", "_Matcher",
+                                  "_PoseEstimator")}
 
 
 @pytest.mark.slow
@@ -151,13 +147,11 @@ def test_shortlist_rerank_orders_by_matches_and_keeps_top_k(near_run, tiny_run, 
     conf = dict(localize.confs["default"], shortlist=20, top_k=5)
     path = localize.main(dataset, with_database_of(tiny_run, tmp_path / "short"), conf=conf,
                          queries=[query])
-    worker = localize._Localizer(dataset, tmp_path / "short", conf)
+    worker = pairs_from_retrieval._Retriever(tmp_path / "short", conf)
     try:
-        _, desc, _ = worker.extractor(dataset.query_image(query))
-        idx, _ = localize.retrieval_mod.top_k(
-            worker.index.vlad(desc),
-            localize.retrieval_mod.chunks(worker.retrieval["descriptors"]), 20)
-        counts = [len(mutual_nn_ratio(desc[:512], worker.features[worker.db_names[int(i)]]
+        _, desc, _ = make_extractor("sift")(dataset.query_image(query))
+        idx, _ = top_k(worker.index.vlad(desc), chunks(worker.index_file["descriptors"]), 20)
+        counts = [len(mutual_nn_ratio(desc[:512], worker.database[worker.db_names[int(i)]]
                                       ["descriptors"][:512].astype(np.float32), 0.8))
                   for i in idx]
         expected = [worker.db_names[int(idx[j])] for j in
@@ -170,8 +164,8 @@ def test_shortlist_rerank_orders_by_matches_and_keeps_top_k(near_run, tiny_run, 
     assert [c.db_name for c in reranked] == expected
     # the rerank's descriptors come from its in-memory cache as they were read: the same
     # order with a cache of one image, and the cache stays within its budget
-    monkeypatch.setattr(localize, "RERANK_CACHE_BYTES", 1)
-    worker = localize._Localizer(dataset, tmp_path / "short", conf)
+    monkeypatch.setattr(pairs_from_retrieval, "RERANK_CACHE_BYTES", 1)
+    worker = pairs_from_retrieval._Retriever(tmp_path / "short", conf)
     try:
         order = worker.rerank(desc, idx)
         assert len(worker._rerank_cache) == 1
@@ -201,18 +195,16 @@ def test_faint_texture_falls_back_to_a_lower_contrast_threshold():
         np.testing.assert_array_equal(a, b)
 
 
-def test_a_run_folder_refuses_another_conf(near_run, tmp_path, monkeypatch):
+def test_a_preset_changed_under_its_name_is_refused(near_run, tmp_path, monkeypatch):
     dataset, _, _ = near_run
     localize.main(dataset, tmp_path / "run", conf="fast", queries=["blank.png"])
     localize.main(dataset, tmp_path / "run", conf="fast", queries=["blank.png"])  # same: fine
-    with pytest.raises(ValueError, match=r"another localizer conf \(differs in features"):
-        localize.main(dataset, tmp_path / "run", conf="default", queries=["blank.png"])
-    # a preset changed under the same name is caught too
     from localizer import features
 
     monkeypatch.setitem(features.confs, "sift-1k", {**features.confs["sift-1k"],
                                                     "contrast_threshold": 0.01})
-    with pytest.raises(ValueError, match=r"differs in features_params"):
+    with pytest.raises(ValueError, match=r"features-sift-1k-database: computed with other "
+                                         r"parameters \(differs in params"):
         localize.main(dataset, tmp_path / "run", conf="fast", queries=["blank.png"])
 
 

@@ -75,16 +75,15 @@ def test_jobs_2_gives_results_identical_to_serial(tiny_building, tiny_dataset, t
     """Two processes: the queries' candidates (from the session run's database stages) and
     the database features (of 24 images) are those of the serial run."""
     from core.store import ShardedH5
-    from localizer import localize as localizer_stage
+    from localizer import extract_features
 
     run, _ = trained_run
     localize.main(tiny_building, with_database_of(run, tmp_path / "par"), jobs=2)
     _same(_candidates(run), _candidates(tmp_path / "par"))
     some = every_nth_database_image(tiny_dataset, 5)
-    localizer_stage.extract_database(some, tmp_path / "db", localizer_stage.confs["default"],
-                                     jobs=2)
-    with ShardedH5(tmp_path / "db" / "features") as par, \
-            ShardedH5(run / "features") as serial:
+    extract_features.extract_database(some, tmp_path / "db", "sift", jobs=2)
+    with ShardedH5(tmp_path / "db" / "features-sift-database") as par, \
+            ShardedH5(run / "features-sift-database") as serial:
         assert sorted(par.names()) == sorted(some.database_names())
         for name in some.database_names():
             for key in ("keypoints", "descriptors", "points3d"):

@@ -119,7 +119,7 @@ def test_changed_database_is_refused_and_recompute_equals_a_fresh_run(
     fresh = tmp_path / "fresh"
     assert cli(["-q", "localize", str(data), "--out", str(fresh)]) == 0
     assert _candidates(run / "candidates.h5") == _candidates(fresh / "candidates.h5")
-    with h5py.File(fresh / "retrieval.h5", "r") as h5:
+    with h5py.File(fresh / "retrieval-sift-vlad64.h5", "r") as h5:
         assert new in [n.decode() for n in h5["names"][()]]
 
 
@@ -189,7 +189,7 @@ def test_truncated_database_image_is_named_and_can_be_excluded(tiny_building, tm
     _one_line_error(capsys, name, "truncated", f"--exclude-database {name}")
     assert cli(["-q", "localize", str(data), "--out", str(tmp_path / "R"),
                 "--exclude-database", name]) == 0
-    with h5py.File(tmp_path / "R" / "retrieval.h5", "r") as h5:
+    with h5py.File(tmp_path / "R" / "retrieval-sift-vlad64.h5", "r") as h5:
         names = [n.decode() for n in h5["names"][()]]
     assert name not in names and len(names) == len(load_dataset(data).database_names()) - 1
     assert cli(["-q", "train", str(tmp_path / "R"), "--out", str(tmp_path / "m.json")]) == 0
@@ -402,7 +402,7 @@ def test_malformed_json_gives_one_line_naming_the_file(tiny_building, tiny_run, 
                 str(target)]
     else:
         run = tmp / "R"
-        shutil.copytree(tiny_run, run, ignore=shutil.ignore_patterns("features", "*.journal"))
+        shutil.copytree(tiny_run, run, ignore=shutil.ignore_patterns("features-*", "*.journal"))
         target = run / which
         args = (["train", str(run), "--out", str(tmp / "m.json")] if which == "run.json"
                 else ["localize", str(tiny_building), "--out", str(run)])
@@ -425,7 +425,8 @@ def test_dense_model_of_the_wrong_type_is_named(tiny_building, tmp_path, capsys)
 
 # --- 9. damaged shards --------------------------------------------------------------------------
 
-@pytest.mark.parametrize("store", ["features", "candidates.journal"])
+@pytest.mark.parametrize("store", ["features-sift-database", "features-sift-queries",
+                                   "candidates-default.journal"])
 @pytest.mark.parametrize("damage", ["empty", "truncated"])
 def test_damaged_shard_is_set_aside_and_recomputed(tiny_building, tiny_run, tmp_path, store,
                                                    damage):
@@ -495,8 +496,10 @@ def test_interrupt_prints_one_line_and_the_rerun_resumes(aachen_scene, aachen_ru
     run = tmp_path / "R"
     args = [sys.executable, "-m", "pipeline.cli", "-q", "localize", str(aachen_scene[0]),
             "--out", str(run)]
-    for signum, code, store, word in ((signal.SIGINT, 130, "features", "interrupted"),
-                                      (signal.SIGTERM, 143, "candidates.journal", "terminated")):
+    for signum, code, store, word in ((signal.SIGINT, 130, "features-sift-database",
+                                       "interrupted"),
+                                      (signal.SIGTERM, 143, "candidates-default.journal",
+                                       "terminated")):
         proc = subprocess.Popen(args, cwd=ROOT, stdout=subprocess.DEVNULL,
                                 stderr=subprocess.PIPE, text=True)
         deadline = time.monotonic() + 120

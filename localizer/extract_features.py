@@ -1,0 +1,182 @@
+"""Stage 1, local features of the database and the query images, as hloc's
+`extract_features`: one crash-safe store per image set, keyed by image name and named by the
+features preset (`stages`), work already on disk skipped.
+
+The database store also holds each keypoint's 3D point, lifted from the image's depth (NaN
+for an SfM map, whose 3D comes from `triangulation`). A query much larger than the database
+images is downscaled to their size for extraction; its keypoints are stored in the query's
+own pixels.
+"""
+
+from __future__ import annotations
+
+import functools
+import logging
+import time
+from pathlib import Path
+
+import cv2
+import h5py
+import numpy as np
+from tqdm import tqdm
+
+from core.dataset import MapDataset
+from core.store import ShardedH5, batches, clean_temporaries, write_shard
+
+from . import features as features_mod
+from . import inputs, stages
+from .lifting import lift_keypoints
+
+logger = logging.getLogger("localizer")
+
+confs = features_mod.confs
+DOWNSCALE_ABOVE = 1.5  # a query whose longer side exceeds this × the database's is downscaled
+DATABASE_SHARD = 16
+
+
+def database_max_side(dataset: MapDataset, names: list[str] | None = None) -> int:
+    """The longer side of the largest database image, in pixels."""
+    names = dataset.database_names() if names is None else names
+    return max(max(c.width, c.height) for c in map(dataset.database_camera, names))
+
+
+def fit_to_database(image: np.ndarray, max_side: int) -> tuple[np.ndarray, np.ndarray]:
+    """A query much larger than the database images (a 6000×4000 photo against 1600 px
+    cutouts) downscaled to their size, as matching at a resolution the database lacks only
+    costs time and memory; returns the image and the (x, y) factors that map its keypoints
+    back to the query's own pixels."""
+    h, w = image.shape[:2]
+    if max(h, w) <= DOWNSCALE_ABOVE * max_side:
+        return image, np.ones(2, np.float32)
+    factor = max_side / max(h, w)
+    size = (max(1, round(w * factor)), max(1, round(h * factor)))
+    small = cv2.resize(image, size, interpolation=cv2.INTER_AREA)
+    return small, np.array([size[0] / w, size[1] / h], np.float32)
+
+
+def _write_features(group: h5py.Group, kp, desc, xyz=None, attrs=None) -> None:
+    group.create_dataset("keypoints", data=kp)
+    group.create_dataset("descriptors", data=desc)
+    if xyz is not None:
+        group.create_dataset("points3d", data=xyz.astype(np.float32))
+    group.attrs.update(attrs or {})
+
+
+def _database_batch(dataset: MapDataset, conf: str, names: list[str]) -> list[tuple]:
+    """(name, keypoints, descriptors, 3D points) of a batch of database images."""
+    extractor = features_mod.make_extractor(conf)
+    out = []
+    for name in names:
+        try:
+            image = dataset.database_image(name)
+        except ValueError as err:  # the dataset's error names the file
+            raise type(err)(f"{err}; a damaged database image can be left out with "
+                            f"--exclude-database {name}") from None
+        kp, desc, _ = extractor(image)
+        xyz = (lift_keypoints(kp, dataset.database_xyz(name)) if dataset.has_depth
+               else np.full((len(kp), 3), np.nan))  # filled by triangulation
+        out.append((name, kp, desc, xyz))
+    return out
+
+
+def extract_database(dataset: MapDataset, out: Path, conf: str = "sift", jobs: int = 1,
+                     recompute: bool = False) -> Path:
+    """Features and 3D points of every database image not yet in the store, in atomic
+    shards of 16 images (a kill loses at most the shards being computed); descriptors are
+    stored as float16. With `jobs` > 1 that many processes extract; this one writes."""
+    folder = stages.database_features(out, conf)
+    stages.bind_store(folder, {"features": conf, "params": confs[conf],
+                               "depth": dataset.has_depth}, recompute)
+    clean_temporaries(folder)
+    with ShardedH5(folder) as store:
+        todo = [n for n in dataset.database_names() if n not in store]
+    if not todo:
+        return folder
+    if jobs > 1:
+        from joblib import Parallel, delayed
+
+        results = Parallel(n_jobs=jobs, backend="loky", return_as="generator")(
+            delayed(_database_batch)(dataset, conf, b) for b in batches(todo, DATABASE_SHARD))
+    else:
+        results = (_database_batch(dataset, conf, b) for b in batches(todo, DATABASE_SHARD))
+    with tqdm(total=len(todo), desc="database features", unit="img") as bar:
+        for batch in results:
+            write_shard(folder, {name: functools.partial(
+                _write_features, kp=kp, desc=desc.astype(np.float16), xyz=xyz)
+                for name, kp, desc, xyz in batch})
+            bar.update(len(batch))
+    return folder
+
+
+class _QueryExtractor:
+    """One worker's query extraction: (keypoints, descriptors, seconds, error)."""
+
+    def __init__(self, dataset: MapDataset, conf: str, max_side: int) -> None:
+        self.dataset, self.max_side = dataset, max_side
+        self.extractor = features_mod.make_extractor(conf)
+
+    def __call__(self, query: str) -> tuple:
+        start = time.perf_counter()
+        try:
+            image = self.dataset.query_image(query)
+        except ValueError as err:  # the dataset's error names the file
+            logger.warning("query %s failed: %s", query, err)
+            return None, None, 0.0, str(err)
+        image, factors = fit_to_database(image, self.max_side)
+        kp, desc, _ = self.extractor(image)
+        kp = kp / factors  # COLMAP pixels scale with the image's borders
+        return kp, desc, time.perf_counter() - start, None
+
+    def close(self) -> None:
+        pass
+
+
+def _write_query(group: h5py.Group, result: tuple, digest: str) -> None:
+    kp, desc, seconds, error = result
+    group.attrs.update({"inputs": digest, "time_features": seconds})
+    if error is not None:
+        group.attrs["error"] = error
+    else:
+        _write_features(group, kp, desc)
+
+
+def extract_queries(dataset: MapDataset, out: Path, conf: str = "sift",
+                    queries: list[str] | None = None, digests: dict[str, str] | None = None,
+                    jobs: int = 1, client=None, recompute: bool = False) -> Path:
+    """Features of the queries not yet in the store (or failed before, or whose inputs
+    digest changed), one atomic shard per query; descriptors are kept as float32, the
+    precision they are matched at. A query whose image cannot be read is stored as failed
+    (tried again on the next run)."""
+    queries = dataset.query_names() if queries is None else queries
+    digests = digests if digests is not None else query_digests(dataset, queries)
+    max_side = database_max_side(dataset)
+    sides = {q: max(dataset.query_camera(q).width, dataset.query_camera(q).height)
+             for q in queries}
+    larger = [q for q in queries if sides[q] > DOWNSCALE_ABOVE * max_side]
+    if larger:
+        logger.info("%d queries over %.1f× the database images' %d px are downscaled to it for "
+                    "features; poses are in the queries' own pixels", len(larger),
+                    DOWNSCALE_ABOVE, max_side)
+    params = {"features": conf, "params": confs[conf], "max_side": max_side,
+              "downscale_above": DOWNSCALE_ABOVE}
+    return stages.run_stage(stages.query_features(out, conf), params,
+                            functools.partial(_QueryExtractor, dataset, conf, max_side), queries,
+                            digests, _write_query, "query features", jobs, client, recompute)
+
+
+def query_digests(dataset: MapDataset, queries: list[str]) -> dict[str, str]:
+    """Each query's inputs digest (camera and image content), as the run records it."""
+    records = inputs.query_records(dataset, queries, None)
+    return {q: inputs.query_digest(r) for q, r in records.items()}
+
+
+def main(dataset: MapDataset, out: str | Path, conf: str = "sift", which: str = "database",
+         queries: list[str] | None = None, jobs: int = 1, recompute: bool = False) -> Path:
+    """Extract the features of the database (`which="database"`) or of the queries
+    (`"queries"`, or only `queries`) into RUN's store of preset `conf`; returns its folder."""
+    if which == "database":
+        return extract_database(dataset, Path(out), conf, jobs, recompute)
+    if which == "queries":
+        return extract_queries(dataset, Path(out), conf, queries, jobs=jobs,
+                               recompute=recompute)
+    raise ValueError(f"which must be 'database' or 'queries', not {which!r}")

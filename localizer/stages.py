@@ -1,0 +1,217 @@
+"""What the localizer's stages share: the run folder's file names, the binding of each cache
+to the conf it was computed with, per-query shards, and running per-query work in batches.
+
+Each stage's output is named by the confs it depends on, so a run folder holds several
+localizer confs side by side and a conf change reruns only the stages it touches:
+
+    features-{features}-database/   keypoints, descriptors, 3D points of the database images
+    features-{features}-queries/    keypoints (query pixels) and descriptors of the queries
+    retrieval-{features}-{retrieval}.h5      the global index of the database
+    pairs-{pairs}.txt               `query db` per line, each query's candidates ranked
+    pairs-{pairs}.journal/          per query: the ranked database images and their scores
+    matches-{pairs}-{matcher}/      per query and database image: the matched keypoints
+    candidates-{conf}.journal/      per query: the candidates (merged into candidates.h5)
+
+where {pairs} is `{features}-{retrieval}-top{k}` (with `-rerank{S}x{K}r{R}` for a shortlist
+of S reranked on K keypoints at ratio R), {matcher} the matcher and its ratio
+(`mnn-ratio0.8`, `mnn`), and {conf} the localizer conf's name. Every store folder holds
+`conf.json`, the parameters it was computed with (presets spelled out): a store made with
+other parameters under the same name is refused, or removed with `recompute`. Every
+per-query entry carries the digest of the query's inputs (`inputs` attribute).
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import json
+import logging
+from collections.abc import Callable, Iterable, Iterator
+from pathlib import Path
+
+from tqdm import tqdm
+
+from core.jsonfile import read_json_object, write_json
+from core.store import ShardedH5, batches, clean_temporaries, discard, write_shard
+
+from . import inputs
+
+logger = logging.getLogger("localizer")
+
+STAGE_CONF = "conf.json"
+# Queries per task of a worker (joblib, Dask): small enough to balance 2–16 workers over a
+# few hundred queries, large enough that opening the stores is paid once per batch.
+QUERY_BATCH = 4
+
+
+def database_features(out: Path, features: str) -> Path:
+    return Path(out) / f"features-{features}-database"
+
+
+def query_features(out: Path, features: str) -> Path:
+    return Path(out) / f"features-{features}-queries"
+
+
+def index_file(out: Path, conf: dict) -> Path:
+    return Path(out) / f"retrieval-{conf['features']}-{conf['retrieval']}.h5"
+
+
+def pairs_name(conf: dict) -> str:
+    name = f"{conf['features']}-{conf['retrieval']}-top{conf['top_k']}"
+    if shortlist_size(conf) > conf["top_k"]:
+        name += f"-rerank{conf['shortlist']}x{conf['rerank_keypoints']}r{conf['ratio']}"
+    return name
+
+
+def shortlist_size(conf: dict) -> int:
+    return max(int(conf["top_k"]), int(conf.get("shortlist") or conf["top_k"]))
+
+
+def pairs_journal(out: Path, conf: dict) -> Path:
+    return Path(out) / f"pairs-{pairs_name(conf)}.journal"
+
+
+def pairs_file(out: Path, conf: dict) -> Path:
+    return Path(out) / f"pairs-{pairs_name(conf)}.txt"
+
+
+def matches_store(out: Path, conf: dict) -> Path:
+    return Path(out) / f"matches-{pairs_name(conf)}-{matcher_name(conf)}"
+
+
+def matcher_name(conf: dict) -> str:
+    return conf["matcher"] + (f"{conf['ratio']}" if conf["matcher"] == "mnn-ratio" else "")
+
+
+def candidates_journal(out: Path, conf_name: str) -> Path:
+    return Path(out) / f"candidates-{conf_name}.journal"
+
+
+def conf_name(conf: dict, presets: dict[str, dict]) -> str:
+    """The preset's name when `conf` is one, else `custom-` and a digest of its values."""
+    for name, preset in presets.items():
+        if preset == conf:
+            return name
+    text = json.dumps(conf, sort_keys=True, default=str)
+    return "custom-" + hashlib.sha256(text.encode()).hexdigest()[:8]
+
+
+def stage_params(conf: dict, stage: str) -> dict:
+    """What a stage's output depends on, its upstream stages' parameters included (presets
+    spelled out, so a changed preset shows too)."""
+    from . import features, retrieval, triangulation
+
+    params = {"features": conf["features"], "features_params": features.confs[conf["features"]]}
+    if stage == "features":
+        return params
+    params |= {k: conf.get(k) for k in ("retrieval", "top_k", "shortlist", "rerank_keypoints")}
+    params |= {"retrieval_params": retrieval.confs[conf["retrieval"]],
+               "rerank_ratio": conf.get("ratio")}
+    if stage == "pairs":
+        return params
+    params |= {"matcher": conf["matcher"], "ratio": conf.get("ratio")}
+    if stage == "matches":
+        return params
+    tri = conf.get("triangulation", "default")
+    return params | {"max_error": conf["max_error"], "seed": conf["seed"],
+                     "triangulation": tri, "triangulation_params": triangulation.confs[tri]}
+
+
+def bind_store(folder: Path, params: dict, recompute: bool) -> None:
+    """Record the parameters a store folder is computed with, or check them against the
+    record: a store of the same name made with other parameters (a preset changed) is
+    refused, or with `recompute` removed."""
+    folder = Path(folder)
+    path = folder / STAGE_CONF
+    current = json.loads(json.dumps(params, sort_keys=True, default=str))
+    if path.is_file():
+        recorded = read_json_object(path, "a stage's conf", inputs.InputsChanged)
+        if recorded == current:
+            return
+        if not recompute:
+            changed = sorted(k for k in set(recorded) | set(current)
+                             if recorded.get(k) != current.get(k))
+            raise inputs.InputsChanged(
+                f"{folder}: computed with other parameters (differs in "
+                f"{', '.join(changed) or 'its form'}); use a new output folder, or --recompute")
+        logger.warning("%s was computed with other parameters: recomputing it", folder.name)
+        inputs.remove([folder])
+    elif folder.is_dir() and any(folder.glob("shard-*.h5")):
+        if not recompute:
+            raise inputs.InputsChanged(f"{folder}: holds entries but no {STAGE_CONF}; use a "
+                                       "new output folder, or --recompute")
+        inputs.remove([folder])
+    folder.mkdir(parents=True, exist_ok=True)
+    write_json(path, current, sort_keys=True)
+
+
+def stale_entries(folder: Path, digests: dict[str, str]) -> list[str]:
+    """The queries a store holds with other inputs than `digests` says (failed ones aside)."""
+    with ShardedH5(folder) as store:
+        return [q for q in digests if q in store and "error" not in store[q].attrs
+                and store[q].attrs.get("inputs") != digests[q]]
+
+
+def to_compute(folder: Path, queries: Iterable[str], digests: dict[str, str]) -> list[str]:
+    """The queries a store lacks, holds with other inputs, or holds as failed (tried again)."""
+    with ShardedH5(folder) as store:
+        return [q for q in queries if q not in store or "error" in store[q].attrs
+                or store[q].attrs.get("inputs") != digests.get(q)]
+
+
+def run_stage(folder: Path, params: dict, make_worker: Callable, queries: list[str],
+              digests: dict[str, str], fill: Callable, desc: str, jobs: int = 1, client=None,
+              recompute: bool = False) -> Path:
+    """Run a per-query stage into its store (bound to `params`) on the queries it lacks,
+    holds with other inputs, or holds as failed; each result is written as it arrives as
+    one shard (`fill(group, result, digest)`). A query whose worker gives None (its features
+    failed) loses the entry an earlier image of it may have left."""
+    bind_store(folder, params, recompute)
+    clean_temporaries(folder)
+    todo = to_compute(folder, queries, digests)
+    failed = []
+    for query, result in tqdm(run_batches(make_worker, todo, jobs, client), total=len(todo),
+                              desc=desc, unit="query"):
+        if result is None:
+            failed.append(query)
+        else:
+            write_shard(folder, {query: functools.partial(fill, result=result,
+                                                          digest=digests[query])})
+    discard(folder, failed)
+    return folder
+
+
+def run_batches(make_worker: Callable, todo: list[str], jobs: int = 1,
+                client=None) -> Iterator[tuple]:
+    """Yield each query's result as batches finish: serially with one worker, with joblib
+    processes, or on a Dask cluster (`client`). `make_worker()` (picklable) returns a
+    callable on one query with a `close()`; results do not depend on how they are run."""
+    if client is not None:
+        from dask.distributed import as_completed
+
+        futures = [client.submit(_run_batch, make_worker, b, pure=False)
+                   for b in batches(todo, QUERY_BATCH)]
+        for future in as_completed(futures):
+            yield from future.result()
+    elif jobs > 1:
+        from joblib import Parallel, delayed
+
+        parallel = Parallel(n_jobs=jobs, backend="loky", return_as="generator_unordered")
+        for batch in parallel(delayed(_run_batch)(make_worker, b)
+                              for b in batches(todo, QUERY_BATCH)):
+            yield from batch
+    elif todo:
+        worker = make_worker()
+        try:
+            for query in todo:
+                yield query, worker(query)
+        finally:
+            worker.close()
+
+
+def _run_batch(make_worker: Callable, queries: list[str]) -> list[tuple]:
+    worker = make_worker()
+    try:
+        return [(q, worker(q)) for q in queries]
+    finally:
+        worker.close()

@@ -1,0 +1,127 @@
+"""The localizer's stages one by one on the tiny building: each stage's file, its reuse, and
+several confs side by side in one run folder."""
+
+from __future__ import annotations
+
+import h5py
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from core.errors import DataError
+from core.store import ShardedH5
+from localizer import localize, match_features, pairs_from_retrieval, stages
+from localizer.candidate import read_candidates
+from localizer.matching import mutual_nn, mutual_nn_ratio
+
+from .conftest import with_database_of
+from .test_localizer import _unit_rows
+
+QUERIES = 2
+
+
+def _candidates(path):
+    with h5py.File(path, "r") as h5:
+        return {q: [(c.db_name, c.num_inliers, None if c.pose is None else c.pose.matrix.tolist())
+                    for c in read_candidates(h5, q)] for q in h5}
+
+
+def test_each_stage_file_and_a_second_run_reads_them(tiny_dataset, tiny_run, tmp_path, spies):
+    queries = tiny_dataset.query_names()[:QUERIES]
+    run = with_database_of(tiny_run, tmp_path / "run")
+    localize.main(tiny_dataset, run, queries=queries)
+    conf = localize.confs["default"]
+    # features keyed by image name, as the session's run computed them
+    with ShardedH5(stages.query_features(run, "sift")) as mine, \
+            ShardedH5(stages.query_features(tiny_run, "sift")) as theirs:
+        assert mine.names() == queries
+        for q in queries:
+            assert mine[q]["descriptors"].dtype == np.float32
+            np.testing.assert_array_equal(mine[q]["keypoints"][()], theirs[q]["keypoints"][()])
+    # the pairs file: `query db`, each query's top k in the candidates' rank order
+    pairs = pairs_from_retrieval.read_pairs(stages.pairs_file(run, conf))
+    candidates = _candidates(run / "candidates.h5")
+    assert sorted(pairs) == queries
+    for q in queries:
+        assert pairs[q] == [db for db, _, _ in candidates[q]] and len(pairs[q]) == 10
+    # matches keyed by pair: the matcher on the two stored descriptor sets
+    with ShardedH5(stages.matches_store(run, conf)) as matches, \
+            ShardedH5(stages.query_features(run, "sift")) as qf, \
+            ShardedH5(stages.database_features(run, "sift")) as dbf, \
+            h5py.File(run / "candidates.h5", "r") as h5:
+        for q in queries:
+            by_db = match_features.read_matches(matches[q])
+            assert list(by_db) == pairs[q]
+            for cand in read_candidates(h5, q):
+                expected = mutual_nn_ratio(qf[q]["descriptors"][()],
+                                           dbf[cand.db_name]["descriptors"][()].astype(
+                                               np.float32), 0.8)
+                np.testing.assert_array_equal(by_db[cand.db_name], expected)
+                assert cand.num_matches == len(expected)
+    # a second run computes nothing and gives the same candidates
+    assert sorted(spies["_PoseEstimator"]) == queries
+    spies.clear()
+    localize.main(tiny_dataset, run, queries=queries)
+    assert spies == {}
+    assert _candidates(run / "candidates.h5") == candidates
+    # the pose stage alone, rerun from the other stages' files, gives the same candidates
+    stages.candidates_journal(run, "default").rename(tmp_path / "old-journal")
+    localize.main(tiny_dataset, run, queries=queries)
+    assert list(spies) == ["_PoseEstimator"]
+    assert _candidates(run / "candidates.h5") == candidates
+
+
+def test_two_confs_side_by_side_share_only_their_common_stages(tiny_dataset, tiny_run, tmp_path,
+                                                               spies):
+    """`vlad` shares `default`'s features and index but not its pairs, matches or
+    candidates; `fast` (other features) shares nothing; switching back recomputes nothing."""
+    queries = tiny_dataset.query_names()[:QUERIES]
+    run = with_database_of(tiny_run, tmp_path / "run")
+    localize.main(tiny_dataset, run, queries=queries)
+    default = _candidates(run / "candidates.h5")
+    spies.clear()
+    localize.main(tiny_dataset, run, conf="vlad", queries=queries)
+    assert "_QueryExtractor" not in spies and sorted(spies["_Retriever"]) == queries
+    vlad = _candidates(run / "candidates.h5")
+    assert vlad != default
+    with h5py.File(run / "candidates.h5", "r") as h5:  # VLAD's own order, not the rerank's
+        scores = [c.retrieval_score for c in read_candidates(h5, queries[0])]
+    assert scores == sorted(scores, reverse=True)
+    spies.clear()
+    localize.main(tiny_dataset, run, conf="fast", queries=queries)
+    assert sorted(spies["_QueryExtractor"]) == queries
+    assert stages.database_features(run, "sift-1k").is_dir()
+    spies.clear()
+    localize.main(tiny_dataset, run, conf="default", queries=queries)
+    assert spies == {} and _candidates(run / "candidates.h5") == default
+    names = sorted(p.name for p in run.iterdir())
+    assert [n for n in names if n.startswith("candidates-")] == [
+        "candidates-default.journal", "candidates-fast.journal", "candidates-vlad.journal"]
+    assert len([n for n in names if n.startswith("pairs-") and n.endswith(".txt")]) == 3
+
+
+def test_a_pairs_file_line_of_another_form_is_named(tmp_path):
+    path = tmp_path / "pairs.txt"
+    path.write_text("q1.jpg db1.jpg\n# comment\nq1.jpg db2.jpg extra\n")
+    with pytest.raises(DataError, match=r"pairs.txt, line 3: expected `query db`"):
+        pairs_from_retrieval.read_pairs(path)
+    path.write_text("q1.jpg db1.jpg\nq2.jpg db1.jpg\nq1.jpg db2.jpg\n")
+    assert pairs_from_retrieval.read_pairs(path) == {"q1.jpg": ["db1.jpg", "db2.jpg"],
+                                                      "q2.jpg": ["db1.jpg"]}
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.data())
+def test_mutual_nn_matches_brute_force(data):
+    """InLoc's matcher: every pair that is each other's nearest neighbour, no ratio test
+    (ties: the first row and the first column, as an argmax takes them)."""
+    a = data.draw(_unit_rows(data.draw(st.integers(1, 12))))
+    b = data.draw(_unit_rows(data.draw(st.integers(1, 12))))
+    sim = a.astype(np.float32) @ b.astype(np.float32).T
+    expected = []
+    for i in range(len(a)):
+        j = int(np.argmax(sim[i]))
+        if int(np.argmax(sim[:, j])) == i:
+            expected.append((i, j))
+    assert [tuple(m) for m in mutual_nn(a, b)] == expected
