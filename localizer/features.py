@@ -10,6 +10,8 @@ confs = {
     "sift": {"max_keypoints": 2048, "contrast_threshold": 0.02, "edge_threshold": 10,
              "min_keypoints": 200, "fallback_contrast_threshold": 0.005},
     "sift-1k": {"max_keypoints": 1024, "contrast_threshold": 0.04, "edge_threshold": 10},
+    # InLoc-like dense features: ~1,900 RootSIFT on a 6 px grid at 320 px wide
+    "dense": {"extractor": "dense", "width": 320, "step": 6, "bin_size": 4},
 }
 
 
@@ -18,6 +20,50 @@ def root_sift(descriptors: np.ndarray) -> np.ndarray:
     d = np.asarray(descriptors, dtype=np.float32)
     d = d / np.maximum(np.abs(d).sum(axis=1, keepdims=True), 1e-12)
     return np.sqrt(d)
+
+
+def dense_sift(gray: np.ndarray, grid: np.ndarray, bin_size: int = 8,
+               with_energy: bool = False):
+    """SIFT descriptors (4×4 spatial bins of `bin_size` px, 8 orientations) at integer grid
+    points, computed densely as vl_dsift does: orientation channels with linear binning,
+    a separable triangular spatial filter, then sampling. Returns RootSIFT, N×128 (and with
+    `with_energy` each histogram's L2 norm before normalisation: ~0 on a blank surface).
+
+    The 8 channels are built in one scatter and sampled in one gather (the same values as
+    channel by channel, to float rounding, in 0.7 of the time); each is filtered as its own
+    contiguous plane, as OpenCV gives the same bits for that whatever the buffer's
+    alignment (an interleaved H×W×8 image did not: scores differed in the 8th digit between
+    two calls on the same image)."""
+    g = cv2.GaussianBlur(gray.astype(np.float32), (0, 0), bin_size / 6.0)
+    gx = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=1)
+    gy = cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=1)
+    magnitude = cv2.magnitude(gx, gy).ravel()
+    orientation = np.arctan2(gy, gx).ravel() * np.float32(8 / (2 * np.pi))  # in [-4, 4]
+    orientation[orientation < 0] += 8
+    floor = np.floor(orientation)
+    low = floor.astype(np.intp) % 8
+    upper = magnitude * (orientation - floor)  # the share of the next orientation bin
+    pixel = np.arange(len(low))
+    channels = np.zeros((8, len(low)), np.float32)
+    channels[low, pixel] = magnitude - upper
+    channels[(low + 1) % 8, pixel] = upper
+    kernel = (1.0 - np.abs(np.arange(-bin_size + 1, bin_size)) / bin_size).astype(np.float32)
+    smooth = np.stack([cv2.sepFilter2D(plane.reshape(gray.shape), -1, kernel, kernel,
+                                       borderType=cv2.BORDER_REPLICATE) for plane in channels])
+    offsets = ((np.arange(4) - 1.5) * bin_size).astype(np.intp)
+    xs = grid[:, 0][:, None] + offsets[None, :]  # N×4
+    ys = grid[:, 1][:, None] + offsets[None, :]
+    desc = np.moveaxis(smooth[:, ys[:, :, None], xs[:, None, :]], 0, -1).reshape(len(grid), 128)
+    desc, energy = _normalised_sift(desc)
+    return (desc, energy) if with_energy else desc
+
+
+def _normalised_sift(desc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """RootSIFT of raw SIFT histograms, and each histogram's L2 norm (its gradient energy)."""
+    norms = np.linalg.norm(desc, axis=1)
+    desc /= np.maximum(norms, 1e-12)[:, None]
+    np.minimum(desc, 0.2, out=desc)  # SIFT's clamp against large gradient magnitudes
+    return root_sift(desc), norms
 
 
 def to_gray(image: np.ndarray) -> np.ndarray:
@@ -30,6 +76,38 @@ def make_extractor(name: str):
     params = dict(confs[name])
     kind = params.pop("extractor", "sift")
     return EXTRACTORS[kind](**params)
+
+
+class DenseExtractor:
+    """RootSIFT on a regular grid (InLoc's dense features, classical): the image resized to
+    `width`, a descriptor every `step` px with bins of `bin_size` px; keypoints in the full
+    image's COLMAP pixels, ordered by gradient energy (strongest first), grid points on a
+    blank surface (energy below `min_energy` of the image's strongest) left out."""
+
+    def __init__(self, width: int = 320, step: int = 6, bin_size: int = 4,
+                 min_energy: float = 0.02) -> None:
+        self.width, self.step, self.bin_size = int(width), int(step), int(bin_size)
+        self.min_energy = float(min_energy)
+
+    def __call__(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        gray = to_gray(image)
+        h, w = gray.shape[:2]
+        scale = self.width / w
+        small = cv2.resize(gray, (self.width, max(1, round(h * scale))),
+                           interpolation=cv2.INTER_AREA)
+        half = 2 * self.bin_size
+        xs = np.arange(half, small.shape[1] - half + 1, self.step)
+        ys = np.arange(half, small.shape[0] - half + 1, self.step)
+        grid = np.stack(np.meshgrid(xs, ys), -1).reshape(-1, 2)
+        if len(grid) == 0:
+            return np.zeros((0, 2), np.float32), np.zeros((0, 128), np.float32), np.zeros(0)
+        desc, energy = dense_sift(small.astype(np.float32), grid, self.bin_size,
+                                  with_energy=True)
+        keep = np.flatnonzero(energy > self.min_energy * max(float(energy.max()), 1e-12))
+        keep = keep[np.argsort(-energy[keep], kind="stable")]
+        factors = np.array([w / small.shape[1], h / small.shape[0]], np.float32)
+        xy = (grid[keep].astype(np.float32) + 0.5) * factors  # pixel centres, COLMAP
+        return xy, desc[keep].astype(np.float32), energy[keep].astype(np.float32)
 
 
 class SiftExtractor:
@@ -64,4 +142,5 @@ class SiftExtractor:
         return xy[order], root_sift(descriptors[order]), response[order]
 
 
-EXTRACTORS = {"sift": SiftExtractor}  # a preset's "extractor" names one (default "sift")
+# a preset's "extractor" names one (default "sift")
+EXTRACTORS = {"sift": SiftExtractor, "dense": DenseExtractor}

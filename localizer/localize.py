@@ -50,6 +50,11 @@ confs = {
     "fast": {"features": "sift-1k", "retrieval": "vlad64", "matcher": "mnn-ratio",
              "ratio": 0.8, "max_error": 8.0, "top_k": 10, "shortlist": None,
              "rerank_keypoints": None, "seed": 0, "triangulation": "default"},
+    # the paper's localizer, classical: dense RootSIFT matched by mutual nearest neighbours
+    # without a ratio test (InLoc's dense matching), on `default`'s pairs
+    "inloc": {"features": "dense", "retrieval_features": "sift", "retrieval": "vlad64",
+              "matcher": "mnn", "ratio": 0.8, "max_error": 8.0, "top_k": 10, "shortlist": 100,
+              "rerank_keypoints": 512, "seed": 0, "triangulation": "default"},
 }
 
 CANDIDATES = "candidates.h5"
@@ -64,14 +69,19 @@ class _PoseEstimator:
         self.dataset, self.conf = dataset, conf
         self.queries = ShardedH5(stages.query_features(out, conf["features"]))
         self.database = ShardedH5(stages.database_features(out, conf["features"]))
+        self.retrieval_queries = (
+            None if stages.retrieval_features(conf) == conf["features"] else
+            ShardedH5(stages.query_features(out, stages.retrieval_features(conf))))
         self.pairs = ShardedH5(stages.pairs_journal(out, conf))
         self.matches = ShardedH5(stages.matches_store(out, conf))
         self.sfm = (None if dataset.has_depth else
                     h5py.File(triangulation.triangulation_file(out, conf["features"]), "r"))
 
     def close(self) -> None:
-        for store in (self.queries, self.database, self.pairs, self.matches):
-            store.close()
+        for store in (self.queries, self.database, self.pairs, self.matches,
+                      self.retrieval_queries):
+            if store is not None:
+                store.close()
         if self.sfm is not None:
             self.sfm.close()
 
@@ -90,6 +100,9 @@ class _PoseEstimator:
         pairs, matched = self.pairs[query], self.matches[query]
         timings = {k[5:]: float(v) for group in (features, pairs, matched)
                    for k, v in group.attrs.items() if k.startswith("time_")}
+        if self.retrieval_queries is not None:  # the retrieval's own features, extracted too
+            timings["features"] += float(
+                self.retrieval_queries[query].attrs.get("time_features", 0.0))
         camera, kp = self.dataset.query_camera(query), features["keypoints"][()]
         by_db = match_features.read_matches(matched)
         scores = pairs["scores"][()]
@@ -222,7 +235,8 @@ def _bind_database(dataset: MapDataset, out: Path, recompute: bool) -> dict | No
 
 def _query_stores(out: Path, conf: dict, name: str) -> list[Path]:
     """The per-query stores of a conf, upstream first."""
-    return [stages.query_features(out, conf["features"]), stages.pairs_journal(out, conf),
+    used = dict.fromkeys([stages.retrieval_features(conf), conf["features"]])
+    return [*(stages.query_features(out, f) for f in used), stages.pairs_journal(out, conf),
             stages.matches_store(out, conf), stages.candidates_journal(out, name)]
 
 
@@ -292,16 +306,18 @@ def main(dataset: MapDataset, out: str | Path, conf: dict | str = "default",
     _write_conf(out, conf, name)
     if before_work is not None:
         before_work()
-    features = conf["features"]
-    extract_features.extract_database(dataset, out, features, jobs, recompute)
+    used = list(dict.fromkeys([stages.retrieval_features(conf), conf["features"]]))
+    for features in used:
+        extract_features.extract_database(dataset, out, features, jobs, recompute)
     if not dataset.has_depth:
-        triangulation.main(dataset, out, features, conf.get("triangulation", "default"))
+        triangulation.main(dataset, out, conf["features"], conf.get("triangulation", "default"))
     pairs_from_retrieval.build_index(dataset, out, conf)
     if len(todo) < len(queries):
         logger.info("%d of %d queries already localized", len(queries) - len(todo),
                     len(queries))
-    extract_features.extract_queries(dataset, out, features, todo, digests, jobs, client,
-                                     recompute)
+    for features in used:
+        extract_features.extract_queries(dataset, out, features, todo, digests, jobs, client,
+                                         recompute)
     pairs_from_retrieval.main(dataset, out, conf, todo, digests, jobs, client, recompute)
     match_features.main(out, conf, todo, digests, jobs, client, recompute)
     journal = estimate_poses(dataset, out, conf, name, todo, digests, jobs, client, recompute)

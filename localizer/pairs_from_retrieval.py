@@ -60,7 +60,7 @@ def build_index(dataset: MapDataset, out: Path, conf: dict) -> Path:
     index = retrieval_mod.VladIndex(rconf["num_words"], rconf["seed"])
     rng = np.random.default_rng(rconf["seed"])
     per_image = _sample_size(rconf, len(names))
-    with (ShardedH5(stages.database_features(out, conf["features"])) as feats,
+    with (ShardedH5(stages.database_features(out, stages.retrieval_features(conf))) as feats,
           atomic_path(path) as tmp, h5py.File(tmp, "w") as h5):
         samples = []
         for name in names:
@@ -85,8 +85,9 @@ class _Retriever:
 
     def __init__(self, out: Path, conf: dict) -> None:
         self.conf = conf
-        self.queries = ShardedH5(stages.query_features(out, conf["features"]))
-        self.database = ShardedH5(stages.database_features(out, conf["features"]))
+        features = stages.retrieval_features(conf)
+        self.queries = ShardedH5(stages.query_features(out, features))
+        self.database = ShardedH5(stages.database_features(out, features))
         self.index_file = h5py.File(stages.index_file(out, conf), "r")
         rconf = retrieval_mod.confs[conf["retrieval"]]
         self.index = retrieval_mod.VladIndex(rconf["num_words"]).load_state(

@@ -9,11 +9,11 @@ localizer confs side by side and a conf change reruns only the stages it touches
     retrieval-{features}-{retrieval}.h5      the global index of the database
     pairs-{pairs}.txt               `query db` per line, each query's candidates ranked
     pairs-{pairs}.journal/          per query: the ranked database images and their scores
-    matches-{pairs}-{matcher}/      per query and database image: the matched keypoints
+    matches-{pairs}-{features}-{matcher}/   per query and pair: the matched keypoints
     candidates-{conf}.journal/      per query: the candidates (merged into candidates.h5)
 
-where {pairs} is `{features}-{retrieval}-top{k}` (with `-rerank{S}x{K}r{R}` for a shortlist
-of S reranked on K keypoints at ratio R), {matcher} the matcher and its ratio
+where {pairs} is `{retrieval features}-{retrieval}-top{k}` (with `-rerank{S}x{K}r{R}` for a
+shortlist of S reranked on K keypoints at ratio R), {matcher} the matcher and its ratio
 (`mnn-ratio0.8`, `mnn`), and {conf} the localizer conf's name. Every store folder holds
 `conf.json`, the parameters it was computed with (presets spelled out): a store made with
 other parameters under the same name is refused, or removed with `recompute`. Every
@@ -52,12 +52,18 @@ def query_features(out: Path, features: str) -> Path:
     return Path(out) / f"features-{features}-queries"
 
 
+def retrieval_features(conf: dict) -> str:
+    """The features preset retrieval and its rerank use: the conf's `retrieval_features`
+    (the `inloc` conf matches dense features on sparse SIFT's pairs), else its `features`."""
+    return conf.get("retrieval_features") or conf["features"]
+
+
 def index_file(out: Path, conf: dict) -> Path:
-    return Path(out) / f"retrieval-{conf['features']}-{conf['retrieval']}.h5"
+    return Path(out) / f"retrieval-{retrieval_features(conf)}-{conf['retrieval']}.h5"
 
 
 def pairs_name(conf: dict) -> str:
-    name = f"{conf['features']}-{conf['retrieval']}-top{conf['top_k']}"
+    name = f"{retrieval_features(conf)}-{conf['retrieval']}-top{conf['top_k']}"
     if shortlist_size(conf) > conf["top_k"]:
         name += f"-rerank{conf['shortlist']}x{conf['rerank_keypoints']}r{conf['ratio']}"
     return name
@@ -76,7 +82,7 @@ def pairs_file(out: Path, conf: dict) -> Path:
 
 
 def matches_store(out: Path, conf: dict) -> Path:
-    return Path(out) / f"matches-{pairs_name(conf)}-{matcher_name(conf)}"
+    return Path(out) / f"matches-{pairs_name(conf)}-{conf['features']}-{matcher_name(conf)}"
 
 
 def matcher_name(conf: dict) -> str:
@@ -101,15 +107,15 @@ def stage_params(conf: dict, stage: str) -> dict:
     spelled out, so a changed preset shows too)."""
     from . import features, retrieval, triangulation
 
-    params = {"features": conf["features"], "features_params": features.confs[conf["features"]]}
-    if stage == "features":
-        return params
+    used = retrieval_features(conf)
+    params = {"retrieval_features": used, "retrieval_features_params": features.confs[used]}
     params |= {k: conf.get(k) for k in ("retrieval", "top_k", "shortlist", "rerank_keypoints")}
     params |= {"retrieval_params": retrieval.confs[conf["retrieval"]],
                "rerank_ratio": conf.get("ratio")}
     if stage == "pairs":
         return params
-    params |= {"matcher": conf["matcher"], "ratio": conf.get("ratio")}
+    params |= {"features": conf["features"], "features_params": features.confs[conf["features"]],
+               "matcher": conf["matcher"], "ratio": conf.get("ratio")}
     if stage == "matches":
         return params
     tri = conf.get("triangulation", "default")

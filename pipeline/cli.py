@@ -267,6 +267,8 @@ def _add_inspect(sub) -> None:
 
 
 def _add_benchmark(sub) -> None:
+    from localizer.localize import confs
+
     from .datasets import FORMATS
 
     p = _parser(sub, "benchmark", "the paper's experiments on one dataset",
@@ -276,6 +278,8 @@ def _add_benchmark(sub) -> None:
     p.add_argument("dataset", type=Path, help="the dataset folder (any supported format)")
     p.add_argument("--out", type=Path, required=True, help="the benchmark folder")
     p.add_argument("--pv", action="store_true", help="with pose verification")
+    p.add_argument("--conf", default="default", choices=list(confs),
+                   help="localizer preset of the run the model is trained on")
     p.add_argument("--jobs", type=int, default=1, help="processes for per-query work")
     p.add_argument("--format", default=None, choices=FORMATS, help=FORMATS_HELP)
     p.add_argument("--generalize", nargs=3, action="append", default=None,
@@ -358,7 +362,7 @@ def _run(args) -> None:
 
         generalize = [(n, Path(d), c) for n, d, c in (args.generalize or [])]
         metrics = benchmark.main(args.dataset, args.out, pv=args.pv, jobs=args.jobs,
-                                 generalize=generalize, format=args.format)
+                                 conf=args.conf, generalize=generalize, format=args.format)
         print(f"report: {args.out / 'report.html'}\nheld-out queries: {metrics['site']}")
     elif args.command == "demo":
         from . import demo

@@ -3,10 +3,11 @@
     python scripts/reproduce_paper.py [--out outputs/paper] [--jobs 2] [--no-pv]
         [--test-seeds 1 2 3]
 
-It makes the building (seed 0), runs `trustloc benchmark` on it with pose verification, and
-evaluates the trained model unchanged (Section 6.6) on the buildings of other seeds
-(`--test-seeds`, default 1), on the same building localized with a second localizer
-configuration (1k keypoints), and on the real 7-Scenes frames (the dev-hard split) when
+It makes the building (seed 0), runs `trustloc benchmark` on it with pose verification for
+each localizer conf (`--confs`, default `default` and `inloc`, the paper's own dense
+matching), and evaluates each trained model unchanged (Section 6.6) on the buildings of other
+seeds (`--test-seeds`, default 1), on the same building localized with the other confs (and
+`fast`, 1k keypoints), and on the real 7-Scenes frames (the dev-hard split) when
 ../shared/data holds them; on each, every candidate model beside the inlier count, trained on
 all of seed 0's queries, with 95% intervals. The report is OUT/report.md, with
 OUT/metrics.json and the figures in OUT/eval/.
@@ -33,6 +34,9 @@ def main() -> None:
     parser.add_argument("--no-pv", action="store_true")
     parser.add_argument("--test-seeds", type=int, nargs="+", default=[1],
                         help="building seeds the model is tested on, unchanged")
+    parser.add_argument("--confs", nargs="+", default=["default", "inloc"],
+                        help="localizer confs: a benchmark of each (the first in OUT, the "
+                        "others in OUT/conf_NAME), each model also tested on the others")
     args = parser.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     from pipeline import benchmark
@@ -45,20 +49,29 @@ def main() -> None:
         return path
 
     main_building = building(0)
-    generalize = [(f"seed{seed}", building(seed), "default") for seed in args.test_seeds]
-    generalize.append(("fast-localizer", main_building, "fast"))
-    if SEVEN_SCENES.is_dir():
-        import importlib.util
+    for conf in args.confs:
+        out = args.out if conf == args.confs[0] else args.out / f"conf_{conf}"
+        generalize = [(f"seed{seed}", building(seed), conf) for seed in args.test_seeds]
+        generalize += [(f"{other}-localizer", main_building, other)
+                       for other in ("fast", *args.confs) if other != conf]
+        generalize += _seven_scenes(args.out, conf)
+        benchmark.main(main_building, out, pv=not args.no_pv, jobs=args.jobs, conf=conf,
+                       generalize=generalize)
+        print(f"report ({conf}): {out / 'report.md'}")
 
-        spec = importlib.util.spec_from_file_location(
-            "make_7scenes_split", ROOT / "scripts" / "make_7scenes_split.py")
-        module = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(module)
-        split = module.main(SEVEN_SCENES, args.out / "7scenes_dev-hard", "dev-hard", 1, 2)
-        generalize.append(("7scenes-redkitchen", split, "default"))
-    benchmark.main(main_building, args.out, pv=not args.no_pv, jobs=args.jobs,
-                   generalize=generalize)
-    print(f"report: {args.out / 'report.md'}")
+
+def _seven_scenes(out: Path, conf: str) -> list[tuple[str, Path, str]]:
+    """The real frames' generalization row, where ../shared/data holds them."""
+    if not SEVEN_SCENES.is_dir():
+        return []
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(
+        "make_7scenes_split", ROOT / "scripts" / "make_7scenes_split.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    split = module.main(SEVEN_SCENES, out / "7scenes_dev-hard", "dev-hard", 1, 2)
+    return [("7scenes-redkitchen", split, conf)]
 
 
 if __name__ == "__main__":

@@ -10,6 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from core.errors import DataError
+from core.pose import is_correct
 from core.store import ShardedH5
 from localizer import localize, match_features, pairs_from_retrieval, stages
 from localizer.candidate import read_candidates
@@ -125,3 +126,51 @@ def test_mutual_nn_matches_brute_force(data):
         if int(np.argmax(sim[:, j])) == i:
             expected.append((i, j))
     assert [tuple(m) for m in mutual_nn(a, b)] == expected
+
+
+def test_inloc_conf_matches_dense_features_on_the_default_pairs(tiny_dataset, tiny_run,
+                                                                tmp_path, spies):
+    """`inloc` reuses `default`'s pairs (no retrieval of its own), matches dense RootSIFT by
+    mutual nearest neighbours alone (the brute-force matcher on the stored descriptors), and
+    gives right poses with many inliers where `default` does (three such queries)."""
+    queries = [tiny_dataset.query_names()[i] for i in (1, 4, 5)]
+    run = with_database_of(tiny_run, tmp_path / "run")
+    localize.main(tiny_dataset, run, queries=queries)
+    spies.clear()
+    localize.main(tiny_dataset, run, conf="inloc", queries=queries)
+    assert "_Retriever" not in spies and sorted(spies["_Matcher"]) == queries
+    conf = localize.confs["inloc"]
+    assert stages.pairs_file(run, conf) == stages.pairs_file(run, localize.confs["default"])
+    with ShardedH5(stages.matches_store(run, conf)) as matches, \
+            ShardedH5(stages.query_features(run, "dense")) as qf, \
+            ShardedH5(stages.database_features(run, "dense")) as dbf:
+        q = queries[0]
+        by_db = match_features.read_matches(matches[q])
+        for db, found in list(by_db.items())[:3]:
+            expected = mutual_nn(qf[q]["descriptors"][()],
+                                 dbf[db]["descriptors"][()].astype(np.float32))
+            np.testing.assert_array_equal(found, expected)
+    with h5py.File(run / "candidates.h5", "r") as h5:
+        for q in queries:  # some candidate right, from many inliers among many matches
+            right = [c for c in read_candidates(h5, q) if c.pose is not None
+                     and is_correct(c.pose, tiny_dataset.query_pose(q), 0.25, 5.0)]
+            assert right and max(c.num_inliers for c in right) >= 30, q
+
+
+def test_dense_extractor_samples_a_grid_in_full_image_pixels():
+    import cv2
+
+    from localizer.features import DenseExtractor
+
+    rng = np.random.default_rng(0)
+    image = cv2.GaussianBlur(rng.uniform(0, 255, (480, 640)).astype(np.float32), (0, 0), 2)
+    image = np.clip(image, 0, 255).astype(np.uint8)
+    kp, desc, energy = DenseExtractor(width=320, step=6, bin_size=4)(image)
+    assert len(kp) == len(desc) == len(energy) > 1000
+    np.testing.assert_allclose(np.linalg.norm(desc, axis=1), 1.0, atol=1e-5)
+    assert np.all(np.diff(energy) <= 0)  # strongest first
+    # grid points (8 + 6 i) of the half-size image, pixel centres in full-size COLMAP pixels
+    small = kp / 2.0 - 0.5
+    np.testing.assert_allclose((small - 8) % 6, 0.0, atol=1e-4)
+    blank = np.full((480, 640), 128, np.uint8)
+    assert len(DenseExtractor()(blank)[0]) == 0

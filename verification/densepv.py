@@ -16,7 +16,7 @@ import numpy as np
 
 from core.camera import Camera
 from core.pose import Pose
-from localizer.features import root_sift
+from localizer.features import dense_sift
 
 from .render import Renderer
 
@@ -40,41 +40,6 @@ def _normalised(gray: np.ndarray, valid: np.ndarray) -> np.ndarray:
     """Zero mean, unit std over the valid pixels."""
     values = gray[valid]
     return (gray - float(values.mean())) / max(float(values.std()), 1e-6)
-
-
-def dense_sift(gray: np.ndarray, grid: np.ndarray, bin_size: int = 8) -> np.ndarray:
-    """SIFT descriptors (4×4 spatial bins of `bin_size` px, 8 orientations) at integer grid
-    points, computed densely as vl_dsift does: orientation channels with linear binning,
-    a separable triangular spatial filter, then sampling. Returns RootSIFT, N×128.
-
-    The 8 channels are built in one scatter and sampled in one gather (the same values as
-    channel by channel, to float rounding, in 0.7 of the time); each is filtered as its own
-    contiguous plane, as OpenCV gives the same bits for that whatever the buffer's
-    alignment (an interleaved H×W×8 image did not: scores differed in the 8th digit between
-    two calls on the same image)."""
-    g = cv2.GaussianBlur(gray.astype(np.float32), (0, 0), bin_size / 6.0)
-    gx = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=1)
-    gy = cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=1)
-    magnitude = cv2.magnitude(gx, gy).ravel()
-    orientation = np.arctan2(gy, gx).ravel() * np.float32(8 / (2 * np.pi))  # in [-4, 4]
-    orientation[orientation < 0] += 8
-    floor = np.floor(orientation)
-    low = floor.astype(np.intp) % 8
-    upper = magnitude * (orientation - floor)  # the share of the next orientation bin
-    pixel = np.arange(len(low))
-    channels = np.zeros((8, len(low)), np.float32)
-    channels[low, pixel] = magnitude - upper
-    channels[(low + 1) % 8, pixel] = upper
-    kernel = (1.0 - np.abs(np.arange(-bin_size + 1, bin_size)) / bin_size).astype(np.float32)
-    smooth = np.stack([cv2.sepFilter2D(plane.reshape(gray.shape), -1, kernel, kernel,
-                                       borderType=cv2.BORDER_REPLICATE) for plane in channels])
-    offsets = ((np.arange(4) - 1.5) * bin_size).astype(np.intp)
-    xs = grid[:, 0][:, None] + offsets[None, :]  # N×4
-    ys = grid[:, 1][:, None] + offsets[None, :]
-    desc = np.moveaxis(smooth[:, ys[:, :, None], xs[:, None, :]], 0, -1).reshape(len(grid), 128)
-    desc /= np.maximum(np.linalg.norm(desc, axis=1, keepdims=True), 1e-12)
-    np.minimum(desc, 0.2, out=desc)  # SIFT's clamp against large gradient magnitudes
-    return root_sift(desc)
 
 
 class DensePV:
