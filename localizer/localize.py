@@ -31,15 +31,15 @@ from . import extract_features, inputs, match_features, pairs_from_retrieval, st
 from . import features as features_mod
 from . import retrieval as retrieval_mod
 from .candidate import Candidate, write_query
+from .matching import MATCHERS
 from .pnp import estimate_pose
 
 logger = logging.getLogger("localizer")
 
-# `shortlist`: VLAD retrieves that many database images, which are reranked by the number of
-# mutual-NN + ratio matches among the `rerank_keypoints` strongest keypoints of both images;
-# the best `top_k` become the candidates (InLoc's shortlist-then-rerank, with cheap matching).
-# A shortlist of `top_k` (or none) keeps VLAD's order. `matcher` names one of
-# `matching.MATCHERS` (`mnn-ratio` uses `ratio`).
+# `shortlist`, `rerank_keypoints`: the retrieval's shortlist and its rerank (see
+# `pairs_from_retrieval`); `retrieval_features`: the features preset retrieval uses, when not
+# `features` (the one matched); `matcher` names one of `matching.MATCHERS` (`mnn-ratio` uses
+# `ratio`, as the rerank does).
 confs = {
     "default": {"features": "sift", "retrieval": "vlad64", "matcher": "mnn-ratio",
                 "ratio": 0.8, "max_error": 8.0, "top_k": 10, "shortlist": 100,
@@ -144,16 +144,26 @@ def _write_candidates(group: h5py.Group, result: tuple, digest: str) -> None:
 
 
 def _resolve(conf: dict | str, top_k: int | None) -> tuple[dict, str]:
-    """The conf's values and its name (the preset's, or `custom-…`)."""
+    """The conf's values and its name (the preset's, `{preset}-top{k}` with another `top_k`,
+    or `custom-…`)."""
     conf = dict(confs[conf] if isinstance(conf, str) else conf)
-    if top_k is not None:
+    base = stages.conf_name(conf, confs)
+    if top_k is not None and int(top_k) != conf["top_k"]:
         conf["top_k"] = int(top_k)
+        if not base.startswith("custom-"):
+            return _checked(conf), f"{base}-top{conf['top_k']}"
+    return _checked(conf), stages.conf_name(conf, confs)
+
+
+def _checked(conf: dict) -> dict:
+    """The conf, its presets checked to exist."""
     conf.setdefault("matcher", "mnn-ratio")
-    unknown = [k for k, table in (("features", features_mod.confs),
-                                  ("retrieval", retrieval_mod.confs)) if conf[k] not in table]
+    tables = (("features", features_mod.confs), ("retrieval", retrieval_mod.confs),
+              ("matcher", MATCHERS), ("retrieval_features", {None: None, **features_mod.confs}))
+    unknown = [k for k, table in tables if conf.get(k) not in table]
     if unknown:
         raise ValueError(f"unknown {unknown[0]} preset {conf[unknown[0]]!r}")
-    return conf, stages.conf_name(conf, confs)
+    return conf
 
 
 def _write_conf(out: Path, conf: dict, name: str) -> None:

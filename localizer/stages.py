@@ -14,7 +14,8 @@ localizer confs side by side and a conf change reruns only the stages it touches
 
 where {pairs} is `{retrieval features}-{retrieval}-top{k}` (with `-rerank{S}x{K}r{R}` for a
 shortlist of S reranked on K keypoints at ratio R), {matcher} the matcher and its ratio
-(`mnn-ratio0.8`, `mnn`), and {conf} the localizer conf's name. Every store folder holds
+(`mnn-ratio0.8`, `mnn`), and {conf} the localizer conf's name (a preset's, `default-top5`
+with another `top_k`, `custom-{digest}` for a conf of one's own). Every store folder holds
 `conf.json`, the parameters it was computed with (presets spelled out): a store made with
 other parameters under the same name is refused, or removed with `recompute`. Every
 per-query entry carries the digest of the query's inputs (`inputs` attribute).

@@ -4,6 +4,7 @@ Python API. Exit codes: 0 done, 1 bad data or a failed run, 2 bad usage."""
 from __future__ import annotations
 
 import argparse
+import functools
 import logging
 import signal
 import sys
@@ -383,8 +384,19 @@ class Terminated(BaseException):
     """SIGTERM, raised in the main thread like KeyboardInterrupt is for SIGINT."""
 
 
-def _on_sigterm(signum, frame) -> None:
-    raise Terminated
+_SIGNALLED: list[int] = []  # the signals received, even where their exception was lost
+
+
+def _on_signal(signum, frame) -> None:
+    _SIGNALLED.append(signum)
+    raise KeyboardInterrupt if signum == signal.SIGINT else Terminated
+
+
+def _quiet_lost_signal(hook, previous=sys.__unraisablehook__) -> None:
+    """A signal's exception raised inside a finalizer (a weakref callback, `__del__`) is
+    lost, not propagated: say nothing there; `main` answers the signal when the run ends."""
+    if not isinstance(hook.exc_value, (KeyboardInterrupt, Terminated)):
+        previous(hook)
 
 
 def _install_signal_handlers() -> None:
@@ -394,14 +406,17 @@ def _install_signal_handlers() -> None:
     shard, so the rerun resumes where the run stopped."""
     import pycolmap  # noqa: F401  (its import installs glog's handler, replaced below)
 
-    signal.signal(signal.SIGINT, signal.default_int_handler)
-    signal.signal(signal.SIGTERM, _on_sigterm)
+    signal.signal(signal.SIGINT, _on_signal)
+    signal.signal(signal.SIGTERM, _on_signal)
+    if getattr(sys.unraisablehook, "func", None) is not _quiet_lost_signal:  # once a process
+        sys.unraisablehook = functools.partial(_quiet_lost_signal, previous=sys.unraisablehook)
 
 
 INTERRUPTED = "interrupted; rerun the same command to resume"
 
 
 def main(argv: list[str] | None = None) -> int:
+    _SIGNALLED.clear()
     _install_signal_handlers()
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -413,11 +428,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         _run(args)
     except KeyboardInterrupt:
-        print(f"trustloc: {INTERRUPTED}", file=sys.stderr)
-        return 130
+        return _said_interrupted(signal.SIGINT)
     except Terminated:
-        print(f"trustloc: terminated; {INTERRUPTED.split('; ')[1]}", file=sys.stderr)
-        return 143
+        return _said_interrupted(signal.SIGTERM)
     except ValueError as err:
         if args.verbose:
             raise
@@ -434,7 +447,17 @@ def main(argv: list[str] | None = None) -> int:
             raise
         print(f"trustloc: error: {err}", file=sys.stderr)
         return 1
+    if _SIGNALLED:  # its exception was lost in a finalizer: the run went on to its end
+        return _said_interrupted(_SIGNALLED[-1])
     return 0
+
+
+def _said_interrupted(signum: int) -> int:
+    if signum == signal.SIGINT:
+        print(f"trustloc: {INTERRUPTED}", file=sys.stderr)
+        return 130
+    print(f"trustloc: terminated; {INTERRUPTED.split('; ')[1]}", file=sys.stderr)
+    return 143
 
 
 if __name__ == "__main__":

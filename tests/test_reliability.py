@@ -514,6 +514,31 @@ def test_interrupt_prints_one_line_and_the_rerun_resumes(aachen_scene, aachen_ru
     assert _candidates(run / "candidates.h5") == _candidates(aachen_run / "candidates.h5")
 
 
+def test_a_signal_lost_in_a_finalizer_still_ends_the_run_with_its_code(tmp_path, capsys,
+                                                                       monkeypatch):
+    """SIGTERM handled while Python runs a finalizer (its exception cannot propagate from
+    there): no 'Exception ignored' noise, and the run still ends with the one line and 143."""
+    from pipeline import cli as cli_module
+
+    class Finalized:
+        def __del__(self):
+            os.kill(os.getpid(), signal.SIGTERM)
+            for _ in range(100_000):  # the handler runs here, inside the finalizer
+                pass
+
+    def run(args):
+        Finalized()  # collected at once
+
+    monkeypatch.setattr(cli_module, "_run", run)
+    previous = signal.getsignal(signal.SIGTERM)
+    try:
+        assert cli(["-q", "dataset", "synthetic", str(tmp_path / "x")]) == 143
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    assert capsys.readouterr().err.strip().splitlines() == [
+        "trustloc: terminated; rerun the same command to resume"]
+
+
 # --- 13. minor ------------------------------------------------------------------------------
 
 @pytest.mark.parametrize("listing", ["database/poses.txt", "database/cameras.txt"])
