@@ -150,7 +150,7 @@ def main() -> None:
         print(f"wrote {args.out}")
         return
     with tempfile.TemporaryDirectory() as tmp:
-        dataset = args.dataset
+        dataset = args.dataset and args.dataset.resolve()  # the children run elsewhere
         if dataset is None:
             import logging
 
