@@ -172,11 +172,25 @@ def query_digests(dataset: MapDataset, queries: list[str]) -> dict[str, str]:
 
 def main(dataset: MapDataset, out: str | Path, conf: str = "sift", which: str = "database",
          queries: list[str] | None = None, jobs: int = 1, recompute: bool = False) -> Path:
-    """Extract the features of the database (`which="database"`) or of the queries
-    (`"queries"`, or only `queries`) into RUN's store of preset `conf`; returns its folder."""
+    """Extract the features of the database (`which="database"`), of the queries
+    (`"queries"`, or only `queries`) or of both (`"all"`) into RUN's stores of preset `conf`;
+    returns the (last) store's folder."""
+    if which == "all":
+        extract_database(dataset, Path(out), conf, jobs, recompute)
+        which = "queries"
     if which == "database":
         return extract_database(dataset, Path(out), conf, jobs, recompute)
     if which == "queries":
         return extract_queries(dataset, Path(out), conf, queries, jobs=jobs,
                                recompute=recompute)
-    raise ValueError(f"which must be 'database' or 'queries', not {which!r}")
+    raise ValueError(f"which must be 'database', 'queries' or 'all', not {which!r}")
+
+
+if __name__ == "__main__":  # the package's copy of this module, so workers can find it
+    from localizer import extract_features as stage
+    from localizer.localize import bind_run
+
+    args = stages.stage_cli(__doc__, None, confs, "sift")
+    bind_run(args.dataset, args.out, args.recompute)
+    print(stage.main(args.dataset, args.out, args.conf, "all", jobs=args.jobs,
+                     recompute=args.recompute))

@@ -270,6 +270,18 @@ def _bind_queries(dataset: MapDataset, out: Path, record: dict, conf: dict, name
     return digests, sorted(set(todo) | set(changed), key=queries.index)
 
 
+def bind_run(dataset: MapDataset, out: str | Path, recompute: bool = False) -> dict[str, str]:
+    """Bind RUN to the dataset (inputs.json) as `main` does, for a stage run alone (the
+    stage modules' command lines); returns every query's inputs digest."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    _refuse_legacy(out, recompute)
+    record = _bind_database(dataset, out, recompute)
+    records = inputs.query_records(dataset, dataset.query_names(), record)
+    inputs.write_record(out, {**record, "queries": {**record["queries"], **records}})
+    return {q: inputs.query_digest(r) for q, r in records.items()}
+
+
 def check_inputs(dataset: MapDataset, out: str | Path, queries: list[str]) -> None:
     """Refuse to read a finished run back (train, evaluate) when its dataset's database or
     queries are no longer what its candidates were computed from."""
@@ -333,3 +345,11 @@ def main(dataset: MapDataset, out: str | Path, conf: dict | str = "default",
     journal = estimate_poses(dataset, out, conf, name, todo, digests, jobs, client, recompute)
     merge(journal, out / CANDIDATES)
     return out / CANDIDATES
+
+
+if __name__ == "__main__":  # every stage in turn; the package's copy, so workers find it
+    from localizer import localize as stage
+
+    args = stages.stage_cli(__doc__, None, confs, "default")
+    print(stage.main(args.dataset, args.out, args.conf, jobs=args.jobs,
+                     recompute=args.recompute))

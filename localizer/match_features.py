@@ -70,9 +70,22 @@ def read_matches(group: h5py.Group) -> dict[str, np.ndarray]:
             for i, db in enumerate(decode_names(group["db_names"][()]))}
 
 
-def main(out: str | Path, conf: dict, queries: list[str], digests: dict[str, str],
-         jobs: int = 1, client=None, recompute: bool = False) -> Path:
-    """Match every query of the pairs journal not yet matched; returns the matches store."""
+def main(out: str | Path, conf: dict, queries: list[str] | None = None,
+         digests: dict[str, str] | None = None, jobs: int = 1, client=None,
+         recompute: bool = False) -> Path:
+    """Match `queries` (default: every query whose features are in RUN) not yet matched with
+    the images of their pairs; returns the matches store."""
+    if digests is None:
+        digests = stages.extracted_queries(Path(out), conf["features"])
+    queries = list(digests) if queries is None else queries
     return stages.run_stage(stages.matches_store(out, conf), stages.stage_params(conf, "matches"),
                             functools.partial(_Matcher, Path(out), conf), queries, digests,
                             _write_matches, "matching", jobs, client, recompute)
+
+
+if __name__ == "__main__":  # the package's copy of this module, so workers can find it
+    from localizer import match_features as stage
+    from localizer.localize import confs
+
+    args = stages.stage_cli(__doc__, None, confs, "default", dataset=False)
+    print(stage.main(args.out, confs[args.conf], jobs=args.jobs, recompute=args.recompute))

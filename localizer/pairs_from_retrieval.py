@@ -147,8 +147,8 @@ def _write_pairs(group: h5py.Group, result: tuple, digest: str) -> None:
     group.create_dataset("db_names", data=encode_names(db_names))
     group.create_dataset("scores", data=np.asarray(scores, np.float32))
     group.attrs["inputs"] = digest
-    for stage, seconds in timings.items():
-        group.attrs[f"time_{stage}"] = seconds
+    for step, seconds in timings.items():
+        group.attrs[f"time_{step}"] = seconds
 
 
 def read_pairs(path: str | Path) -> dict[str, list[str]]:
@@ -174,14 +174,28 @@ def write_pairs_file(journal: Path, path: Path) -> Path:
     return path
 
 
-def main(dataset: MapDataset, out: str | Path, conf: dict, queries: list[str],
-         digests: dict[str, str], jobs: int = 1, client=None, recompute: bool = False) -> Path:
-    """Retrieve and rank the database images of each query whose features are in RUN (and
-    whose pairs are not yet); returns the pairs file."""
+def main(dataset: MapDataset, out: str | Path, conf: dict, queries: list[str] | None = None,
+         digests: dict[str, str] | None = None, jobs: int = 1, client=None,
+         recompute: bool = False) -> Path:
+    """Retrieve and rank the database images of `queries` (default: every query whose
+    features are in RUN, with their inputs digests) not yet paired; returns the pairs file."""
     out = Path(out)
+    if digests is None:
+        digests = stages.extracted_queries(out, stages.retrieval_features(conf))
+    queries = list(digests) if queries is None else queries
     build_index(dataset, out, conf)
     journal = stages.run_stage(stages.pairs_journal(out, conf),
                                stages.stage_params(conf, "pairs"),
                                functools.partial(_Retriever, out, conf), queries, digests,
                                _write_pairs, "retrieval", jobs, client, recompute)
     return write_pairs_file(journal, stages.pairs_file(out, conf))
+
+
+if __name__ == "__main__":  # the package's copy of this module, so workers can find it
+    from localizer import pairs_from_retrieval as stage
+    from localizer.localize import bind_run, confs
+
+    args = stages.stage_cli(__doc__, None, confs, "default")
+    bind_run(args.dataset, args.out, args.recompute)
+    print(stage.main(args.dataset, args.out, confs[args.conf], jobs=args.jobs,
+                     recompute=args.recompute))

@@ -23,6 +23,7 @@ per-query entry carries the digest of the query's inputs (`inputs` attribute).
 
 from __future__ import annotations
 
+import argparse
 import functools
 import hashlib
 import json
@@ -164,6 +165,34 @@ def to_compute(folder: Path, queries: Iterable[str], digests: dict[str, str]) ->
     with ShardedH5(folder) as store:
         return [q for q in queries if q not in store or "error" in store[q].attrs
                 or store[q].attrs.get("inputs") != digests.get(q)]
+
+
+def extracted_queries(out: Path, features: str) -> dict[str, str]:
+    """The queries of a query features store and their inputs digests: what a later stage
+    run alone (its CLI) works on."""
+    with ShardedH5(query_features(out, features)) as store:
+        return {q: str(store[q].attrs.get("inputs", "")) for q in store.names()}
+
+
+def stage_cli(doc: str, argv: list[str] | None, presets: dict, default: str,
+              dataset: bool = True) -> argparse.Namespace:
+    """The command line of a stage module run alone (`python -m localizer.<stage>`):
+    [DATASET] --out RUN [--conf PRESET] [--jobs N] [--recompute]."""
+    parser = argparse.ArgumentParser(description=doc,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    if dataset:
+        parser.add_argument("dataset", type=Path, help="the dataset folder (any format)")
+    parser.add_argument("--out", type=Path, required=True, metavar="RUN")
+    parser.add_argument("--conf", default=default, choices=list(presets))
+    parser.add_argument("--jobs", type=int, default=1)
+    parser.add_argument("--recompute", action="store_true")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    if dataset:  # the loaders live with the formats, in `pipeline` (only the CLI needs them)
+        from pipeline.datasets import load_dataset
+
+        args.dataset = load_dataset(args.dataset)
+    return args
 
 
 def run_stage(folder: Path, params: dict, make_worker: Callable, queries: list[str],

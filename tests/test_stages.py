@@ -174,3 +174,25 @@ def test_dense_extractor_samples_a_grid_in_full_image_pixels():
     np.testing.assert_allclose((small - 8) % 6, 0.0, atol=1e-4)
     blank = np.full((480, 640), 128, np.uint8)
     assert len(DenseExtractor()(blank)[0]) == 0
+
+
+@pytest.mark.slow
+def test_each_stage_alone_from_its_command_line_gives_the_pipelines_candidates(
+        tiny_building, tiny_run, tmp_path):
+    """`python -m localizer.<stage>` one after the other, as hloc's modules run, and the
+    orchestrator after them (which then finds every stage done) give the session run's
+    candidates."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    run = with_database_of(tiny_run, tmp_path / "run")
+    for module, args in (("extract_features", [str(tiny_building)]),
+                         ("pairs_from_retrieval", [str(tiny_building)]),
+                         ("match_features", []), ("localize", [str(tiny_building)])):
+        done = subprocess.run([sys.executable, "-m", f"localizer.{module}", *args, "--out",
+                               str(run)], cwd=root, capture_output=True, text=True)
+        assert done.returncode == 0, done.stderr[-1500:]
+        assert done.stdout.strip().startswith(str(run)), done.stdout
+    assert _candidates(run / "candidates.h5") == _candidates(tiny_run / "candidates.h5")
