@@ -255,9 +255,7 @@ def _bind_queries(dataset: MapDataset, out: Path, record: dict, conf: dict, name
     """Each query's inputs digest, and the queries still to localize: those not in the
     conf's journal, failed before, or (with `recompute`) whose image or camera changed since
     any of the conf's stages saw it."""
-    records = inputs.query_records(dataset, queries, record)
-    digests = {q: inputs.query_digest(r) for q, r in records.items()}
-    inputs.write_record(out, {**record, "queries": {**record["queries"], **records}})
+    digests = _record_queries(dataset, out, record, queries)
     changed = sorted({q for store in _query_stores(out, conf, name)
                       for q in stages.stale_entries(store, digests)})
     if changed and not recompute:
@@ -276,8 +274,14 @@ def bind_run(dataset: MapDataset, out: str | Path, recompute: bool = False) -> d
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     _refuse_legacy(out, recompute)
-    record = _bind_database(dataset, out, recompute)
-    records = inputs.query_records(dataset, dataset.query_names(), record)
+    return _record_queries(dataset, out, _bind_database(dataset, out, recompute),
+                           dataset.query_names())
+
+
+def _record_queries(dataset: MapDataset, out: Path, record: dict,
+                    queries: list[str]) -> dict[str, str]:
+    """Add the queries' inputs to RUN/inputs.json; returns each one's inputs digest."""
+    records = inputs.query_records(dataset, queries, record)
     inputs.write_record(out, {**record, "queries": {**record["queries"], **records}})
     return {q: inputs.query_digest(r) for q, r in records.items()}
 
