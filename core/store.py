@@ -44,6 +44,21 @@ def decode_names(array) -> list[str]:
     return [bytes(n).decode("utf-8") for n in array]
 
 
+# The names each shard file holds, by (path, size, mtime): shards are immutable once renamed
+# into place, so a worker process that opens a store again (a batch of a few queries each)
+# reads only the shards written since, not every shard of a per-query store each time.
+_NAMES_CACHE: dict[tuple[Path, int, int], list[str]] = {}
+
+
+def _shard_names(shard: Path) -> list[str]:
+    stat = shard.stat()
+    key = (shard.resolve(), stat.st_size, stat.st_mtime_ns)
+    if key not in _NAMES_CACHE:
+        with h5py.File(shard, "r") as h5:
+            _NAMES_CACHE[key] = decode_names(h5["names"][()])
+    return _NAMES_CACHE[key]
+
+
 class ShardedH5:
     """Read access to every complete shard of a store folder."""
 
@@ -59,8 +74,7 @@ class ShardedH5:
             return
         for shard in sorted(self.folder.glob("shard-*.h5")):
             try:
-                with h5py.File(shard, "r") as h5:
-                    names = decode_names(h5["names"][()])
+                names = _shard_names(shard)
             except (OSError, KeyError, UnicodeDecodeError) as err:
                 _set_aside(shard, err)
                 continue
