@@ -20,6 +20,12 @@ can have the same inliers and coverage; what tells them apart is that the set ho
   deviations of the refined pose for 1 px of reprojection noise (`localizer.pnp.pose_std`),
   clipped to [1e-4, 1e3]; undefined (NaN) for a posed candidate of a run localized before
   they were kept, which the table refuses to use.
+- Projected support (`PROJECTION`, apart from `all` too): `projected_support`, the share of
+  the database's 3D points around the pose that, projected into the query at the pose, land
+  on a query keypoint with a matching descriptor (`localizer.projection`): a pose on a
+  repeated ceiling has its inliers there and nothing of the rest of its map in the query.
+  0 without a pose or with nothing projected into the view; NaN for a posed candidate of a
+  run localized before it was kept.
 Candidates without a pose count in no rival or agreement; their own values are 0 where
 undefined (they get γ = 0 anyway). A query with one candidate has no rival: ratio 0.
 """
@@ -40,6 +46,7 @@ PNP = ("inlier_ratio", "reproj_median", "depth_range", "extent_3d", "retrieval_r
        "retrieval_score")
 SET_FEATURES = RIVAL + AGREEMENT + PNP
 COVARIANCE = ("log_rot_std", "log_t_std")
+PROJECTION = ("projected_support",)
 STD_CLIP = (1e-4, 1e3)  # no pose is surer than 1e-4 °/m, none vaguer than 1000 °/m
 DEFAULT_THRESHOLD = (1.0, 10.0)  # the correctness threshold the models are trained at
 
@@ -120,6 +127,7 @@ def query_set_features(candidates: Sequence[Candidate], camera: Camera,
     for name in PNP:
         out[name] = np.array([s[name] for s in stats], np.float64)
     out.update(covariance_features(candidates))
+    out.update(projection_features(candidates))
     return out
 
 
@@ -131,3 +139,14 @@ def covariance_features(candidates: Sequence[Candidate]) -> dict[str, np.ndarray
         if c.pose is not None:
             values[i] = np.log10(np.clip(c.pose_std, *STD_CLIP)) if c.pose_std else np.nan
     return {"log_rot_std": values[:, 0], "log_t_std": values[:, 1]}
+
+
+def projection_features(candidates: Sequence[Candidate]) -> dict[str, np.ndarray]:
+    """Each candidate's projected support (0 without a pose or a view of its map, NaN for a
+    pose whose support was not kept)."""
+    values = np.zeros(len(candidates))
+    for i, c in enumerate(candidates):
+        if c.pose is not None:
+            values[i] = (np.nan if c.projection is None else
+                         c.projection[1] / c.projection[0] if c.projection[0] else 0.0)
+    return {"projected_support": values}

@@ -31,6 +31,8 @@ CANDIDATE_MODELS: dict[str, tuple[str, str]] = {
     "all": ("all", "logistic"),
     "all/boosted": ("all", "boosted"),
     "all+covariance": ("all+covariance", "logistic"),
+    "all+projection": ("all+projection", "logistic"),
+    "all+projection/boosted": ("all+projection", "boosted"),
 }
 
 

@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from .candidate_set import AGREEMENT, COVARIANCE, PNP, RIVAL, SET_FEATURES
+from .candidate_set import AGREEMENT, COVARIANCE, PNP, PROJECTION, RIVAL, SET_FEATURES
 from .coverage import DEFAULT_FRACTION, coverage_scores
 
 PAPER_FEATURES = ("inliers", "query_coverage", "db_coverage")
-FEATURES = PAPER_FEATURES + SET_FEATURES + COVARIANCE + ("pv",)
+FEATURES = PAPER_FEATURES + SET_FEATURES + COVARIANCE + PROJECTION + ("pv",)
 FEATURE_SETS: dict[str, tuple[str, ...]] = {
     # the paper's (Sec. 4 and Table III)
     "inliers": ("inliers",),
@@ -26,6 +26,10 @@ FEATURE_SETS: dict[str, tuple[str, ...]] = {
     # the PnP refinement's pose covariance, apart from `all` (measured before it existed)
     "full+covariance": PAPER_FEATURES + COVARIANCE,
     "all+covariance": PAPER_FEATURES + SET_FEATURES + COVARIANCE,
+    # the map around the pose seen from it (`localizer.projection`), apart from `all` too
+    "full+projection": PAPER_FEATURES + PROJECTION,
+    "all+projection": PAPER_FEATURES + SET_FEATURES + PROJECTION,
+    "all+projection+pv": PAPER_FEATURES + SET_FEATURES + PROJECTION + ("pv",),
 }
 
 

@@ -14,11 +14,12 @@ from core.errors import DataError
 from core.pose import Pose, pose_error
 from localizer.candidate import Candidate
 
-from .candidate_set import COVARIANCE, SET_FEATURES, query_set_features
+from .candidate_set import COVARIANCE, PROJECTION, SET_FEATURES, query_set_features
 from .features import query_features
 
 MIN_CORRESPONDENCES = 3  # the paper drops pairs with fewer: trivially failed estimates
-FEATURE_COLUMNS = ("inliers", "query_coverage", "db_coverage") + SET_FEATURES + COVARIANCE
+FEATURE_COLUMNS = (("inliers", "query_coverage", "db_coverage") + SET_FEATURES + COVARIANCE
+                   + PROJECTION)
 
 
 @dataclass
@@ -65,8 +66,9 @@ class CandidateTable:
         undefined = ~np.isfinite(matrix).all(axis=0)
         if undefined.any():
             bad = [n for n, u in zip(names, undefined, strict=True) if u]
-            hint = (" (the pose covariance: the run was localized before trustloc kept it; "
-                    "localize into a new folder)" if set(bad) & set(COVARIANCE) else "")
+            hint = (" (the run was localized before trustloc kept them; localize into a new "
+                    "folder, or rerun its pose stage with --recompute)"
+                    if set(bad) & set(COVARIANCE + PROJECTION) else "")
             raise DataError(f"feature(s) {', '.join(bad)} undefined for some candidates{hint}")
         return matrix
 

@@ -29,6 +29,9 @@ class Candidate:
     # (rotation std °, translation std m) from PnP's refinement; None without a pose, when
     # the refinement gave no covariance, or in a run made before it was kept
     pose_std: tuple[float, float] | None = None
+    # (database points projected into the query's view, those supported: `projection`);
+    # None without a pose, or in a run made before it was kept
+    projection: tuple[int, int] | None = None
 
     def write(self, group: h5py.Group) -> None:
         group.attrs.update({
@@ -42,6 +45,8 @@ class Candidate:
             group.attrs["tvec"] = self.pose.t
         if self.pose_std is not None:
             group.attrs["pose_std"] = np.asarray(self.pose_std, np.float64)
+        if self.projection is not None:
+            group.attrs["projection"] = np.asarray(self.projection, np.int64)
         group.create_dataset("inliers_query", data=np.asarray(self.inliers_query, np.float32))
         group.create_dataset("inliers_db", data=np.asarray(self.inliers_db, np.float32))
         group.create_dataset("inliers_points3d",
@@ -51,12 +56,13 @@ class Candidate:
     def read(cls, query: str, group: h5py.Group) -> Candidate:
         a = group.attrs
         pose = Pose.from_qt(a["qvec"], a["tvec"]) if a["has_pose"] else None
-        std = a.get("pose_std")
+        std, projection = a.get("pose_std"), a.get("projection")
         return cls(query, str(a["db_name"]), int(a["rank"]), float(a["retrieval_score"]),
                    int(a["num_matches"]), int(a["num_correspondences"]), int(a["num_inliers"]),
                    pose, group["inliers_query"][()], group["inliers_db"][()],
                    group["inliers_points3d"][()],
-                   None if std is None else (float(std[0]), float(std[1])))
+                   None if std is None else (float(std[0]), float(std[1])),
+                   None if projection is None else (int(projection[0]), int(projection[1])))
 
 
 def write_query(group: h5py.Group, candidates: list[Candidate],

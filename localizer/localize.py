@@ -27,7 +27,15 @@ from core.dataset import MapDataset
 from core.jsonfile import read_json_object, write_json
 from core.store import ShardedH5, decode_names, discard, merge
 
-from . import extract_features, inputs, match_features, pairs_from_retrieval, stages, triangulation
+from . import (
+    extract_features,
+    inputs,
+    match_features,
+    pairs_from_retrieval,
+    projection,
+    stages,
+    triangulation,
+)
 from . import features as features_mod
 from . import retrieval as retrieval_mod
 from .candidate import Candidate, write_query
@@ -76,6 +84,10 @@ class _PoseEstimator:
         self.matches = ShardedH5(stages.matches_store(out, conf))
         self.sfm = (None if dataset.has_depth else
                     h5py.File(triangulation.triangulation_file(out, conf["features"]), "r"))
+        names = dataset.database_names()
+        self.around = projection.DatabasePoses(names, [dataset.database_pose(n) for n in names])
+        self.points = projection.DatabasePoints(
+            lambda name: (self.points3d(name), self.database[name]["descriptors"][()]))
 
     def close(self) -> None:
         for store in (self.queries, self.database, self.pairs, self.matches,
@@ -104,9 +116,10 @@ class _PoseEstimator:
             timings["features"] += float(
                 self.retrieval_queries[query].attrs.get("time_features", 0.0))
         camera, kp = self.dataset.query_camera(query), features["keypoints"][()]
+        seen = projection.QueryFeatures(kp, features["descriptors"][()], camera)
         by_db = match_features.read_matches(matched)
         scores = pairs["scores"][()]
-        timings["pnp"] = 0.0
+        timings["pnp"] = timings["projection"] = 0.0
         candidates = []
         for rank, db_name in enumerate(decode_names(pairs["db_names"][()])):
             start = time.perf_counter()
@@ -119,11 +132,16 @@ class _PoseEstimator:
                                    self.conf["max_error"], seed=self.conf["seed"],
                                    covariance=True)
             timings["pnp"] += time.perf_counter() - start
+            start = time.perf_counter()
+            support = (None if result.pose is None else projection.projected_support(
+                result.pose, seen, *self.points.around(self.around.around(result.pose,
+                                                                          db_name))))
+            timings["projection"] += time.perf_counter() - start
             inl = corr[result.inlier_mask]
             candidates.append(Candidate(
                 query, db_name, rank, float(scores[rank]), len(matches), len(corr), len(inl),
                 result.pose, kp[inl[:, 0]], db_kp[inl[:, 1]], db_xyz[inl[:, 1]],
-                result.pose_std))
+                result.pose_std, support))
         return candidates, timings, None
 
 

@@ -107,7 +107,7 @@ def conf_name(conf: dict, presets: dict[str, dict]) -> str:
 def stage_params(conf: dict, stage: str) -> dict:
     """What a stage's output depends on, its upstream stages' parameters included (presets
     spelled out, so a changed preset shows too)."""
-    from . import features, retrieval, triangulation
+    from . import features, projection, retrieval, triangulation
 
     used = retrieval_features(conf)
     params = {"retrieval_features": used, "retrieval_features_params": features.confs[used]}
@@ -122,7 +122,8 @@ def stage_params(conf: dict, stage: str) -> dict:
         return params
     tri = conf.get("triangulation", "default")
     return params | {"max_error": conf["max_error"], "seed": conf["seed"],
-                     "triangulation": tri, "triangulation_params": triangulation.confs[tri]}
+                     "triangulation": tri, "triangulation_params": triangulation.confs[tri],
+                     "projection": projection.CONF}
 
 
 def bind_store(folder: Path, params: dict, recompute: bool) -> None:

@@ -168,7 +168,7 @@ def main() -> None:
                 results[f"{conf}@{args.baseline}"] = run_conf(dataset, conf, args.queries,
                                                               code.resolve())
             results[conf] = run_conf(dataset, conf, args.queries)
-    stages = ["features", "retrieval", "rerank", "matching", "pnp"]
+    stages = ["features", "retrieval", "rerank", "matching", "pnp", "projection"]
     print(f"{'conf':16s} {'index img/s':>11s} " + " ".join(f"{s + ' ms':>12s}" for s in stages)
           + f" {'total ms':>9s} {'peak MB':>8s}")
     for conf, r in results.items():

@@ -69,7 +69,7 @@ def test_localize_writes_results_and_metrics(tiny_run):
     assert all(oracle[k] >= inliers[k] for k in oracle)  # the oracle bounds any choice
     assert oracle["1.0m_10deg"] > 0.3  # tiny is tiny, but most mapped queries have a view
     assert set(metrics["timing_s_per_query"]) == {"features", "retrieval", "rerank",
-                                                      "matching", "pnp"}
+                                                      "matching", "pnp", "projection"}
     results = read_poses(run / "results_inliers.txt")
     assert 0 < len(results) <= 16
 
