@@ -282,7 +282,11 @@ def _bind_queries(dataset: MapDataset, out: Path, record: dict, conf: dict, name
             + (f" (and {len(changed) - 1} more)" if len(changed) > 1 else "")
             + " is not the image localized into this run under that name (its image or "
             "camera changed); use a new output folder, or --recompute")
-    todo = stages.to_compute(stages.candidates_journal(out, name), queries, digests)
+    # bound before `todo` is read: a journal of other parameters (a preset changed) is
+    # refused here, or with `recompute` emptied, so that every query is localized again
+    journal = stages.candidates_journal(out, name)
+    stages.bind_store(journal, stages.stage_params(conf, "candidates"), recompute)
+    todo = stages.to_compute(journal, queries, digests)
     return digests, sorted(set(todo) | set(changed), key=queries.index)
 
 

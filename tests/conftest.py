@@ -36,7 +36,8 @@ MODULE_ORDER = (
     "test_inspection.py", "test_colmap_aachen.py", "test_inloc_pv.py", "test_cambridge.py",
     "test_pipeline.py", "test_track.py", "test_confidence.py", "test_validation.py",
     "test_verification.py",
-    "test_localizer.py", "test_stages.py", "test_cascade.py", "test_taxonomy.py",
+    "test_localizer.py", "test_stages.py", "test_projection.py", "test_cascade.py",
+    "test_taxonomy.py",
     "test_candidate_set.py")
 
 
