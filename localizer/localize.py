@@ -284,8 +284,11 @@ def _bind_queries(dataset: MapDataset, out: Path, record: dict, conf: dict, name
             "camera changed); use a new output folder, or --recompute")
     # bound before `todo` is read: a journal of other parameters (a preset changed) is
     # refused here, or with `recompute` emptied, so that every query is localized again
+    # (a journal not made yet is made by the pose stage: none made before the database's
+    # features are, whose failure may still leave an image out)
     journal = stages.candidates_journal(out, name)
-    stages.bind_store(journal, stages.stage_params(conf, "candidates"), recompute)
+    if journal.is_dir():
+        stages.bind_store(journal, stages.stage_params(conf, "candidates"), recompute)
     todo = stages.to_compute(journal, queries, digests)
     return digests, sorted(set(todo) | set(changed), key=queries.index)
 

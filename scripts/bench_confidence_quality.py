@@ -4,9 +4,12 @@ intervals of the difference to the inlier count; plus grouped K-fold on the trai
 
     python scripts/bench_confidence_quality.py [--size large] [--train-seed 0]
         [--test-seeds 2 3] [--cv 5] [--jobs 2] [--out outputs/bench_confidence_quality]
+        [--run SEED=RUN ...]
 
-Buildings and runs are cached under OUT (a rerun resumes). Prints the tables and the targets
-of the issue "Confidence that sees the whole candidate set", and writes OUT/results.json.
+Buildings and runs are cached under OUT (a rerun resumes); `--run SEED=RUN` reads the
+building of SEED from RUN instead, a finished `trustloc localize` run of it (default conf).
+Prints the tables and the targets of the issue "Confidence that sees the whole candidate
+set", and writes OUT/results.json.
 No PV: the targets are about the candidates alone.
 """
 
@@ -23,11 +26,13 @@ sys.path.insert(0, str(ROOT))
 THRESHOLD = (1.0, 10.0)
 
 
-def _table(out: Path, size: str, seed: int, jobs: int):
+def _table(out: Path, size: str, seed: int, jobs: int, runs: dict[int, Path]):
     from pipeline import localize
     from pipeline.runs import run_table
     from pipeline.synthetic import generate
 
+    if seed in runs:
+        return run_table(runs[seed])[1]
     building = out / "buildings" / f"{size}_seed{seed}"
     if not (building / "dataset.json").is_file():
         generate.main(building, size=size, seed=seed, overwrite=True)
@@ -87,9 +92,15 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--bootstrap", type=int, default=1000)
     parser.add_argument("--jobs", type=int, default=2)
     parser.add_argument("--out", type=Path, default=Path("outputs/bench_confidence_quality"))
+    parser.add_argument("--run", action="append", default=[], metavar="SEED=RUN",
+                        help="a finished run of the building of SEED to read instead")
     parser.add_argument("--report", action="store_true",
                         help="only print OUT/results.json again (no computation)")
     args = parser.parse_args(argv)
+    try:
+        args.runs = {int(s): Path(r) for s, _, r in (item.partition("=") for item in args.run)}
+    except ValueError:
+        parser.error(f"--run takes SEED=RUN, got {args.run}")
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     from core.jsonfile import read_json_object, write_json
 
@@ -107,14 +118,14 @@ def main(argv: list[str] | None = None) -> dict:
 def _compute(args) -> dict:
     from confidence.compare import compare, cross_validate
 
-    train = _table(args.out, args.size, args.train_seed, args.jobs)
+    train = _table(args.out, args.size, args.train_seed, args.jobs, args.runs)
     results = {"size": args.size, "train_seed": args.train_seed, "threshold": THRESHOLD,
                "cv_folds": args.cv,
                "cv": cross_validate(train, THRESHOLD, args.cv, num_samples=args.bootstrap),
                "test": {}}
     for seed in args.test_seeds:
-        results["test"][str(seed)] = compare(train, _table(args.out, args.size, seed, args.jobs),
-                                             THRESHOLD, num_samples=args.bootstrap)
+        test = _table(args.out, args.size, seed, args.jobs, args.runs)
+        results["test"][str(seed)] = compare(train, test, THRESHOLD, num_samples=args.bootstrap)
     return results
 
 

@@ -293,7 +293,8 @@ def test_benchmark_compares_every_model_on_another_dataset(tiny_benchmark):
     metrics = json.loads((out / "metrics.json").read_text())
     result = metrics["generalization"]["fast"]["compare"]
     assert set(result["ranking"]) == {"inliers", "full", "full+rival", "full+agreement",
-                                      "full+pnp", "all", "all/boosted", "all+covariance"}
+                                      "full+pnp", "all", "all/boosted", "all+covariance",
+                                      "all+projection", "all+projection/boosted"}
     _, table = run_table(out / "generalization" / "fast" / "run")
     ext = extended(table)
     best = rerank(ext, ext.features["inliers"])
@@ -305,7 +306,7 @@ def test_benchmark_compares_every_model_on_another_dataset(tiny_benchmark):
     assert set(result["gate"]["all"]) == {"0.8", "0.9", "0.95"}
     report = (out / "report.md").read_text()
     assert "## Generalization to fast: every candidate model" in report
-    assert "| all+covariance |" in report
+    assert "| all+covariance |" in report and "| all+projection |" in report
     # report.html: the same tables, its figures inline, the site of the held-out queries
     html = (out / "report.html").read_text()
     table_rows = sum(1 for line in report.splitlines()

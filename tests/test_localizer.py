@@ -203,8 +203,9 @@ def test_a_preset_changed_under_its_name_is_refused(near_run, tmp_path, monkeypa
 
     monkeypatch.setitem(features.confs, "sift-1k", {**features.confs["sift-1k"],
                                                     "contrast_threshold": 0.01})
-    with pytest.raises(ValueError, match=r"features-sift-1k-database: computed with other "
-                                         r"parameters \(differs in params"):
+    # the pose stage's journal is checked first: its parameters hold every upstream stage's
+    with pytest.raises(ValueError, match=r"candidates-fast.journal: computed with other "
+                                         r"parameters \(differs in features_params"):
         localize.main(dataset, tmp_path / "run", conf="fast", queries=["blank.png"])
 
 
