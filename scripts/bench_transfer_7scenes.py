@@ -25,7 +25,8 @@ sys.path.insert(0, str(ROOT))
 SEVEN_SCENES = ROOT.parent / "shared" / "data" / "7scenes_redkitchen_0-499"
 REAL_THRESHOLD = (0.25, 10.0)
 MODELS = {"full": ("full", "logistic"), "all": ("all", "logistic"),
-          "all/boosted": ("all", "boosted")}
+          "all/boosted": ("all", "boosted"), "all+projection": ("all+projection", "logistic")}
+FLOOR_DRAWS = 1000  # label draws for the ECE a perfectly calibrated γ would show
 
 
 def _split_run(out: Path, jobs: int) -> Path:
@@ -65,14 +66,24 @@ def measure(real, models: dict, num_labelled: int, seeds: list[int]) -> dict:
     for name, model in models.items():
         query, gamma, correct, _ = finals(real, scores[name], REAL_THRESHOLD)
         gamma0 = model.gate_for_precision(0.95)
-        after = []
+        after, after_all, floor = [], [], []
+        every = real.valid
+        every_correct = real.labels(*REAL_THRESHOLD)
         for seed in seeds:
             rng = np.random.default_rng(seed)
-            labelled = np.isin(query, rng.choice(np.unique(query), num_labelled, replace=False))
+            chosen = rng.choice(np.unique(query), num_labelled, replace=False)
+            labelled = np.isin(query, chosen)
             copy = deepcopy(model)
             copy.set_recalibration(gamma[labelled], correct[labelled], "sigmoid")
-            after.append(cm.reliability(copy.recalibrate(gamma[~labelled]),
-                                        correct[~labelled])["ece"])
+            mapped = copy.recalibrate(gamma[~labelled])
+            after.append(cm.reliability(mapped, correct[~labelled])["ece"])
+            floor.append(ece_floor(mapped, rng))
+            # every posed candidate of the labelled queries: ten labels a query, not one
+            rows = every & np.isin(real.query, chosen)
+            copy = deepcopy(model)
+            copy.set_recalibration(scores[name][rows], every_correct[rows], "sigmoid")
+            after_all.append(cm.reliability(copy.recalibrate(gamma[~labelled]),
+                                            correct[~labelled])["ece"])
         result[name] = {
             "ece": cm.reliability(gamma, correct)["ece"],
             "gamma0_for_0.95": gamma0 if np.isfinite(gamma0) else None,
@@ -84,26 +95,43 @@ def measure(real, models: dict, num_labelled: int, seeds: list[int]) -> dict:
             "ece_after_recalibration": {"num_labelled": num_labelled, "seeds": seeds,
                                         "mean": float(np.mean(after)),
                                         "max": float(np.max(after))},
+            "ece_after_recalibration_on_candidates": {"mean": float(np.mean(after_all)),
+                                                      "max": float(np.max(after_all))},
+            "ece_floor_after_recalibration": float(np.mean(floor)),
         }
     return result
+
+
+def ece_floor(gamma: np.ndarray, rng: np.random.Generator) -> float:
+    """The mean ECE a perfectly calibrated γ of these values shows on this many queries:
+    labels drawn right with probability γ. The noise of the measure, below which no
+    recalibration can be seen to go."""
+    from confidence import metrics as cm
+
+    labels = rng.random((FLOOR_DRAWS, len(gamma))) < gamma
+    return float(np.mean([cm.reliability(gamma, y)["ece"] for y in labels]))
 
 
 def report(result: dict) -> list[str]:
     r = result["ranking"]
     lines = ["| model | best PR-AUC [95%] | Δ vs inliers [95%] | ECE | accepts right at γ0(0.95) "
-             "| median γ of right | ECE after recalibration (mean / max) |",
-             "| --- | --- | --- | --- | --- | --- | --- |"]
+             "| median γ of right | ECE after recalibration (mean / max) | the same, fitted on "
+             "every candidate of the labelled queries | ECE of a perfectly calibrated γ "
+             "(noise floor) |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for name in MODELS:
         m, b = result[name], r[name]["pr_auc_best"]
         lo, hi = b["interval"]
         dlo, dhi = b["difference_interval"]
-        rec = m["ece_after_recalibration"]
+        rec, rec_all = m["ece_after_recalibration"], m["ece_after_recalibration_on_candidates"]
         lines.append(f"| {name} | {100 * b['value']:.1f} [{100 * lo:.1f}, {100 * hi:.1f}] | "
                      f"{100 * b['difference']:+.1f} [{100 * dlo:+.1f}, {100 * dhi:+.1f}] | "
                      f"{m['ece']:.3f} | {_pct(m['accepted_of_right'])} | "
-                     f"{m['median_gamma_right']:.2f} | {rec['mean']:.3f} / {rec['max']:.3f} |")
+                     f"{m['median_gamma_right']:.2f} | {rec['mean']:.3f} / {rec['max']:.3f} | "
+                     f"{rec_all['mean']:.3f} / {rec_all['max']:.3f} | "
+                     f"{m['ece_floor_after_recalibration']:.3f} |")
     base = r["inliers"]["pr_auc_best"]
-    lines.append(f"| inliers | {100 * base['value']:.1f} | | | | | |")
+    lines.append(f"| inliers | {100 * base['value']:.1f} | | | | | | | |")
     return lines
 
 
