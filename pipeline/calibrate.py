@@ -6,8 +6,13 @@ model trained on synthetic buildings ranks real frames well but says the wrong
 probabilities. Recalibration keeps the ranking and maps γ to the rate of right final poses
 observed on `--queries N` labelled queries of RUN (drawn with `--seed`; default all):
 Platt scaling (`sigmoid`, two parameters, enough with ~20 queries) or `isotonic` (~100).
-The rest of the run's queries measure it: M2 records the expected calibration error before
-and after on them. M2 is M with the map (and its gate curve mapped too).
+A labelled query's ground truth labels every one of its candidates, not only its final
+pose: `--on candidates` (the default) fits the map on all of them (about ten labels a query,
+most of the wrong ones among them), `--on finals` on the final poses alone. On real 7-Scenes
+frames with 20 labelled queries the first halves the distance to a calibrated γ (README).
+The rest of the run's queries measure it, on their final poses (what the gate sees): M2
+records the expected calibration error before and after on them. M2 is M with the map (and
+its gate curve mapped too).
 """
 
 from __future__ import annotations
@@ -28,12 +33,16 @@ from .runs import run_table
 logger = logging.getLogger("pipeline")
 
 MIN_QUERIES = 10
+FIT_ON = ("candidates", "finals")
 
 
 def main(run: str | Path, model_path: str | Path, out: str | Path, method: str = "sigmoid",
-         queries: int | None = None, seed: int = 0):
-    """Recalibrate the model at `model_path` on `queries` labelled queries of `run`; write it
-    to `out` (same kind and suffix); returns the recalibrated model."""
+         queries: int | None = None, seed: int = 0, on: str = "candidates"):
+    """Recalibrate the model at `model_path` on `queries` labelled queries of `run` (fitted
+    on every posed candidate of theirs, or `on="finals"` on their final poses); write it to
+    `out` (same kind and suffix); returns the recalibrated model."""
+    if on not in FIT_ON:
+        raise ValueError(f"--on must be one of {', '.join(FIT_ON)}, got {on!r}")
     if Path(out).suffix != Path(model_path).suffix:
         raise ValueError(f"--out {out}: the recalibrated model keeps the model's file type "
                          f"({Path(model_path).suffix})")
@@ -41,18 +50,24 @@ def main(run: str | Path, model_path: str | Path, out: str | Path, method: str =
     _, table = run_table(run)
     if table.t_err is None:
         raise DataError(f"{run}: the run's dataset has no ground truth to calibrate on")
-    query, gamma, correct, _ = finals(table, gamma_of(model, table), model.threshold_)
+    every = gamma_of(model, table)
+    query, gamma, correct, _ = finals(table, every, model.threshold_)
     names = np.unique(query)
     count = len(names) if queries is None else queries
     if not MIN_QUERIES <= count <= len(names):
         raise ValueError(f"--queries must be between {MIN_QUERIES} and the run's "
                          f"{len(names)} queries, got {count}")
-    chosen = np.isin(query, np.random.default_rng(seed).choice(names, count, replace=False))
+    labelled = np.random.default_rng(seed).choice(names, count, replace=False)
+    chosen = np.isin(query, labelled)
     before = gamma[~chosen]
-    model.set_recalibration(gamma[chosen], correct[chosen], method)
+    if on == "finals":
+        model.set_recalibration(gamma[chosen], correct[chosen], method)
+    else:
+        rows = table.valid & np.isin(table.query, labelled)
+        model.set_recalibration(every[rows], table.labels(*model.threshold_)[rows], method)
     after = model.recalibrate(before)
-    report = {"run": str(Path(run).resolve()), "method": method, "num_queries": int(count),
-              "seed": seed, "num_measured": int((~chosen).sum())}
+    report = {"run": str(Path(run).resolve()), "method": method, "on": on,
+              "num_queries": int(count), "seed": seed, "num_measured": int((~chosen).sum())}
     if (~chosen).any():
         report["ece_before"] = cm.reliability(before, correct[~chosen])["ece"]
         report["ece_after"] = cm.reliability(after, correct[~chosen])["ece"]

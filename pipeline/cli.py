@@ -243,6 +243,9 @@ def _add_calibrate(sub) -> None:
                    help="label N of the run's queries (drawn with --seed) and measure on the "
                         "rest (default: all, nothing left to measure on)")
     p.add_argument("--seed", type=int, default=0, help="which queries --queries draws")
+    p.add_argument("--on", default="candidates", choices=["candidates", "finals"],
+                   help="fit on every posed candidate of the labelled queries (default: ten "
+                        "labels a query) or on their final poses only")
 
 
 def _add_inspect(sub) -> None:
@@ -357,7 +360,7 @@ def _run(args) -> None:
         from . import calibrate
 
         calibrate.main(args.run, args.model, args.out, method=args.method,
-                       queries=args.queries, seed=args.seed)
+                       queries=args.queries, seed=args.seed, on=args.on)
     elif args.command == "benchmark":
         from . import benchmark
 

@@ -197,6 +197,7 @@ def test_calibrate_cli_writes_a_model_that_ranks_the_same(tiny_run, tiny_model, 
                  str(out), "--queries", "10"]) == 0
     data = json.loads(out.read_text())
     assert data["recalibration"]["method"] == "sigmoid"
+    assert data["training"]["recalibration"]["on"] == "candidates"
     assert data["training"]["recalibration"]["num_queries"] == 10
     assert data["training"]["recalibration"]["num_measured"] > 0
     _, table = run_table(tiny_run)
@@ -204,6 +205,15 @@ def test_calibrate_cli_writes_a_model_that_ranks_the_same(tiny_run, tiny_model, 
     before, after = load_model(tiny_model).gamma(X), load_model(out).gamma(X)
     order = np.argsort(before, kind="stable")
     assert np.all(np.diff(after[order]) >= -1e-12)
+    # fitted on the final poses alone: another map, the same ranking
+    finals_only = tmp_path / "finals.json"
+    assert main(["-q", "calibrate", str(tiny_run), "--model", str(tiny_model), "--out",
+                 str(finals_only), "--queries", "10", "--on", "finals"]) == 0
+    other = json.loads(finals_only.read_text())
+    assert other["training"]["recalibration"]["on"] == "finals"
+    assert other["recalibration"] != data["recalibration"]
+    again = load_model(finals_only).gamma(X)
+    assert np.all(np.diff(again[order]) >= -1e-12)
     assert main(["-q", "calibrate", str(tiny_run), "--model", str(tiny_model), "--out",
                  str(tmp_path / "x.json"), "--queries", "3"]) == 2
 
