@@ -74,7 +74,8 @@ def projected_support(pose: Pose, query: QueryFeatures, points: np.ndarray,
               & (pixels[:, 1] < camera.height))
     if not inside.any() or not len(query.descriptors):
         return int(inside.sum()), 0
-    pixels, wanted = pixels[inside], np.asarray(descriptors, np.float32)[front][inside]
+    pixels = pixels[inside]
+    wanted = np.asarray(descriptors)[front][inside].astype(np.float32)
     radius = conf["pixels"] * camera.width / REFERENCE_WIDTH
     k = min(NEIGHBOURS_CHECKED, len(query.descriptors))
     dist, index = query.tree.query(pixels, k=k, distance_upper_bound=radius)
@@ -88,11 +89,12 @@ def projected_support(pose: Pose, query: QueryFeatures, points: np.ndarray,
 
 
 class DatabasePoints:
-    """The database images' 3D points and descriptors (those with 3D), read on demand and
-    kept for the `capacity` images used last."""
+    """The database images' 3D points and descriptors (those with 3D, as stored: float32
+    and float16), read on demand and kept for the `capacity` images used last (about 0.5 MB
+    an image of 2,048 keypoints: one query's ten candidates and their neighbours fit)."""
 
     def __init__(self, read: Callable[[str], tuple[np.ndarray, np.ndarray]],
-                 capacity: int = 256) -> None:
+                 capacity: int = 96) -> None:
         self.read, self.capacity = read, capacity
         self._cache: OrderedDict[str, tuple[np.ndarray, np.ndarray]] = OrderedDict()
 
@@ -102,7 +104,7 @@ class DatabasePoints:
             return self._cache[name]
         xyz, desc = self.read(name)
         has_3d = np.isfinite(xyz).all(axis=1)
-        entry = (np.asarray(xyz[has_3d], np.float64), np.asarray(desc[has_3d], np.float32))
+        entry = (np.asarray(xyz[has_3d], np.float32), np.asarray(desc[has_3d]))
         self._cache[name] = entry
         if len(self._cache) > self.capacity:
             self._cache.popitem(last=False)
