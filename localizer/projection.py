@@ -14,7 +14,7 @@ geometry decides where to look, so a repeated texture is no ambiguity here.
 The candidate keeps (points projected into the view, points supported); the confidence
 feature `projected_support` is their ratio. Occlusion is not modelled (a sparse map has no
 surfaces): points behind a wall count as unsupported, for right and wrong poses alike.
-Cost: ~10 ms a candidate on 2 cores (one KD-tree query per candidate).
+Cost: ~3 ms a candidate on 2 cores (one KD-tree query per candidate; `bench_localize.py`).
 """
 
 from __future__ import annotations
