@@ -194,16 +194,42 @@ def test_covariance_features_and_a_run_made_before_them():
         table.matrix(("inliers", "log_rot_std", "log_t_std"))
 
 
+def test_projection_feature_and_a_run_made_before_it():
+    """Supported over projected points; 0 without a pose or with no point in view; NaN for a
+    pose whose support was not kept, refused by the table with the way out."""
+    import pytest
+
+    from confidence.candidate_set import projection_features
+    from confidence.table import CandidateTable
+    from core.errors import DataError
+
+    pose = _pose([0, 0, 0], 0)
+    cands = [Candidate("q", "a", 0, 0.5, 9, 9, 9, pose, projection=(200, 50)),
+             Candidate("q", "b", 1, 0.5, 9, 9, 9, None),
+             Candidate("q", "c", 2, 0.5, 9, 9, 9, pose, projection=(0, 0)),
+             Candidate("q", "d", 3, 0.5, 9, 9, 9, pose)]
+    f = projection_features(cands)["projected_support"]
+    np.testing.assert_allclose(f[:3], [0.25, 0.0, 0.0])
+    assert np.isnan(f[3])
+    table = CandidateTable(np.array(["q"] * 4), np.array(list("abcd")), np.arange(4),
+                           np.full(4, 9), np.array([True, False, True, True]),
+                           {"inliers": np.full(4, 9.0), "projected_support": f})
+    with pytest.raises(DataError, match="projected_support undefined.*--recompute"):
+        table.matrix(("inliers", "projected_support"))
+
+
 def test_pose_std_survives_the_candidates_file(tmp_path):
     import h5py
 
     from localizer.candidate import read_candidates, write_query
 
     pose = _pose([1, 2, 0], 10)
-    cands = [Candidate("q", "a", 0, 0.5, 9, 9, 9, pose, pose_std=(0.25, 0.003)),
+    cands = [Candidate("q", "a", 0, 0.5, 9, 9, 9, pose, pose_std=(0.25, 0.003),
+                       projection=(812, 301)),
              Candidate("q", "b", 1, 0.4, 3, 2, 0, None)]
     with h5py.File(tmp_path / "c.h5", "w") as h5:
         write_query(h5.create_group("q"), cands, {})
     with h5py.File(tmp_path / "c.h5", "r") as h5:
         back = read_candidates(h5, "q")
     assert back[0].pose_std == (0.25, 0.003) and back[1].pose_std is None
+    assert back[0].projection == (812, 301) and back[1].projection is None
