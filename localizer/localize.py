@@ -1,6 +1,7 @@
 """Localize queries against a database, in hloc's stages: features (`extract_features`) →
 retrieval pairs (`pairs_from_retrieval`) → matches (`match_features`) → 2D–3D and one PnP
-LO-RANSAC per pair (this module's pose stage) → `candidates.h5`.
+LO-RANSAC per pair, each pose's projected support beside it (`projection`; this module's
+pose stage) → `candidates.h5`.
 
 Each stage is cached in the run folder under a name of the confs it depends on (`stages`),
 work already on disk is skipped, and a run folder holds several localizer confs side by
