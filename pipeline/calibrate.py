@@ -24,7 +24,7 @@ import numpy as np
 
 from confidence import metrics as cm
 from confidence.model import load_model
-from confidence.table import gamma_of
+from confidence.table import CandidateTable, gamma_of
 from confidence.validation import finals
 from core.errors import DataError
 
@@ -60,11 +60,7 @@ def main(run: str | Path, model_path: str | Path, out: str | Path, method: str =
     labelled = np.random.default_rng(seed).choice(names, count, replace=False)
     chosen = np.isin(query, labelled)
     before = gamma[~chosen]
-    if on == "finals":
-        model.set_recalibration(gamma[chosen], correct[chosen], method)
-    else:
-        rows = table.valid & np.isin(table.query, labelled)
-        model.set_recalibration(every[rows], table.labels(*model.threshold_)[rows], method)
+    fit_recalibration(model, table, every, labelled, model.threshold_, method, on)
     after = model.recalibrate(before)
     report = {"run": str(Path(run).resolve()), "method": method, "on": on,
               "num_queries": int(count), "seed": seed, "num_measured": int((~chosen).sum())}
@@ -77,6 +73,21 @@ def main(run: str | Path, model_path: str | Path, out: str | Path, method: str =
                 "wrote %s", model_path, count, run, method, report["num_measured"],
                 _fmt(report.get("ece_before")), _fmt(report.get("ece_after")), out)
     return model
+
+
+def fit_recalibration(model, table: CandidateTable, gamma: np.ndarray, labelled,
+                      threshold: tuple[float, float], method: str = "sigmoid",
+                      on: str = "candidates") -> None:
+    """Set `model`'s recalibration from the `labelled` queries' ground truth at `threshold`:
+    every posed candidate of theirs (`on="candidates"`) or their final poses (`"finals"`);
+    `gamma` is the model's γ of every candidate of `table`."""
+    if on == "finals":
+        query, final_gamma, correct, _ = finals(table, gamma, threshold)
+        chosen = np.isin(query, labelled)
+        model.set_recalibration(final_gamma[chosen], correct[chosen], method)
+    else:
+        rows = table.valid & np.isin(table.query, labelled)
+        model.set_recalibration(gamma[rows], table.labels(*threshold)[rows], method)
 
 
 def _fmt(value) -> str:

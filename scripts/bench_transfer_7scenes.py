@@ -58,6 +58,7 @@ def _models(table, threshold):
 def measure(real, models: dict, num_labelled: int, seeds: list[int]) -> dict:
     from confidence import metrics as cm
     from confidence.validation import bootstrap, finals
+    from pipeline.calibrate import fit_recalibration
 
     scores = {"inliers": real.features["inliers"]}
     scores.update({n: m.gamma(real.matrix(m.features_), valid=real.valid)
@@ -67,21 +68,18 @@ def measure(real, models: dict, num_labelled: int, seeds: list[int]) -> dict:
         query, gamma, correct, _ = finals(real, scores[name], REAL_THRESHOLD)
         gamma0 = model.gate_for_precision(0.95)
         after, after_all, floor = [], [], []
-        every = real.valid
-        every_correct = real.labels(*REAL_THRESHOLD)
         for seed in seeds:
             rng = np.random.default_rng(seed)
             chosen = rng.choice(np.unique(query), num_labelled, replace=False)
             labelled = np.isin(query, chosen)
             copy = deepcopy(model)
-            copy.set_recalibration(gamma[labelled], correct[labelled], "sigmoid")
+            fit_recalibration(copy, real, scores[name], chosen, REAL_THRESHOLD, on="finals")
             mapped = copy.recalibrate(gamma[~labelled])
             after.append(cm.reliability(mapped, correct[~labelled])["ece"])
             floor.append(ece_floor(mapped, rng))
             # every posed candidate of the labelled queries: ten labels a query, not one
-            rows = every & np.isin(real.query, chosen)
             copy = deepcopy(model)
-            copy.set_recalibration(scores[name][rows], every_correct[rows], "sigmoid")
+            fit_recalibration(copy, real, scores[name], chosen, REAL_THRESHOLD)
             after_all.append(cm.reliability(copy.recalibrate(gamma[~labelled]),
                                             correct[~labelled])["ece"])
         result[name] = {
