@@ -2,7 +2,9 @@
 
 A codebook is learned with k-means on database descriptors; an image's descriptor is the
 VLAD of its local descriptors with intra-normalisation, signed square root and L2
-normalisation. Similarity is the cosine.
+normalisation. Similarity is the cosine. With `assignments` > 1 each descriptor adds its
+residual to that many nearest words (multiple assignment, Jégou & Chum 2012), which softens
+the quantisation of descriptors that fall between two words.
 """
 
 from __future__ import annotations
@@ -15,15 +17,23 @@ from core.errors import DataError
 
 confs = {
     "vlad64": {"num_words": 64, "sample_per_image": 300, "seed": 0},
+    # larger vocabularies and multiple assignment, measured against vlad64 by
+    # scripts/bench_retrieval.py (none of them pays on version 2: see the README)
+    "vlad128": {"num_words": 128, "sample_per_image": 300, "seed": 0},
+    "vlad256": {"num_words": 256, "sample_per_image": 300, "seed": 0},
+    "vlad64-ma3": {"num_words": 64, "sample_per_image": 300, "seed": 0, "assignments": 3},
 }
 
 
 class VladIndex:
     """A VLAD codebook learned from database descriptors."""
 
-    def __init__(self, num_words: int = 64, seed: int = 0) -> None:
+    def __init__(self, num_words: int = 64, seed: int = 0, assignments: int = 1) -> None:
+        if not 1 <= int(assignments) <= int(num_words):
+            raise ValueError(f"assignments must be in [1, {num_words}], got {assignments}")
         self.num_words = int(num_words)
         self.seed = int(seed)
+        self.assignments = int(assignments)
         self.centroids: np.ndarray | None = None
 
     def fit_codebook(self, samples: np.ndarray) -> VladIndex:
@@ -47,12 +57,19 @@ class VladIndex:
         out = np.zeros((k, d), dtype=np.float32)
         if len(descriptors):
             desc = np.asarray(descriptors, dtype=np.float32)
-            words = np.argmax(desc @ self.centroids.T, axis=1)
-            np.add.at(out, words, desc - self.centroids[words])
+            for words in self._words(desc):
+                np.add.at(out, words, desc - self.centroids[words])
             out /= np.maximum(np.linalg.norm(out, axis=1, keepdims=True), 1e-12)  # intra-norm
         out = np.sign(out) * np.sqrt(np.abs(out))  # power normalisation
         out = out.ravel()
         return out / max(float(np.linalg.norm(out)), 1e-12)
+
+    def _words(self, desc: np.ndarray) -> list[np.ndarray]:
+        """Each descriptor's `assignments` nearest words (one array per assignment)."""
+        sim = desc @ self.centroids.T
+        if self.assignments == 1:
+            return [np.argmax(sim, axis=1)]
+        return list(np.argpartition(-sim, self.assignments - 1, axis=1)[:, :self.assignments].T)
 
     def state(self) -> dict[str, np.ndarray]:
         return {"centroids": self.centroids}

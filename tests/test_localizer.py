@@ -20,7 +20,7 @@ from localizer.features import SiftExtractor, make_extractor
 from localizer.lifting import lift_keypoints
 from localizer.matching import mutual_nn_ratio
 from localizer.pnp import estimate_pose
-from localizer.retrieval import chunks, top_k
+from localizer.retrieval import VladIndex, chunks, top_k
 from pipeline.datasets.base import MapWithQueries
 
 from .conftest import with_database_of
@@ -278,6 +278,30 @@ def test_chunked_top_k_equals_a_full_sort(seed, n, chunk):
     expected = np.lexsort((np.arange(n), -full))[:5]
     np.testing.assert_array_equal(idx, expected)
     np.testing.assert_allclose(scores, full[expected], rtol=1e-5, atol=1e-6)  # BLAS blocking
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.integers(0, 30), st.integers(1, 4))
+def test_vlad_with_multiple_assignment_equals_a_loop_over_each_descriptors_nearest_words(
+        seed, n, assignments):
+    rng = np.random.default_rng(seed)
+    words = rng.normal(size=(6, 8)).astype(np.float32)
+    index = VladIndex(6, assignments=assignments).load_state(
+        {"centroids": words / np.linalg.norm(words, axis=1, keepdims=True)})
+    desc = rng.normal(size=(n, 8)).astype(np.float32)
+    residuals = np.zeros((6, 8))
+    for d in desc:  # brute force: a full sort of every descriptor's similarity to each word
+        for w in np.argsort(-(index.centroids @ d), kind="stable")[:assignments]:
+            residuals[w] += d - index.centroids[w]
+    residuals /= np.maximum(np.linalg.norm(residuals, axis=1, keepdims=True), 1e-12)
+    expected = (np.sign(residuals) * np.sqrt(np.abs(residuals))).ravel()
+    expected /= max(np.linalg.norm(expected), 1e-12)
+    np.testing.assert_allclose(index.vlad(desc), expected, atol=1e-5)
+
+
+def test_vlad_refuses_more_assignments_than_words():
+    with pytest.raises(ValueError, match="assignments must be in"):
+        VladIndex(4, assignments=5)
 
 
 @settings(max_examples=50, deadline=None)
