@@ -87,6 +87,9 @@ def _add_demo(sub) -> None:
     p.add_argument("--out", type=Path, default=Path("outputs/demo"), help="output folder")
     p.add_argument("--size", default="default", help=argparse.SUPPRESS)
     p.add_argument("--seed", type=int, default=0, help="the building's random seed")
+    p.add_argument("--jobs", type=int, default=None,
+                   help="processes for per-query work (default: every core this process may "
+                        "use; the figures do not depend on it)")
 
 
 def _add_localize(sub) -> None:
@@ -371,7 +374,9 @@ def _run(args) -> None:
     elif args.command == "demo":
         from . import demo
 
-        demo.main(args.out, size=args.size, seed=args.seed)
+        if args.jobs is not None and args.jobs < 1:
+            raise UsageError(f"--jobs must be at least 1, got {args.jobs}")
+        demo.main(args.out, size=args.size, seed=args.seed, jobs=args.jobs)
 
 
 def _silence_progress_bars() -> None:

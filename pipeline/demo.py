@@ -6,6 +6,7 @@ without PV. The full report (report.md, metrics.json, figures) is written under 
 from __future__ import annotations
 
 import logging
+import os
 from pathlib import Path
 
 from . import benchmark, localize
@@ -15,15 +16,19 @@ from .synthetic import generate
 logger = logging.getLogger("pipeline")
 
 
-def main(out: str | Path = "outputs/demo", size: str = "default", seed: int = 0) -> dict:
+def main(out: str | Path = "outputs/demo", size: str = "default", seed: int = 0,
+         jobs: int | None = None) -> dict:
+    """`jobs`: processes for the per-query localization (default: every core this process
+    may use); the results are the same for any number."""
     out = Path(out)
+    jobs = jobs or len(os.sched_getaffinity(0))
     data_dir = out / f"synthetic_{size}_seed{seed}"
     if (data_dir / "dataset.json").is_file():
         logger.info("reusing the building already in %s", data_dir)
     else:
         generate.main(data_dir, size=size, seed=seed, overwrite=True)
     dataset = load_dataset(data_dir)
-    m = benchmark.main(data_dir, out, pv=True)
+    m = benchmark.main(data_dir, out, pv=True, jobs=jobs)
     loc = m["localization"]
 
     def pct(v):
@@ -52,9 +57,10 @@ def main(out: str | Path = "outputs/demo", size: str = "default", seed: int = 0)
           "correct")
     total = sum(v for k, v in m["timing_s_per_query"].items() if k != "pv")
     print(f"  time per query: localization {1000 * total:.0f} ms, PV "
-          f"{1000 * m['timing_s_per_query'].get('pv', 0):.0f} ms")
+          f"{1000 * m['timing_s_per_query'].get('pv', 0):.0f} ms"
+          + (f" (in each of {jobs} processes sharing the cores)" if jobs > 1 else ""))
     final = localize.main(data_dir, out / "run", pv=True, model=out / "model.json",
-                          target_precision=benchmark.TARGET_PRECISION)
+                          target_precision=benchmark.TARGET_PRECISION, jobs=jobs)
     print(f"  final gated poses (localize --model, every query): {out / 'run' / 'results.txt'}"
           f" (accepted), results_all.txt, queries.jsonl; accuracy of γ's choice "
           f"{pct(final['accuracy']['confidence']['1.0m_10deg'])}")

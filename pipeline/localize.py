@@ -153,9 +153,9 @@ def main(dataset: str | Path, out: str | Path, top_k: int = 10, conf: str = "def
         final, by_pv, cascade_info = _cascade(data, candidates, out, pv_conf, timings,
                                               (confidence_model, gamma0),
                                               (pv_ranker, pv_gamma0),
-                                              (pv_margin, pv_rival_ratio))
+                                              (pv_margin, pv_rival_ratio), jobs)
     else:
-        pv_scores, by_pv = (_verify(data, candidates, out, pv_conf, timings) if pv
+        pv_scores, by_pv = (_verify(data, candidates, out, pv_conf, timings, jobs) if pv
                             else (None, None))
         if confidence_model is not None:
             final = _confidence_stage(data, candidates, pv_scores, confidence_model, gater,
@@ -235,10 +235,11 @@ def _dask_client(address: str | None):
     return Client(address)
 
 
-def _verify(data, candidates, out, pv_conf, timings):
+def _verify(data, candidates, out, pv_conf, timings, jobs=1):
     """PV scores (query → rank → score) and InLoc's PV choice (query → pose), written to
     results_pv.txt."""
-    scores, seconds = verify.read_scores(verify.main(data, candidates, out, conf=pv_conf),
+    scores, seconds = verify.read_scores(verify.main(data, candidates, out, conf=pv_conf,
+                                                     jobs=jobs),
                                          list(candidates))
     for q, t in seconds.items():
         timings[q]["pv"] = t
@@ -264,7 +265,7 @@ def _confidence_stage(data, candidates: dict[str, list[Candidate]], pv_scores, r
 
 
 def _cascade(data, candidates: dict[str, list[Candidate]], out: Path, pv_conf: str, timings,
-             without_pv, with_pv, rule: tuple[float, float]):
+             without_pv, with_pv, rule: tuple[float, float], jobs: int = 1):
     """The PV cascade (`confidence.cascade`): γ without PV, PV of the candidates it is unsure
     of, the final poses. `without_pv` and `with_pv` are (model, γ0), `rule` (margin, rival
     ratio). Returns the final poses, PV's choice per query (γ's without PV where nothing was
@@ -279,7 +280,7 @@ def _cascade(data, candidates: dict[str, list[Candidate]], out: Path, pv_conf: s
     chosen = {q: [c for c in candidates[q] if c.rank in plan[q]] for q in candidates}
     seconds = time.perf_counter() - start
     scores, pv_seconds = verify.read_scores(
-        verify.main(data, chosen, out, conf=pv_conf, cascade=True), list(candidates),
+        verify.main(data, chosen, out, conf=pv_conf, cascade=True, jobs=jobs), list(candidates),
         partial=True)
     start = time.perf_counter()
     table = cascade.with_pv(table, scores)

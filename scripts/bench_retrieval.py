@@ -35,6 +35,10 @@ VARIANTS = {
     "shortlist200": {"shortlist": 200},
     "rerank384": {"rerank_keypoints": 384},
     "rerank1024": {"rerank_keypoints": 1024},
+    "vlad256+shortlist200": {"retrieval": "vlad256", "shortlist": 200},
+    # DenseVLAD-like: VLAD (and the rerank) on dense RootSIFT on a grid, the pose stage on SIFT
+    "dense-vlad64": {"retrieval_features": "dense"},
+    "dense-vlad256": {"retrieval_features": "dense", "retrieval": "vlad256"},
 }
 THRESHOLD = (1.0, 10.0)
 KEY = "1.0m_10deg"

@@ -635,6 +635,22 @@ def test_pv_scores_are_bound_to_the_candidates_they_score(tiny_dataset, tiny_run
     assert shards() == 5
 
 
+def test_pv_in_two_processes_scores_as_one_does(tiny_dataset, tiny_run, tmp_path):
+    """`jobs=2`: spawned workers that each open the dense model once give every query the
+    scores the serial stage gives, one journal shard per query."""
+    from verification import verify
+
+    with h5py.File(tiny_run / "candidates.h5", "r") as h5:
+        names = tiny_dataset.query_names()[:4]
+        candidates = {q: read_candidates(h5, q) for q in names}
+    serial = verify.read_scores(verify.main(tiny_dataset, candidates, tmp_path / "serial",
+                                            conf="fast"), names)[0]
+    parallel = verify.read_scores(verify.main(tiny_dataset, candidates, tmp_path / "par",
+                                              conf="fast", jobs=2), names)[0]
+    assert parallel == serial and any(s > 0 for q in names for s in serial[q].values())
+    assert len(list((tmp_path / "par" / verify.PV_JOURNAL).glob("shard-*.h5"))) == 4
+
+
 def test_a_run_without_ground_truth_is_a_data_error_for_train(tiny_building, tiny_run,
                                                              tmp_path, capsys):
     """Data errors exit 1 whatever module raises them (here `train` on photos without ground

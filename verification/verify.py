@@ -13,7 +13,9 @@ import functools
 import hashlib
 import json
 import logging
+import multiprocessing
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import h5py
@@ -153,12 +155,51 @@ def _write_scores(group, scores, valid, ranks, seconds, key, cascade) -> None:
     group.attrs["time_pv"] = seconds
 
 
+# A PV worker process's dense model and scorer, opened once by its pool's initializer
+# (`_open_worker`): opening the model costs seconds, a query a few hundred milliseconds.
+_WORKER: dict = {}
+
+
+def _open_worker(dataset: MapDataset, conf: str, platform: str | None) -> None:
+    _WORKER.update(dataset=dataset, model=open_dense_model(dataset, platform),
+                   pv=DensePV(**confs[conf]))
+
+
+def _score_in_worker(item: tuple[str, list]) -> tuple[str, list, float]:
+    query, cands = item
+    start = time.perf_counter()
+    results = _score_query(_WORKER["pv"], _WORKER["model"], _WORKER["dataset"], query, cands)
+    return query, results, time.perf_counter() - start
+
+
+def _scored(dataset: MapDataset, candidates: dict, todo: list[str], conf: str,
+            platform: str | None, jobs: int) -> Iterator[tuple[str, list, float]]:
+    """(query, its candidates' PV results, seconds) as each query is scored: here, or in
+    `jobs` spawned processes that open the dense model once each (a GL context is not
+    shared across a fork); the scores do not depend on which."""
+    if jobs > 1 and len(todo) > 1:
+        pool = multiprocessing.get_context("spawn").Pool(
+            min(jobs, len(todo)), initializer=_open_worker, initargs=(dataset, conf, platform))
+        with pool:
+            yield from pool.imap_unordered(_score_in_worker, [(q, candidates[q]) for q in todo])
+        return
+    model = open_dense_model(dataset, platform)
+    try:
+        pv = DensePV(**confs[conf])
+        for query in todo:
+            start = time.perf_counter()
+            results = _score_query(pv, model, dataset, query, candidates[query])
+            yield query, results, time.perf_counter() - start
+    finally:
+        model.close()
+
+
 def main(dataset: MapDataset, candidates: dict, out: str | Path, conf: str = "default",
-         platform: str | None = None, cascade: bool = False) -> Path:
+         platform: str | None = None, cascade: bool = False, jobs: int = 1) -> Path:
     """Score `candidates` ({query: [Candidate]}) into out/pv.h5; returns its path. With
     `cascade`, `candidates` are those the PV cascade chose (some of each query's, or none),
     and pv.h5 says so: `read_scores` gives them only to a caller that asks for partial
-    scores.
+    scores. `jobs` > 1 scores queries in that many processes.
 
     Each finished query is journalled in an atomic shard (out/pv.journal), so an interrupted
     run loses no finished query; pv.h5 is merged from the journal at the end.
@@ -176,20 +217,14 @@ def main(dataset: MapDataset, candidates: dict, out: str | Path, conf: str = "de
         todo = [q for q in sorted(candidates) if q not in done or
                 done[q].attrs.get("key") != keys[q]]
     if todo:
-        model = open_dense_model(dataset, platform)
-        try:
-            pv = DensePV(**confs[conf])
-            for query in tqdm(todo, desc="pose verification", unit="query"):
-                start = time.perf_counter()
-                results = _score_query(pv, model, dataset, query, candidates[query])
-                write_shard(journal, {query: functools.partial(
-                    _write_scores, scores=[r.score for r in results],
-                    valid=[r.valid_fraction for r in results],
-                    ranks=[c.rank for c in candidates[query]],
-                    seconds=time.perf_counter() - start, key=keys[query],
-                    cascade=cascade)})
-        finally:
-            model.close()
+        scored = _scored(dataset, candidates, todo, conf, platform, jobs)
+        for query, results, seconds in tqdm(scored, total=len(todo), desc="pose verification",
+                                            unit="query"):
+            write_shard(journal, {query: functools.partial(
+                _write_scores, scores=[r.score for r in results],
+                valid=[r.valid_fraction for r in results],
+                ranks=[c.rank for c in candidates[query]], seconds=seconds, key=keys[query],
+                cascade=cascade)})
     merge(journal, out / PV_FILE)
     return out / PV_FILE
 
