@@ -70,15 +70,27 @@ def build_index(dataset: MapDataset, out: Path, conf: dict) -> Path:
             samples.append(np.asarray(desc[()][take], np.float32))
         index.fit_codebook(np.concatenate(samples))
         del samples
-        vlads = h5.create_dataset("descriptors", shape=(len(names), index.centroids.size),
-                                  dtype=np.float32)
+        if rconf.get("whiten"):
+            _fit_whitening(index, feats, names, rconf, rng)
+        size = index.centroids.size if index.projection is None else len(index.projection)
+        vlads = h5.create_dataset("descriptors", shape=(len(names), size), dtype=np.float32)
         for i, name in enumerate(tqdm(names, desc="database VLAD", unit="img")):
-            vlads[i] = index.vlad(feats[name]["descriptors"][()])
+            vlads[i] = index.describe(feats[name]["descriptors"][()])
         for key, value in index.state().items():
             h5.create_dataset(f"index/{key}", data=value)
         h5.create_dataset("names", data=encode_names(names))
         h5.attrs["conf"] = repr(sorted(rconf.items()))
     return path
+
+
+def _fit_whitening(index, feats: ShardedH5, names: list[str], rconf: dict,
+                   rng: np.random.Generator) -> None:
+    """The whitening, from the VLADs of at most MAX_WHITENING_SAMPLES database images (they
+    are computed again for the index: cheaper than holding every VLAD)."""
+    take = np.sort(rng.permutation(len(names))[:retrieval_mod.MAX_WHITENING_SAMPLES])
+    vlads = np.stack([index.vlad(feats[names[i]]["descriptors"][()])
+                      for i in tqdm(take, desc="whitening", unit="img")])
+    index.fit_whitening(vlads, rconf["whiten"])
 
 
 class _Retriever:
@@ -132,7 +144,7 @@ class _Retriever:
         timings = {}
         start = time.perf_counter()
         top_k, shortlist = int(self.conf["top_k"]), stages.shortlist_size(self.conf)
-        idx, scores = retrieval_mod.top_k(self.index.vlad(desc),
+        idx, scores = retrieval_mod.top_k(self.index.describe(desc),
                                           retrieval_mod.chunks(self.index_file["descriptors"]),
                                           shortlist)
         timings["retrieval"] = time.perf_counter() - start

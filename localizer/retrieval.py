@@ -4,7 +4,10 @@ A codebook is learned with k-means on database descriptors; an image's descripto
 VLAD of its local descriptors with intra-normalisation, signed square root and L2
 normalisation. Similarity is the cosine. With `assignments` > 1 each descriptor adds its
 residual to that many nearest words (multiple assignment, Jégou & Chum 2012), which softens
-the quantisation of descriptors that fall between two words.
+the quantisation of descriptors that fall between two words. With `whiten` the VLADs are
+projected on the database VLADs' principal axes, each divided by its standard deviation
+(PCA whitening, as DenseVLAD does; Jégou & Chum 2012): co-occurring, bursty components —
+repeated texture fills many words at once — stop dominating the cosine.
 """
 
 from __future__ import annotations
@@ -22,7 +25,12 @@ confs = {
     "vlad128": {"num_words": 128, "sample_per_image": 300, "seed": 0},
     "vlad256": {"num_words": 256, "sample_per_image": 300, "seed": 0},
     "vlad64-ma3": {"num_words": 64, "sample_per_image": 300, "seed": 0, "assignments": 3},
+    # PCA-whitened to at most 400 dimensions (fewer with fewer than 401 database images)
+    "vlad256-w400": {"num_words": 256, "sample_per_image": 300, "seed": 0, "whiten": 400},
 }
+# The whitening is learnt on at most this many database VLADs (drawn with the conf's seed):
+# 1,000 × 32,768 floats for 256 words is 128 MiB.
+MAX_WHITENING_SAMPLES = 1000
 
 
 class VladIndex:
@@ -35,6 +43,8 @@ class VladIndex:
         self.seed = int(seed)
         self.assignments = int(assignments)
         self.centroids: np.ndarray | None = None
+        self.mean: np.ndarray | None = None  # the whitening, when fitted
+        self.projection: np.ndarray | None = None
 
     def fit_codebook(self, samples: np.ndarray) -> VladIndex:
         if len(samples) < self.num_words:
@@ -64,6 +74,29 @@ class VladIndex:
         out = out.ravel()
         return out / max(float(np.linalg.norm(out)), 1e-12)
 
+    def fit_whitening(self, vlads: np.ndarray, dims: int) -> VladIndex:
+        """PCA whitening learnt on database VLADs (rows): at most `dims` axes, and fewer
+        than there are VLADs (the centred rows span one dimension less)."""
+        vlads = np.asarray(vlads, np.float64)
+        mean = vlads.mean(axis=0)
+        _, s, axes = np.linalg.svd(vlads - mean, full_matrices=False)
+        keep = min(int(dims), len(vlads) - 1, int(np.sum(s > 1e-6 * s[0])) if len(s) else 0)
+        if keep < 1:
+            raise DataError(f"whitening needs at least two different database images, got "
+                            f"{len(vlads)}")
+        std = s[:keep] / np.sqrt(len(vlads))
+        self.mean = mean.astype(np.float32)
+        self.projection = (axes[:keep] / (std[:, None] + 1e-6 * std[0])).astype(np.float32)
+        return self
+
+    def describe(self, descriptors: np.ndarray) -> np.ndarray:
+        """The image's global descriptor: its VLAD, whitened if the index is, unit L2 norm."""
+        vlad = self.vlad(descriptors)
+        if self.projection is None:
+            return vlad
+        white = self.projection @ (vlad - self.mean)
+        return white / max(float(np.linalg.norm(white)), 1e-12)
+
     def _words(self, desc: np.ndarray) -> list[np.ndarray]:
         """Each descriptor's `assignments` nearest words (one array per assignment)."""
         sim = desc @ self.centroids.T
@@ -72,10 +105,15 @@ class VladIndex:
         return list(np.argpartition(-sim, self.assignments - 1, axis=1)[:, :self.assignments].T)
 
     def state(self) -> dict[str, np.ndarray]:
-        return {"centroids": self.centroids}
+        whitening = ({} if self.projection is None else
+                     {"mean": self.mean, "projection": self.projection})
+        return {"centroids": self.centroids, **whitening}
 
     def load_state(self, state: dict[str, np.ndarray]) -> VladIndex:
         self.centroids = np.asarray(state["centroids"], dtype=np.float32)
+        if "projection" in state:
+            self.mean = np.asarray(state["mean"], dtype=np.float32)
+            self.projection = np.asarray(state["projection"], dtype=np.float32)
         return self
 
 

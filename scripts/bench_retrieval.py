@@ -39,6 +39,11 @@ VARIANTS = {
     # DenseVLAD-like: VLAD (and the rerank) on dense RootSIFT on a grid, the pose stage on SIFT
     "dense-vlad64": {"retrieval_features": "dense"},
     "dense-vlad256": {"retrieval_features": "dense", "retrieval": "vlad256"},
+    # PCA-whitened VLAD: a better first ranking, so a shorter shortlist to rerank
+    "w400": {"retrieval": "vlad256-w400"},
+    "w400+shortlist50": {"retrieval": "vlad256-w400", "shortlist": 50},
+    "w400+shortlist30": {"retrieval": "vlad256-w400", "shortlist": 30},
+    "w400-no-rerank": {"retrieval": "vlad256-w400", "shortlist": None, "rerank_keypoints": None},
 }
 THRESHOLD = (1.0, 10.0)
 KEY = "1.0m_10deg"

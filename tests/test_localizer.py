@@ -150,7 +150,7 @@ def test_shortlist_rerank_orders_by_matches_and_keeps_top_k(near_run, tiny_run, 
     worker = pairs_from_retrieval._Retriever(tmp_path / "short", conf)
     try:
         _, desc, _ = make_extractor("sift")(dataset.query_image(query))
-        idx, _ = top_k(worker.index.vlad(desc), chunks(worker.index_file["descriptors"]), 20)
+        idx, _ = top_k(worker.index.describe(desc), chunks(worker.index_file["descriptors"]), 20)
         counts = [len(mutual_nn_ratio(desc[:512], worker.database[worker.db_names[int(i)]]
                                       ["descriptors"][:512].astype(np.float32), 0.8))
                   for i in idx]
@@ -297,6 +297,26 @@ def test_vlad_with_multiple_assignment_equals_a_loop_over_each_descriptors_neare
     expected = (np.sign(residuals) * np.sqrt(np.abs(residuals))).ravel()
     expected /= max(np.linalg.norm(expected), 1e-12)
     np.testing.assert_allclose(index.vlad(desc), expected, atol=1e-5)
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.integers(3, 12), st.integers(1, 15))
+def test_whitening_decorrelates_the_database_on_at_most_n_minus_1_axes(seed, n, dims):
+    """Whitened database VLADs have unit variance and no correlation on every kept axis (the
+    covariance computed by numpy, not by the SVD), and a saved index describes as it did."""
+    rng = np.random.default_rng(seed)
+    vlads = rng.normal(size=(n, 20)) @ rng.normal(size=(20, 20))  # correlated components
+    index = VladIndex(1).fit_whitening(vlads, dims)  # one word: a VLAD of 20 components
+    kept = min(dims, n - 1)
+    assert index.projection.shape == (kept, 20)
+    white = (vlads - vlads.mean(axis=0)) @ index.projection.T.astype(np.float64)
+    np.testing.assert_allclose(np.cov(white.T, bias=True).reshape(kept, kept), np.eye(kept),
+                               atol=1e-3)
+    index.centroids = np.eye(1, 20, dtype=np.float32)
+    desc = rng.normal(size=(5, 20)).astype(np.float32)
+    again = VladIndex(1).load_state(index.state())
+    np.testing.assert_array_equal(again.describe(desc), index.describe(desc))
+    assert np.isclose(np.linalg.norm(index.describe(desc)), 1.0, atol=1e-5)
 
 
 def test_vlad_refuses_more_assignments_than_words():
