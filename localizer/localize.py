@@ -53,6 +53,11 @@ confs = {
     "default": {"features": "sift", "retrieval": "vlad64", "matcher": "mnn-ratio",
                 "ratio": 0.8, "max_error": 8.0, "top_k": 10, "shortlist": 100,
                 "rerank_keypoints": 512, "seed": 0, "triangulation": "default"},
+    # `default` with PCA-whitened VLAD (256 words), whose first ranking is good enough to
+    # rerank 30 images instead of 100 (scripts/bench_retrieval.py; the README)
+    "whitened": {"features": "sift", "retrieval": "vlad256-w400", "matcher": "mnn-ratio",
+                 "ratio": 0.8, "max_error": 8.0, "top_k": 10, "shortlist": 30,
+                 "rerank_keypoints": 512, "seed": 0, "triangulation": "default"},
     "vlad": {"features": "sift", "retrieval": "vlad64", "matcher": "mnn-ratio", "ratio": 0.8,
              "max_error": 8.0, "top_k": 10, "shortlist": None, "rerank_keypoints": None,
              "seed": 0, "triangulation": "default"},

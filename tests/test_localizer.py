@@ -97,6 +97,28 @@ def test_query_near_a_database_view_localizes_within_5cm_1deg(near_run):
         assert beside[0].num_inliers >= 20
 
 
+def test_whitened_conf_retrieves_the_view_beside_each_near_query(near_run, tiny_run, tmp_path):
+    """The `whitened` conf (PCA-whitened VLAD, 30 images reranked) on the tiny building's
+    database images: whitened on fewer axes than there are images, and each near query
+    still gets the view it was taken beside among its candidates, with a right pose from it."""
+    dataset, _, picks = near_run
+    out = with_database_of(tiny_run, tmp_path / "run")
+    conf = localize.confs["whitened"]
+    path = localize.main(dataset, out, conf="whitened")
+    with h5py.File(pairs_from_retrieval.stages.index_file(out, conf), "r") as h5:
+        n = len(dataset.database_names())  # some are blank views with the same (zero) VLAD
+        dims = h5["index/projection"].shape[0]
+        assert n // 2 < dims <= min(400, n - 1) and h5["index/projection"].shape[1] == 256 * 128
+        assert h5["descriptors"].shape == (n, dims)
+    with h5py.File(path, "r") as h5:
+        for k, db_name in enumerate(picks):
+            query = f"near_{k}.png"
+            beside = [c for c in read_candidates(h5, query) if c.db_name == db_name]
+            assert beside, f"{db_name} not retrieved for {query}"
+            t_err, r_err = pose_error(beside[0].pose, dataset.query_pose(query))
+            assert t_err < 0.05 and r_err < 1.0, (query, t_err, r_err)
+
+
 def test_stored_inliers_agree_with_the_pose(near_run):
     dataset, candidates, _ = near_run
     checked = 0
