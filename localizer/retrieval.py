@@ -75,18 +75,29 @@ class VladIndex:
         return out / max(float(np.linalg.norm(out)), 1e-12)
 
     def fit_whitening(self, vlads: np.ndarray, dims: int) -> VladIndex:
-        """PCA whitening learnt on database VLADs (rows): at most `dims` axes, and fewer
-        than there are VLADs (the centred rows span one dimension less)."""
-        vlads = np.asarray(vlads, np.float64)
-        mean = vlads.mean(axis=0)
-        _, s, axes = np.linalg.svd(vlads - mean, full_matrices=False)
-        keep = min(int(dims), len(vlads) - 1, int(np.sum(s > 1e-6 * s[0])) if len(s) else 0)
+        """PCA whitening learnt on database VLADs (rows, float32; centred in place): at most
+        `dims` axes, and fewer than there are VLADs (the centred rows span one dimension
+        less). The axes come from the n×n Gram matrix, accumulated in float64 over column
+        blocks, so memory stays at the VLADs' own size (an SVD of 1,000 × 32,768 in float64
+        needs a gigabyte)."""
+        x = np.asarray(vlads, np.float32)
+        self.mean = x.mean(axis=0, dtype=np.float64).astype(np.float32)
+        x -= self.mean
+        blocks = [slice(c, c + 4096) for c in range(0, x.shape[1], 4096)]
+        gram = sum(x[:, b].astype(np.float64) @ x[:, b].T.astype(np.float64) for b in blocks)
+        eig, vec = np.linalg.eigh(gram)
+        order = np.argsort(eig)[::-1]
+        s = np.sqrt(np.maximum(eig[order], 0.0))
+        keep = min(int(dims), len(x) - 1, int(np.sum(s > 1e-6 * s[0])) if len(s) else 0)
         if keep < 1:
             raise DataError(f"whitening needs at least two different database images, got "
-                            f"{len(vlads)}")
-        std = s[:keep] / np.sqrt(len(vlads))
-        self.mean = mean.astype(np.float32)
-        self.projection = (axes[:keep] / (std[:, None] + 1e-6 * std[0])).astype(np.float32)
+                            f"{len(x)}")
+        vec, s = vec[:, order[:keep]], s[:keep]
+        std = s / np.sqrt(len(x))
+        scale = 1.0 / (s * (std + 1e-6 * std[0]))  # unit axes (vecᵀx / s), then 1 / std
+        self.projection = np.concatenate(
+            [(vec.T @ x[:, b].astype(np.float64)) * scale[:, None] for b in blocks],
+            axis=1).astype(np.float32)
         return self
 
     def describe(self, descriptors: np.ndarray) -> np.ndarray:
