@@ -95,9 +95,9 @@ class VladIndex:
         vec, s = vec[:, order[:keep]], s[:keep]
         std = s / np.sqrt(len(x))
         scale = 1.0 / (s * (std + 1e-6 * std[0]))  # unit axes (vecᵀx / s), then 1 / std
-        self.projection = np.concatenate(
-            [(vec.T @ x[:, b].astype(np.float64)) * scale[:, None] for b in blocks],
-            axis=1).astype(np.float32)
+        self.projection = np.empty((keep, x.shape[1]), np.float32)
+        for b in blocks:
+            self.projection[:, b] = (vec.T @ x[:, b].astype(np.float64)) * scale[:, None]
         return self
 
     def describe(self, descriptors: np.ndarray) -> np.ndarray:
