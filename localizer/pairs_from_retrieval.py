@@ -57,8 +57,7 @@ def build_index(dataset: MapDataset, out: Path, conf: dict) -> Path:
     path = stages.index_file(out, conf)
     if is_current(path, names):
         return path
-    index = retrieval_mod.VladIndex(rconf["num_words"], rconf["seed"],
-                                    rconf.get("assignments", 1))
+    index = retrieval_mod.VladIndex.from_conf(rconf)
     rng = np.random.default_rng(rconf["seed"])
     per_image = _sample_size(rconf, len(names))
     with (ShardedH5(stages.database_features(out, stages.retrieval_features(conf))) as feats,
@@ -103,8 +102,7 @@ class _Retriever:
         self.database = ShardedH5(stages.database_features(out, features))
         self.index_file = h5py.File(stages.index_file(out, conf), "r")
         rconf = retrieval_mod.confs[conf["retrieval"]]
-        self.index = retrieval_mod.VladIndex(
-            rconf["num_words"], assignments=rconf.get("assignments", 1)).load_state(
+        self.index = retrieval_mod.VladIndex.from_conf(rconf).load_state(
             {k: v[()] for k, v in self.index_file["index"].items()})
         self.db_names = decode_names(self.index_file["names"][()])
         self._rerank_cache: dict[str, np.ndarray] = {}  # float16, most recently used last

@@ -46,6 +46,11 @@ class VladIndex:
         self.mean: np.ndarray | None = None  # the whitening, when fitted
         self.projection: np.ndarray | None = None
 
+    @classmethod
+    def from_conf(cls, rconf: dict) -> VladIndex:
+        """The (unfitted) index of a retrieval preset (`confs`)."""
+        return cls(rconf["num_words"], rconf["seed"], rconf.get("assignments", 1))
+
     def fit_codebook(self, samples: np.ndarray) -> VladIndex:
         if len(samples) < self.num_words:
             raise DataError(f"need at least {self.num_words} descriptors to learn the "

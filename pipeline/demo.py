@@ -18,8 +18,8 @@ logger = logging.getLogger("pipeline")
 
 def main(out: str | Path = "outputs/demo", size: str = "default", seed: int = 0,
          jobs: int | None = None) -> dict:
-    """`jobs`: processes for the per-query localization (default: every core this process
-    may use); the results are the same for any number."""
+    """`jobs`: processes for the per-query localization and PV (default: every core this
+    process may use); the results are the same for any number."""
     out = Path(out)
     jobs = jobs or len(os.sched_getaffinity(0))
     data_dir = out / f"synthetic_{size}_seed{seed}"

@@ -155,21 +155,34 @@ def _write_scores(group, scores, valid, ranks, seconds, key, cascade) -> None:
     group.attrs["time_pv"] = seconds
 
 
-# A PV worker process's dense model and scorer, opened once by its pool's initializer
-# (`_open_worker`): opening the model costs seconds, a query a few hundred milliseconds.
+class _Scorer:
+    """The dense model opened once (it costs seconds, a query a few hundred milliseconds) and
+    a (query, candidates) → (query, PV results, seconds) callable on it."""
+
+    def __init__(self, dataset: MapDataset, conf: str, platform: str | None) -> None:
+        self.dataset, self.pv = dataset, DensePV(**confs[conf])
+        self.model = open_dense_model(dataset, platform)
+
+    def __call__(self, item: tuple[str, list]) -> tuple[str, list, float]:
+        query, cands = item
+        start = time.perf_counter()
+        results = _score_query(self.pv, self.model, self.dataset, query, cands)
+        return query, results, time.perf_counter() - start
+
+    def close(self) -> None:
+        self.model.close()
+
+
+# A PV worker process's scorer, made once by its pool's initializer (`_open_worker`).
 _WORKER: dict = {}
 
 
 def _open_worker(dataset: MapDataset, conf: str, platform: str | None) -> None:
-    _WORKER.update(dataset=dataset, model=open_dense_model(dataset, platform),
-                   pv=DensePV(**confs[conf]))
+    _WORKER["scorer"] = _Scorer(dataset, conf, platform)
 
 
 def _score_in_worker(item: tuple[str, list]) -> tuple[str, list, float]:
-    query, cands = item
-    start = time.perf_counter()
-    results = _score_query(_WORKER["pv"], _WORKER["model"], _WORKER["dataset"], query, cands)
-    return query, results, time.perf_counter() - start
+    return _WORKER["scorer"](item)
 
 
 def _scored(dataset: MapDataset, candidates: dict, todo: list[str], conf: str,
@@ -183,15 +196,12 @@ def _scored(dataset: MapDataset, candidates: dict, todo: list[str], conf: str,
         with pool:
             yield from pool.imap_unordered(_score_in_worker, [(q, candidates[q]) for q in todo])
         return
-    model = open_dense_model(dataset, platform)
+    scorer = _Scorer(dataset, conf, platform)
     try:
-        pv = DensePV(**confs[conf])
         for query in todo:
-            start = time.perf_counter()
-            results = _score_query(pv, model, dataset, query, candidates[query])
-            yield query, results, time.perf_counter() - start
+            yield scorer((query, candidates[query]))
     finally:
-        model.close()
+        scorer.close()
 
 
 def main(dataset: MapDataset, candidates: dict, out: str | Path, conf: str = "default",
