@@ -48,22 +48,25 @@ def dense_sift(gray: np.ndarray, grid: np.ndarray, bin_size: int = 8,
     channels[low, pixel] = magnitude - upper
     channels[(low + 1) % 8, pixel] = upper
     kernel = (1.0 - np.abs(np.arange(-bin_size + 1, bin_size)) / bin_size).astype(np.float32)
-    smooth = np.stack([cv2.sepFilter2D(plane.reshape(gray.shape), -1, kernel, kernel,
-                                       borderType=cv2.BORDER_REPLICATE) for plane in channels])
+    smooth = cv2.merge([cv2.sepFilter2D(plane.reshape(gray.shape), -1, kernel, kernel,
+                                        borderType=cv2.BORDER_REPLICATE) for plane in channels])
     offsets = ((np.arange(4) - 1.5) * bin_size).astype(np.intp)
     xs = grid[:, 0][:, None] + offsets[None, :]  # N×4
     ys = grid[:, 1][:, None] + offsets[None, :]
-    desc = np.moveaxis(smooth[:, ys[:, :, None], xs[:, None, :]], 0, -1).reshape(len(grid), 128)
+    pixels = (ys[:, :, None] * gray.shape[1] + xs[:, None, :]).ravel()  # N·4·4, row-major
+    desc = np.take(smooth.reshape(-1, 8), pixels, axis=0).reshape(len(grid), 128)
     desc, energy = _normalised_sift(desc)
     return (desc, energy) if with_energy else desc
 
 
 def _normalised_sift(desc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """RootSIFT of raw SIFT histograms, and each histogram's L2 norm (its gradient energy)."""
+    """RootSIFT of raw SIFT histograms (non-negative; normalised in place), and each
+    histogram's L2 norm (its gradient energy)."""
     norms = np.linalg.norm(desc, axis=1)
     desc /= np.maximum(norms, 1e-12)[:, None]
-    np.minimum(desc, 0.2, out=desc)  # SIFT's clamp against large gradient magnitudes
-    return root_sift(desc), norms
+    np.minimum(desc, np.float32(0.2), out=desc)  # SIFT's clamp against large magnitudes
+    desc /= np.maximum(desc.sum(axis=1, keepdims=True), 1e-12)  # root_sift's, in place
+    return np.sqrt(desc, out=desc), norms
 
 
 def to_gray(image: np.ndarray) -> np.ndarray:

@@ -73,6 +73,46 @@ def test_frustum_culling_draws_fewer_meshes_and_the_same_pixels(tiny_dataset, me
     assert max(drawn) < len(mesh_renderer._meshes) and min(drawn) > 0
 
 
+def _forget_kept_state(renderer: Renderer) -> None:
+    """Drop what the renderer keeps between frames (uniform values, programs per primitive,
+    the mesh order, the camera node), so the next frame sets and builds everything anew."""
+    gl = renderer._renderer._renderer
+    for program in gl._program_cache._program_cache.values():
+        program.__dict__.pop("_trustloc_values", None)
+    gl.__dict__.pop("_trustloc_programs", None)
+    renderer.scene.__dict__.pop("_trustloc_sorted", None)
+    renderer.scene.remove_node(renderer._camera_node)
+    renderer._camera_node = None
+
+
+def _zoomed(camera: Camera, factor: float) -> Camera:
+    (fx, fy), (cx, cy) = camera.focal_lengths, camera.principal_point
+    return Camera("PINHOLE", camera.width, camera.height, (fx * factor, fy * factor, cx, cy))
+
+
+def test_state_kept_between_frames_gives_the_pixels_of_setting_it_anew(tiny_dataset):
+    """Frames of varied poses, shading (flat, lit, depth only) and focal lengths drawn one
+    after another equal the same frames drawn with nothing kept from the frame before (a
+    new image size makes a new GL context: once, half-way)."""
+    names = tiny_dataset.database_names()[::7]
+    camera = tiny_dataset.query_camera(tiny_dataset.query_names()[0]).scaled(0.25)
+    frames = [(tiny_dataset.database_pose(n),
+               camera.scaled(2.0) if i >= len(names) // 2 else
+               _zoomed(camera, 1.0 + 0.1 * (i % 2)),
+               {"flat": i % 3 == 0, "depth_only": i % 3 == 2}) for i, n in enumerate(names)]
+    with Renderer(load_mesh(tiny_dataset.dense_model)) as kept, \
+            Renderer(load_mesh(tiny_dataset.dense_model)) as anew:
+        for pose, cam, flags in frames:
+            if anew._camera_node is not None:
+                _forget_kept_state(anew)
+            color, depth = kept.render(cam, pose, **flags)
+            reference_color, reference_depth = anew.render(cam, pose, **flags)
+            assert (color is None) == flags["depth_only"] and (depth > 0).any()
+            np.testing.assert_array_equal(depth, reference_depth)
+            if color is not None:
+                np.testing.assert_array_equal(color, reference_color)
+
+
 @settings(max_examples=200, deadline=None)
 @given(st.integers(0, 2**32 - 1))
 def test_boxes_in_view_never_culls_a_box_with_a_point_in_the_image(seed):

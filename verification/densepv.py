@@ -97,12 +97,13 @@ class DensePV:
                             color)
         d_query = (self.query_descriptors(query_image, camera) if query_descriptors is None
                    else query_descriptors)
-        d_render = dense_sift(_normalised(r_gray, valid), grid, self.bin_size)
+        # the render's descriptors only where they are compared (its valid grid points);
         # summed in float64 and rounded to float32: a float32 sum's last bit depends on where
         # numpy's SIMD loop starts in the buffer, i.e. on the allocation
-        dist = np.sqrt(np.square(d_query - d_render, dtype=np.float64).sum(axis=1))
-        dist = dist.astype(np.float32)
-        dist[~grid_valid] = np.nan
+        d_render = dense_sift(_normalised(r_gray, valid), grid[grid_valid], self.bin_size)
+        dist = np.full(len(grid), np.nan, np.float32)
+        dist[grid_valid] = np.sqrt(np.square(d_query[grid_valid] - d_render,
+                                             dtype=np.float64).sum(axis=1))
         median = float(np.nanmedian(dist))
         rows = len(np.unique(grid[:, 1]))
         return PVResult(1.0 / max(median, 1e-9), float(grid_valid.mean()),

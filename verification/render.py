@@ -71,7 +71,9 @@ def _patch_pyrender(pyrender) -> None:
 
     Determinism: pyrender draws meshes and sums lights in the order of Python sets, i.e. of
     memory addresses, so pixels where two surfaces tie in depth changed between runs. Meshes
-    and lights are drawn in the order of their node names instead.
+    and lights are drawn in the order of their node names instead; the order is kept per
+    scene until its set of mesh nodes changes (a mesh's material, hence its transparency, is
+    fixed once it is in a `Renderer`'s scene).
     """
     import ctypes
     import types
@@ -83,9 +85,14 @@ def _patch_pyrender(pyrender) -> None:
         return
 
     def sorted_mesh_nodes(self, scene):
+        held = scene.__dict__.get("_trustloc_sorted")
+        if held is not None and held[0] == scene.mesh_nodes:
+            return held[1]
         nodes = sorted(scene.mesh_nodes, key=lambda n: n.name or "")
         solid = [n for n in nodes if not n.mesh.is_transparent]
-        return solid + [n for n in nodes if n.mesh.is_transparent]
+        ordered = solid + [n for n in nodes if n.mesh.is_transparent]
+        scene._trustloc_sorted = (frozenset(scene.mesh_nodes), ordered)
+        return ordered
 
     pyrender.renderer.Renderer._sorted_mesh_nodes = sorted_mesh_nodes
     pyrender.Scene.light_nodes = property(lambda self: sorted(
@@ -101,6 +108,8 @@ def _patch_pyrender(pyrender) -> None:
 
     module.OpenGL = types.SimpleNamespace(contextdata=types.SimpleNamespace(getContext=context_id))
     _keep_uniform_locations(module)
+    _skip_unchanged_uniforms(module)
+    _keep_primitive_programs(pyrender.renderer.Renderer)
     module._trustloc_patched = True
 
 
@@ -125,6 +134,50 @@ def _keep_uniform_locations(module) -> None:
 
     module.ShaderProgram._bind = bind_and_remember
     module.glGetUniformLocation = location
+
+
+def _keep_primitive_programs(renderer_class) -> None:
+    """`Renderer._get_primitive_program` answered per renderer from what decides the program
+    (the primitive's buffers, mode and material kind and textures, and the render's flags)
+    instead of rebuilding its shader defines for every primitive of every frame."""
+    get_program = renderer_class._get_primitive_program
+
+    def kept_program(self, primitive, flags, program_flags):
+        material = primitive.material
+        key = (primitive.buf_flags, primitive.mode, type(material), material.tex_flags,
+               int(flags), int(program_flags))
+        programs = self.__dict__.setdefault("_trustloc_programs", {})
+        if key not in programs:
+            programs[key] = get_program(self, primitive, flags, program_flags)
+        return programs[key]
+
+    renderer_class._get_primitive_program = kept_program
+
+
+def _skip_unchanged_uniforms(module) -> None:
+    """`ShaderProgram.set_uniform` skips a value the program already holds.
+
+    A GL program keeps its uniforms' values until it is relinked (pyrender never relinks
+    one), and pyrender sets nine a primitive — the camera's V, P and position, the model
+    matrix, the material's factors, the texture unit —, nearly all equal for every primitive
+    of a frame: about half of a frame's Python. Each program remembers the value it last set
+    per uniform (dtype, shape and bytes, or the scalar and its type); the pixels are those of
+    setting every one.
+    """
+    set_uniform = module.ShaderProgram.set_uniform
+
+    def set_if_changed(self, name, value, unsigned=False):
+        held = self.__dict__.setdefault("_trustloc_values", {})
+        if isinstance(value, np.ndarray):
+            snapshot = (value.dtype.str, value.shape, value.tobytes())
+        else:
+            snapshot = (type(value), value)
+        if held.get((name, unsigned)) == snapshot:
+            return
+        set_uniform(self, name, value, unsigned)
+        held[(name, unsigned)] = snapshot
+
+    module.ShaderProgram.set_uniform = set_if_changed
 
 
 @dataclass(frozen=True)
@@ -283,11 +336,14 @@ class Renderer:
         """
         pr = self._pyrender
         (fx, fy), (cx, cy) = camera.focal_lengths, camera.principal_point
-        intrinsics = pr.IntrinsicsCamera(fx, fy, cx, cy, znear=NEAR_M, zfar=FAR_M)
         gl_pose = pose.gl_pose()
-        if self._camera_node is not None:
-            self.scene.remove_node(self._camera_node)
-        self._camera_node = self.scene.add(intrinsics, pose=gl_pose)
+        if self._camera_node is None:
+            intrinsics = pr.IntrinsicsCamera(fx, fy, cx, cy, znear=NEAR_M, zfar=FAR_M)
+            self._camera_node = self.scene.add(intrinsics, pose=gl_pose)
+        else:  # moved, not replaced: removing a node empties the scene's cache of node paths
+            intrinsics = self._camera_node.camera
+            intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy = fx, fy, cx, cy
+            self.scene.set_pose(self._camera_node, gl_pose)
         self.set_lighting(lighting or Lighting(), gl_pose)
         self._ensure_renderer(camera.width, camera.height)
         self._cull(camera, pose)
