@@ -409,3 +409,52 @@ def test_mutual_nn_ratio_gives_a_tied_column_to_its_first_row():
     b /= np.linalg.norm(b, axis=1, keepdims=True)
     a = np.stack([b[3], b[1], b[3], b[0]])
     assert mutual_nn_ratio(a, b, 0.9).tolist() == [[0, 3], [1, 1], [3, 0]]
+
+
+def test_oracle_ceiling_finds_the_image_that_localizes_a_missed_query(tiny_building, tiny_run,
+                                                                        tmp_path):
+    """scripts/oracle_ceiling.py on the tiny building: every query it calls reachable is a
+    miss of the run's candidates that its named database image localizes with one PnP (done
+    again here), and the ceiling counts them; a folder that is no dataset is refused."""
+    import json
+    import shutil
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from core.pose import is_correct
+    from core.store import ShardedH5
+    from localizer import stages
+    from localizer.matching import MATCHERS
+    from pipeline.datasets import load_dataset
+
+    script = Path(__file__).resolve().parents[1] / "scripts" / "oracle_ceiling.py"
+    run = tmp_path / "run"
+    shutil.copytree(tiny_run, run)
+    done = subprocess.run([sys.executable, str(script), str(tiny_building), "--run", str(run),
+                           "--jobs", "1", "--out", str(tmp_path / "c.json")],
+                          capture_output=True, text=True, check=False)
+    assert done.returncode == 0, done.stderr
+    result = json.loads((tmp_path / "c.json").read_text())
+    assert result["reachable"] and result["ceiling"] > result["oracle"]
+    assert result["ceiling"] == pytest.approx(
+        result["oracle"] + len(result["reachable"]) / result["queries"])
+    dataset, conf = load_dataset(tiny_building), localize.confs["default"]
+    with h5py.File(run / "candidates.h5", "r") as h5:
+        for query, found in result["reachable"].items():
+            truth = dataset.query_pose(query)
+            assert not any(is_correct(c.pose, truth, 1.0, 10.0)
+                           for c in read_candidates(h5, query) if c.pose is not None)
+            with ShardedH5(stages.query_features(run, "sift")) as queries, \
+                    ShardedH5(stages.database_features(run, "sift")) as database:
+                q, db = queries[query], database[found["image"]]
+                matches = MATCHERS["mnn-ratio"](q["descriptors"][()], db["descriptors"][()],
+                                                conf)
+                xyz = db["points3d"][()]
+                corr = matches[np.isfinite(xyz[matches[:, 1]]).all(axis=1)]
+                pose = estimate_pose(q["keypoints"][()][corr[:, 0]], xyz[corr[:, 1]],
+                                     dataset.query_camera(query), conf["max_error"]).pose
+            assert is_correct(pose, truth, 1.0, 10.0)
+    bad = subprocess.run([sys.executable, str(script), str(tmp_path / "nothing"), "--run",
+                          str(tmp_path / "r2")], capture_output=True, text=True, check=False)
+    assert bad.returncode == 1 and bad.stderr.startswith("oracle_ceiling: error: ")
