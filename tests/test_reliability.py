@@ -635,9 +635,10 @@ def test_pv_scores_are_bound_to_the_candidates_they_score(tiny_dataset, tiny_run
     assert shards() == 5
 
 
-def test_pv_in_two_processes_scores_as_one_does(tiny_dataset, tiny_run, tmp_path):
+def test_pv_in_two_processes_scores_as_one_does(tiny_dataset, tiny_run, tmp_path, capfd):
     """`jobs=2`: spawned workers that each open the dense model once give every query the
-    scores the serial stage gives, one journal shard per query."""
+    scores the serial stage gives, one journal shard per query, and end quietly (no stack
+    trace of a terminated worker, no complaint of PyOpenGL at the interpreter's shutdown)."""
     from verification import verify
 
     with h5py.File(tiny_run / "candidates.h5", "r") as h5:
@@ -649,6 +650,9 @@ def test_pv_in_two_processes_scores_as_one_does(tiny_dataset, tiny_run, tmp_path
                                               conf="fast", jobs=2), names)[0]
     assert parallel == serial and any(s > 0 for q in names for s in serial[q].values())
     assert len(list((tmp_path / "par" / verify.PV_JOURNAL).glob("shard-*.h5"))) == 4
+    err = capfd.readouterr().err
+    assert not any(noise in err for noise in ("SIGTERM", "stack trace", "Unable to import",
+                                              "dict_keys")), err[-2000:]
 
 
 def test_a_run_without_ground_truth_is_a_data_error_for_train(tiny_building, tiny_run,

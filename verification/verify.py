@@ -14,6 +14,7 @@ import hashlib
 import json
 import logging
 import multiprocessing
+import multiprocessing.util
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -178,7 +179,10 @@ _WORKER: dict = {}
 
 
 def _open_worker(dataset: MapDataset, conf: str, platform: str | None) -> None:
-    _WORKER["scorer"] = _Scorer(dataset, conf, platform)
+    scorer = _WORKER["scorer"] = _Scorer(dataset, conf, platform)
+    # the GL context is closed at the worker's exit, before the interpreter's shutdown (where
+    # PyOpenGL can no longer import what deleting it needs, and says so on stderr)
+    multiprocessing.util.Finalize(scorer, scorer.close, exitpriority=10)
 
 
 def _score_in_worker(item: tuple[str, list]) -> tuple[str, list, float]:
@@ -193,8 +197,18 @@ def _scored(dataset: MapDataset, candidates: dict, todo: list[str], conf: str,
     if jobs > 1 and len(todo) > 1:
         pool = multiprocessing.get_context("spawn").Pool(
             min(jobs, len(todo)), initializer=_open_worker, initargs=(dataset, conf, platform))
-        with pool:
+        finished = False
+        try:
             yield from pool.imap_unordered(_score_in_worker, [(q, candidates[q]) for q in todo])
+            finished = True
+        finally:
+            # workers that finished end by themselves: a terminated one's SIGTERM makes glog
+            # (in pycolmap, which they import) print a stack trace
+            if finished:
+                pool.close()
+            else:
+                pool.terminate()
+            pool.join()
         return
     scorer = _Scorer(dataset, conf, platform)
     try:
