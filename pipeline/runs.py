@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections import OrderedDict
 from pathlib import Path
 
 import h5py
@@ -41,16 +42,40 @@ def open_run(run: str | Path, dataset: str | Path | None = None) -> tuple[Datase
     return data, info
 
 
+# The candidates of the candidates.h5 files read last, by file identity. A benchmark's stages
+# (train, evaluate, taxonomy, the inspection site) read the same file one after the other,
+# and reading it costs ~2 ms a candidate (h5py's attributes): 4–5 s a pass on the default
+# building. A file written again (candidates.h5 is replaced whole: a new inode, size or
+# mtime) is read again.
+_READ: OrderedDict[tuple, dict[str, list[Candidate]]] = OrderedDict()
+_FILES_KEPT = 2
+
+
+def _identity(path: Path) -> tuple:
+    stat = path.stat()
+    return str(path.resolve()), stat.st_ino, stat.st_size, stat.st_mtime_ns
+
+
 def read_run_candidates(run: str | Path, queries: list[str]) -> dict[str, list[Candidate]]:
+    """The run's candidates of `queries` (read once per version of the file in a process:
+    the `Candidate` records are shared between calls, so treat them as read-only)."""
     path = Path(run) / CANDIDATES
     if not path.is_file():
         raise RunError(f"{path}: missing; run `trustloc localize` first")
-    with h5py.File(path, "r") as h5:
-        missing = [q for q in queries if q not in h5]
-        if missing:
-            raise RunError(f"{path}: query {missing[0]} (and {len(missing) - 1} more) not "
-                           "localized; rerun `trustloc localize` to finish the run")
-        return {q: read_candidates(h5, q) for q in queries}
+    key = _identity(path)
+    held = _READ.pop(key, {})
+    todo = [q for q in dict.fromkeys(queries) if q not in held]
+    if todo:
+        with h5py.File(path, "r") as h5:
+            missing = [q for q in todo if q not in h5]
+            if missing:
+                raise RunError(f"{path}: query {missing[0]} (and {len(missing) - 1} more) "
+                               "not localized; rerun `trustloc localize` to finish the run")
+            held.update({q: read_candidates(h5, q) for q in todo})
+    _READ[key] = held
+    while len(_READ) > _FILES_KEPT:
+        _READ.popitem(last=False)
+    return {q: list(held[q]) for q in queries}
 
 
 def pv_scores(run: str | Path, queries) -> dict[str, dict[int, float]] | None:

@@ -6,6 +6,12 @@ same run, queries and candidates), so a change is measured beside what it replac
 table, writes JSON.
 
     python scripts/bench_pv.py RUN [--queries 40] [--confs fast default] [--baseline REV]
+        [--jobs 2 --jobs-queries 200]
+
+With `--jobs N`, each conf is also run as `localize --pv --jobs N` runs it (`verify.main`, N
+spawned processes sharing the cores, each opening the dense model once) on the first
+`--jobs-queries` queries, beside one process through the same path, and the wall time per
+query of both is reported (rows `conf×N` and `conf×1`; the model's opening included).
 """
 
 from __future__ import annotations
@@ -72,6 +78,34 @@ print(json.dumps({"width": densepv.confs[conf]["width"],
 """
 
 
+# one conf through verify.main with sys.argv[4] processes: wall time per query
+JOBS_CHILD = """
+import json, sys, tempfile, time, logging
+logging.disable(logging.INFO)
+from pipeline.runs import open_run, read_run_candidates
+from verification import verify
+
+run, conf, limit, jobs = sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4])
+dataset, _ = open_run(run)
+names = [q for q in dataset.query_names() if dataset.query_pose(q) is not None][:limit]
+candidates = read_run_candidates(run, names)
+with tempfile.TemporaryDirectory() as out:
+    start = time.perf_counter()
+    verify.main(dataset, candidates, out, conf=conf, jobs=jobs)
+    wall = time.perf_counter() - start
+print(json.dumps({"jobs": jobs, "queries": len(names), "wall_s": wall,
+                  "ms_per_query": 1000 * wall / len(names)}))
+"""
+
+
+def measure_jobs(run: Path, conf: str, queries: int, jobs: int) -> dict:
+    result = subprocess.run([sys.executable, "-c", JOBS_CHILD, str(run.resolve()), conf,
+                             str(queries), str(jobs)], capture_output=True, text=True, cwd=ROOT)
+    if result.returncode != 0:
+        raise RuntimeError(result.stderr.strip().splitlines()[-1])
+    return json.loads([line for line in result.stdout.splitlines() if line.startswith("{")][-1])
+
+
 def measure(run: Path, conf: str, queries: int, code: Path = ROOT) -> dict:
     result = subprocess.run([sys.executable, "-c", CHILD, str(run.resolve()), conf,
                              str(queries), str(code)], capture_output=True, text=True, cwd=code)
@@ -102,8 +136,11 @@ def main() -> None:
     parser.add_argument("--baseline", default=None, metavar="REV",
                         help="also measure every conf with the code of this git revision")
     parser.add_argument("--out", type=Path, default=Path("bench_pv.json"))
+    parser.add_argument("--jobs", type=int, default=None,
+                        help="also time localize's PV path with this many processes")
+    parser.add_argument("--jobs-queries", type=int, default=200)
     args = parser.parse_args()
-    results = {}
+    results, through_jobs = {}, {}
     with tempfile.TemporaryDirectory() as tmp:
         baseline = export_revision(args.baseline, Path(tmp)) if args.baseline else None
         for conf in args.confs:
@@ -119,9 +156,16 @@ def main() -> None:
               f"{r['total_ms']:9.1f} {r['ms_per_query']:9.1f} "
               f"{100 * r['accuracy_1m_10deg']:11.1f}%")
     print(f"{'inliers':21s} {'':6s} {'':10s} {'':10s} {'':9s} {'':9s} {100 * inliers:11.1f}%")
+    for conf in args.confs if args.jobs else []:
+        for jobs in (1, args.jobs):
+            row = through_jobs[f"{conf}x{jobs}"] = measure_jobs(args.run, conf,
+                                                                args.jobs_queries, jobs)
+            print(f"{conf}×{jobs} (localize's path, {row['queries']} queries): "
+                  f"{row['ms_per_query']:.1f} ms a query of wall time, opening included")
     args.out.write_text(json.dumps({"run": str(args.run), "queries": count,
                                     "baseline": args.baseline, "pv": results,
-                                    "inliers_accuracy_1m_10deg": inliers}, indent=1))
+                                    "inliers_accuracy_1m_10deg": inliers,
+                                    "through_jobs": through_jobs}, indent=1))
     print(f"wrote {args.out}")
 
 

@@ -668,3 +668,31 @@ def test_a_run_without_ground_truth_is_a_data_error_for_train(tiny_building, tin
     _one_line_error(capsys, "no ground truth to train on")
     assert cli(["-q", "localize", str(tiny_building), "--out", str(run), "--gate", "0.5"]) == 2
     _one_line_error(capsys, "need --model")
+
+
+def test_run_candidates_are_read_once_per_version_of_the_file(tiny_run, tmp_path, monkeypatch):
+    """The stages of a benchmark share one read of candidates.h5; a file written again (here
+    with one query's candidates cut to the first three) is read again, not served stale."""
+    from pipeline import runs
+
+    def summary(cands):
+        return [(c.db_name, c.rank, c.num_inliers, c.inliers_query.tobytes()) for c in cands]
+
+    run = _copy(tiny_run, tmp_path / "R")
+    names = load_dataset(json.loads((run / "run.json").read_text())["dataset"]).query_names()
+    opened = []
+    real_file = h5py.File
+    monkeypatch.setattr(runs.h5py, "File", lambda *a, **k: opened.append(a) or real_file(*a, **k))
+    first = runs.read_run_candidates(run, names)
+    again = runs.read_run_candidates(run, names[:3])
+    assert len(opened) == 1 and all(summary(again[q]) == summary(first[q]) for q in names[:3])
+    path = run / "candidates.h5"
+    with real_file(path, "r") as old, real_file(tmp_path / "new.h5", "w") as new:
+        for q in old:
+            old.copy(old[q], new, q)
+        for key in sorted(new[names[0]], key=int)[3:]:
+            del new[names[0]][key]
+    os.replace(tmp_path / "new.h5", path)
+    changed = runs.read_run_candidates(run, names)
+    assert len(opened) == 2 and len(changed[names[0]]) == 3 < len(first[names[0]])
+    assert summary(changed[names[1]]) == summary(first[names[1]])
