@@ -23,6 +23,7 @@ from core.store import (
 )
 
 from . import stages
+from .features import as_float32
 from .matching import MATCHERS
 
 logger = logging.getLogger("localizer")
@@ -46,9 +47,9 @@ class _Matcher:
         if query not in self.pairs or "error" in self.queries[query].attrs:
             return None
         start = time.perf_counter()
-        desc = self.queries[query]["descriptors"][()]
+        desc = as_float32(self.queries[query]["descriptors"][()])  # once for every pair
         db_names = decode_names(self.pairs[query]["db_names"][()])
-        matches = [self.match(desc, self.database[db]["descriptors"][()].astype(np.float32),
+        matches = [self.match(desc, as_float32(self.database[db]["descriptors"][()]),
                               self.conf) for db in db_names]
         return db_names, matches, time.perf_counter() - start
 

@@ -32,6 +32,7 @@ from core.store import (
 
 from . import retrieval as retrieval_mod
 from . import stages
+from .features import as_float32
 from .matching import mutual_nn_ratio
 
 logger = logging.getLogger("localizer")
@@ -116,7 +117,7 @@ class _Retriever:
     def rerank(self, desc: np.ndarray, shortlist: np.ndarray) -> np.ndarray:
         """The shortlist's order by the number of matches among the strongest keypoints
         (both sides store them strongest first); ties keep VLAD's order."""
-        query = desc[:int(self.conf["rerank_keypoints"])]
+        query = as_float32(desc[:int(self.conf["rerank_keypoints"])])  # once, not per image
         counts = [len(mutual_nn_ratio(query, self._rerank_descriptors(self.db_names[int(i)]),
                                       self.conf["ratio"])) for i in shortlist]
         return np.argsort(-np.asarray(counts), kind="stable")
@@ -131,7 +132,7 @@ class _Retriever:
             self._rerank_bytes += cache[db_name].nbytes
             while len(cache) > 1 and self._rerank_bytes > RERANK_CACHE_BYTES:
                 self._rerank_bytes -= cache.pop(next(iter(cache))).nbytes
-        return cache[db_name].astype(np.float32)
+        return as_float32(cache[db_name])
 
     def __call__(self, query: str) -> tuple[list[str], np.ndarray, dict[str, float]] | None:
         """None for a query whose features failed."""

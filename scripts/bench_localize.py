@@ -4,12 +4,14 @@ keypoints, is the baseline). Each conf runs in its own process so peak memory is
 Prints a table and writes JSON.
 
     python scripts/bench_localize.py [--dataset DIR | --size small] [--queries 40]
-        [--baseline REV]
+        [--baseline REV] [--jobs 2]
     python scripts/bench_localize.py --scale 500 1000 2000 5000
 
 `--baseline REV` also runs each conf with the code of git revision REV (exported to a
 temporary folder, the same dataset and queries, one after the other in this run), so a change
-is measured beside what it replaced; the rows are named `conf@REV`.
+is measured beside what it replaced; the rows are named `conf@REV`. `--jobs N` also times
+the same queries localized in N processes (`localize --jobs N`, from a copy of the database
+stages) and prints the wall time a query of both (peak memory is the one process's).
 
 `--scale` measures the retrieval index alone against the database size: a features store of
 N images (1024 random unit RootSIFT-like descriptors each: the index's cost does not depend
@@ -38,12 +40,24 @@ from localizer.candidate import read_timings
 import h5py
 dataset, out, conf, n = load_dataset(sys.argv[1]), sys.argv[2], sys.argv[3], int(sys.argv[4])
 assert localize.__file__.startswith(sys.argv[5]), (localize.__file__, sys.argv[5])
+jobs = int(sys.argv[6])
+import shutil
 from pathlib import Path
 t = time.perf_counter()
 localize.main(dataset, out, conf=conf, queries=[])  # the database stages alone
 index_s = time.perf_counter() - t
+if jobs > 1:  # the same database stages, for the same queries in `jobs` processes
+    shutil.copytree(out, out + "-jobs")
 queries = dataset.query_names()[:n]
+t = time.perf_counter()
 localize.main(dataset, out, conf=conf, queries=queries)
+wall = {1: (time.perf_counter() - t) / len(queries)}
+peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # one process's
+if jobs > 1:
+    t = time.perf_counter()
+    localize.main(dataset, out + "-jobs", conf=conf, queries=queries, jobs=jobs)
+    wall[jobs] = (time.perf_counter() - t) / len(queries)
+    shutil.rmtree(out + "-jobs")
 with h5py.File(Path(out) / "candidates.h5") as h5:
     timings = [read_timings(h5, q) for q in queries]
 stages = {s: sum(t.get(s, 0.0) for t in timings) / len(timings)
@@ -51,8 +65,8 @@ stages = {s: sum(t.get(s, 0.0) for t in timings) / len(timings)
 print(json.dumps({"database_images": len(dataset.database_names()),
                   "index_images_per_s": len(dataset.database_names()) / index_s,
                   "queries": len(queries), "s_per_query": stages,
-                  "total_s_per_query": sum(stages.values()),
-                  "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
+                  "total_s_per_query": sum(stages.values()), "wall_s_per_query": wall,
+                  "peak_rss_mb": peak_mb}))
 """
 
 
@@ -115,12 +129,15 @@ def scale(sizes: list[int]) -> dict:
     return results
 
 
-def run_conf(dataset: Path, conf: str, queries: int, code: Path = ROOT) -> dict:
-    """One conf localized in a fresh process that imports trustloc from `code`."""
-    with tempfile.TemporaryDirectory() as out:
+def run_conf(dataset: Path, conf: str, queries: int, code: Path = ROOT, jobs: int = 1) -> dict:
+    """One conf localized in a fresh process that imports trustloc from `code` (and with
+    `jobs` > 1 the same queries again in that many processes, from a copy of the database
+    stages)."""
+    with tempfile.TemporaryDirectory() as tmp:
+        out = str(Path(tmp) / "run")
         result = subprocess.run([sys.executable, "-c", CHILD, str(dataset), out, conf,
-                                 str(queries), str(code)], capture_output=True, text=True,
-                                cwd=code)
+                                 str(queries), str(code), str(jobs)], capture_output=True,
+                                text=True, cwd=code)
     if result.returncode != 0:
         raise RuntimeError(result.stderr.strip().splitlines()[-1])
     return json.loads(result.stdout.strip().splitlines()[-1])
@@ -144,6 +161,8 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=Path("bench_localize.json"))
     parser.add_argument("--scale", type=int, nargs="*", default=None,
                         help="database sizes for the index memory benchmark")
+    parser.add_argument("--jobs", type=int, default=1,
+                        help="also localize the queries in this many processes (wall time)")
     args = parser.parse_args()
     if args.scale:
         args.out.write_text(json.dumps({"scale": scale(args.scale)}, indent=1))
@@ -166,8 +185,8 @@ def main() -> None:
                     code.mkdir()
                     export_revision(args.baseline, code)
                 results[f"{conf}@{args.baseline}"] = run_conf(dataset, conf, args.queries,
-                                                              code.resolve())
-            results[conf] = run_conf(dataset, conf, args.queries)
+                                                              code.resolve(), args.jobs)
+            results[conf] = run_conf(dataset, conf, args.queries, jobs=args.jobs)
     stages = ["features", "retrieval", "rerank", "matching", "pnp", "projection"]
     print(f"{'conf':16s} {'index img/s':>11s} " + " ".join(f"{s + ' ms':>12s}" for s in stages)
           + f" {'total ms':>9s} {'peak MB':>8s}")
@@ -175,6 +194,10 @@ def main() -> None:
         cells = " ".join(f"{1000 * r['s_per_query'].get(s, 0.0):12.1f}" for s in stages)
         print(f"{conf:16s} {r['index_images_per_s']:11.1f} {cells} "
               f"{1000 * r['total_s_per_query']:9.1f} {r['peak_rss_mb']:8.0f}")
+    for conf, r in results.items():
+        walls = ", ".join(f"{1000 * s:.0f} ms with {j} process{'es' if int(j) > 1 else ''}"
+                          for j, s in r.get("wall_s_per_query", {}).items())
+        print(f"{conf}: wall time a query, {walls}")
     args.out.write_text(json.dumps({"dataset": str(args.dataset or args.size),
                                     "baseline": args.baseline, "results": results}, indent=1))
     print(f"wrote {args.out}")

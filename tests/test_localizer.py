@@ -458,3 +458,21 @@ def test_oracle_ceiling_finds_the_image_that_localizes_a_missed_query(tiny_build
     bad = subprocess.run([sys.executable, str(script), str(tmp_path / "nothing"), "--run",
                           str(tmp_path / "r2")], capture_output=True, text=True, check=False)
     assert bad.returncode == 1 and bad.stderr.startswith("oracle_ceiling: error: ")
+
+
+def test_float16_descriptors_become_the_float32_numpy_gives():
+    """`as_float32` (OpenCV's conversion) gives numpy's bits for every float16 value, NaN as
+    NaN, in any 2-D shape; other dtypes and shapes go through numpy."""
+    from localizer.features import as_float32
+
+    every = np.arange(1 << 16, dtype=np.uint16).view(np.float16)
+    for shape in ((256, 256), (1 << 14, 4), (1, 1 << 16)):
+        values = every.reshape(shape)
+        ours, numpy = as_float32(values), values.astype(np.float32)
+        assert ours.dtype == np.float32 and ours.shape == shape
+        nan = np.isnan(numpy)
+        assert np.array_equal(ours.view(np.uint32)[~nan], numpy.view(np.uint32)[~nan])
+        assert np.isnan(ours[nan]).all()
+    assert as_float32(every[:7]).dtype == np.float32  # 1-D: numpy's
+    assert as_float32(np.zeros((0, 128), np.float16)).shape == (0, 128)
+    np.testing.assert_array_equal(as_float32(np.eye(3)), np.eye(3, dtype=np.float32))
