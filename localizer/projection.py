@@ -28,6 +28,8 @@ from scipy.spatial import cKDTree
 from core.camera import Camera
 from core.pose import Pose
 
+from .features import as_float32
+
 CONF = {"radius_m": 1.0, "angle_deg": 45.0, "max_images": 8, "pixels": 4.0,
         "max_distance": 0.5, "min_depth": 0.1}
 REFERENCE_WIDTH = 640  # `pixels` is at this image width
@@ -75,7 +77,7 @@ def projected_support(pose: Pose, query: QueryFeatures, points: np.ndarray,
     if not inside.any() or not len(query.descriptors):
         return int(inside.sum()), 0
     pixels = pixels[inside]
-    wanted = np.asarray(descriptors)[front][inside].astype(np.float32)
+    wanted = as_float32(np.asarray(descriptors)[front][inside])
     radius = conf["pixels"] * camera.width / REFERENCE_WIDTH
     k = min(NEIGHBOURS_CHECKED, len(query.descriptors))
     dist, index = query.tree.query(pixels, k=k, distance_upper_bound=radius)
