@@ -58,15 +58,25 @@ if jobs > 1:
     localize.main(dataset, out + "-jobs", conf=conf, queries=queries, jobs=jobs)
     wall[jobs] = (time.perf_counter() - t) / len(queries)
     shutil.rmtree(out + "-jobs")
+import hashlib
+from localizer.candidate import read_candidates
+def digest(cands):  # what a change must leave as it was: each candidate's image, counts, pose
+    h = hashlib.sha1()
+    for c in cands:
+        h.update(repr((c.db_name, c.rank, c.num_matches, c.num_correspondences, c.num_inliers,
+                       None if c.pose is None else (c.pose.qvec.tobytes(), c.pose.t.tobytes()),
+                       c.projection)).encode())
+    return h.hexdigest()
 with h5py.File(Path(out) / "candidates.h5") as h5:
     timings = [read_timings(h5, q) for q in queries]
+    digests = [digest(read_candidates(h5, q)) for q in queries]
 stages = {s: sum(t.get(s, 0.0) for t in timings) / len(timings)
           for s in sorted({s for t in timings for s in t})}
 print(json.dumps({"database_images": len(dataset.database_names()),
                   "index_images_per_s": len(dataset.database_names()) / index_s,
                   "queries": len(queries), "s_per_query": stages,
                   "total_s_per_query": sum(stages.values()), "wall_s_per_query": wall,
-                  "peak_rss_mb": peak_mb}))
+                  "peak_rss_mb": peak_mb, "candidates": digests}))
 """
 
 
@@ -194,6 +204,11 @@ def main() -> None:
         cells = " ".join(f"{1000 * r['s_per_query'].get(s, 0.0):12.1f}" for s in stages)
         print(f"{conf:16s} {r['index_images_per_s']:11.1f} {cells} "
               f"{1000 * r['total_s_per_query']:9.1f} {r['peak_rss_mb']:8.0f}")
+    for conf in args.confs if args.baseline else []:
+        new, old = results[conf]["candidates"], results[f"{conf}@{args.baseline}"]["candidates"]
+        same = sum(a == b for a, b in zip(new, old, strict=True))
+        print(f"{conf} against {conf}@{args.baseline}: candidates identical for {same} of "
+              f"{len(new)} queries")
     for conf, r in results.items():
         walls = ", ".join(f"{1000 * s:.0f} ms with {j} process{'es' if int(j) > 1 else ''}"
                           for j, s in r.get("wall_s_per_query", {}).items())

@@ -57,7 +57,7 @@ names = [q for q in dataset.query_names() if dataset.query_pose(q) is not None][
 candidates = read_run_candidates(run, names)
 timed = TimedRenderer(Renderer(load_mesh(dataset.dense_model)))
 pv = densepv.DensePV(**densepv.confs[conf])
-count, total, correct = 0, 0.0, 0
+count, total, correct, scores = 0, 0.0, 0, []
 for q in names:
     image, camera, truth = dataset.query_image(q), dataset.query_camera(q), dataset.query_pose(q)
     start = time.perf_counter()
@@ -66,13 +66,14 @@ for q in names:
               for c in candidates[q] if c.pose is not None]
     total += time.perf_counter() - start
     count += len(scored)
+    scores += [s[0] for s in scored]
     best = max(scored, key=lambda s: s[:2])[2] if scored else None
     correct += best is not None and is_correct(best.pose, truth, 1.0, 10.0)
 timed.renderer.close()
 print(json.dumps({"width": densepv.confs[conf]["width"],
                   "render_ms": 1000 * timed.seconds / max(count, 1),
                   "descriptor_ms": 1000 * (total - timed.seconds) / max(count, 1),
-                  "total_ms": 1000 * total / max(count, 1),
+                  "total_ms": 1000 * total / max(count, 1), "scores": scores,
                   "ms_per_query": 1000 * total / max(len(names), 1),
                   "accuracy_1m_10deg": correct / len(names)}))
 """
@@ -96,6 +97,16 @@ with tempfile.TemporaryDirectory() as out:
 print(json.dumps({"jobs": jobs, "queries": len(names), "wall_s": wall,
                   "ms_per_query": 1000 * wall / len(names)}))
 """
+
+
+def same_scores(new: list[float], old: list[float]) -> str:
+    """Whether a change left the PV scores as they were, in words."""
+    if len(new) != len(old):
+        return f"{len(new)} scores against {len(old)}: not the same candidates"
+    differ = [abs(a - b) for a, b in zip(new, old, strict=True) if a != b]
+    if not differ:
+        return f"all {len(new)} scores identical"
+    return f"{len(differ)} of {len(new)} scores differ, by at most {max(differ):.3g}"
 
 
 def measure_jobs(run: Path, conf: str, queries: int, jobs: int) -> dict:
@@ -156,6 +167,9 @@ def main() -> None:
               f"{r['total_ms']:9.1f} {r['ms_per_query']:9.1f} "
               f"{100 * r['accuracy_1m_10deg']:11.1f}%")
     print(f"{'inliers':21s} {'':6s} {'':10s} {'':10s} {'':9s} {'':9s} {100 * inliers:11.1f}%")
+    for conf in args.confs if args.baseline else []:
+        print(f"{conf} against {conf}@{args.baseline}: "
+              + same_scores(results[conf]["scores"], results[f"{conf}@{args.baseline}"]["scores"]))
     for conf in args.confs if args.jobs else []:
         for jobs in (1, args.jobs):
             row = through_jobs[f"{conf}x{jobs}"] = measure_jobs(args.run, conf,
