@@ -27,7 +27,6 @@ from localizer.candidate import (
     Candidate,
     pick_by_inliers,
     pick_by_score,
-    read_candidates,
     read_error,
     read_timings,
 )
@@ -36,7 +35,7 @@ from verification import verify
 from .datasets import DatasetError, open_dataset
 from .metrics import accuracy, localization_metrics, median_error
 from .run_folder import RESULTS, RUN_INFO
-from .runs import candidate_table
+from .runs import candidate_table, read_run_candidates
 
 logger = logging.getLogger("pipeline")
 
@@ -142,8 +141,8 @@ def main(dataset: str | Path, out: str | Path, top_k: int = 10, conf: str = "def
                 "exclude_database": sorted(exclude_database or [])}
     write_json(out / RUN_INFO, run_info)
     names = data.query_names()
+    candidates = read_run_candidates(out, names)  # read once for the stages after it too
     with h5py.File(path, "r") as h5:
-        candidates = {q: read_candidates(h5, q) for q in names}
         timings = {q: read_timings(h5, q) for q in names}
         failed = {q: error for q in names if (error := read_error(h5, q))}
     by_inliers = {q: c.pose for q in names if (c := pick_by_inliers(candidates[q]))}
