@@ -42,18 +42,18 @@ def open_run(run: str | Path, dataset: str | Path | None = None) -> tuple[Datase
     return data, info
 
 
-# The candidates of the candidates.h5 files read last, by file identity. A benchmark's stages
-# (train, evaluate, taxonomy, the inspection site) read the same file one after the other,
-# and reading it costs ~2 ms a candidate (h5py's attributes): 4–5 s a pass on the default
-# building. A file written again (candidates.h5 is replaced whole: a new inode, size or
-# mtime) is read again.
-_READ: OrderedDict[tuple, dict[str, list[Candidate]]] = OrderedDict()
+# The candidates of the candidates.h5 files read last (path → the file's identity when read,
+# and the candidates read from it). A benchmark's stages (train, evaluate, taxonomy, the
+# inspection site) read the same file one after the other, and reading it costs ~2 ms a
+# candidate (h5py's attributes): 4–5 s a pass on the default building. A file written again
+# (candidates.h5 is replaced whole: a new inode, size or mtime) is read again.
+_READ: OrderedDict[str, tuple[tuple, dict[str, list[Candidate]]]] = OrderedDict()
 _FILES_KEPT = 2
 
 
 def _identity(path: Path) -> tuple:
     stat = path.stat()
-    return str(path.resolve()), stat.st_ino, stat.st_size, stat.st_mtime_ns
+    return stat.st_ino, stat.st_size, stat.st_mtime_ns
 
 
 def read_run_candidates(run: str | Path, queries: list[str]) -> dict[str, list[Candidate]]:
@@ -62,8 +62,10 @@ def read_run_candidates(run: str | Path, queries: list[str]) -> dict[str, list[C
     path = Path(run) / CANDIDATES
     if not path.is_file():
         raise RunError(f"{path}: missing; run `trustloc localize` first")
-    key = _identity(path)
-    held = _READ.pop(key, {})
+    key, identity = str(path.resolve()), _identity(path)
+    seen, held = _READ.pop(key, (None, {}))
+    if seen != identity:
+        held = {}
     todo = [q for q in dict.fromkeys(queries) if q not in held]
     if todo:
         with h5py.File(path, "r") as h5:
@@ -72,7 +74,7 @@ def read_run_candidates(run: str | Path, queries: list[str]) -> dict[str, list[C
                 raise RunError(f"{path}: query {missing[0]} (and {len(missing) - 1} more) "
                                "not localized; rerun `trustloc localize` to finish the run")
             held.update({q: read_candidates(h5, q) for q in todo})
-    _READ[key] = held
+    _READ[key] = identity, held
     while len(_READ) > _FILES_KEPT:
         _READ.popitem(last=False)
     return {q: list(held[q]) for q in queries}

@@ -109,20 +109,21 @@ def same_scores(new: list[float], old: list[float]) -> str:
     return f"{len(differ)} of {len(new)} scores differ, by at most {max(differ):.3g}"
 
 
-def measure_jobs(run: Path, conf: str, queries: int, jobs: int) -> dict:
-    result = subprocess.run([sys.executable, "-c", JOBS_CHILD, str(run.resolve()), conf,
-                             str(queries), str(jobs)], capture_output=True, text=True, cwd=ROOT)
+def _child(script: str, args: list, cwd: Path) -> dict:
+    """The JSON line a child script prints, run in a fresh process in `cwd`."""
+    result = subprocess.run([sys.executable, "-c", script, *map(str, args)],
+                            capture_output=True, text=True, cwd=cwd)
     if result.returncode != 0:
         raise RuntimeError(result.stderr.strip().splitlines()[-1])
     return json.loads([line for line in result.stdout.splitlines() if line.startswith("{")][-1])
+
+
+def measure_jobs(run: Path, conf: str, queries: int, jobs: int) -> dict:
+    return _child(JOBS_CHILD, [run.resolve(), conf, queries, jobs], ROOT)
 
 
 def measure(run: Path, conf: str, queries: int, code: Path = ROOT) -> dict:
-    result = subprocess.run([sys.executable, "-c", CHILD, str(run.resolve()), conf,
-                             str(queries), str(code)], capture_output=True, text=True, cwd=code)
-    if result.returncode != 0:
-        raise RuntimeError(result.stderr.strip().splitlines()[-1])
-    return json.loads([line for line in result.stdout.splitlines() if line.startswith("{")][-1])
+    return _child(CHILD, [run.resolve(), conf, queries, code], code)
 
 
 def inlier_accuracy(run: Path, queries: int) -> tuple[float, int]:

@@ -55,9 +55,9 @@ def first_right_image(query: str) -> tuple[str, dict | None]:
     truth, camera = dataset.query_pose(query), dataset.query_camera(query)
     features = stores.queries[query]
     kp, desc = features["keypoints"][()], features["descriptors"][()]
-    names = dataset.database_names()
-    centres = np.array([dataset.database_pose(n).center for n in names])
-    order = np.argsort(np.linalg.norm(centres - truth.center, axis=1), kind="stable")
+    names = stores.around.names  # the database cameras, as the pose stage holds them
+    order = np.argsort(np.linalg.norm(stores.around.centers - truth.center, axis=1),
+                       kind="stable")
     for scanned, index in enumerate(order, 1):
         db = stores.database[names[index]]
         xyz = stores.points3d(names[index])
