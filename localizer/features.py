@@ -51,12 +51,8 @@ def dense_sift(gray: np.ndarray, grid: np.ndarray, bin_size: int = 8,
     orientation = np.arctan2(gy, gx).ravel() * np.float32(8 / (2 * np.pi))  # in [-4, 4]
     orientation[orientation < 0] += 8
     floor = np.floor(orientation)
-    low = floor.astype(np.intp) % 8
     upper = magnitude * (orientation - floor)  # the share of the next orientation bin
-    pixel = np.arange(len(low))
-    channels = np.zeros((8, len(low)), np.float32)
-    channels[low, pixel] = magnitude - upper
-    channels[(low + 1) % 8, pixel] = upper
+    channels = _orientation_channels(magnitude - upper, upper, floor)
     kernel = (1.0 - np.abs(np.arange(-bin_size + 1, bin_size)) / bin_size).astype(np.float32)
     smooth = cv2.merge([cv2.sepFilter2D(plane.reshape(gray.shape), -1, kernel, kernel,
                                         borderType=cv2.BORDER_REPLICATE) for plane in channels])
@@ -67,6 +63,24 @@ def dense_sift(gray: np.ndarray, grid: np.ndarray, bin_size: int = 8,
     desc = np.take(smooth.reshape(-1, 8), pixels, axis=0).reshape(len(grid), 128)
     desc, energy = _normalised_sift(desc)
     return (desc, energy) if with_energy else desc
+
+
+def _orientation_channels(lower: np.ndarray, upper: np.ndarray, floor: np.ndarray
+                          ) -> np.ndarray:
+    """8×N planes: each pixel's `lower` share in orientation bin `floor` (mod 8), its
+    `upper` share in the next. Written through flat indices (a 2-D fancy-index scatter with
+    int64 modulo took three times as long), the same values."""
+    n = len(floor)
+    low = floor.astype(np.int32)
+    low[low == 8] = 0  # an orientation of exactly 8 is bin 0
+    flat = np.zeros(8 * n, np.float32)
+    index = low.astype(np.intp) * n
+    index += np.arange(n)
+    flat[index] = lower
+    index += n  # the next bin's plane, bin 7's next being bin 0
+    index[low == 7] -= 8 * n
+    flat[index] = upper
+    return flat.reshape(8, n)
 
 
 def _normalised_sift(desc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -3,7 +3,9 @@ per query, and the accuracy at (1 m, 10°) of ranking a run's candidates by PV, 
 verification resolution (PV confs), beside the inlier count. Each conf is measured in a fresh
 process; with `--baseline REV` also with the code of git revision REV (rows `conf@REV`, the
 same run, queries and candidates), so a change is measured beside what it replaced. Prints a
-table, writes JSON.
+table, writes JSON. Code with `DensePV.score_all` is timed through it (renders in one
+thread, comparisons in a second, as `verify` scores a query), so its descriptor time is
+not separate ("overlapped"); older code one candidate after the other.
 
     python scripts/bench_pv.py RUN [--queries 40] [--confs fast default] [--baseline REV]
         [--jobs 2 --jobs-queries 200]
@@ -57,14 +59,19 @@ names = [q for q in dataset.query_names() if dataset.query_pose(q) is not None][
 candidates = read_run_candidates(run, names)
 timed = TimedRenderer(Renderer(load_mesh(dataset.dense_model)))
 pv = densepv.DensePV(**densepv.confs[conf])
+overlap = hasattr(pv, "score_all")
 count, total, correct, scores = 0, 0.0, 0, []
 for q in names:
     image, camera, truth = dataset.query_image(q), dataset.query_camera(q), dataset.query_pose(q)
+    posed = [c for c in candidates[q] if c.pose is not None]
     start = time.perf_counter()
-    described = pv.query_descriptors(image, camera)
-    scored = [(pv.score(image, camera, c.pose, timed, described).score, -c.rank, c)
-              for c in candidates[q] if c.pose is not None]
+    if overlap:  # renders and comparisons overlapped in two threads, as verify does
+        results = pv.score_all(image, camera, [(c.pose, timed) for c in posed])
+    else:  # code from before score_all: one candidate after the other
+        described = pv.query_descriptors(image, camera)
+        results = [pv.score(image, camera, c.pose, timed, described) for c in posed]
     total += time.perf_counter() - start
+    scored = [(r.score, -c.rank, c) for r, c in zip(results, posed)]
     count += len(scored)
     scores += [s[0] for s in scored]
     best = max(scored, key=lambda s: s[:2])[2] if scored else None
@@ -72,7 +79,8 @@ for q in names:
 timed.renderer.close()
 print(json.dumps({"width": densepv.confs[conf]["width"],
                   "render_ms": 1000 * timed.seconds / max(count, 1),
-                  "descriptor_ms": 1000 * (total - timed.seconds) / max(count, 1),
+                  "descriptor_ms": None if overlap else
+                  1000 * (total - timed.seconds) / max(count, 1), "overlap": overlap,
                   "total_ms": 1000 * total / max(count, 1), "scores": scores,
                   "ms_per_query": 1000 * total / max(len(names), 1),
                   "accuracy_1m_10deg": correct / len(names)}))
@@ -164,7 +172,8 @@ def main() -> None:
     print(f"{'PV conf':21s} {'width':>6s} {'render ms':>10s} {'descr. ms':>10s} "
           f"{'total ms':>9s} {'ms/query':>9s} {'acc @1m,10°':>12s}")
     for conf, r in results.items():
-        print(f"{conf:21s} {r['width']:6d} {r['render_ms']:10.1f} {r['descriptor_ms']:10.1f} "
+        described = ("overlapped" if r.get("overlap") else f"{r['descriptor_ms']:.1f}")
+        print(f"{conf:21s} {r['width']:6d} {r['render_ms']:10.1f} {described:>10s} "
               f"{r['total_ms']:9.1f} {r['ms_per_query']:9.1f} "
               f"{100 * r['accuracy_1m_10deg']:11.1f}%")
     print(f"{'inliers':21s} {'':6s} {'':10s} {'':10s} {'':9s} {'':9s} {100 * inliers:11.1f}%")

@@ -13,6 +13,7 @@ from scipy.spatial.transform import Rotation
 
 from core.camera import Camera
 from core.pose import Pose
+from localizer.features import _orientation_channels
 from pipeline.cli import main as cli
 from verification.densepv import DensePV, dense_sift
 from verification.model import DenseModelError, load_mesh
@@ -53,6 +54,25 @@ def test_query_descriptors_computed_once_give_the_same_scores(tiny_dataset, mesh
         reused = pv.score(image, camera, pose, mesh_renderer, described)
         assert alone.score == reused.score > 0
         np.testing.assert_array_equal(alone.error_map, reused.error_map)
+
+
+def test_overlapped_scoring_of_a_query_gives_the_results_one_by_one(tiny_dataset,
+                                                                     mesh_renderer):
+    pv = DensePV(width=160)
+    name = tiny_dataset.query_names()[1]
+    image, camera, truth = (tiny_dataset.query_image(name), tiny_dataset.query_camera(name),
+                            tiny_dataset.query_pose(name))
+    away = Pose(truth.R, truth.t + [0.0, 0.0, 500.0])  # nothing of the building in view
+    poses = [truth, None, Pose(truth.R, truth.t + 0.3), away, truth]
+    alone = [pv.score(image, camera, p, mesh_renderer if p else None) for p in poses]
+    items = [(p, mesh_renderer if p else None) for p in poses]
+    for overlap in (True, False):
+        together = pv.score_all(image, camera, items, overlap=overlap)
+        assert [r.score for r in together] == [r.score for r in alone]
+        assert [r.reason for r in together] == [r.reason for r in alone]
+        for a, b in zip(alone, together, strict=True):
+            np.testing.assert_array_equal(a.error_map, b.error_map)
+    assert alone[0].score > alone[2].score > 0 and alone[1].score == alone[3].score == 0
 
 
 def test_frustum_culling_draws_fewer_meshes_and_the_same_pixels(tiny_dataset, mesh_renderer):
@@ -200,6 +220,18 @@ def test_dense_sift_matches_a_pixel_by_pixel_reference(seed):
     reference /= np.linalg.norm(reference, axis=1, keepdims=True)
     reference = root_sift(np.minimum(reference, 0.2))
     np.testing.assert_allclose(dense_sift(gray, grid, bin_size), reference, atol=1e-6)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_orientation_channels_match_a_pixel_by_pixel_reference(seed):
+    rng = np.random.default_rng(seed)
+    floor = rng.integers(0, 9, 300).astype(np.float32)  # 8: an orientation of exactly 8
+    lower, upper = rng.random(300).astype(np.float32), rng.random(300).astype(np.float32)
+    reference = np.zeros((8, 300), np.float32)
+    for pixel, (f, lo, up) in enumerate(zip(floor.astype(int), lower, upper, strict=True)):
+        reference[f % 8, pixel] = lo
+        reference[(f + 1) % 8, pixel] = up
+    np.testing.assert_array_equal(_orientation_channels(lower, upper, floor), reference)
 
 
 def test_missing_dense_model_is_named_with_how_to_build_it(tmp_path, tiny_building, capsys):

@@ -131,12 +131,12 @@ def _score_query(pv: DensePV, model, dataset: MapDataset, query: str, cands: lis
     when there are none, as for a query the PV cascade skips)."""
     if not cands:
         return []
-    image, camera = dataset.query_image(query), dataset.query_camera(query)
-    described = pv.query_descriptors(image, camera)
+    order = model.render_order(cands)
+    scored = pv.score_all(dataset.query_image(query), dataset.query_camera(query),
+                          [(cands[i].pose, _renderer(model, cands[i])) for i in order])
     results = [None] * len(cands)
-    for i in model.render_order(cands):
-        results[i] = pv.score(image, camera, cands[i].pose, _renderer(model, cands[i]),
-                              described)
+    for i, result in zip(order, scored, strict=True):
+        results[i] = result
     return results
 
 
