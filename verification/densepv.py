@@ -125,9 +125,10 @@ class DensePV:
         valid = depth > 0
         if valid.mean() < self.min_valid:
             return PVResult(0.0, float(valid.mean()), None, "the model is not in view", color)
-        r_gray = cv2.cvtColor(color, cv2.COLOR_RGB2GRAY).astype(np.float32)
-        r_gray = cv2.inpaint(r_gray.astype(np.uint8), (~valid).astype(np.uint8), 3,
-                             cv2.INPAINT_TELEA).astype(np.float32)
+        r_gray = cv2.cvtColor(color, cv2.COLOR_RGB2GRAY)
+        if not valid.all():  # inpainting nothing returns the image (and costs 0.7 ms)
+            r_gray = cv2.inpaint(r_gray, (~valid).astype(np.uint8), 3, cv2.INPAINT_TELEA)
+        r_gray = r_gray.astype(np.float32)
         grid = self._grid(small.width, small.height)
         grid_valid = valid[grid[:, 1], grid[:, 0]]
         if grid_valid.mean() < self.min_valid:
