@@ -95,12 +95,15 @@ def test_frustum_culling_draws_fewer_meshes_and_the_same_pixels(tiny_dataset, me
 
 def _forget_kept_state(renderer: Renderer) -> None:
     """Drop what the renderer keeps between frames (uniform values, programs per primitive,
-    the mesh order, the camera node), so the next frame sets and builds everything anew."""
+    the mesh order, the context's state, the nodes' poses, the camera node), so the next frame
+    sets and builds everything anew."""
     gl = renderer._renderer._renderer
     for program in gl._program_cache._program_cache.values():
         program.__dict__.pop("_trustloc_values", None)
     gl.__dict__.pop("_trustloc_programs", None)
+    gl.__dict__.pop("_trustloc_context", None)
     renderer.scene.__dict__.pop("_trustloc_sorted", None)
+    renderer.scene.__dict__.pop("_trustloc_poses", None)
     renderer.scene.remove_node(renderer._camera_node)
     renderer._camera_node = None
 
@@ -131,6 +134,30 @@ def test_state_kept_between_frames_gives_the_pixels_of_setting_it_anew(tiny_data
             np.testing.assert_array_equal(depth, reference_depth)
             if color is not None:
                 np.testing.assert_array_equal(color, reference_color)
+
+
+def test_meshes_added_and_removed_between_frames_are_drawn_as_in_a_new_renderer(tiny_dataset):
+    """What the renderer keeps between frames follows the scene's meshes: a box added in
+    view appears (as in a renderer built with it), and is gone again once removed."""
+    import trimesh
+
+    name = tiny_dataset.query_names()[0]
+    pose, camera = tiny_dataset.query_pose(name), tiny_dataset.query_camera(name).scaled(0.25)
+    box = trimesh.creation.box((0.3, 0.3, 0.3))
+    box.apply_translation(pose.center + 1.5 * pose.R[2])  # 1.5 m in front of the camera
+    mesh = load_mesh(tiny_dataset.dense_model)
+    with Renderer(mesh) as kept, Renderer(mesh + [box.copy()]) as with_box:
+        before = kept.render(camera, pose, flat=True)
+        kept.add_meshes([box.copy()])
+        added = kept.render(camera, pose, flat=True)
+        kept.clear_extra()
+        removed = kept.render(camera, pose, flat=True)
+        reference = with_box.render(camera, pose, flat=True)
+    np.testing.assert_array_equal(added[1], reference[1])
+    np.testing.assert_array_equal(added[0], reference[0])
+    assert (added[1] != before[1]).any()
+    np.testing.assert_array_equal(removed[0], before[0])
+    np.testing.assert_array_equal(removed[1], before[1])
 
 
 @settings(max_examples=200, deadline=None)

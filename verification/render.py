@@ -110,6 +110,8 @@ def _patch_pyrender(pyrender) -> None:
     _keep_uniform_locations(module)
     _skip_unchanged_uniforms(module)
     _keep_primitive_programs(pyrender.renderer.Renderer)
+    _keep_context_when_unchanged(pyrender.renderer.Renderer)
+    _keep_node_poses(pyrender.Scene)
     module._trustloc_patched = True
 
 
@@ -154,6 +156,50 @@ def _keep_primitive_programs(renderer_class) -> None:
     renderer_class._get_primitive_program = kept_program
 
 
+def _keep_context_when_unchanged(renderer_class) -> None:
+    """`Renderer._update_context` skipped while the scene holds the same meshes and lights
+    as at its last call with the same flags: it brings the GL context up to date with them
+    (buffers, textures, shadow maps), and gathered every primitive's textures to learn that
+    nothing had changed — about a sixth of a PV frame. (A mesh's material is fixed once it is
+    in a `Renderer`'s scene, as the kept draw order assumes.)"""
+    update_context = renderer_class._update_context
+
+    def update_if_changed(self, scene, flags):
+        key = (frozenset(scene.mesh_nodes), frozenset(scene.light_nodes), int(flags))
+        held = self.__dict__.get("_trustloc_context")
+        if held is not None and held[0] is scene and held[1] == key:
+            return
+        update_context(self, scene, flags)
+        self._trustloc_context = (scene, key)
+
+    renderer_class._update_context = update_if_changed
+
+
+def _keep_node_poses(scene_class) -> None:
+    """`Scene.get_pose` of a node at the top of the scene answered from the pose computed
+    for the same matrix object: pyrender asks for the camera's pose and the mesh's once per
+    primitive, a graph walk and a matrix product each. `set_pose` and the `matrix` setter
+    give a node a new matrix object, and adding or removing a node empties the scene's path
+    cache, so either makes the pose be computed again. The pose is handed out read-only
+    (pyrender only reads it), which lets the uniform cache know it unchanged by identity."""
+    get_pose = scene_class.get_pose
+
+    def kept_pose(self, node):
+        path = self._path_cache.get(node)
+        held = self.__dict__.setdefault("_trustloc_poses", {}).get(node)
+        if held is not None and held[0] is path and held[1] is node._matrix and \
+                node in self.nodes:
+            return held[2]
+        pose = get_pose(self, node)
+        path = self._path_cache[node]
+        if len(path) == 2 and node._matrix is not None:  # the node, then the world
+            pose.flags.writeable = False
+            self._trustloc_poses[node] = (path, node._matrix, pose)
+        return pose
+
+    scene_class.get_pose = kept_pose
+
+
 def _skip_unchanged_uniforms(module) -> None:
     """`ShaderProgram.set_uniform` skips a value the program already holds.
 
@@ -168,14 +214,18 @@ def _skip_unchanged_uniforms(module) -> None:
 
     def set_if_changed(self, name, value, unsigned=False):
         held = self.__dict__.setdefault("_trustloc_values", {})
+        key = (name, unsigned)
+        last = held.get(key, (None, None))
         if isinstance(value, np.ndarray):
+            if last[0] is value and not value.flags.writeable:
+                return  # the very read-only array set last time (a kept pose)
             snapshot = (value.dtype.str, value.shape, value.tobytes())
+            kept = None if value.flags.writeable else value
         else:
-            snapshot = (type(value), value)
-        if held.get((name, unsigned)) == snapshot:
-            return
-        set_uniform(self, name, value, unsigned)
-        held[(name, unsigned)] = snapshot
+            snapshot, kept = (type(value), value), None
+        if last[1] != snapshot:
+            set_uniform(self, name, value, unsigned)
+        held[key] = (kept, snapshot)
 
     module.ShaderProgram.set_uniform = set_if_changed
 
