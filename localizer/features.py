@@ -33,7 +33,7 @@ def root_sift(descriptors: np.ndarray) -> np.ndarray:
 
 
 def dense_sift(gray: np.ndarray, grid: np.ndarray, bin_size: int = 8,
-               with_energy: bool = False):
+               with_energy: bool = False, fast: bool = False):
     """SIFT descriptors (4×4 spatial bins of `bin_size` px, 8 orientations) at integer grid
     points, computed densely as vl_dsift does: orientation channels with linear binning,
     a separable triangular spatial filter, then sampling. Returns RootSIFT, N×128 (and with
@@ -43,13 +43,22 @@ def dense_sift(gray: np.ndarray, grid: np.ndarray, bin_size: int = 8,
     channel by channel, to float rounding, in 0.7 of the time); each is filtered as its own
     contiguous plane, as OpenCV gives the same bits for that whatever the buffer's
     alignment (an interleaved H×W×8 image did not: scores differed in the 8th digit between
-    two calls on the same image)."""
+    two calls on the same image).
+
+    `fast` (pose verification's): gradient angles from OpenCV's `phase` (within 0.01° of
+    `arctan2`, in a twentieth of its time; vl_dsift takes them from a fast arctangent too),
+    and magnitudes from numpy, whose bits do not depend on the calling thread (OpenCV's
+    `magnitude` differs in the last bit between the main thread and another)."""
     g = cv2.GaussianBlur(gray.astype(np.float32), (0, 0), bin_size / 6.0)
     gx = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=1)
     gy = cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=1)
-    magnitude = cv2.magnitude(gx, gy).ravel()
-    orientation = np.arctan2(gy, gx).ravel() * np.float32(8 / (2 * np.pi))  # in [-4, 4]
-    orientation[orientation < 0] += 8
+    if fast:
+        magnitude = np.sqrt(gx * gx + gy * gy).ravel()
+        orientation = cv2.phase(gx, gy).ravel() * np.float32(8 / (2 * np.pi))  # in [0, 8]
+    else:
+        magnitude = cv2.magnitude(gx, gy).ravel()
+        orientation = np.arctan2(gy, gx).ravel() * np.float32(8 / (2 * np.pi))  # in [-4, 4]
+        orientation[orientation < 0] += 8
     floor = np.floor(orientation)
     upper = magnitude * (orientation - floor)  # the share of the next orientation bin
     channels = _orientation_channels(magnitude - upper, upper, floor)

@@ -246,7 +246,14 @@ def test_dense_sift_matches_a_pixel_by_pixel_reference(seed):
     reference = reference.reshape(len(grid), 128)
     reference /= np.linalg.norm(reference, axis=1, keepdims=True)
     reference = root_sift(np.minimum(reference, 0.2))
-    np.testing.assert_allclose(dense_sift(gray, grid, bin_size), reference, atol=1e-6)
+    # compared squared (the L1-normalised histograms): RootSIFT's square root turns a float32
+    # rounding of 1e-11 (an angle rounded onto a bin's boundary) into 4e-6 (seed 170)
+    exact = dense_sift(gray, grid, bin_size)
+    np.testing.assert_allclose(exact ** 2, reference ** 2, atol=1e-7)
+    # PV's fast arctangent moves a histogram by a few millionths
+    fast = dense_sift(gray, grid, bin_size, fast=True)
+    np.testing.assert_allclose(fast ** 2, reference ** 2, atol=2e-5)
+    assert not np.array_equal(fast, exact)
 
 
 @pytest.mark.parametrize("seed", [0, 1])

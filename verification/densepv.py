@@ -74,7 +74,7 @@ class DensePV:
         q_gray = cv2.cvtColor(query, cv2.COLOR_RGB2GRAY).astype(np.float32)
         everywhere = np.ones(q_gray.shape, bool)
         return dense_sift(_normalised(q_gray, everywhere), self._grid(small.width, small.height),
-                          self.bin_size)
+                          self.bin_size, fast=True)
 
     def score(self, query_image: np.ndarray, camera: Camera, pose: Pose | None,
               renderer: Renderer | None, query_descriptors: np.ndarray | None = None
@@ -137,7 +137,8 @@ class DensePV:
         # the render's descriptors only where they are compared (its valid grid points);
         # summed in float64 and rounded to float32: a float32 sum's last bit depends on where
         # numpy's SIMD loop starts in the buffer, i.e. on the allocation
-        d_render = dense_sift(_normalised(r_gray, valid), grid[grid_valid], self.bin_size)
+        d_render = dense_sift(_normalised(r_gray, valid), grid[grid_valid], self.bin_size,
+                              fast=True)
         dist = np.full(len(grid), np.nan, np.float32)
         dist[grid_valid] = np.sqrt(np.square(d_query[grid_valid] - d_render,
                                              dtype=np.float64).sum(axis=1))
