@@ -108,8 +108,11 @@ class TrainingRecord:
                           method: str = "sigmoid"):
         """Map γ to the rate of correct poses observed on labelled target queries (their
         final poses' γ and correctness): Platt scaling (`sigmoid`, two parameters: enough
-        with ~20 queries) or `isotonic` (a step function: needs ~100). γ0s chosen before
-        are no longer valid: the gate curve is recalibrated with it."""
+        with ~20 queries), `beta` calibration (Kull et al., AISTATS 2017: three, the
+        logarithms of γ and of 1 − γ weighted apart, so the map can bend differently near 0
+        and near 1; Platt's is the case of equal weights) or `isotonic` (a step function:
+        needs ~100). γ0s chosen before are no longer valid: the gate curve is recalibrated
+        with it."""
         gamma = np.asarray(gamma, np.float64)
         correct = np.asarray(correct, bool)
         if correct.all() or not correct.any():
@@ -125,6 +128,8 @@ class TrainingRecord:
                                    "b": float(fit.intercept_[0])}
             if fit.coef_[0, 0] < 0:
                 self.recalibration_["b"] = float(logit(np.array([correct.mean()]))[0])
+        elif method == "beta":
+            self.recalibration_ = _fit_beta(gamma, correct)
         elif method == "isotonic":
             from sklearn.isotonic import IsotonicRegression
 
@@ -133,8 +138,8 @@ class TrainingRecord:
             self.recalibration_ = {"method": "isotonic", "x": fit.X_thresholds_.tolist(),
                                    "y": fit.y_thresholds_.tolist()}
         else:
-            raise ValueError(f"recalibration method must be sigmoid or isotonic, not "
-                             f"{method!r}")
+            raise ValueError(f"recalibration method must be one of "
+                             f"{', '.join(RECALIBRATION_METHODS)}, not {method!r}")
         self.recalibration_["num_queries"] = int(len(correct))
         curve = self.training_.get("gate_curve")
         if curve:
@@ -149,7 +154,41 @@ class TrainingRecord:
         if rec["method"] == "sigmoid":
             z = rec["a"] * logit(gamma) + rec["b"]
             return sigmoid(z)
+        if rec["method"] == "beta":
+            log_gamma, log_rest = _beta_inputs(gamma).T
+            return sigmoid(rec["a"] * log_gamma - rec["b"] * log_rest + rec["c"])
         return np.interp(gamma, rec["x"], rec["y"])
+
+
+RECALIBRATION_METHODS = ("sigmoid", "beta", "isotonic")
+
+
+def _beta_inputs(gamma: np.ndarray) -> np.ndarray:
+    """N×2: ln γ and ln(1 − γ), γ clipped as `logit` clips it."""
+    p = np.clip(np.asarray(gamma, np.float64), 1e-6, 1 - 1e-6)
+    return np.stack([np.log(p), np.log1p(-p)], axis=1)
+
+
+def _fit_beta(gamma: np.ndarray, correct: np.ndarray) -> dict:
+    """Beta calibration's map σ(a·ln γ − b·ln(1 − γ) + c) with a, b ≥ 0 (the map then
+    keeps the ranking): a weight fitted below 0 is set to 0 and the other refitted, as Kull
+    et al. do; both below 0 learns the base rate alone."""
+    from sklearn.linear_model import LogisticRegression
+
+    inputs = _beta_inputs(gamma) * [1.0, -1.0]  # columns weighted by a and by b
+    kept = [0, 1]
+    while kept:
+        fit = LogisticRegression(C=1e6, max_iter=1000).fit(inputs[:, kept], correct)
+        weights = fit.coef_[0]
+        if (weights >= 0).all():
+            break
+        kept = [k for k, w in zip(kept, weights, strict=True) if w >= 0]
+    out = {"method": "beta", "a": 0.0, "b": 0.0,
+           "c": float(logit(np.array([correct.mean()]))[0])}
+    if kept:
+        out.update({"ab"[k]: float(w) for k, w in zip(kept, fit.coef_[0], strict=True)})
+        out["c"] = float(fit.intercept_[0])
+    return out
 
 
 def sigmoid(z: np.ndarray) -> np.ndarray:
@@ -308,6 +347,10 @@ def _recalibration(data: dict) -> dict:
         out = {"method": "sigmoid", "a": float(data["a"]), "b": float(data["b"])}
         if not (np.isfinite(out["a"]) and np.isfinite(out["b"])):
             raise ValueError("recalibration parameters must be finite")
+    elif data["method"] == "beta":
+        out = {"method": "beta", **{k: float(data[k]) for k in "abc"}}
+        if not all(np.isfinite(out[k]) for k in "abc") or out["a"] < 0 or out["b"] < 0:
+            raise ValueError("beta recalibration needs finite parameters, a and b ≥ 0")
     elif data["method"] == "isotonic":
         x, y = np.asarray(data["x"], np.float64), np.asarray(data["y"], np.float64)
         if x.ndim != 1 or x.shape != y.shape or not len(x) or np.any(np.diff(x) < 0) \

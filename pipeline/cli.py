@@ -239,8 +239,9 @@ def _add_calibrate(sub) -> None:
                                           "truth, on the target dataset")
     p.add_argument("--model", type=Path, required=True, help="a model from `trustloc train`")
     p.add_argument("--out", type=Path, required=True, help="the recalibrated model file")
-    p.add_argument("--method", default="sigmoid", choices=["sigmoid", "isotonic"],
+    p.add_argument("--method", default="sigmoid", choices=["sigmoid", "beta", "isotonic"],
                    help="sigmoid (Platt): two parameters, ~20 labelled queries suffice; "
+                        "beta (Kull et al. 2017): three, bends apart near 0 and 1; "
                         "isotonic: a step function, ~100 or more")
     p.add_argument("--queries", type=int, default=None, metavar="N",
                    help="label N of the run's queries (drawn with --seed) and measure on the "

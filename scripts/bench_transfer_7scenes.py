@@ -4,7 +4,11 @@ split: database frames 0–249, queries 250–498 every 2nd), then recalibrate o
 real queries and measure on the others.
 
     python scripts/bench_transfer_7scenes.py SYNTHETIC_RUN [--out outputs/bench_transfer]
-        [--recalibrate 20] [--seeds 0 1 2 3 4] [--jobs 2]
+        [--recalibrate 20] [--seeds 0 1 2 3 4] [--jobs 2] [--method sigmoid|beta|isotonic]
+        [--split dev-hard|dev-hard-odd]
+
+`--split dev-hard-odd` takes the frames 251–499 that dev-hard's every 2nd leaves out as the
+queries: where a recalibration method is chosen before it is measured on dev-hard.
 
 Prints a table and the issue's targets; writes OUT/results.json. Needs ../shared/data.
 """
@@ -29,18 +33,18 @@ MODELS = {"full": ("full", "logistic"), "all": ("all", "logistic"),
 FLOOR_DRAWS = 1000  # label draws for the ECE a perfectly calibrated γ would show
 
 
-def _split_run(out: Path, jobs: int) -> Path:
+def _split_run(out: Path, jobs: int, split: str = "dev-hard") -> Path:
     from pipeline import localize
 
     spec = importlib.util.spec_from_file_location("make_7scenes_split",
                                                   ROOT / "scripts" / "make_7scenes_split.py")
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
-    split = out / "7scenes_dev-hard"
-    if not split.is_dir():
-        module.main(SEVEN_SCENES, split, "dev-hard", 1, 2)
-    run = out / "run_7scenes"
-    localize.main(split, run, jobs=jobs)
+    folder = out / f"7scenes_{split}"
+    if not folder.is_dir():
+        module.main(SEVEN_SCENES, folder, split, 1, 2)
+    run = out / ("run_7scenes" if split == "dev-hard" else f"run_7scenes_{split}")
+    localize.main(folder, run, jobs=jobs)
     return run
 
 
@@ -55,7 +59,8 @@ def _models(table, threshold):
     return out
 
 
-def measure(real, models: dict, num_labelled: int, seeds: list[int]) -> dict:
+def measure(real, models: dict, num_labelled: int, seeds: list[int],
+            method: str = "sigmoid") -> dict:
     from confidence import metrics as cm
     from confidence.validation import bootstrap, finals
     from pipeline.calibrate import fit_recalibration
@@ -73,13 +78,14 @@ def measure(real, models: dict, num_labelled: int, seeds: list[int]) -> dict:
             chosen = rng.choice(np.unique(query), num_labelled, replace=False)
             labelled = np.isin(query, chosen)
             copy = deepcopy(model)
-            fit_recalibration(copy, real, scores[name], chosen, REAL_THRESHOLD, on="finals")
+            fit_recalibration(copy, real, scores[name], chosen, REAL_THRESHOLD, method,
+                              on="finals")
             mapped = copy.recalibrate(gamma[~labelled])
             after.append(cm.reliability(mapped, correct[~labelled])["ece"])
             floor.append(ece_floor(mapped, rng))
             # every posed candidate of the labelled queries: ten labels a query, not one
             copy = deepcopy(model)
-            fit_recalibration(copy, real, scores[name], chosen, REAL_THRESHOLD)
+            fit_recalibration(copy, real, scores[name], chosen, REAL_THRESHOLD, method)
             after_all.append(cm.reliability(copy.recalibrate(gamma[~labelled]),
                                             correct[~labelled])["ece"])
         result[name] = {
@@ -91,6 +97,7 @@ def measure(real, models: dict, num_labelled: int, seeds: list[int]) -> dict:
             if (gamma >= gamma0).any() else None,
             "median_gamma_right": float(np.median(gamma[correct])) if correct.any() else None,
             "ece_after_recalibration": {"num_labelled": num_labelled, "seeds": seeds,
+                                        "method": method,
                                         "mean": float(np.mean(after)),
                                         "max": float(np.max(after))},
             "ece_after_recalibration_on_candidates": {"mean": float(np.mean(after_all)),
@@ -145,6 +152,8 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--recalibrate", type=int, default=20)
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
     parser.add_argument("--jobs", type=int, default=2)
+    parser.add_argument("--method", default="sigmoid", choices=["sigmoid", "beta", "isotonic"])
+    parser.add_argument("--split", default="dev-hard", choices=["dev-hard", "dev-hard-odd"])
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     if not SEVEN_SCENES.is_dir():
@@ -154,11 +163,15 @@ def main(argv: list[str] | None = None) -> dict:
 
     _, synthetic = run_table(args.synthetic_run)
     models = _models(synthetic, (1.0, 10.0))
-    _, real = run_table(_split_run(args.out, args.jobs))
-    result = measure(real, models, args.recalibrate, args.seeds)
-    write_json(args.out / "results.json", result)
+    _, real = run_table(_split_run(args.out, args.jobs, args.split))
+    result = measure(real, models, args.recalibrate, args.seeds, args.method)
+    result["split"] = args.split
+    # results.json for dev-hard with Platt; results-{split}-{method}.json for the others
+    stem = ("results" if (args.split, args.method) == ("dev-hard", "sigmoid")
+            else f"results-{args.split}-{args.method}")
+    write_json(args.out / f"{stem}.json", result)
     lines = report(result)
-    (args.out / "results.md").write_text("\n".join(lines) + "\n", encoding="utf-8")
+    (args.out / f"{stem}.md").write_text("\n".join(lines) + "\n", encoding="utf-8")
     print("\n".join(lines))
     return result
 

@@ -4,6 +4,8 @@ links to the frames with `database.txt` and `queries.txt` beside them.
     python scripts/make_7scenes_split.py SRC OUT [--split dev-hard] [--db-step 1] [--query-step 2]
 
 dev-hard: database = frames 0-249, queries = frames 250-499 (see the shared data's README).
+dev-hard-odd: the same database, queries = frames 251-499: with --query-step 2 the frames
+that dev-hard's every 2nd leaves out (somewhere to develop on before measuring on dev-hard).
 easy: every other frame as database, the rest as queries (a smoke test only).
 """
 
@@ -14,6 +16,7 @@ import re
 from pathlib import Path
 
 SPLITS = {"dev-hard": (range(0, 250), range(250, 500)),
+          "dev-hard-odd": (range(0, 250), range(251, 500)),
           "easy": (range(0, 500, 2), range(1, 500, 2))}
 
 

@@ -188,6 +188,34 @@ def test_recalibration_fixes_a_miscalibrated_gamma_and_keeps_its_ranking():
         model.set_recalibration(g_fit, np.ones(60, bool))
 
 
+def test_beta_recalibration_bends_apart_near_0_and_1_and_survives_a_round_trip(tmp_path):
+    rng = np.random.default_rng(4)
+    table = _table()
+    model = ConfidenceModel("inliers").fit(table.matrix(("inliers",)), table.labels())
+
+    def draw(n):  # right with σ(2 ln γ − 0.3 ln(1 − γ) + 0.5): no Platt map is this
+        gamma = rng.uniform(0.02, 0.98, n)
+        truth = 1 / (1 + np.exp(-(2.0 * np.log(gamma) - 0.3 * np.log1p(-gamma) + 0.5)))
+        return gamma, rng.random(n) < truth
+
+    g_fit, y_fit = draw(3000)
+    g_test, y_test = draw(20000)
+    model.set_recalibration(g_fit, y_fit, "sigmoid")
+    platt = cm.reliability(model.recalibrate(g_test), y_test)["ece"]
+    model.set_recalibration(g_fit, y_fit, "beta")
+    rec = model.recalibration_
+    assert abs(rec["a"] - 2.0) < 0.3 and abs(rec["b"] - 0.3) < 0.3 and abs(rec["c"] - 0.5) < 0.3
+    after = model.recalibrate(g_test)
+    assert cm.reliability(after, y_test)["ece"] < min(0.02, platt / 2)
+    assert np.all(np.diff(after[np.argsort(g_test)]) >= 0)
+    model.save(tmp_path / "beta.json")
+    np.testing.assert_array_equal(load_model(tmp_path / "beta.json").recalibrate(g_test), after)
+    # γ backwards on the labelled queries: neither weight may turn the ranking, the base rate
+    model.set_recalibration(g_fit, ~y_fit, "beta")
+    assert model.recalibration_["a"] == model.recalibration_["b"] == 0.0
+    np.testing.assert_allclose(model.recalibrate(g_test), (~y_fit).mean())
+
+
 def test_calibrate_cli_writes_a_model_that_ranks_the_same(tiny_run, tiny_model, tmp_path):
     from pipeline.cli import main
     from pipeline.runs import run_table
