@@ -276,6 +276,9 @@ def _write_images(out: Path, dataset, view: QueryView, cands: list[Candidate],
         view.reason = f"its image could not be read ({err}); it has no candidates"
     _write(out, view.thumb, lambda: _resized(query, THUMB_WIDTH))
     _write(out, view.image, lambda: _resized(query, IMAGE_WIDTH))
+    posed = [c for c in cands if c.pose is not None]
+    verified = (dict(zip([c.rank for c in posed], pv_images(view.name, query, posed),
+                         strict=True)) if pv_images is not None and posed else {})
     for cv, c in zip(view.candidates, cands, strict=True):
         db = functools.cache(lambda c=c: dataset.database_image(c.db_name))  # read if needed
         stem = f"{folder}/c{c.rank:02d}"
@@ -289,8 +292,8 @@ def _write_images(out: Path, dataset, view: QueryView, cands: list[Candidate],
                                              lambda c=c: coverage_image(query, c.inliers_query))
         cv.images["coverage_db"] = _write(out, f"{stem}_cov_db.jpg",
                                           lambda c=c, db=db: coverage_image(db(), c.inliers_db))
-        if pv_images is not None and c.pose is not None:
-            color, error, score = pv_images(view.name, query, c)
+        if c.rank in verified:
+            color, error, score = verified[c.rank]
             cv.images["render"] = _write(out, f"{stem}_render.jpg", lambda color=color: color)
             cv.images["pv_error"] = _write(out, f"{stem}_pv_error.png", lambda error=error: error)
             cv.pv = score if cv.pv is None else cv.pv  # the run's own score where it has one
@@ -306,16 +309,20 @@ class _PVImages:
         self.dataset = dataset
         self.model = open_dense_model(dataset)
         self.pv = DensePV(**confs["default"])
-        self._described: tuple[str, np.ndarray] | None = None  # the last query's descriptors
 
-    def __call__(self, query_name: str, query: np.ndarray, candidate: Candidate):
-        """(render, error map, PV score) from one DensePV pass (it keeps its render)."""
+    def __call__(self, query_name: str, query: np.ndarray, candidates: list[Candidate]
+                 ) -> list[tuple[np.ndarray, np.ndarray, float]]:
+        """(render, error map, PV score) of each of a query's posed `candidates`, from one
+        DensePV pass over them (renders and comparisons overlapped; each keeps its render)."""
         camera = self.dataset.query_camera(query_name)
-        if self._described is None or self._described[0] != query_name:
-            self._described = query_name, self.pv.query_descriptors(query, camera)
-        result = self.pv.score(query, camera, candidate.pose,
-                               self.model.renderer_for(candidate.db_name), self._described[1])
-        color = np.asarray(result.rendered, np.uint8)
+        results = self.pv.score_all(query, camera, [
+            (c.pose, self.model.renderer_for(c.db_name)) for c in candidates])
+        return [self._images(result) for result in results]
+
+    @staticmethod
+    def _images(result) -> tuple[np.ndarray, np.ndarray, float]:
+        color = (np.zeros((8, 8, 3), np.uint8) if result.rendered is None  # no finite pose
+                 else np.asarray(result.rendered, np.uint8))
         if result.error_map is None:
             return color, np.zeros((8, 8, 3), np.uint8), result.score
         error = result.error_map
