@@ -19,6 +19,7 @@ from __future__ import annotations
 import functools
 import logging
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import h5py
@@ -72,15 +73,22 @@ confs = {
 }
 
 CANDIDATES = "candidates.h5"
+# threads of the pose stage in one process (one a process with --jobs: the processes share
+# the cores already)
+POSE_THREADS = 2
 CONF_FILE = "localizer_conf.json"  # the conf whose candidates candidates.h5 holds
 LEGACY = ("features", "retrieval.h5", "candidates.journal", "sfm_matches", "triangulation.h5")
 
 
 class _PoseEstimator:
-    """One worker's pose stage: a query's candidates from its pairs' matches."""
+    """One worker's pose stage: a query's candidates from its pairs' matches. With
+    `threads` > 1 the PnPs of a query's pairs run in that many threads (pycolmap's runs
+    without the GIL), each from its own seed, so the candidates are the same. (Only the
+    PnPs: the projected support in threads took longer and 45 MB more memory.)"""
 
-    def __init__(self, dataset: MapDataset, out: Path, conf: dict) -> None:
+    def __init__(self, dataset: MapDataset, out: Path, conf: dict, threads: int = 1) -> None:
         self.dataset, self.conf = dataset, conf
+        self._pool = ThreadPoolExecutor(threads) if threads > 1 else None
         self.queries = ShardedH5(stages.query_features(out, conf["features"]))
         self.database = ShardedH5(stages.database_features(out, conf["features"]))
         self.retrieval_queries = (
@@ -96,6 +104,8 @@ class _PoseEstimator:
             lambda name: (self.points3d(name), self.database[name]["descriptors"][()]))
 
     def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown()
         for store in (self.queries, self.database, self.pairs, self.matches,
                       self.retrieval_queries):
             if store is not None:
@@ -121,34 +131,47 @@ class _PoseEstimator:
         if self.retrieval_queries is not None:  # the retrieval's own features, extracted too
             timings["features"] += float(
                 self.retrieval_queries[query].attrs.get("time_features", 0.0))
-        camera, kp = self.dataset.query_camera(query), features["keypoints"][()]
-        seen = projection.QueryFeatures(kp, features["descriptors"][()], camera)
+        seen = projection.QueryFeatures(features["keypoints"][()], features["descriptors"][()],
+                                        self.dataset.query_camera(query))
         by_db = match_features.read_matches(matched)
         scores = pairs["scores"][()]
-        timings["pnp"] = timings["projection"] = 0.0
-        candidates = []
-        for rank, db_name in enumerate(decode_names(pairs["db_names"][()])):
-            start = time.perf_counter()
-            db_kp, db_xyz = self.database[db_name]["keypoints"][()], self.points3d(db_name)
-            matches = by_db[db_name]
-            corr = matches[np.isfinite(db_xyz[matches[:, 1]]).all(axis=1)]
-            timings["matching"] += time.perf_counter() - start
-            start = time.perf_counter()
-            result = estimate_pose(kp[corr[:, 0]], db_xyz[corr[:, 1]], camera,
-                                   self.conf["max_error"], seed=self.conf["seed"],
-                                   covariance=True)
-            timings["pnp"] += time.perf_counter() - start
-            start = time.perf_counter()
-            support = (None if result.pose is None else projection.projected_support(
-                result.pose, seen, *self.points.around(self.around.around(result.pose,
-                                                                          db_name))))
-            timings["projection"] += time.perf_counter() - start
-            inl = corr[result.inlier_mask]
-            candidates.append(Candidate(
-                query, db_name, rank, float(scores[rank]), len(matches), len(corr), len(inl),
-                result.pose, kp[inl[:, 0]], db_kp[inl[:, 1]], db_xyz[inl[:, 1]],
-                result.pose_std, support))
+        db_names = decode_names(pairs["db_names"][()])
+        start = time.perf_counter()
+        lifted = [self._lifted(db_name, by_db[db_name]) for db_name in db_names]
+        timings["matching"] += time.perf_counter() - start
+        start = time.perf_counter()
+        work = functools.partial(self._pnp, seen)
+        posed = list(map(work, lifted) if self._pool is None else self._pool.map(work, lifted))
+        timings["pnp"] = time.perf_counter() - start
+        start = time.perf_counter()
+        candidates = [self._candidate(query, rank, db_name, seen, scores, *parts, result)
+                      for rank, (db_name, parts, result) in enumerate(
+                          zip(db_names, lifted, posed, strict=True))]
+        timings["projection"] = time.perf_counter() - start
         return candidates, timings, None
+
+    def _lifted(self, db_name: str, matches: np.ndarray) -> tuple[np.ndarray, ...]:
+        """(the pair's matches, those whose database keypoint has 3D, the database image's
+        keypoints and their 3D)."""
+        db_kp, db_xyz = self.database[db_name]["keypoints"][()], self.points3d(db_name)
+        return matches, matches[np.isfinite(db_xyz[matches[:, 1]]).all(axis=1)], db_kp, db_xyz
+
+    def _pnp(self, seen: projection.QueryFeatures, lifted: tuple[np.ndarray, ...]):
+        _, corr, _, db_xyz = lifted
+        return estimate_pose(seen.keypoints[corr[:, 0]], db_xyz[corr[:, 1]], seen.camera,
+                             self.conf["max_error"], seed=self.conf["seed"], covariance=True)
+
+    def _candidate(self, query: str, rank: int, db_name: str, seen: projection.QueryFeatures,
+                   scores: np.ndarray, matches: np.ndarray, corr: np.ndarray,
+                   db_kp: np.ndarray, db_xyz: np.ndarray, result) -> Candidate:
+        """One pair's candidate from its PnP, with the pose's projected support."""
+        support = (None if result.pose is None else projection.projected_support(
+            result.pose, seen, *self.points.around(self.around.around(result.pose, db_name))))
+        inl = corr[result.inlier_mask]
+        kp = seen.keypoints
+        return Candidate(query, db_name, rank, float(scores[rank]), len(matches), len(corr),
+                         len(inl), result.pose, kp[inl[:, 0]], db_kp[inl[:, 1]],
+                         db_xyz[inl[:, 1]], result.pose_std, support)
 
 
 def estimate_poses(dataset: MapDataset, out: Path, conf: dict, name: str, queries: list[str],
@@ -158,7 +181,9 @@ def estimate_poses(dataset: MapDataset, out: Path, conf: dict, name: str, querie
     shard per query (an interrupted run loses none); returns the journal."""
     return stages.run_stage(stages.candidates_journal(out, name),
                             stages.stage_params(conf, "candidates"),
-                            functools.partial(_PoseEstimator, dataset, out, conf), queries,
+                            functools.partial(_PoseEstimator, dataset, out, conf,
+                                              POSE_THREADS if jobs <= 1 and client is None
+                                              else 1), queries,
                             digests, _write_candidates, "localize", jobs, client, recompute)
 
 

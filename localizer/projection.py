@@ -59,6 +59,7 @@ class QueryFeatures:
     """A query's keypoints (a KD-tree) and unit descriptors, built once for its candidates."""
 
     def __init__(self, keypoints: np.ndarray, descriptors: np.ndarray, camera: Camera) -> None:
+        self.keypoints = np.asarray(keypoints)
         self.tree = cKDTree(np.asarray(keypoints, np.float64).reshape(-1, 2))
         self.descriptors = np.asarray(descriptors, np.float32)
         self.camera = camera

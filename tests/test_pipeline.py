@@ -62,8 +62,8 @@ def _same(a, b):
     assert sorted(a) == sorted(b)
     for q in a:
         for x, y in zip(a[q], b[q], strict=True):
-            assert (x.db_name, x.num_matches, x.num_inliers) == (y.db_name, y.num_matches,
-                                                                 y.num_inliers)
+            assert (x.db_name, x.num_matches, x.num_inliers, x.pose_std, x.projection) == (
+                y.db_name, y.num_matches, y.num_inliers, y.pose_std, y.projection)
             assert (x.pose is None) == (y.pose is None)
             if x.pose is not None:
                 np.testing.assert_array_equal(x.pose.matrix, y.pose.matrix)
@@ -73,7 +73,8 @@ def _same(a, b):
 def test_jobs_2_gives_results_identical_to_serial(tiny_building, tiny_dataset, trained_run,
                                                   tmp_path):
     """Two processes: the queries' candidates (from the session run's database stages) and
-    the database features (of 24 images) are those of the serial run."""
+    the database features (of 24 images) are those of the serial run (whose pose stage
+    estimates a query's candidates in two threads, each process's in one)."""
     from core.store import ShardedH5
     from localizer import extract_features
 
