@@ -315,8 +315,8 @@ class _PVImages:
         """(render, error map, PV score) of each of a query's posed `candidates`, from one
         DensePV pass over them (renders and comparisons overlapped; each keeps its render)."""
         camera = self.dataset.query_camera(query_name)
-        results = self.pv.score_all(query, camera, [
-            (c.pose, self.model.renderer_for(c.db_name)) for c in candidates])
+        results = self.pv.score_all(query, camera, (
+            (c.pose, self.model.renderer_for(c.db_name)) for c in candidates))
         return [self._images(result) for result in results]
 
     @staticmethod

@@ -65,13 +65,11 @@ def test_overlapped_scoring_of_a_query_gives_the_results_one_by_one(tiny_dataset
     away = Pose(truth.R, truth.t + [0.0, 0.0, 500.0])  # nothing of the building in view
     poses = [truth, None, Pose(truth.R, truth.t + 0.3), away, truth]
     alone = [pv.score(image, camera, p, mesh_renderer if p else None) for p in poses]
-    items = [(p, mesh_renderer if p else None) for p in poses]
-    for overlap in (True, False):
-        together = pv.score_all(image, camera, items, overlap=overlap)
-        assert [r.score for r in together] == [r.score for r in alone]
-        assert [r.reason for r in together] == [r.reason for r in alone]
-        for a, b in zip(alone, together, strict=True):
-            np.testing.assert_array_equal(a.error_map, b.error_map)
+    together = pv.score_all(image, camera, ((p, mesh_renderer if p else None) for p in poses))
+    assert [r.score for r in together] == [r.score for r in alone]
+    assert [r.reason for r in together] == [r.reason for r in alone]
+    for a, b in zip(alone, together, strict=True):
+        np.testing.assert_array_equal(a.error_map, b.error_map)
     assert alone[0].score > alone[2].score > 0 and alone[1].score == alone[3].score == 0
 
 

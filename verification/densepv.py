@@ -9,7 +9,7 @@ not finite, when nothing is rendered, or when under 5% of the grid is valid.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
@@ -90,16 +90,13 @@ class DensePV:
         return self._compare(*rendered, self._small(camera), d_query)
 
     def score_all(self, query_image: np.ndarray, camera: Camera,
-                  items: Sequence[tuple[Pose | None, Renderer | None]],
-                  overlap: bool = True) -> list[PVResult]:
+                  items: Iterable[tuple[Pose | None, Renderer | None]]) -> list[PVResult]:
         """The result of each (pose, renderer) of one query, in order: the same as `score`
-        one by one. With `overlap`, the renders are made in this thread (the one whose GL
-        context they use) while a second thread describes the query and compares each
-        render made before: on two cores a query takes about 0.7 of the time."""
-        if not overlap:
-            described = self.query_descriptors(query_image, camera)
-            return [self.score(query_image, camera, pose, renderer, described)
-                    for pose, renderer in items]
+        one by one. The renders are made in this thread (the one whose GL context they use)
+        while a second thread describes the query and compares each render made before: on
+        two cores a query takes about 0.7 of the time. `items` is consumed one at a time, a
+        renderer only when its pose is drawn (a generator keeps one InLoc scan loaded at once,
+        as the scan cache intends)."""
         small = self._small(camera)
         with ThreadPoolExecutor(1, thread_name_prefix="densepv") as worker:
             # one worker thread runs its tasks in order: the query's descriptors come first

@@ -133,7 +133,7 @@ def _score_query(pv: DensePV, model, dataset: MapDataset, query: str, cands: lis
         return []
     order = model.render_order(cands)
     scored = pv.score_all(dataset.query_image(query), dataset.query_camera(query),
-                          [(cands[i].pose, _renderer(model, cands[i])) for i in order])
+                          ((cands[i].pose, _renderer(model, cands[i])) for i in order))
     results = [None] * len(cands)
     for i, result in zip(order, scored, strict=True):
         results[i] = result
