@@ -158,6 +158,71 @@ def test_meshes_added_and_removed_between_frames_are_drawn_as_in_a_new_renderer(
     np.testing.assert_array_equal(removed[1], before[1])
 
 
+def _flat_colour_triangles(triangles: np.ndarray, colours: list[int]):
+    """A textured trimesh of `triangles` (T×3×3, world), triangle k in colour `colours[k]`
+    of a 4-texel texture (red, green, blue, white): all its UVs at that texel's centre."""
+    import trimesh
+    from PIL import Image
+
+    texture = Image.fromarray(np.array([[[255, 0, 0], [0, 255, 0], [0, 0, 255],
+                                         [255, 255, 255]]], np.uint8))
+    uv = np.repeat([[(0.125 + 0.25 * c, 0.5)] for c in colours], 3, axis=1).reshape(-1, 2)
+    mesh = trimesh.Trimesh(np.asarray(triangles, float).reshape(-1, 3),
+                           np.arange(3 * len(triangles)).reshape(-1, 3), process=False)
+    mesh.visual = trimesh.visual.TextureVisuals(uv=uv, image=texture)
+    return mesh
+
+
+def _quad(x0: float, x1: float, y0: float, y1: float, z: float) -> np.ndarray:
+    corners = np.array([[x0, y0, z], [x1, y0, z], [x1, y1, z], [x0, y1, z]])
+    return corners[[[0, 1, 2], [0, 2, 3]]]
+
+
+def test_depth_prepass_gives_the_pixels_of_one_pass_where_surfaces_tie():
+    """Lit frames drawn depth first (then shaded with depth test EQUAL) equal one pass with
+    LESS, also where surfaces tie in depth (the same triangles twice): between two meshes
+    the one drawn first shows (map_00000's red over map_00001's green), within one mesh its
+    first triangle (blue over white); and a far wall hidden behind them."""
+    tie = [_flat_colour_triangles(_quad(-1.0, 0.5, -0.8, 0.8, 3.0), [0, 0]),
+           _flat_colour_triangles(_quad(-1.0, 0.5, -0.8, 0.8, 3.0), [1, 1]),
+           _flat_colour_triangles(np.concatenate([_quad(-0.3, 0.3, 0.2, 0.6, 2.5)[:1],
+                                                  _quad(-0.3, 0.3, 0.2, 0.6, 2.5)[:1]]),
+                                  [2, 3]),
+           _flat_colour_triangles(_quad(-6.0, 6.0, -6.0, 6.0, 8.0), [3, 3])]
+    camera = Camera("PINHOLE", 160, 120, (100.0, 100.0, 80.0, 60.0))
+    rotations = Rotation.from_euler("xyz", [[0, 0, 0], [3, -4, 1], [-2, 5, 10]], degrees=True)
+    with Renderer(tie) as two, Renderer(tie, prepass=False) as one:
+        frames = []
+        for rotation in rotations.as_matrix():
+            pose = Pose(rotation, np.zeros(3))
+            color, depth = two.render(camera, pose)
+            reference_color, reference_depth = one.render(camera, pose)
+            assert (two.passes, one.passes) == (2, 1)
+            np.testing.assert_array_equal(depth, reference_depth)
+            np.testing.assert_array_equal(color, reference_color)
+            frames.append(color.astype(int))
+    red_over_green = frames[0][40:60, 50:65]  # x in [-0.9, -0.45] m, y < 0 m at z = 3
+    blue_over_white = frames[0][70:74, 86:90]  # inside the triangle (68..92, 68..84 px)
+    assert (red_over_green[..., 0] > red_over_green[..., 1] + 60).all()  # lit: whiter
+    assert (blue_over_white[..., 2] > blue_over_white[..., 0] + 60).all()
+
+
+def test_depth_prepass_is_used_for_lit_frames_of_the_building_only(tiny_dataset):
+    """The tiny building's lit frames are drawn in two passes with one pass's pixels; flat
+    and depth-only frames keep pyrender's single pass."""
+    camera = tiny_dataset.query_camera(tiny_dataset.query_names()[0]).scaled(0.5)
+    mesh = load_mesh(tiny_dataset.dense_model)
+    with Renderer(mesh) as two, Renderer(mesh, prepass=False) as one:
+        for name in tiny_dataset.database_names()[::9]:
+            pose = tiny_dataset.database_pose(name)
+            for flags, passes in (({}, 2), ({"flat": True}, 1)):
+                color, depth = two.render(camera, pose, **flags)
+                assert two.passes == passes
+                reference_color, reference_depth = one.render(camera, pose, **flags)
+                np.testing.assert_array_equal(depth, reference_depth)
+                np.testing.assert_array_equal(color, reference_color)
+
+
 @settings(max_examples=200, deadline=None)
 @given(st.integers(0, 2**32 - 1))
 def test_boxes_in_view_never_culls_a_box_with_a_point_in_the_image(seed):

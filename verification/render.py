@@ -3,7 +3,8 @@
 Each frame draws only the meshes whose bounding box meets the camera's view frustum: pyrender
 spends ~0.2 ms of Python per drawn primitive whatever its size, and a view inside the
 building sees a fifth of its meshes. A mesh wholly outside the frustum puts no fragment in
-the image, so the pixels are those of drawing everything.
+the image, so the pixels are those of drawing everything. A lit frame is drawn depth first and
+then shaded, so each pixel is shaded once (`depth_prepass`; the same pixels, ~0.6 of the time).
 
 pyrender reads `PYOPENGL_PLATFORM` when it is first imported, so the platform is fixed by the
 first `Renderer` a process creates; asking for another one later is an error.
@@ -20,6 +21,8 @@ import numpy as np
 
 from core.camera import Camera
 from core.pose import Pose
+
+from . import depth_prepass
 
 logger = logging.getLogger("verification")
 
@@ -61,7 +64,8 @@ def import_pyrender(platform: str | None = None):
 
 
 def _patch_pyrender(pyrender) -> None:
-    """Three fixes to pyrender 0.1.45, applied once per process.
+    """Three fixes to pyrender 0.1.45, applied once per process (and the speed-ups of
+the functions below, and the depth pre-pass of `depth_prepass`).
 
     Speed: pyrender keys its shader cache by the GL context object; under OSMesa each lookup
     returns a new pointer object that compares unequal, so every primitive recompiled its
@@ -112,6 +116,7 @@ def _patch_pyrender(pyrender) -> None:
     _keep_primitive_programs(pyrender.renderer.Renderer)
     _keep_context_when_unchanged(pyrender.renderer.Renderer)
     _keep_node_poses(pyrender.Scene)
+    depth_prepass.install(pyrender)
     module._trustloc_patched = True
 
 
@@ -286,14 +291,16 @@ class Renderer:
     """
 
     def __init__(self, meshes: Sequence, platform: str | None = None,
-                 cull: bool = True) -> None:
+                 cull: bool = True, prepass: bool = True) -> None:
         self._pyrender = import_pyrender(platform)
         pr = self._pyrender
         self.scene = pr.Scene(bg_color=np.zeros(4), ambient_light=np.array(Lighting().ambient))
         self.cull = cull  # draw only the meshes in the view frustum (same pixels, faster)
+        self.prepass = prepass  # lit frames: depth first, then shade (same pixels, faster)
         self._meshes: list = []  # every pyrender mesh of the scene, in the order added
         self._corners = np.zeros((0, 8, 3))  # their bounding boxes' corners
         self._map_count = self.drawn = 0
+        self.passes = 0  # how many passes drew the last colour frame (see depth_prepass)
         for index, mesh in enumerate(meshes):
             self._add(mesh, f"map_{index:05d}")
         self._map_count = len(self._meshes)
@@ -331,11 +338,14 @@ class Renderer:
         if texture is None:
             texture = getattr(material, "image", None)
         if texture is None:
-            return pr.Mesh.from_trimesh(mesh, smooth=False)
-        opaque = pr.MetallicRoughnessMaterial(
-            baseColorTexture=texture, metallicFactor=0.0, roughnessFactor=1.0,
-            doubleSided=True, alphaMode="OPAQUE")
-        return pr.Mesh.from_trimesh(mesh, material=opaque, smooth=False)
+            converted = pr.Mesh.from_trimesh(mesh, smooth=False)
+        else:
+            opaque = pr.MetallicRoughnessMaterial(
+                baseColorTexture=texture, metallicFactor=0.0, roughnessFactor=1.0,
+                doubleSided=True, alphaMode="OPAQUE")
+            converted = pr.Mesh.from_trimesh(mesh, material=opaque, smooth=False)
+        depth_prepass.index_triangles(converted)  # so its triangles can be drawn reversed
+        return converted
 
     def clear_extra(self) -> None:
         for node in self._extra_nodes:
@@ -397,6 +407,8 @@ class Renderer:
         self.set_lighting(lighting or Lighting(), gl_pose)
         self._ensure_renderer(camera.width, camera.height)
         self._cull(camera, pose)
+        gl = self._renderer._renderer
+        gl.trustloc_prepass, gl.trustloc_passes = self.prepass, 1
         flags = pr.RenderFlags.DEPTH_ONLY if depth_only else pr.RenderFlags.NONE
         if flat:
             flags |= pr.RenderFlags.FLAT
@@ -404,6 +416,7 @@ class Renderer:
             depth = self._renderer.render(self.scene, flags=flags)
             return None, depth.astype(np.float32)
         color, depth = self._renderer.render(self.scene, flags=flags)
+        self.passes = gl.trustloc_passes  # 2: the depth pre-pass drew the last frame
         return np.ascontiguousarray(color[..., :3]), depth.astype(np.float32)
 
     def close(self) -> None:
