@@ -98,21 +98,7 @@ def main(run: str | Path, out: str | Path, model: str | Path | None = None,
     scores = pv_scores(run, names)
     table = candidate_table(dataset, candidates, pv=scores)
     views = _query_views(dataset, table, candidates, loaded, gamma0)
-    if pv:  # one offscreen renderer: the pages are written one by one
-        renderer = _PVImages(dataset)
-        try:
-            for view in tqdm(views, desc="inspection site", unit="query"):
-                _write_images(out, dataset, view, candidates[view.name], renderer)
-        finally:
-            renderer.close()
-    else:
-        from concurrent.futures import ThreadPoolExecutor
-
-        with ThreadPoolExecutor(THREADS) as pool:
-            jobs = [pool.submit(_write_images, out, dataset, view, candidates[view.name], None)
-                    for view in views]
-            for job in tqdm(jobs, desc="inspection site", unit="query"):
-                job.result()
+    _write_all_images(out, dataset, views, candidates, _PVImages(dataset) if pv else None)
     summary = _summary(views, loaded, gamma0)
     _figures(out, views)
     return _write_pages(out, run, views, summary, loaded)
@@ -265,20 +251,54 @@ def _digest(name: str) -> str:
     return hashlib.sha1(name.encode("utf-8")).hexdigest()[:16]
 
 
-def _write_images(out: Path, dataset, view: QueryView, cands: list[Candidate],
-                  pv_images: _PVImages | None) -> None:
-    folder = f"img/{view.index:04d}"
+def _write_all_images(out: Path, dataset, views: list[QueryView],
+                      candidates: dict[str, list[Candidate]], pv_images: _PVImages | None,
+                      backlog: int = 2 * THREADS) -> None:
+    """Every query's images, written by THREADS threads while this one reads the queries
+    and, with `pv_images`, renders and verifies their candidates (at most `backlog` queries
+    waiting to be written)."""
+    from concurrent.futures import ThreadPoolExecutor
+
     try:
-        query = dataset.query_image(view.name)
+        with ThreadPoolExecutor(THREADS) as pool, \
+                tqdm(total=len(views), desc="inspection site", unit="query") as bar:
+            jobs = []
+            for view in views:
+                cands = candidates[view.name]
+                query = _query_image(dataset, view)
+                posed = [c for c in cands if c.pose is not None]
+                verified = (dict(zip([c.rank for c in posed],
+                                     pv_images(view.name, query, posed), strict=True))
+                            if pv_images is not None and posed else {})
+                jobs.append(pool.submit(_write_images, out, dataset, view, cands, query,
+                                        verified))
+                if len(jobs) > backlog:
+                    jobs.pop(0).result()
+                    bar.update()
+            for job in jobs:
+                job.result()
+                bar.update()
+    finally:
+        if pv_images is not None:
+            pv_images.close()
+
+
+def _query_image(dataset, view: QueryView) -> np.ndarray:
+    try:
+        return dataset.query_image(view.name)
     except ValueError as err:  # a query that failed in localize (its image is damaged)
         logger.warning("query %s: %s", view.name, err)
-        query = np.full((120, 160, 3), 128, np.uint8)  # a grey stand-in on its pages
         view.reason = f"its image could not be read ({err}); it has no candidates"
+        return np.full((120, 160, 3), 128, np.uint8)  # a grey stand-in on its pages
+
+
+def _write_images(out: Path, dataset, view: QueryView, cands: list[Candidate],
+                  query: np.ndarray, verified: dict[int, tuple]) -> None:
+    """A query's images and its candidates'; `verified`: rank → (render, error map, PV
+    score) of the candidates verified."""
+    folder = f"img/{view.index:04d}"
     _write(out, view.thumb, lambda: _resized(query, THUMB_WIDTH))
     _write(out, view.image, lambda: _resized(query, IMAGE_WIDTH))
-    posed = [c for c in cands if c.pose is not None]
-    verified = (dict(zip([c.rank for c in posed], pv_images(view.name, query, posed),
-                         strict=True)) if pv_images is not None and posed else {})
     for cv, c in zip(view.candidates, cands, strict=True):
         db = functools.cache(lambda c=c: dataset.database_image(c.db_name))  # read if needed
         stem = f"{folder}/c{c.rank:02d}"

@@ -129,8 +129,7 @@ def test_names_from_the_dataset_are_escaped(tiny_run, tmp_path):
     candidates = read_run_candidates(tiny_run, names)
     views = inspection._query_views(dataset, candidate_table(dataset, candidates),
                                     candidates, None, None)
-    for view in views:
-        inspection._write_images(tmp_path, dataset, view, candidates[view.name], None)
+    inspection._write_all_images(tmp_path, dataset, views, candidates, None)
     odd = "<b>&\"x'.png"
     views[0] = dataclasses.replace(views[0], name=odd)
     inspection._write_pages(tmp_path, tiny_run, views, inspection._summary(views, None, None),
