@@ -21,6 +21,7 @@ import logging
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
+from typing import NamedTuple
 
 import h5py
 import numpy as np
@@ -137,41 +138,54 @@ class _PoseEstimator:
         scores = pairs["scores"][()]
         db_names = decode_names(pairs["db_names"][()])
         start = time.perf_counter()
-        lifted = [self._lifted(db_name, by_db[db_name]) for db_name in db_names]
+        lifted = [self._lifted(rank, db_name, float(scores[rank]), by_db[db_name])
+                  for rank, db_name in enumerate(db_names)]
         timings["matching"] += time.perf_counter() - start
         start = time.perf_counter()
         work = functools.partial(self._pnp, seen)
         posed = list(map(work, lifted) if self._pool is None else self._pool.map(work, lifted))
         timings["pnp"] = time.perf_counter() - start
         start = time.perf_counter()
-        candidates = [self._candidate(query, rank, db_name, seen, scores, *parts, result)
-                      for rank, (db_name, parts, result) in enumerate(
-                          zip(db_names, lifted, posed, strict=True))]
+        candidates = [self._candidate(query, seen, pair, result)
+                      for pair, result in zip(lifted, posed, strict=True)]
         timings["projection"] = time.perf_counter() - start
         return candidates, timings, None
 
-    def _lifted(self, db_name: str, matches: np.ndarray) -> tuple[np.ndarray, ...]:
-        """(the pair's matches, those whose database keypoint has 3D, the database image's
-        keypoints and their 3D)."""
+    def _lifted(self, rank: int, db_name: str, score: float, matches: np.ndarray) -> _Pair:
         db_kp, db_xyz = self.database[db_name]["keypoints"][()], self.points3d(db_name)
-        return matches, matches[np.isfinite(db_xyz[matches[:, 1]]).all(axis=1)], db_kp, db_xyz
+        corr = matches[np.isfinite(db_xyz[matches[:, 1]]).all(axis=1)]
+        return _Pair(rank, db_name, score, matches, corr, db_kp, db_xyz)
 
-    def _pnp(self, seen: projection.QueryFeatures, lifted: tuple[np.ndarray, ...]):
-        _, corr, _, db_xyz = lifted
-        return estimate_pose(seen.keypoints[corr[:, 0]], db_xyz[corr[:, 1]], seen.camera,
-                             self.conf["max_error"], seed=self.conf["seed"], covariance=True)
+    def _pnp(self, seen: projection.QueryFeatures, pair: _Pair):
+        return estimate_pose(seen.keypoints[pair.corr[:, 0]], pair.db_xyz[pair.corr[:, 1]],
+                             seen.camera, self.conf["max_error"], seed=self.conf["seed"],
+                             covariance=True)
 
-    def _candidate(self, query: str, rank: int, db_name: str, seen: projection.QueryFeatures,
-                   scores: np.ndarray, matches: np.ndarray, corr: np.ndarray,
-                   db_kp: np.ndarray, db_xyz: np.ndarray, result) -> Candidate:
+    def _candidate(self, query: str, seen: projection.QueryFeatures, pair: _Pair,
+                   result) -> Candidate:
         """One pair's candidate from its PnP, with the pose's projected support."""
         support = (None if result.pose is None else projection.projected_support(
-            result.pose, seen, *self.points.around(self.around.around(result.pose, db_name))))
-        inl = corr[result.inlier_mask]
-        kp = seen.keypoints
-        return Candidate(query, db_name, rank, float(scores[rank]), len(matches), len(corr),
-                         len(inl), result.pose, kp[inl[:, 0]], db_kp[inl[:, 1]],
-                         db_xyz[inl[:, 1]], result.pose_std, support)
+            result.pose, seen,
+            *self.points.around(self.around.around(result.pose, pair.db_name))))
+        inl = pair.corr[result.inlier_mask]
+        return Candidate(query, pair.db_name, pair.rank, pair.score, len(pair.matches),
+                         len(pair.corr), len(inl), result.pose, seen.keypoints[inl[:, 0]],
+                         pair.db_kp[inl[:, 1]], pair.db_xyz[inl[:, 1]], result.pose_std,
+                         support)
+
+
+class _Pair(NamedTuple):
+    """A retrieved database image of a query, matched: its rank and retrieval score, the
+    M×2 matches (query keypoint, database keypoint), those whose database keypoint has 3D
+    (the 2D–3D correspondences), and the database image's keypoints and their 3D."""
+
+    rank: int
+    db_name: str
+    score: float
+    matches: np.ndarray
+    corr: np.ndarray
+    db_kp: np.ndarray
+    db_xyz: np.ndarray
 
 
 def estimate_poses(dataset: MapDataset, out: Path, conf: dict, name: str, queries: list[str],
