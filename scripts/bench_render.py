@@ -1,6 +1,7 @@
-"""Rendering speed: colour+depth and depth-only frames per second at 640x480 through OSMesa
-and EGL (each in its own process: the GL platform is fixed per process), and the time to make
-each synthetic size. Prints a table and writes JSON.
+"""Rendering speed: colour+depth frames per second at 640x480 through OSMesa and EGL (each in
+its own process: the GL platform is fixed per process), drawn depth first (the default) and in
+pyrender's single pass in the same run (and whether their pixels are identical), depth-only
+frames, and the time to make each synthetic size. Prints a table and writes JSON.
 
     python scripts/bench_render.py [--sizes tiny small default] [--out bench_render.json]
 """
@@ -31,13 +32,18 @@ b, d = make_plan(0, PlanSettings(3))
 meshes = structure_builder(b, d).meshes(b.textures) + furniture_meshes(b, b.map_furniture)
 cam = camera_for_fov(640, 480, 60)
 out = {{}}
+poses = [pose_from_angles([3 + 0.01 * i, 0, 1.5], 7.0 * i, 0) for i in range({frames})]
+frames = {{}}
 with Renderer(meshes, platform={platform!r}) as r:
-    r.render(cam, pose_from_angles([3, 0, 1.5], 0, 0))
-    for mode, kw in (("color+depth", {{}}), ("depth", {{"depth_only": True}})):
+    r.render(cam, poses[0])
+    for mode, prepass, kw in (("color+depth", True, {{}}), ("one pass", False, {{}}),
+                              ("depth", True, {{"depth_only": True}})):
+        r.prepass = prepass
         t = time.perf_counter()
-        for i in range({frames}):
-            r.render(cam, pose_from_angles([3 + 0.01 * i, 0, 1.5], 7.0 * i, 0), **kw)
+        frames[mode] = [r.render(cam, pose, **kw) for pose in poses]
         out[mode] = {frames} / (time.perf_counter() - t)
+out["identical"] = all((a[0] == b[0]).all() and (a[1] == b[1]).all()
+                       for a, b in zip(frames["color+depth"], frames["one pass"]))
 print(json.dumps(out))
 """
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
@@ -69,12 +75,14 @@ def main() -> None:
     logging.disable(logging.INFO)
     results = {"fps_640x480": {p: frame_rates(p, args.frames) for p in ("osmesa", "egl")},
                "generation": {s: generation_time(s) for s in args.sizes}}
-    print(f"{'platform':10s} {'colour+depth fps':>18s} {'depth fps':>10s}")
+    print(f"{'platform':10s} {'colour+depth fps':>18s} {'one pass fps':>13s} "
+          f"{'same pixels':>12s} {'depth fps':>10s}")
     for platform, r in results["fps_640x480"].items():
         if "error" in r:
             print(f"{platform:10s} unavailable: {r['error']}")
         else:
-            print(f"{platform:10s} {r['color+depth']:18.1f} {r['depth']:10.1f}")
+            print(f"{platform:10s} {r['color+depth']:18.1f} {r['one pass']:13.1f} "
+                  f"{str(r['identical']):>12s} {r['depth']:10.1f}")
     print(f"\n{'size':10s} {'seconds':>8s} {'database':>9s} {'queries':>8s}")
     for size, r in results["generation"].items():
         print(f"{size:10s} {r['seconds']:8.1f} {r['database']:9d} {r['queries']:8d}")
