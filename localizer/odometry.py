@@ -24,9 +24,11 @@ from .matching import mutual_nn_ratio
 from .pnp import estimate_pose
 
 confs = {
-    # min_inliers: below it an edge is not trusted (an exact pose needs far fewer, but on
-    # 30 inliers a wrong PnP among repeated texture is rare; measured on 7-Scenes frames)
-    "default": {"features": "sift", "ratio": 0.8, "max_error": 4.0, "min_inliers": 30,
+    # min_inliers: below it an edge is not trusted. On the synthetic walks of seeds 0 and 1
+    # (development seeds; 845 edges against the true motion) every edge on 30 or more inliers
+    # was within 5 cm and 2°, 8 of the 9 on 15-29 within 2 cm (one 10 cm off), the two on
+    # fewer than 10 metres off; 30 broke the walk at those 9. (7-Scenes' kitchen: none < 94.)
+    "default": {"features": "sift", "ratio": 0.8, "max_error": 4.0, "min_inliers": 15,
                 "seed": 0},
 }
 

@@ -145,7 +145,7 @@ def _add_localize(sub) -> None:
 
 
 def _add_track(sub) -> None:
-    from .track import FIXES
+    from .track import BRIDGE, FIXES
 
     p = _parser(sub, "track", "a sequence of RGB-D frames: localization + odometry, fused",
                 "what localize --model writes into RUN, and odometry.jsonl, trajectory.txt "
@@ -168,6 +168,9 @@ def _add_track(sub) -> None:
                         "on the model's training queries at --target-precision; 50 with "
                         "--gate)")
     p.add_argument("--pv", action="store_true", help="pose verification of every candidate")
+    p.add_argument("--bridge", action=argparse.BooleanOptionalAction, default=BRIDGE,
+                   help="where the odometry from a frame to the next fails, join the frame "
+                        "to the one after the next (one bad frame need not break the walk)")
 
 
 def _add_gate_options(p) -> None:
@@ -340,7 +343,7 @@ def _run(args) -> None:
 
         track.main(args.dataset, args.out, args.model, sequence=args.sequence, gate=args.gate,
                    target_precision=args.target_precision, fixes=args.fixes,
-                   min_inliers=args.min_inliers, pv=args.pv)
+                   min_inliers=args.min_inliers, pv=args.pv, bridge=args.bridge)
     elif args.command == "train":
         from . import train
 

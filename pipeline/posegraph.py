@@ -1,5 +1,10 @@
 """Fusion of odometry and absolute fixes in a pose graph (gtsam), per unbroken segment.
 
+The odometry: `edges[i]` joins frames i and i + 1; where it failed, `bridges[i]` (when
+given) joins i and i + 2 over the frame between (a blurred frame, a view of a blank wall: a
+single bad frame need not break the walk). A segment is the frames joined by working edges
+and bridges (a frame that only a bridge passes over is a segment of its own).
+
 Variables are camera-to-world poses (gtsam's convention). Each working odometry edge is a
 between-factor whose standard deviations shrink with its inlier count (σ = σ_odo ·
 √(100 / inliers)); each fix used is a prior on its frame with a Cauchy kernel, so a fix far
@@ -11,7 +16,8 @@ working edges) without any fix used cannot be placed in the map: its frames get 
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections import deque
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -34,15 +40,35 @@ class Fix:
     weight: float = 1.0
 
 
-def segments(edges: Sequence[Edge | None]) -> list[range]:
-    """Frame index ranges joined by working edges (`edges[i]` joins frame i and i + 1)."""
-    out, start = [], 0
-    for i, edge in enumerate(edges):
-        if edge is None or not edge.ok:
-            out.append(range(start, i + 1))
-            start = i + 1
-    out.append(range(start, len(edges) + 1))
-    return out
+Bridges = Mapping[int, Edge]  # frame i → the edge from frame i to frame i + 2
+
+
+def links(edges: Sequence[Edge | None], bridges: Bridges | None = None
+          ) -> dict[tuple[int, int], Edge]:
+    """The working edges and bridges as (frame a, frame b > a) → the edge cam_b ← cam_a, in
+    time order of (a, b)."""
+    joined = {(i, i + 1): e for i, e in enumerate(edges) if e is not None and e.ok}
+    joined.update({(i, i + 2): e for i, e in (bridges or {}).items() if e.ok})
+    return dict(sorted(joined.items()))
+
+
+def segments(edges: Sequence[Edge | None], bridges: Bridges | None = None) -> list[list[int]]:
+    """The frames joined by working edges and bridges, each segment in time order, the
+    segments by their first frame."""
+    root = list(range(len(edges) + 1))
+
+    def find(i: int) -> int:
+        while root[i] != i:
+            root[i] = root[root[i]]
+            i = root[i]
+        return i
+
+    for a, b in links(edges, bridges):
+        root[find(b)] = find(a)
+    groups: dict[int, list[int]] = {}
+    for i in range(len(root)):
+        groups.setdefault(find(i), []).append(i)
+    return sorted(groups.values())
 
 
 def _gtsam_pose(pose: Pose):
@@ -60,29 +86,40 @@ def _sigmas(rotation: float, translation: float) -> np.ndarray:
     return np.array([rotation] * 3 + [translation] * 3)  # gtsam's Pose3 tangent: rotation first
 
 
-def chain(edges: Sequence[Edge | None], frames: range, anchor: int, pose: Pose
-          ) -> dict[int, Pose]:
-    """Poses of a segment's frames from one frame's pose and the odometry, both ways."""
-    poses = {anchor: pose}
-    for i in range(anchor + 1, frames.stop):
-        poses[i] = edges[i - 1].relative * poses[i - 1]
-    for i in range(anchor - 1, frames.start - 1, -1):
-        poses[i] = edges[i].relative.inverse() * poses[i + 1]
+def chain(joined: Mapping[tuple[int, int], Edge], frames: Sequence[int], anchor: int,
+          pose: Pose) -> dict[int, Pose]:
+    """Poses of `frames` (joined by the edges of `joined` among them) from one frame's pose
+    and the odometry, breadth first from it (along a walk: frame by frame, both ways)."""
+    inside, neighbours = set(frames), {i: [] for i in frames}
+    for (a, b), edge in joined.items():
+        if a in inside and b in inside:
+            neighbours[a].append((b, edge.relative))
+            neighbours[b].append((a, edge.relative.inverse()))
+    poses, queue = {anchor: pose}, deque([anchor])
+    while queue:
+        i = queue.popleft()
+        for j, relative in neighbours[i]:
+            if j not in poses:
+                poses[j] = relative * poses[i]
+                queue.append(j)
     return poses
 
 
-def fuse(edges: Sequence[Edge | None], fixes: dict[int, Fix]) -> list[Pose | None]:
+def fuse(edges: Sequence[Edge | None], fixes: dict[int, Fix],
+         bridges: Bridges | None = None) -> list[Pose | None]:
     """The fused pose of every frame (None for frames of a segment without a fix)."""
     out: list[Pose | None] = [None] * (len(edges) + 1)
-    for frames in segments(edges):
-        used = {i: f for i, f in fixes.items() if i in frames}
+    joined = links(edges, bridges)
+    for frames in segments(edges, bridges):
+        inside = set(frames)
+        used = {i: f for i, f in fixes.items() if i in inside}
         if used:
-            for i, pose in _solve(edges, frames, used).items():
+            for i, pose in _solve(joined, frames, used).items():
                 out[i] = pose
     return out
 
 
-def _solve(edges: Sequence[Edge | None], frames: range, fixes: dict[int, Fix]
+def _solve(joined: Mapping[tuple[int, int], Edge], frames: list[int], fixes: dict[int, Fix]
            ) -> dict[int, Pose]:
     import gtsam
 
@@ -92,16 +129,18 @@ def _solve(edges: Sequence[Edge | None], frames: range, fixes: dict[int, Fix]
         noise = gtsam.noiseModel.Diagonal.Sigmas(_sigmas(FIX_SIGMA_R, FIX_SIGMA_T) / fix.weight)
         graph.add(gtsam.PriorFactorPose3(i, _gtsam_pose(fix.pose),
                                          gtsam.noiseModel.Robust.Create(cauchy, noise)))
-    for i in frames[:-1]:
-        edge = edges[i]
+    inside = set(frames)
+    for (a, b), edge in joined.items():
+        if a not in inside:
+            continue
         scale = np.sqrt(ODO_REFERENCE_INLIERS / max(edge.inliers, 1))
         noise = gtsam.noiseModel.Diagonal.Sigmas(_sigmas(ODO_SIGMA_R, ODO_SIGMA_T) * scale)
-        # T_wc(i)⁻¹ · T_wc(i+1) maps cam_{i+1}'s points into cam_i's: the inverse of the
-        # edge's cam_{i+1} ← cam_i, which is how _gtsam_pose turns a cam_from_world around
-        graph.add(gtsam.BetweenFactorPose3(i, i + 1, _gtsam_pose(edge.relative), noise))
+        # T_wc(a)⁻¹ · T_wc(b) maps cam_b's points into cam_a's: the inverse of the edge's
+        # cam_b ← cam_a, which is how _gtsam_pose turns a cam_from_world around
+        graph.add(gtsam.BetweenFactorPose3(a, b, _gtsam_pose(edge.relative), noise))
     anchor = max(fixes, key=lambda i: fixes[i].weight)
     initial = gtsam.Values()
-    for i, pose in chain(edges, frames, anchor, fixes[anchor].pose).items():
+    for i, pose in chain(joined, frames, anchor, fixes[anchor].pose).items():
         initial.insert(i, _gtsam_pose(pose))
     result = gtsam.LevenbergMarquardtOptimizer(graph, initial).optimize()
     return {i: _from_gtsam(result.atPose3(i)) for i in frames}

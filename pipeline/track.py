@@ -9,10 +9,11 @@ query list, frames in time order). Every frame needs depth (`has_query_depth`: 7
 and the synthetic building made with `--trajectory`).
 
 Writes, beside what `localize --model` writes into RUN (the per-frame candidates, γ, gate):
-- `odometry.journal/`: the edges in atomic shards keyed by their two frames (a killed run
-  resumes; a rerun computes only edges it has not seen) and `odometry.jsonl`, their plain
-  text: one edge per consecutive pair (inliers, matches, the relative motion or why it
-  failed);
+- `odometry.journal/`: the edges in atomic shards keyed by their two frames and the
+  odometry conf's values (a killed run resumes; a rerun computes only edges it has not seen)
+  and `odometry.jsonl`, their plain text: one edge per consecutive pair, then (`--bridge`)
+  one per bridge over a frame where the edge to it failed, each with its two frames' indices,
+  inliers, matches, and the relative motion or why it failed;
 - `trajectory.txt`: the fused trajectory in TUM format (`timestamp tx ty tz qx qy qz qw`,
   camera-to-world, the frame's index as its timestamp, as evo reads it), and
   `results_track.txt` the same poses in the results format (`name qw qx qy qz tx ty tz`,
@@ -49,7 +50,7 @@ from localizer.odometry import Edge, Frame, RGBDOdometry
 
 from . import localize
 from .datasets import layout, open_dataset
-from .posegraph import Fix, chain, fuse, segments
+from .posegraph import Fix, chain, fuse, links, segments
 
 logger = logging.getLogger("pipeline")
 
@@ -58,6 +59,7 @@ ODOMETRY, ODOMETRY_JOURNAL = "odometry.jsonl", "odometry.journal"
 EDGE_BATCH = 16  # edges per journal shard: a kill loses at most this many
 THRESHOLDS = ((0.25, 10.0), (1.0, 10.0))
 DEFAULT_MIN_INLIERS = 50  # the `inliers` fusion's gate when γ0 is given, not a precision
+BRIDGE = False  # join a frame to the one after the next where the odometry to the next fails
 
 
 @dataclass
@@ -122,14 +124,16 @@ def inlier_gate(model_path: str | Path, target_precision: float) -> float:
     return gate_for_precision(inliers, correct, target_precision)
 
 
-def odometry_alone(edges: list[Edge | None], fixes: list[FrameFix]) -> list[Pose | None]:
+def odometry_alone(edges: list[Edge | None], fixes: list[FrameFix],
+                   bridges: dict[int, Edge] | None = None) -> list[Pose | None]:
     """Each segment chained by odometry from its first accepted fix (None before it)."""
     out: list[Pose | None] = [None] * len(fixes)
-    for frames in segments(edges):
+    joined = links(edges, bridges)
+    for frames in segments(edges, bridges):
         first = next((i for i in frames if fixes[i].accepted and fixes[i].pose), None)
         if first is None:
             continue
-        poses = chain(edges, range(first, frames.stop), first, fixes[first].pose)
+        poses = chain(joined, [i for i in frames if i >= first], first, fixes[first].pose)
         for i, pose in poses.items():
             out[i] = pose
     return out
@@ -166,10 +170,11 @@ def _edge_record(edge: Edge) -> dict:
             "qvec": rel.qvec.tolist() if rel else None, "tvec": rel.t.tolist() if rel else None}
 
 
-def edge_key(previous: str, current: str, conf: str) -> str:
-    """An edge's name in the journal: its two frames and the odometry conf (a digest, as
-    frame names may hold any character)."""
-    return hashlib.sha1(json.dumps([previous, current, conf]).encode()).hexdigest()
+def edge_key(previous: str, current: str, params: dict) -> str:
+    """An edge's name in the journal: its two frames and the odometry conf's values (a
+    digest, as frame names may hold any character): a changed value computes anew."""
+    return hashlib.sha1(json.dumps([previous, current, params], sort_keys=True).encode()
+                        ).hexdigest()
 
 
 def _write_edge(group, edge: Edge) -> None:
@@ -186,39 +191,67 @@ def _read_edge(group) -> Edge:
                 str(group.attrs["reason"]))
 
 
-def compute_odometry(dataset, names: list[str], out: Path, conf: str = "default"
-                     ) -> list[Edge]:
-    """The edges between consecutive frames. Each batch of edges is journalled in an atomic
-    shard (`out/odometry.journal`, keyed by the two frames and the conf), so a killed run
-    loses at most the batch in progress and a rerun computes only the edges not yet there;
-    `out/odometry.jsonl` is their plain-text copy, one line per edge after a header."""
+def compute_odometry(dataset, names: list[str], out: Path, conf: str = "default",
+                     bridge: bool = False) -> tuple[list[Edge], dict[int, Edge]]:
+    """The edges between consecutive frames and, with `bridge`, where one failed (frame i to
+    i + 1), the bridge from frame i to i + 2 over it. Each batch of edges is journalled in
+    an atomic shard (`out/odometry.journal`, keyed by the two frames and the conf's values), so a
+    killed run loses at most the batch in progress and a rerun computes only the edges not
+    yet there; `out/odometry.jsonl` is their plain-text copy, one line per edge (its two
+    frames' indices, `from` and `to`) after a header: the consecutive ones, then the
+    bridges."""
     journal = out / ODOMETRY_JOURNAL
     clean_temporaries(journal)
-    keys = [edge_key(a, b, conf) for a, b in zip(names, names[1:], strict=False)]
-    with ShardedH5(journal) as done:
-        todo = [i for i, k in enumerate(keys) if k not in done]
-    odometry, loaded = RGBDOdometry(conf), {}
-
-    def frame(i: int) -> Frame:  # the last two frames stay loaded (an edge and the next)
-        if i not in loaded:
-            for old in [k for k in loaded if k != i - 1]:
-                del loaded[old]
-            name = names[i]
-            loaded[i] = Frame(dataset.query_image(name), dataset.query_camera(name),
-                              dataset.query_depth(name))
-        return loaded[i]
-
-    with tqdm(total=len(todo), desc="odometry", unit="edge") as bar:
-        for batch in batches(todo, EDGE_BATCH):
-            write_shard(journal, {keys[i]: functools.partial(
-                _write_edge, edge=odometry(frame(i), frame(i + 1))) for i in batch})
-            bar.update(len(batch))
-    with ShardedH5(journal) as done:
-        edges = [_read_edge(done[k]) for k in keys]
+    odometry, frames = RGBDOdometry(conf), _RecentFrames(dataset, names)
+    edges = _journalled_edges(journal, odometry, frames,
+                              [(i, i + 1) for i in range(len(names) - 1)], "odometry")
+    failed = [i for i, e in enumerate(edges) if not e.ok and i + 2 < len(names)]
+    bridges = dict(zip(failed, _journalled_edges(
+        journal, odometry, frames, [(i, i + 2) for i in failed], "odometry bridges"),
+        strict=True)) if bridge else {}
+    records = [{"from": i, "to": i + 1, **_edge_record(e)} for i, e in enumerate(edges)]
+    records += [{"from": i, "to": i + 2, **_edge_record(e)} for i, e in bridges.items()]
     atomic_write_text(out / ODOMETRY, "".join(
         dumps(r, indent=None) + "\n"
-        for r in [{"frames": names, "conf": conf}, *map(_edge_record, edges)]))
-    return edges
+        for r in [{"frames": names, "conf": conf, "params": odometry.conf, "bridges": bridge},
+                  *records]))
+    return edges, bridges
+
+
+class _RecentFrames:
+    """The frames of a sequence by index, the last three loaded kept (an edge, the next
+    one, and a bridge's far end)."""
+
+    def __init__(self, dataset, names: list[str], keep: int = 3) -> None:
+        self.dataset, self.names, self.keep, self.loaded = dataset, names, keep, {}
+
+    def __getitem__(self, i: int) -> Frame:
+        if i not in self.loaded:
+            while len(self.loaded) >= self.keep:
+                del self.loaded[min(self.loaded)]
+            name = self.names[i]
+            self.loaded[i] = Frame(self.dataset.query_image(name),
+                                   self.dataset.query_camera(name),
+                                   self.dataset.query_depth(name))
+        return self.loaded[i]
+
+
+def _journalled_edges(journal: Path, odometry: RGBDOdometry, frames: _RecentFrames,
+                      pairs: list[tuple[int, int]], desc: str) -> list[Edge]:
+    """The edges of `pairs` of frame indices, computed where the journal lacks them."""
+    keys = [edge_key(frames.names[a], frames.names[b], odometry.conf) for a, b in pairs]
+    with ShardedH5(journal) as done:
+        todo = [k for k, key in enumerate(keys) if key not in done]
+    with tqdm(total=len(todo), desc=desc, unit="edge") as bar:
+        for batch in batches(todo, EDGE_BATCH):
+            write_shard(journal, {keys[k]: functools.partial(
+                _write_edge, edge=odometry(frames[pairs[k][0]], frames[pairs[k][1]]))
+                for k in batch})
+            bar.update(len(batch))
+    if not keys:
+        return []
+    with ShardedH5(journal) as done:
+        return [_read_edge(done[key]) for key in keys]
 
 
 def _frame_fixes(out: Path, names: list[str]) -> list[FrameFix]:
@@ -251,10 +284,13 @@ def write_trajectory(path: Path, poses: list[Pose | None]) -> None:
 def main(dataset: str | Path, out: str | Path, model: str | Path,
          sequence: str | Path | None = None, gate: float | None = None,
          target_precision: float | None = None, fixes: str = "gamma",
-         min_inliers: float | None = None, pv: bool = False, conf: str = "default") -> dict:
+         min_inliers: float | None = None, pv: bool = False, conf: str = "default",
+         bridge: bool = BRIDGE) -> dict:
     """Track the sequence into `out`; returns the metrics (empty without ground truth).
     `min_inliers` (the `inliers` fusion's gate): by default chosen on the model's training
-    queries at `target_precision` (`inlier_gate`), or DEFAULT_MIN_INLIERS with `gate`."""
+    queries at `target_precision` (`inlier_gate`), or DEFAULT_MIN_INLIERS with `gate`.
+    `bridge`: where the odometry from one frame to the next fails, join the frame to the
+    one after the next (`compute_odometry`)."""
     if fixes not in FIXES:
         raise ValueError(f"--fixes must be one of {', '.join(FIXES)}, not {fixes!r}")
     data = open_dataset(dataset)
@@ -271,22 +307,23 @@ def main(dataset: str | Path, out: str | Path, model: str | Path,
                        else inlier_gate(model, target_precision))
         logger.info("fixes by inlier count: at least %s inliers", min_inliers)
     start = time.perf_counter()
-    edges = compute_odometry(data, names, out)
+    edges, bridges = compute_odometry(data, names, out, bridge=bridge)
     odometry_s = time.perf_counter() - start
     start = time.perf_counter()
     selected = {mode: select_fixes(frame_fixes, mode, min_inliers) for mode in FIXES}
-    fused = {mode: fuse(edges, used) for mode, used in selected.items()}
+    fused = {mode: fuse(edges, used, bridges) for mode, used in selected.items()}
     fusion_s = (time.perf_counter() - start) / len(FIXES)
     _write_outputs(out, names, fused[fixes], frame_fixes, edges, selected[fixes])
     truth = [data.query_pose(n) for n in names]
     if any(t is None for t in truth):
         return {}
     estimates = {"localization": [f.pose for f in frame_fixes],
-                 "odometry": odometry_alone(edges, frame_fixes),
+                 "odometry": odometry_alone(edges, frame_fixes, bridges),
                  **{f"fusion_{mode}": fused[mode] for mode in FIXES}}
     errors = {key: frame_errors(poses, truth) for key, poses in estimates.items()}
     metrics = {"frames": len(names), "fixes": fixes, "min_inliers": min_inliers,
-               "segments": len(segments(edges)),
+               "segments": len(segments(edges, bridges)),
+               "bridges": {"tried": len(bridges), "working": sum(e.ok for e in bridges.values())},
                # beyond localization, per frame: odometry (≈ 0 where the journal had the
                # edges) and one fusion
                "s_per_frame": {"odometry": odometry_s / len(names),

@@ -102,14 +102,17 @@ def main() -> None:
     parser.add_argument("--target-precision", type=float, default=0.95)
     parser.add_argument("--min-inliers", type=int, default=None,
                         help="default: chosen on the model's training queries")
+    parser.add_argument("--bridge", action=argparse.BooleanOptionalAction, default=track.BRIDGE,
+                        help="odometry bridges over a frame where the next edge fails")
     parser.add_argument("--json", type=Path, default=Path("bench_track.json"))
     args = parser.parse_args()
     report = {"model": str(args.model), "target_precision": args.target_precision,
+              "bridge": args.bridge,
               "block_frames": BLOCK, "resamples": RESAMPLES, "runs": {}}
     for dataset in args.datasets:
         metrics = track.main(dataset, args.out / dataset.name, args.model,
                              target_precision=args.target_precision,
-                             min_inliers=args.min_inliers)
+                             min_inliers=args.min_inliers, bridge=args.bridge)
         if not metrics:
             raise SystemExit(f"{dataset}: no ground truth, nothing to measure")
         paired = comparisons(metrics["errors"])

@@ -120,7 +120,7 @@ def test_a_broken_odometry_edge_splits_the_sequence():
     truth = _walk(20)
     edges = _edges(truth)
     edges[9] = Edge(None, 3, 40, "3 inliers of 40 matches (under 30)")
-    assert posegraph.segments(edges) == [range(0, 10), range(10, 20)]
+    assert posegraph.segments(edges) == [list(range(0, 10)), list(range(10, 20))]
     fused = posegraph.fuse(edges, {2: posegraph.Fix(truth[2])})  # fixes in the first only
     assert all(p is not None for p in fused[:10]) and all(p is None for p in fused[10:])
     metrics = track.trajectory_metrics(fused, truth)
@@ -131,6 +131,27 @@ def test_a_broken_odometry_edge_splits_the_sequence():
     placed = [4 <= i < 10 or i >= 12 for i in range(20)]
     assert [p is not None for p in alone] == placed
     assert max(e for e, p in zip(_errors(alone, truth), placed, strict=True) if p) < 1e-6
+
+
+def test_a_bridge_over_one_bad_frame_keeps_the_walk_in_one_segment():
+    """Frame 10 is bad (both its edges failed); the bridge from frame 9 to 11 joins the
+    frames around it, so one fix places every frame but 10 (a segment of its own), exactly
+    with exact odometry, and odometry alone chains across the bridge too."""
+    truth = _walk(20)
+    edges = _edges(truth)
+    edges[9] = edges[10] = Edge(None, 4, 20, "blurred")
+    bridges = {9: Edge(truth[11] * truth[9].inverse(), 90, 150)}
+    assert posegraph.segments(edges, bridges) == [[*range(10), *range(11, 20)], [10]]
+    assert posegraph.segments(edges) == [list(range(10)), [10], list(range(11, 20))]
+    fused = posegraph.fuse(edges, {2: posegraph.Fix(truth[2])}, bridges)
+    assert [p is None for p in fused] == [i == 10 for i in range(20)]
+    errors = _errors([p or truth[10] for p in fused], truth)
+    assert max(errors) < 1e-6
+    fixes = [track.FrameFix(p, 0.9, i == 4, 100) for i, p in enumerate(truth)]
+    alone = track.odometry_alone(edges, fixes, bridges)
+    assert [p is not None for p in alone] == [i >= 4 and i != 10 for i in range(20)]
+    assert max(e for e, p in zip(_errors([p or truth[0] for p in alone], truth), alone,
+                                 strict=True) if p is not None) < 1e-6
 
 
 def test_trajectory_reads_back_in_evo_with_the_same_ate(tmp_path):
@@ -198,7 +219,9 @@ def test_track_on_a_synthetic_walk(tiny_walk, tiny_run, tiny_model, tmp_path):
     frames = [json.loads(line) for line in (run / "frames.jsonl").read_text().splitlines()]
     legs = [info[f["frame"]]["leg"] for f in frames]
     first_upstairs = legs.index(1)
-    assert not (frames[first_upstairs]["odometry_inliers"] or 0) >= 30
+    from localizer.odometry import confs  # the cut to the other floor breaks the walk
+
+    assert (frames[first_upstairs]["odometry_inliers"] or 0) < confs["default"]["min_inliers"]
     assert all(f["fix_used"] == f["accepted"] for f in frames)
     wing = [f for f in frames if not info[f["frame"]]["mapped"]]
     assert len(wing) >= 10 and not any(f["accepted"] for f in wing)
@@ -208,9 +231,11 @@ def test_track_on_a_synthetic_walk(tiny_walk, tiny_run, tiny_model, tmp_path):
     data = track.open_dataset(tiny_walk)
     names = data.query_names()
     edges = [json.loads(line) for line in (run / "odometry.jsonl").read_text().splitlines()[1:]]
+    assert [(e["from"], e["to"]) for e in edges] == [(i, i + 1) for i in range(len(names) - 1)]
     errors = [pose_error(Pose.from_qt(e["qvec"], e["tvec"]),
-                         data.query_pose(b) * data.query_pose(a).inverse())
-              for e, a, b in zip(edges, names, names[1:], strict=False) if e["qvec"] is not None]
+                         data.query_pose(names[e["to"]]) * data.query_pose(names[e["from"]]
+                                                                           ).inverse())
+              for e in edges if e["qvec"] is not None]
     assert len(errors) > len(edges) / 2
     assert np.median([t for t, _ in errors]) < 0.03 and np.median([r for _, r in errors]) < 1.0
 
@@ -291,7 +316,8 @@ def test_inlier_gate_is_chosen_on_the_models_training_queries(tiny_model, tiny_r
 def test_odometry_is_journalled_and_a_rerun_computes_only_new_edges(tiny_dataset, mesh_renderer,
                                                                     tmp_path, monkeypatch):
     """Rendered frames with depth: the edges are journalled by frame pair; a rerun over the
-    same frames computes nothing, and one frame more computes the one new edge."""
+    same frames computes nothing, one frame more computes the one new edge, and another
+    value of the odometry conf computes every edge anew."""
     camera = tiny_dataset.query_camera(tiny_dataset.query_names()[0])
     start = tiny_dataset.database_pose(tiny_dataset.database_names()[30])
     poses = {f"f{k}.png": _turned(start, [0.03 * k, 0.0, 0.0], 1.0 * k) for k in range(4)}
@@ -312,14 +338,58 @@ def test_odometry_is_journalled_and_a_rerun_computes_only_new_edges(tiny_dataset
     monkeypatch.setattr(RGBDOdometry, "__call__",
                         lambda self, a, b: calls.append(1) or original(self, a, b))
     names = sorted(poses)
-    edges = track.compute_odometry(Frames(), names[:3], tmp_path)
-    assert len(calls) == 2 and all(e.ok for e in edges)
+    edges, bridges = track.compute_odometry(Frames(), names[:3], tmp_path)
+    assert len(calls) == 2 and all(e.ok for e in edges) and bridges == {}
     for edge, (a, b) in zip(edges, zip(names[:2], names[1:3], strict=True), strict=True):
         t_err, r_err = pose_error(edge.relative, poses[b] * poses[a].inverse())
         assert t_err < 0.01 and r_err < 0.3
-    again = track.compute_odometry(Frames(), names[:3], tmp_path)
+    again, _ = track.compute_odometry(Frames(), names[:3], tmp_path)
     assert len(calls) == 2 and [e.inliers for e in again] == [e.inliers for e in edges]
-    longer = track.compute_odometry(Frames(), names, tmp_path)
+    longer, _ = track.compute_odometry(Frames(), names, tmp_path)
     assert len(calls) == 3 and len(longer) == 3
     header = json.loads((tmp_path / "odometry.jsonl").read_text().splitlines()[0])
     assert header["frames"] == names
+    from localizer.odometry import confs  # the journal is keyed by the conf's values too
+
+    monkeypatch.setitem(confs["default"], "min_inliers", 31)
+    track.compute_odometry(Frames(), names, tmp_path)
+    assert len(calls) == 6
+
+
+def test_a_blank_frame_is_bridged_by_odometry_from_the_frame_before_to_the_one_after(
+        tiny_dataset, mesh_renderer, tmp_path, monkeypatch):
+    """With `bridge`, the two edges around a blank frame fail and the bridge over it (frame 1
+    to 3) gives the true motion; it is journalled and listed in odometry.jsonl, and a rerun
+    computes nothing."""
+    camera = tiny_dataset.query_camera(tiny_dataset.query_names()[0])
+    start = tiny_dataset.database_pose(tiny_dataset.database_names()[30])
+    poses = {f"f{k}.png": _turned(start, [0.03 * k, 0.0, 0.0], 1.0 * k) for k in range(4)}
+    rendered = {n: mesh_renderer.render(camera, p) for n, p in poses.items()}
+    rendered["f2.png"] = (np.zeros_like(rendered["f2.png"][0]), rendered["f2.png"][1])
+
+    class Frames:
+        def query_image(self, name):
+            return rendered[name][0]
+
+        def query_camera(self, name):
+            return camera
+
+        def query_depth(self, name):
+            return rendered[name][1]
+
+    names = sorted(poses)
+    edges, bridges = track.compute_odometry(Frames(), names, tmp_path, bridge=True)
+    assert [e.ok for e in edges] == [True, False, False] and list(bridges) == [1]
+    t_err, r_err = pose_error(bridges[1].relative, poses["f3.png"] * poses["f1.png"].inverse())
+    assert t_err < 0.01 and r_err < 0.3
+    assert posegraph.segments(edges, bridges) == [[0, 1, 3], [2]]
+    lines = (tmp_path / "odometry.jsonl").read_text().splitlines()
+    assert json.loads(lines[0])["bridges"] is True
+    assert [(r["from"], r["to"]) for r in map(json.loads, lines[1:])] == [(0, 1), (1, 2), (2, 3),
+                                                                          (1, 3)]
+    calls = []
+    original = RGBDOdometry.__call__
+    monkeypatch.setattr(RGBDOdometry, "__call__",
+                        lambda self, a, b: calls.append(1) or original(self, a, b))
+    again, bridged = track.compute_odometry(Frames(), names, tmp_path, bridge=True)
+    assert calls == [] and bridged[1].inliers == bridges[1].inliers
