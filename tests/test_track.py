@@ -313,14 +313,12 @@ def test_inlier_gate_is_chosen_on_the_models_training_queries(tiny_model, tiny_r
         assert track.inlier_gate(tiny_model, target) == expected
 
 
-def test_odometry_is_journalled_and_a_rerun_computes_only_new_edges(tiny_dataset, mesh_renderer,
-                                                                    tmp_path, monkeypatch):
-    """Rendered frames with depth: the edges are journalled by frame pair; a rerun over the
-    same frames computes nothing, one frame more computes the one new edge, and another
-    value of the odometry conf computes every edge anew."""
+def _rendered_frames(tiny_dataset, mesh_renderer, count: int = 4):
+    """`count` renders 3 cm and 1° apart with their depth: their true poses, the renders
+    (name → (image, depth), to spoil one), and a dataset-like view of them."""
     camera = tiny_dataset.query_camera(tiny_dataset.query_names()[0])
     start = tiny_dataset.database_pose(tiny_dataset.database_names()[30])
-    poses = {f"f{k}.png": _turned(start, [0.03 * k, 0.0, 0.0], 1.0 * k) for k in range(4)}
+    poses = {f"f{k}.png": _turned(start, [0.03 * k, 0.0, 0.0], 1.0 * k) for k in range(count)}
     rendered = {n: mesh_renderer.render(camera, p) for n, p in poses.items()}
 
     class Frames:
@@ -333,26 +331,35 @@ def test_odometry_is_journalled_and_a_rerun_computes_only_new_edges(tiny_dataset
         def query_depth(self, name):
             return rendered[name][1]
 
+    return poses, rendered, Frames()
+
+
+def test_odometry_is_journalled_and_a_rerun_computes_only_new_edges(tiny_dataset, mesh_renderer,
+                                                                    tmp_path, monkeypatch):
+    """Rendered frames with depth: the edges are journalled by frame pair; a rerun over the
+    same frames computes nothing, one frame more computes the one new edge, and another
+    value of the odometry conf computes every edge anew."""
+    poses, rendered, frames = _rendered_frames(tiny_dataset, mesh_renderer)
     calls = []
     original = RGBDOdometry.__call__
     monkeypatch.setattr(RGBDOdometry, "__call__",
                         lambda self, a, b: calls.append(1) or original(self, a, b))
     names = sorted(poses)
-    edges, bridges = track.compute_odometry(Frames(), names[:3], tmp_path)
+    edges, bridges = track.compute_odometry(frames, names[:3], tmp_path)
     assert len(calls) == 2 and all(e.ok for e in edges) and bridges == {}
     for edge, (a, b) in zip(edges, zip(names[:2], names[1:3], strict=True), strict=True):
         t_err, r_err = pose_error(edge.relative, poses[b] * poses[a].inverse())
         assert t_err < 0.01 and r_err < 0.3
-    again, _ = track.compute_odometry(Frames(), names[:3], tmp_path)
+    again, _ = track.compute_odometry(frames, names[:3], tmp_path)
     assert len(calls) == 2 and [e.inliers for e in again] == [e.inliers for e in edges]
-    longer, _ = track.compute_odometry(Frames(), names, tmp_path)
+    longer, _ = track.compute_odometry(frames, names, tmp_path)
     assert len(calls) == 3 and len(longer) == 3
     header = json.loads((tmp_path / "odometry.jsonl").read_text().splitlines()[0])
     assert header["frames"] == names
     from localizer.odometry import confs  # the journal is keyed by the conf's values too
 
     monkeypatch.setitem(confs["default"], "min_inliers", 31)
-    track.compute_odometry(Frames(), names, tmp_path)
+    track.compute_odometry(frames, names, tmp_path)
     assert len(calls) == 6
 
 
@@ -361,24 +368,10 @@ def test_a_blank_frame_is_bridged_by_odometry_from_the_frame_before_to_the_one_a
     """With `bridge`, the two edges around a blank frame fail and the bridge over it (frame 1
     to 3) gives the true motion; it is journalled and listed in odometry.jsonl, and a rerun
     computes nothing."""
-    camera = tiny_dataset.query_camera(tiny_dataset.query_names()[0])
-    start = tiny_dataset.database_pose(tiny_dataset.database_names()[30])
-    poses = {f"f{k}.png": _turned(start, [0.03 * k, 0.0, 0.0], 1.0 * k) for k in range(4)}
-    rendered = {n: mesh_renderer.render(camera, p) for n, p in poses.items()}
+    poses, rendered, frames = _rendered_frames(tiny_dataset, mesh_renderer)
     rendered["f2.png"] = (np.zeros_like(rendered["f2.png"][0]), rendered["f2.png"][1])
-
-    class Frames:
-        def query_image(self, name):
-            return rendered[name][0]
-
-        def query_camera(self, name):
-            return camera
-
-        def query_depth(self, name):
-            return rendered[name][1]
-
     names = sorted(poses)
-    edges, bridges = track.compute_odometry(Frames(), names, tmp_path, bridge=True)
+    edges, bridges = track.compute_odometry(frames, names, tmp_path, bridge=True)
     assert [e.ok for e in edges] == [True, False, False] and list(bridges) == [1]
     t_err, r_err = pose_error(bridges[1].relative, poses["f3.png"] * poses["f1.png"].inverse())
     assert t_err < 0.01 and r_err < 0.3
@@ -391,5 +384,5 @@ def test_a_blank_frame_is_bridged_by_odometry_from_the_frame_before_to_the_one_a
     original = RGBDOdometry.__call__
     monkeypatch.setattr(RGBDOdometry, "__call__",
                         lambda self, a, b: calls.append(1) or original(self, a, b))
-    again, bridged = track.compute_odometry(Frames(), names, tmp_path, bridge=True)
+    again, bridged = track.compute_odometry(frames, names, tmp_path, bridge=True)
     assert calls == [] and bridged[1].inliers == bridges[1].inliers
