@@ -9,6 +9,7 @@ nested groups, as in hloc's caches). A name written again in a later shard wins.
 from __future__ import annotations
 
 import functools
+import json
 import logging
 import os
 from collections.abc import Callable, Iterator, Mapping
@@ -83,6 +84,12 @@ class ShardedH5:
 
     def shard_of(self, name: str) -> Path:
         return self._where[name]
+
+    def fingerprint(self) -> str:
+        """The shards the store's names are read from, with their sizes and modification
+        times (a shard is written once, whole), as one string."""
+        shards = sorted(set(self._where.values()))
+        return json.dumps([[s.name, (st := s.stat()).st_size, st.st_mtime_ns] for s in shards])
 
     def __contains__(self, name: str) -> bool:
         return name in self._where
@@ -163,14 +170,34 @@ def batches(items: list, size: int) -> Iterator[list]:
         yield items[start:start + size]
 
 
+MERGED_FROM = "merged_from"  # the merged file's attribute: the shards it was made of
+
+
 def merge(folder: str | Path, target: str | Path) -> Path:
-    """Copy every name of a store into one HDF5 file, written whole and renamed."""
+    """Copy every name of a store into one HDF5 file, written whole and renamed — unless
+    `target` was merged from the store's shards as they are now (their names, sizes and
+    modification times, kept in its `merged_from` attribute): a rerun that computed nothing
+    leaves the file, and so what readers keep of it by its identity, as it was."""
     target = Path(target)
-    with ShardedH5(folder) as store, atomic_path(target) as tmp, h5py.File(tmp, "w") as h5:
-        for name in store.names():
-            group = store[name]
-            group.file.copy(group, h5, name=name)
+    with ShardedH5(folder) as store:
+        source = store.fingerprint()
+        if _merged_from(target) == source:
+            return target
+        with atomic_path(target) as tmp, h5py.File(tmp, "w") as h5:
+            for name in store.names():
+                group = store[name]
+                group.file.copy(group, h5, name=name)
+            h5.attrs[MERGED_FROM] = source
     return target
+
+
+def _merged_from(path: Path) -> str | None:
+    try:
+        with h5py.File(path, "r") as h5:
+            value = h5.attrs.get(MERGED_FROM)
+    except (OSError, KeyError):  # missing or unreadable: merged again
+        return None
+    return None if value is None else str(value)
 
 
 def is_current(path: Path, names: list[str]) -> bool:

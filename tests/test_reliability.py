@@ -696,3 +696,28 @@ def test_run_candidates_are_read_once_per_version_of_the_file(tiny_run, tmp_path
     changed = runs.read_run_candidates(run, names)
     assert len(opened) == 2 and len(changed[names[0]]) == 3 < len(first[names[0]])
     assert summary(changed[names[1]]) == summary(first[names[1]])
+
+
+def test_a_rerun_that_computes_nothing_leaves_candidates_h5_as_it_was(tiny_building, tiny_run,
+                                                                       tmp_path):
+    """`localize` again over a finished run computes nothing and does not write
+    candidates.h5 again (same file, so the read cache stays valid); a journal that gained a
+    shard since (a run killed between the journal and the merge) is merged again."""
+    from core.store import merge, write_shard
+
+    run = _copy(tiny_run, tmp_path / "R")
+    path = run / "candidates.h5"
+    before = path.stat()
+    assert cli(["-q", "localize", str(tiny_building), "--out", str(run)]) == 0
+    after = path.stat()
+    assert (after.st_ino, after.st_mtime_ns) == (before.st_ino, before.st_mtime_ns)
+    journal = next(run.glob("candidates-*.journal"))
+    with h5py.File(path, "r") as h5:
+        query = sorted(k for k in h5 if isinstance(h5[k], h5py.Group))[0]
+        first = read_candidates(h5, query)
+    write_shard(journal, {query: lambda group: [c.write(group.create_group(str(c.rank)))
+                                                for c in first[:2]]})
+    merge(journal, path)
+    assert path.stat().st_ino != after.st_ino
+    with h5py.File(path, "r") as h5:
+        assert [c.rank for c in read_candidates(h5, query)] == [c.rank for c in first[:2]]
