@@ -1,4 +1,12 @@
-"""The `Candidate` record: one query × one retrieved database image, and its HDF5 form."""
+"""The `Candidate` record: one query × one retrieved database image, and its HDF5 form.
+
+A query's candidates are stored packed in its group: one row per candidate in `candidates`
+(the numbers), their images in `db_names`, and everyone's inliers concatenated, split by
+`inlier_offsets` — five datasets a query, where a subgroup per candidate with ten attributes
+and three datasets of its own took HDF5 about ten times longer to write and to read (~30 ms a
+query of ten candidates each way). Runs written before (a subgroup per candidate, named by
+its rank) are read as they are.
+"""
 
 from __future__ import annotations
 
@@ -9,6 +17,15 @@ import h5py
 import numpy as np
 
 from core.pose import Pose
+from core.store import decode_names, encode_names
+
+# one row of a query's `candidates` dataset; pose_std and projection are defined where
+# has_pose_std and has_projection say so
+ROW = np.dtype([("rank", "<i8"), ("retrieval_score", "<f8"), ("num_matches", "<i8"),
+                ("num_correspondences", "<i8"), ("num_inliers", "<i8"), ("has_pose", "?"),
+                ("qvec", "<f8", (4,)), ("tvec", "<f8", (3,)), ("has_pose_std", "?"),
+                ("pose_std", "<f8", (2,)), ("has_projection", "?"), ("projection", "<i8", (2,))])
+INLIER_ARRAYS = (("inliers_query", 2), ("inliers_db", 2), ("inliers_points3d", 3))
 
 
 @dataclass
@@ -33,7 +50,38 @@ class Candidate:
     # None without a pose, or in a run made before it was kept
     projection: tuple[int, int] | None = None
 
+    def row(self) -> np.void:
+        """The candidate's numbers as one row of ROW."""
+        row = np.zeros((), ROW)
+        for name in ("rank", "retrieval_score", "num_matches", "num_correspondences",
+                     "num_inliers"):
+            row[name] = getattr(self, name)
+        row["has_pose"] = self.pose is not None
+        if self.pose is not None:
+            row["qvec"], row["tvec"] = self.pose.qvec, self.pose.t
+        row["has_pose_std"] = self.pose_std is not None
+        if self.pose_std is not None:
+            row["pose_std"] = self.pose_std
+        row["has_projection"] = self.projection is not None
+        if self.projection is not None:
+            row["projection"] = self.projection
+        return row
+
+    @classmethod
+    def from_row(cls, query: str, db_name: str, row: np.void,
+                 inliers: Sequence[np.ndarray]) -> Candidate:
+        pose = (Pose.from_qt(np.array(row["qvec"]), np.array(row["tvec"]))
+                if row["has_pose"] else None)
+        std, projection = row["pose_std"], row["projection"]
+        return cls(query, db_name, int(row["rank"]), float(row["retrieval_score"]),
+                   int(row["num_matches"]), int(row["num_correspondences"]),
+                   int(row["num_inliers"]), pose, *inliers,
+                   (float(std[0]), float(std[1])) if row["has_pose_std"] else None,
+                   (int(projection[0]), int(projection[1])) if row["has_projection"] else None)
+
     def write(self, group: h5py.Group) -> None:
+        """The layout of runs made before candidates were packed (a subgroup each): kept to
+        test that they are still read."""
         group.attrs.update({
             "db_name": self.db_name, "rank": self.rank,
             "retrieval_score": float(self.retrieval_score), "num_matches": self.num_matches,
@@ -54,6 +102,7 @@ class Candidate:
 
     @classmethod
     def read(cls, query: str, group: h5py.Group) -> Candidate:
+        """One candidate of a run made before they were packed (its subgroup)."""
         a = group.attrs
         pose = Pose.from_qt(a["qvec"], a["tvec"]) if a["has_pose"] else None
         std, projection = a.get("pose_std"), a.get("projection")
@@ -74,15 +123,45 @@ def write_query(group: h5py.Group, candidates: list[Candidate],
         group.attrs["inputs"] = inputs
     if error is not None:
         group.attrs["error"] = error
-    for candidate in candidates:
-        candidate.write(group.create_group(str(candidate.rank)))
+    if candidates:
+        _write_packed(group, candidates)
     for stage, seconds in timings.items():
         group.attrs[f"time_{stage}"] = seconds
 
 
+def _write_packed(group: h5py.Group, candidates: Sequence[Candidate]) -> None:
+    group.create_dataset("candidates", data=np.stack([c.row() for c in candidates]))
+    group.create_dataset("db_names", data=encode_names([c.db_name for c in candidates]))
+    counts = [len(c.inliers_query) for c in candidates]
+    group.create_dataset("inlier_offsets", data=np.cumsum([0, *counts], dtype=np.int64))
+    for name, width in INLIER_ARRAYS:
+        group.create_dataset(name, data=np.concatenate(
+            [np.asarray(getattr(c, name), np.float32).reshape(-1, width) for c in candidates]))
+
+
+def replace_candidates(handle: h5py.File, query: str, candidates: list[Candidate]) -> None:
+    """Put `candidates` in place of a query's candidates in a file open for writing, its
+    other attributes (inputs digest, timings, error) kept."""
+    attrs = dict(handle[query].attrs)
+    del handle[query]
+    group = handle.create_group(query)
+    group.attrs.update(attrs)
+    if candidates:
+        _write_packed(group, candidates)
+
+
 def read_candidates(handle: h5py.File, query: str) -> list[Candidate]:
+    """One query's candidates, by retrieval rank."""
     group = handle[query]
-    return [Candidate.read(query, group[k]) for k in sorted(group, key=int)]
+    if "candidates" not in group:  # none, or a run made before they were packed
+        return [Candidate.read(query, group[k]) for k in sorted(group, key=int)]
+    rows = group["candidates"][()]
+    names = decode_names(group["db_names"][()])
+    offsets = group["inlier_offsets"][()]
+    arrays = [group[name][()] for name, _ in INLIER_ARRAYS]
+    order = np.argsort(rows["rank"], kind="stable")
+    return [Candidate.from_row(query, names[i], rows[i],
+                               [a[offsets[i]:offsets[i + 1]] for a in arrays]) for i in order]
 
 
 def read_error(handle: h5py.File, query: str) -> str | None:

@@ -233,3 +233,54 @@ def test_pose_std_survives_the_candidates_file(tmp_path):
         back = read_candidates(h5, "q")
     assert back[0].pose_std == (0.25, 0.003) and back[1].pose_std is None
     assert back[0].projection == (812, 301) and back[1].projection is None
+
+
+def _candidate_fields(c: Candidate) -> tuple:
+    pose = None if c.pose is None else (c.pose.qvec.tobytes(), c.pose.t.tobytes())
+    return (c.query, c.db_name, c.rank, c.retrieval_score, c.num_matches,
+            c.num_correspondences, c.num_inliers, pose, c.pose_std, c.projection,
+            *((a.dtype, a.shape, a.tobytes())
+              for a in (c.inliers_query, c.inliers_db, c.inliers_points3d)))
+
+
+stored_candidates = st.lists(
+    st.tuples(st.integers(0, 30), st.booleans(), st.booleans(), st.booleans(),
+              st.floats(-1, 1), st.text(min_size=1, max_size=12).filter(lambda s: "\0" not in s)),
+    max_size=6, unique_by=lambda t: t[0])
+
+
+@given(stored_candidates, st.integers(0, 2**32 - 1))
+def test_packed_candidates_read_back_as_written_and_as_the_old_layout_reads(
+        tmp_path_factory, specs, seed):
+    """Each candidate's every field and inlier array comes back bit for bit from the packed
+    layout, by rank, and a file of the layout before packing (a subgroup per candidate)
+    reads to the same candidates."""
+    import h5py
+
+    from localizer.candidate import read_candidates, write_query
+
+    rng = np.random.default_rng(seed)
+    cands = []
+    for rank, posed, has_std, has_projection, score, name in specs:
+        n = int(rng.integers(0, 5)) if posed else 0
+        pose = _pose(rng.normal(size=3), float(rng.uniform(0, 360))) if posed else None
+        cands.append(Candidate("q", name, rank, score, n + 3, n + 1, n, pose,
+                               rng.random((n, 2)).astype(np.float32),
+                               rng.random((n, 2)).astype(np.float32),
+                               rng.random((n, 3)).astype(np.float32),
+                               tuple(rng.random(2)) if posed and has_std else None,
+                               (int(rng.integers(0, 900)), n) if posed and has_projection
+                               else None))
+    path = tmp_path_factory.mktemp("packed") / "c.h5"
+    with h5py.File(path, "w") as h5:
+        write_query(h5.create_group("q"), cands, {"pose": 0.1})
+        legacy = h5.create_group("old")
+        for c in cands:
+            c.write(legacy.create_group(str(c.rank)))
+    with h5py.File(path, "r") as h5:
+        packed, old = read_candidates(h5, "q"), read_candidates(h5, "old")
+    by_rank = sorted(cands, key=lambda c: c.rank)
+    assert [_candidate_fields(c) for c in packed] == [
+        _candidate_fields(Candidate(**{**c.__dict__, "pose": None if c.pose is None else
+                                       Pose.from_qt(c.pose.qvec, c.pose.t)})) for c in by_rank]
+    assert [_candidate_fields(c)[1:] for c in old] == [_candidate_fields(c)[1:] for c in packed]

@@ -24,7 +24,7 @@ from PIL import Image
 
 from core.jsonfile import dumps, write_json
 from core.pose import pose_error
-from localizer.candidate import read_candidates, read_error
+from localizer.candidate import read_candidates, read_error, replace_candidates
 from pipeline.cli import main as cli
 from pipeline.datasets import load_dataset
 
@@ -690,8 +690,7 @@ def test_run_candidates_are_read_once_per_version_of_the_file(tiny_run, tmp_path
     with real_file(path, "r") as old, real_file(tmp_path / "new.h5", "w") as new:
         for q in old:
             old.copy(old[q], new, q)
-        for key in sorted(new[names[0]], key=int)[3:]:
-            del new[names[0]][key]
+        replace_candidates(new, names[0], read_candidates(new, names[0])[:3])
     os.replace(tmp_path / "new.h5", path)
     changed = runs.read_run_candidates(run, names)
     assert len(opened) == 2 and len(changed[names[0]]) == 3 < len(first[names[0]])

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 import subprocess
@@ -13,23 +14,19 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from core.pose import Pose
-from localizer.candidate import read_candidates
+from localizer.candidate import read_candidates, replace_candidates
 from pipeline import taxonomy
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def _set_pose(group: h5py.Group, pose: Pose, inliers: int) -> None:
-    group.attrs.update({"has_pose": True, "qvec": pose.qvec, "tvec": pose.t,
-                        "num_inliers": inliers, "num_correspondences": inliers + 10})
 
 
 def _make_wrong(run: Path, queries: dict[str, Pose]) -> None:
     """Give each query's first candidate the pose `queries[q]` and the most inliers."""
     with h5py.File(run / "candidates.h5", "r+") as h5:
         for query, pose in queries.items():
-            first = min(h5[query], key=int)
-            _set_pose(h5[query][first], pose, 900)
+            first, *rest = read_candidates(h5, query)
+            replace_candidates(h5, query, [dataclasses.replace(
+                first, pose=pose, num_inliers=900, num_correspondences=910), *rest])
 
 
 def test_a_hand_made_run_sorts_each_twin_into_its_class(tiny_run, tiny_dataset, tmp_path):
