@@ -73,7 +73,7 @@ def _database_batch(dataset: MapDataset, conf: str, names: list[str]) -> list[tu
             raise type(err)(f"{err}; a damaged database image can be left out with "
                             f"--exclude-database {name}") from None
         kp, desc, _ = extractor(image)
-        xyz = (lift_keypoints(kp, dataset.database_xyz(name)) if dataset.has_depth
+        xyz = (lift_keypoints(kp, dataset.database_points(name)) if dataset.has_depth
                else np.full((len(kp), 3), np.nan))  # filled by triangulation
         out.append((name, kp, desc, xyz))
     return out

@@ -178,3 +178,28 @@ def test_pycolmap_quaternion_convention_is_xyzw():
     xyzw = pose.to_rigid3d().rotation.quat
     np.testing.assert_allclose(xyzw, [math.sin(0.3), 0, 0, math.cos(0.3)], atol=1e-12)
     assert isinstance(pose.to_rigid3d(), pycolmap.Rigid3d)
+
+
+@given(st.integers(1, 40), st.integers(1, 40), st.floats(20, 2000), st.floats(-0.1, 0.1),
+       st.booleans(), poses, st.integers(0, 2**32 - 1))
+def test_depth_points_at_some_pixels_are_the_whole_maps_bit_for_bit(w, h, f, k, radial, pose,
+                                                                     seed):
+    """What the localizer lifts its keypoints from (`DepthPoints`, computed at the pixels
+    asked for) is exactly `depth_to_world`'s full map there, missing depth (0, NaN) included,
+    for index arrays of any shape."""
+    from pipeline.datasets import depth_to_world
+    from pipeline.datasets.base import DepthPoints
+
+    rng = np.random.default_rng(seed)
+    camera = (Camera("SIMPLE_RADIAL", w, h, (f, w / 2, h / 2, k)) if radial
+              else Camera("PINHOLE", w, h, (f, 1.1 * f, w / 3, h / 3)))
+    depth = rng.uniform(0.1, 20.0, (h, w)).astype(np.float32)
+    depth[rng.random((h, w)) < 0.2] = 0.0
+    depth[rng.random((h, w)) < 0.1] = np.nan
+    full = depth_to_world(depth, camera, pose)
+    lazy = DepthPoints(depth, camera, pose)
+    assert lazy.shape == full.shape
+    rows, cols = rng.integers(0, h, (5, 3)), rng.integers(0, w, (5, 3))
+    for index in ((rows, cols), (rows.ravel(), cols.ravel())):
+        assert lazy[index].shape == full[index].shape
+        assert lazy[index].tobytes() == full[index].tobytes()

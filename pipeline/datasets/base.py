@@ -81,16 +81,41 @@ def image_size(path: Path) -> tuple[int, int]:
         raise DatasetError(f"{path}: cannot read the image: {err}") from None
 
 
+class DepthPoints:
+    """The world points of a z-depth map indexed like `depth_to_world`'s H×W×3 array
+    (`points[rows, cols]` → …×3, `points.shape`), each computed only where it is asked for, by
+    the same operations row by row: the localizer lifts ~2,000 keypoints an image, where the
+    whole map costs ~45 ms of 640×480 pixels."""
+
+    def __init__(self, depth: np.ndarray, camera: Camera, pose: Pose) -> None:
+        self.depth, self.camera, self.pose = depth, camera, pose
+        self.shape = (*depth.shape, 3)
+
+    def __getitem__(self, index: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+        rows, cols = (np.asarray(i) for i in index)
+        r, c = rows.ravel(), cols.ravel()
+        return _back_project(self.depth[r, c], np.stack([c + 0.5, r + 0.5], axis=1),
+                             self.camera, self.pose).reshape(*rows.shape, 3)
+
+
+def _back_project(z: np.ndarray, pixels: np.ndarray, camera: Camera, pose: Pose) -> np.ndarray:
+    """N×3 world points of N pixels at z-depths `z` (0/NaN: no point, NaN)."""
+    rays = camera.unproject(pixels)
+    z = z.astype(np.float64)
+    cam = np.concatenate([rays * z[:, None], z[:, None]], axis=1) - pose.t
+    # one row goes through BLAS as a vector product, whose last bits differ from the matrix
+    # product's that every other number of rows gets: so it is never one row
+    world = (cam @ pose.R) if len(cam) != 1 else (np.repeat(cam, 2, axis=0) @ pose.R)[:1]
+    world[~(np.isfinite(z) & (z > 0))] = np.nan
+    return world
+
+
 def depth_to_world(depth: np.ndarray, camera: Camera, pose: Pose) -> np.ndarray:
     """Back-project a z-depth map (metres, 0/NaN invalid) to an H×W×3 map of world points."""
     h, w = depth.shape
     cols, rows = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
-    rays = camera.unproject(np.stack([cols.ravel(), rows.ravel()], axis=1))
-    z = depth.astype(np.float64).ravel()
-    cam = np.concatenate([rays * z[:, None], z[:, None]], axis=1)
-    world = (cam - pose.t) @ pose.R
-    world[~(np.isfinite(z) & (z > 0))] = np.nan
-    return world.reshape(h, w, 3)
+    pixels = np.stack([cols.ravel(), rows.ravel()], axis=1)
+    return _back_project(depth.ravel(), pixels, camera, pose).reshape(h, w, 3)
 
 
 class Dataset(ABC):
@@ -122,6 +147,11 @@ class Dataset(ABC):
         only for a dataset that `has_depth` (the localizer triangulates for the others)."""
         raise DatasetError(f"{self.root}: {type(self).__name__} has no per-pixel 3D; the "
                            "localizer triangulates its own features at the database poses")
+
+    def database_points(self, name: str) -> np.ndarray | DepthPoints:
+        """`database_xyz` to be indexed at a few pixels (`points[rows, cols]`): a dataset
+        whose 3D comes from depth maps computes only those (`DepthPoints`)."""
+        return self.database_xyz(name)
 
     def scan_for(self, name: str) -> tuple[Path, np.ndarray]:
         """The laser scan a database image was cut from and its 4×4 alignment; only for a
@@ -194,6 +224,9 @@ class MapWithQueries(Dataset):
 
     def database_xyz(self, name: str) -> np.ndarray:
         return self.map.database_xyz(name)
+
+    def database_points(self, name: str) -> np.ndarray | DepthPoints:
+        return self.map.database_points(name)
 
     def database_files(self, name: str) -> list[Path]:
         return self.map.database_files(name)

@@ -34,7 +34,14 @@ from core.jsonfile import field, read_json_object
 from core.pose import ResultsFileError, read_poses
 from core.textfile import UniqueNames, numbered_lines
 
-from .base import Dataset, DatasetError, decode_image_file, depth_to_world, read_image
+from .base import (
+    Dataset,
+    DatasetError,
+    DepthPoints,
+    decode_image_file,
+    depth_to_world,
+    read_image,
+)
 
 FORMAT = "trustloc"
 LAYOUT_VERSION = 1
@@ -167,6 +174,10 @@ class LayoutDataset(Dataset):
     def database_xyz(self, name: str) -> np.ndarray:
         return depth_to_world(self.database_depth(name), self._db_cameras[name],
                               self._db_poses[name])
+
+    def database_points(self, name: str) -> DepthPoints:
+        return DepthPoints(self.database_depth(name), self._db_cameras[name],
+                           self._db_poses[name])
 
     def database_files(self, name: str) -> list[Path]:
         return [self.root / DB_IMAGES / name, self.root / DB_DEPTH / depth_name(name)]

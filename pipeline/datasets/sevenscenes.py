@@ -29,7 +29,14 @@ from core.camera import Camera
 from core.pose import Pose, PoseError
 from core.textfile import numbered_lines
 
-from .base import Dataset, DatasetError, decode_image_file, depth_to_world, read_image
+from .base import (
+    Dataset,
+    DatasetError,
+    DepthPoints,
+    decode_image_file,
+    depth_to_world,
+    read_image,
+)
 
 logger = logging.getLogger("pipeline")
 
@@ -165,6 +172,9 @@ class SevenScenes(Dataset):
 
     def database_xyz(self, name: str) -> np.ndarray:
         return depth_to_world(self.registered_depth(name), RGB_CAMERA, self._pose(name))
+
+    def database_points(self, name: str) -> DepthPoints:
+        return DepthPoints(self.registered_depth(name), RGB_CAMERA, self._pose(name))
 
     def database_files(self, name: str) -> list[Path]:
         return [self.root / name, Path(f"{self._stem(name)}.depth.png")]
