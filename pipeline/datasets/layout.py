@@ -34,14 +34,7 @@ from core.jsonfile import field, read_json_object
 from core.pose import ResultsFileError, read_poses
 from core.textfile import UniqueNames, numbered_lines
 
-from .base import (
-    Dataset,
-    DatasetError,
-    DepthPoints,
-    decode_image_file,
-    depth_to_world,
-    read_image,
-)
+from .base import Dataset, DatasetError, DepthPoints, decode_image_file, depth_to_world, read_image
 
 FORMAT = "trustloc"
 LAYOUT_VERSION = 1

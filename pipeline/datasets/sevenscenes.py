@@ -29,14 +29,7 @@ from core.camera import Camera
 from core.pose import Pose, PoseError
 from core.textfile import numbered_lines
 
-from .base import (
-    Dataset,
-    DatasetError,
-    DepthPoints,
-    decode_image_file,
-    depth_to_world,
-    read_image,
-)
+from .base import Dataset, DatasetError, DepthPoints, decode_image_file, depth_to_world, read_image
 
 logger = logging.getLogger("pipeline")
 
