@@ -720,3 +720,47 @@ def test_a_rerun_that_computes_nothing_leaves_candidates_h5_as_it_was(tiny_build
     assert path.stat().st_ino != after.st_ino
     with h5py.File(path, "r") as h5:
         assert [c.rank for c in read_candidates(h5, query)] == [c.rank for c in first[:2]]
+
+
+def _every_field(cands) -> list[tuple]:
+    return [(c.db_name, c.rank, c.retrieval_score, c.num_matches, c.num_correspondences,
+             c.num_inliers, None if c.pose is None else (c.pose.qvec.tobytes(),
+                                                         c.pose.t.tobytes()),
+             c.pose_std, c.projection, c.inliers_query.tobytes(), c.inliers_db.tobytes(),
+             c.inliers_points3d.tobytes()) for c in cands]
+
+
+def test_a_run_of_the_layout_before_packing_resumes_and_reads_the_same(tiny_building,
+                                                                      tiny_run, tmp_path):
+    """A run whose pose-stage journal holds candidates in the layout before they were packed
+    (a subgroup per candidate) resumes: `localize` recomputes only the queries whose shards
+    are gone, packed, and candidates.h5 then holds both layouts and reads as the original."""
+    from core.store import decode_names
+
+    run = _copy(tiny_run, tmp_path / "R")
+    shards = sorted(next(run.glob("candidates-*.journal")).glob("shard-*.h5"))
+    for shard in shards:
+        with h5py.File(shard, "r+") as h5:
+            for query in decode_names(h5["names"][()]):
+                cands, attrs = read_candidates(h5, query), dict(h5[query].attrs)
+                rows = {int(r["rank"]): r for r in h5[query]["candidates"][()]} if cands else {}
+                del h5[query]
+                group = h5.create_group(query)
+                group.attrs.update(attrs)
+                for c in cands:
+                    c.write(group.create_group(str(c.rank)))
+                    if c.pose is not None:  # the stored numbers, not the pose's round trip
+                        group[str(c.rank)].attrs.update({"qvec": rows[c.rank]["qvec"],
+                                                         "tvec": rows[c.rank]["tvec"]})
+    for shard in shards[-2:]:
+        shard.unlink()
+    assert cli(["-q", "localize", str(tiny_building), "--out", str(run)]) == 0
+    with h5py.File(tiny_run / "candidates.h5", "r") as old, \
+            h5py.File(run / "candidates.h5", "r") as resumed:
+        queries = _query_groups(old)
+        assert sorted(_query_groups(resumed)) == sorted(queries)
+        packed = ["candidates" in resumed[q] for q in queries if len(resumed[q])]
+        assert any(packed) and not all(packed)
+        for query in queries:
+            assert _every_field(read_candidates(resumed, query)) == _every_field(
+                read_candidates(old, query)), query
