@@ -50,6 +50,18 @@ class Candidate:
     # None without a pose, or in a run made before it was kept
     projection: tuple[int, int] | None = None
 
+    def stored_fields(self) -> tuple:
+        """Everything the candidates file keeps of this candidate but its query, the pose as
+        the bytes of its quaternion and translation and each inlier array as (dtype, shape,
+        bytes): equal exactly when two candidates are stored alike."""
+        pose = None if self.pose is None else (self.pose.qvec.tobytes(), self.pose.t.tobytes())
+        return (self.db_name, self.rank, self.retrieval_score, self.num_matches,
+                self.num_correspondences, self.num_inliers, pose, self.pose_std,
+                self.projection,
+                *((a.dtype, a.shape, a.tobytes()) for a in (self.inliers_query,
+                                                            self.inliers_db,
+                                                            self.inliers_points3d)))
+
     def row(self) -> np.void:
         """The candidate's numbers as one row of ROW."""
         row = np.zeros((), ROW)

@@ -29,16 +29,6 @@ def _write_legacy(group, candidates) -> None:
         candidate.write(group.create_group(str(candidate.rank)))
 
 
-def _fields(candidate) -> tuple:
-    pose = candidate.pose
-    return (candidate.db_name, candidate.rank, candidate.retrieval_score,
-            candidate.num_matches, candidate.num_correspondences, candidate.num_inliers,
-            None if pose is None else (pose.qvec.tobytes(), pose.t.tobytes()),
-            candidate.pose_std, candidate.projection,
-            *(a.tobytes() for a in (candidate.inliers_query, candidate.inliers_db,
-                                    candidate.inliers_points3d)))
-
-
 def measure(candidates: dict, repeat: int) -> dict:
     """Best of `repeat` for each layout's write and read, ms a query; and whether both read
     back the same candidates."""
@@ -66,9 +56,8 @@ def measure(candidates: dict, repeat: int) -> dict:
             times[layout] = {"write_ms_per_query": 1e3 * best_write / n,
                              "read_ms_per_query": 1e3 * best_read / n,
                              "file_kb_per_query": path.stat().st_size / 1024 / n}
-    same = all([_fields(c) for c in back["packed"][q]] == [_fields(c) for c in
-                                                            back["subgroups"][q]]
-               for q in candidates)
+    same = all([c.stored_fields() for c in back["packed"][q]]
+               == [c.stored_fields() for c in back["subgroups"][q]] for q in candidates)
     return {"queries": len(candidates),
             "candidates": sum(len(c) for c in candidates.values()),
             "layouts": times, "read_back_identical": same}

@@ -235,14 +235,6 @@ def test_pose_std_survives_the_candidates_file(tmp_path):
     assert back[0].projection == (812, 301) and back[1].projection is None
 
 
-def _candidate_fields(c: Candidate) -> tuple:
-    pose = None if c.pose is None else (c.pose.qvec.tobytes(), c.pose.t.tobytes())
-    return (c.query, c.db_name, c.rank, c.retrieval_score, c.num_matches,
-            c.num_correspondences, c.num_inliers, pose, c.pose_std, c.projection,
-            *((a.dtype, a.shape, a.tobytes())
-              for a in (c.inliers_query, c.inliers_db, c.inliers_points3d)))
-
-
 stored_candidates = st.lists(
     st.tuples(st.integers(0, 30), st.booleans(), st.booleans(), st.booleans(),
               st.floats(-1, 1), st.text(min_size=1, max_size=12).filter(lambda s: "\0" not in s)),
@@ -280,7 +272,8 @@ def test_packed_candidates_read_back_as_written_and_as_the_old_layout_reads(
     with h5py.File(path, "r") as h5:
         packed, old = read_candidates(h5, "q"), read_candidates(h5, "old")
     by_rank = sorted(cands, key=lambda c: c.rank)
-    assert [_candidate_fields(c) for c in packed] == [
-        _candidate_fields(Candidate(**{**c.__dict__, "pose": None if c.pose is None else
-                                       Pose.from_qt(c.pose.qvec, c.pose.t)})) for c in by_rank]
-    assert [_candidate_fields(c)[1:] for c in old] == [_candidate_fields(c)[1:] for c in packed]
+    assert all(c.query == "q" for c in packed)
+    assert [c.stored_fields() for c in packed] == [
+        Candidate(**{**c.__dict__, "pose": None if c.pose is None else
+                     Pose.from_qt(c.pose.qvec, c.pose.t)}).stored_fields() for c in by_rank]
+    assert [c.stored_fields() for c in old] == [c.stored_fields() for c in packed]

@@ -722,14 +722,6 @@ def test_a_rerun_that_computes_nothing_leaves_candidates_h5_as_it_was(tiny_build
         assert [c.rank for c in read_candidates(h5, query)] == [c.rank for c in first[:2]]
 
 
-def _every_field(cands) -> list[tuple]:
-    return [(c.db_name, c.rank, c.retrieval_score, c.num_matches, c.num_correspondences,
-             c.num_inliers, None if c.pose is None else (c.pose.qvec.tobytes(),
-                                                         c.pose.t.tobytes()),
-             c.pose_std, c.projection, c.inliers_query.tobytes(), c.inliers_db.tobytes(),
-             c.inliers_points3d.tobytes()) for c in cands]
-
-
 def test_a_run_of_the_layout_before_packing_resumes_and_reads_the_same(tiny_building,
                                                                       tiny_run, tmp_path):
     """A run whose pose-stage journal holds candidates in the layout before they were packed
@@ -762,5 +754,5 @@ def test_a_run_of_the_layout_before_packing_resumes_and_reads_the_same(tiny_buil
         packed = ["candidates" in resumed[q] for q in queries if len(resumed[q])]
         assert any(packed) and not all(packed)
         for query in queries:
-            assert _every_field(read_candidates(resumed, query)) == _every_field(
-                read_candidates(old, query)), query
+            assert [c.stored_fields() for c in read_candidates(resumed, query)] == [
+                c.stored_fields() for c in read_candidates(old, query)], query
