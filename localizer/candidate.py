@@ -158,8 +158,7 @@ def replace_candidates(handle: h5py.File, query: str, candidates: list[Candidate
     del handle[query]
     group = handle.create_group(query)
     group.attrs.update(attrs)
-    if candidates:
-        _write_packed(group, candidates)
+    write_query(group, candidates, {})
 
 
 def read_candidates(handle: h5py.File, query: str) -> list[Candidate]:
