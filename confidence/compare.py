@@ -3,12 +3,23 @@ with the inlier count on another (or on held-out folds of the same), with interv
 
 A *ranker* is fitted as the paper fits γ: on the extended set (every candidate with ≥ 3
 correspondences) of the training queries. A *gate model* is fitted on what the gate sees: each
-training query's candidate chosen by the ranker. γ0 for a target precision is chosen on the
-training queries' finals; the test queries only measure.
+training query's candidate chosen by the ranker — by default the ranker itself with its γ
+Platt-recalibrated on those finals (`recalibrate`), or a model of the same features and kind
+fitted anew on them (`refit`, the first gate model). γ0 for a target precision is chosen on
+the training queries' finals; the test queries only measure.
+
+Why `recalibrate` is the default: the refitted model sees only one candidate a query, a
+tenth of the ranker's rows, and among them few of the degenerate poses (3–10 inliers spread
+over metres) that the ranker has learnt to score low; a linear model fitted on so few
+extrapolates on them (a 4-inlier pose at γ 0.999). On the development buildings (default
+seeds 0 and 1, each trained on one and tested on the other) it accepted 5–10% of the unmapped
+queries at target precision 0.9 where the refitted gate accepted 15%, at 1–4 points higher
+precision and the same share of mapped queries within 1–5 points (the README).
 """
 
 from __future__ import annotations
 
+import copy
 import logging
 from dataclasses import dataclass
 
@@ -37,6 +48,7 @@ CANDIDATE_MODELS: dict[str, tuple[str, str]] = {
 
 
 MODEL_KINDS = ("logistic", "boosted")
+GATE_METHODS = ("recalibrate", "refit")
 
 
 def make_model(features: str | tuple[str, ...], kind: str, threshold: tuple[float, float],
@@ -81,25 +93,57 @@ def chosen_candidates(train: CandidateTable, ranker) -> CandidateTable:
 
 
 def fit_gate_model(ranker, train: CandidateTable, kind: str, threshold: tuple[float, float],
-                   seed: int = 0):
-    """A model of the ranker's features fitted on the training queries' chosen candidates,
-    its gate curve set from them; None when those are all right or all wrong."""
+                   seed: int = 0, method: str = "recalibrate"):
+    """The gate model of the training queries' chosen candidates (`method`: the ranker
+    Platt-recalibrated on them, or a model of its features and `kind` fitted on them), its
+    gate curve set from them; None when those are all right or all wrong."""
+    if method not in GATE_METHODS:
+        raise ValueError(f"gate method must be one of {', '.join(GATE_METHODS)}, not "
+                         f"{method!r}")
     chosen = chosen_candidates(train, ranker)
     labels = chosen.labels(*threshold)
     if labels.all() or not labels.any():
         return None
-    gate = fit_model(make_model(ranker.features_, kind, threshold, seed), chosen,
-                     ranker.features_, threshold)
-    return gate.set_gate_curve(gamma_of(gate, chosen), labels)
+    if method == "refit":
+        gate = fit_model(make_model(ranker.features_, kind, threshold, seed), chosen,
+                         ranker.features_, threshold)
+        gate.describe_training(gate_method=method)
+        return gate.set_gate_curve(gamma_of(gate, chosen), labels)
+    raw = _out_of_fold_finals(ranker, train, kind, threshold, seed)
+    gate = copy.deepcopy(ranker)
+    gate.training_ = {"num_candidates": int(len(labels)), "num_correct": int(labels.sum()),
+                      "gate_method": method, "recalibration_folds": RECALIBRATION_FOLDS}
+    gate.set_gate_curve(raw, labels)
+    return gate.set_recalibration(raw, labels, "sigmoid")
+
+
+RECALIBRATION_FOLDS = 5
+
+
+def _out_of_fold_finals(ranker, train: CandidateTable, kind: str,
+                        threshold: tuple[float, float], seed: int) -> np.ndarray:
+    """γ (before any recalibration) of each training query's candidate chosen by `ranker`,
+    from a ranker of its features and kind fitted without that query: the ranker's γ on its
+    own training queries is overconfident (boosted trees' all but 1), so neither the map
+    nor γ0 may be fitted on it."""
+    def fit(part: CandidateTable):
+        fold_ranker = fit_model(make_model(ranker.features_, kind, threshold, seed),
+                                extended(part), ranker.features_, threshold)
+        return lambda table: gamma_of(fold_ranker, table, recalibrated=False)
+
+    scores, _ = out_of_fold(train, fit, min(RECALIBRATION_FOLDS, len(train.queries)), seed)
+    rows = rerank(train, gamma_of(ranker, train))
+    return scores[rows[train.valid[rows]]]
 
 
 def fit_pair(train: CandidateTable, features: str, kind: str,
-             threshold: tuple[float, float], seed: int = 0) -> Fitted:
+             threshold: tuple[float, float], seed: int = 0,
+             gate_method: str = "recalibrate") -> Fitted:
     """The ranker on the training queries' extended set, the gate model on their finals
     (the ranker itself where those finals are all right or all wrong)."""
     ranker = fit_model(make_model(features, kind, threshold, seed), extended(train), features,
                        threshold)
-    gate = fit_gate_model(ranker, train, kind, threshold, seed)
+    gate = fit_gate_model(ranker, train, kind, threshold, seed, gate_method)
     return Fitted(features, ranker, ranker if gate is None else gate)
 
 
@@ -108,6 +152,18 @@ def _final_with_gate(table: CandidateTable, fitted: Fitted | None, threshold):
     if fitted is None:
         return finals(table, table.features["inliers"], threshold)
     return finals(table, fitted.rank_scores(table), threshold, fitted.gate_scores(table))
+
+
+def _gate_training_curve(train: CandidateTable, fitted: Fitted | None, threshold
+                         ) -> tuple[np.ndarray, np.ndarray]:
+    """(γ, correct) of the training finals that γ0 is chosen on: the gate model's own gate
+    curve where it has one (what `localize --gate-model` chooses γ0 from; out-of-fold γ for a
+    recalibrated gate), else the finals' γ."""
+    curve = fitted.gate.training_.get("gate_curve") if fitted is not None else None
+    if curve:
+        return np.asarray(curve["gamma"], np.float64), np.asarray(curve["correct"], bool)
+    _, score, correct, _ = _final_with_gate(train, fitted, threshold)
+    return score, correct
 
 
 def usable(models: dict[str, tuple[str, str]], *tables: CandidateTable
@@ -121,23 +177,41 @@ def usable(models: dict[str, tuple[str, str]], *tables: CandidateTable
     return kept
 
 
+def with_gate(fitted: Fitted, train: CandidateTable, threshold: tuple[float, float],
+              method: str, seed: int = 0) -> Fitted:
+    """The same ranker with a gate model fitted by `method` (a control beside the default)."""
+    kind = "boosted" if isinstance(fitted.ranker, BoostedConfidenceModel) else "logistic"
+    gate = fit_gate_model(fitted.ranker, train, kind, threshold, seed, method)
+    return Fitted(fitted.features, fitted.ranker, fitted.ranker if gate is None else gate)
+
+
+def control_name(name: str, method: str) -> str:
+    """The gate table's row of model `name` gated by a control `method`."""
+    return f"{name} [{method} gate]"
+
+
 def compare(train: CandidateTable, test: CandidateTable, threshold: tuple[float, float],
             models: dict[str, tuple[str, str]] | None = None, num_samples: int = 1000,
-            seed: int = 0) -> dict:
+            seed: int = 0, gate_methods: tuple[str, ...] = ("recalibrate",)) -> dict:
     """Fit every model on `train`, measure it and the inlier count on `test`: the ranking
     metrics with bootstrap intervals and paired differences to the inlier count, and the
-    gate at the target precisions (γ0 from `train`'s finals)."""
+    gate at the target precisions (γ0 from `train`'s finals) with the gate model of
+    `gate_methods[0]` (each further method's rows are named by `control_name`)."""
     models = usable(CANDIDATE_MODELS if models is None else models, train, test)
-    fitted = {name: fit_pair(train, feats, kind, threshold, seed)
+    primary, *controls = gate_methods
+    fitted = {name: fit_pair(train, feats, kind, threshold, seed, primary)
               for name, (feats, kind) in models.items()}
     scores = {"inliers": test.features["inliers"]}
     scores.update({name: f.rank_scores(test) for name, f in fitted.items()})
     ranking = bootstrap(test, scores, threshold, num_samples=num_samples, seed=seed)
+    gated = [("inliers", None), *fitted.items()]
+    gated += [(control_name(name, method), with_gate(f, train, threshold, method, seed))
+              for method in controls for name, f in fitted.items()]
     gates = {}
-    for name, f in [("inliers", None), *fitted.items()]:
-        _, s_train, y_train, _ = _final_with_gate(train, f, threshold)
+    for name, f in gated:
         _, s_test, y_test, unmapped = _final_with_gate(test, f, threshold)
-        gates[name] = gate_metrics((s_train, y_train), (s_test, y_test, unmapped))
+        gates[name] = gate_metrics(_gate_training_curve(train, f, threshold),
+                                   (s_test, y_test, unmapped))
     return {"ranking": ranking, "gate": gates,
             "num_train_queries": int(len(train.queries)),
             "num_test_queries": int(len(test.queries))}
@@ -145,10 +219,12 @@ def compare(train: CandidateTable, test: CandidateTable, threshold: tuple[float,
 
 def cross_validate(table: CandidateTable, threshold: tuple[float, float], k: int = 5,
                    models: dict[str, tuple[str, str]] | None = None, num_samples: int = 1000,
-                   seed: int = 0) -> dict:
+                   seed: int = 0, gate_methods: tuple[str, ...] = ("recalibrate",)) -> dict:
     """Grouped K-fold over the queries of one table: every query's γ comes from the model of
     the fold that held it out; then the same metrics as `compare` on the pooled scores
-    (the gate: γ0 chosen on each fold's training queries)."""
+    (the gate: γ0 chosen on each fold's training queries; `gate_methods` as in
+    `compare`)."""
+    primary, *controls = gate_methods
     models = usable(CANDIDATE_MODELS if models is None else models, table)
     scores = {"inliers": table.features["inliers"]}
     gate_scores = {}
@@ -156,7 +232,7 @@ def cross_validate(table: CandidateTable, threshold: tuple[float, float], k: int
         fold_models: list[Fitted] = []
 
         def fit_rank(train, feats=feats, kind=kind, fold_models=fold_models):
-            fold_models.append(fit_pair(train, feats, kind, threshold, seed))
+            fold_models.append(fit_pair(train, feats, kind, threshold, seed, primary))
             return fold_models[-1].rank_scores
 
         scores[name], folds = out_of_fold(table, fit_rank, k, seed)
@@ -165,6 +241,13 @@ def cross_validate(table: CandidateTable, threshold: tuple[float, float], k: int
     gates = {"inliers": _cv_gate(table, None, None, threshold, k, seed)}
     for name, (fold_models, folds) in gate_scores.items():
         gates[name] = _cv_gate(table, fold_models, folds, threshold, k, seed)
+    for method in controls:
+        for name, (fold_models, folds) in gate_scores.items():
+            controlled = [with_gate(f, table.subset(~np.isin(table.query, part)), threshold,
+                                    method, seed) for f, part in zip(fold_models, folds,
+                                                                     strict=True)]
+            gates[control_name(name, method)] = _cv_gate(table, controlled, folds, threshold,
+                                                         k, seed)
     return {"ranking": ranking, "gate": gates, "k": k, "num_queries": int(len(table.queries))}
 
 
@@ -177,9 +260,9 @@ def _cv_gate(table, fold_models, folds, threshold, k, seed) -> dict:
     for i, test_queries in enumerate(folds):
         in_test = np.isin(table.query, test_queries)
         fitted = fold_models[i] if fold_models is not None else None
-        train_f = _final_with_gate(table.subset(~in_test), fitted, threshold)
+        train_curve = _gate_training_curve(table.subset(~in_test), fitted, threshold)
         test_f = _final_with_gate(table.subset(in_test), fitted, threshold)
-        for target, m in gate_metrics(train_f[1:3], test_f[1:]).items():
+        for target, m in gate_metrics(train_curve, test_f[1:]).items():
             pooled.setdefault(target, []).append((m, test_f))
     out = {}
     for target, parts in pooled.items():

@@ -55,10 +55,13 @@ def _validate(path: Path, data: dict, model: ConfidenceModel) -> None:
         try:
             gamma = np.asarray(curve["gamma"], np.float64)
             correct = np.asarray(curve["correct"])
-        except (KeyError, TypeError, ValueError) as err:
+            raw = np.asarray(curve.get("raw", gamma), np.float64)
+        except (KeyError, TypeError, ValueError, AttributeError) as err:
             raise bad(f"malformed gate_curve: {err}") from None
         if gamma.ndim != 1 or gamma.shape != correct.shape:
             raise bad(f"gate_curve has {gamma.size} γ for {correct.size} correctness flags")
+        if raw.shape != gamma.shape or not np.all(np.isfinite(raw)):
+            raise bad(f"gate_curve raw must be {gamma.size} finite γ")
         if not (np.all(np.isfinite(gamma)) and np.all((gamma >= 0) & (gamma <= 1))):
             raise bad("gate_curve γ must lie in [0, 1]")
         if correct.size and correct.dtype != bool:
@@ -72,7 +75,15 @@ class TrainingRecord:
 
     def gamma(self, X, valid: np.ndarray | None = None) -> np.ndarray:  # noqa: N803
         """γ per row, in [0, 1]; rows with `valid` False get 0."""
-        gamma = self.recalibrate(self.probability(X))
+        return self.raw_gamma(X, valid, recalibrated=True)
+
+    def raw_gamma(self, X, valid: np.ndarray | None = None,  # noqa: N803
+                  recalibrated: bool = False) -> np.ndarray:
+        """The model's probability before any recalibration map (what `set_recalibration`
+        fits the map on); rows with `valid` False get 0."""
+        gamma = self.probability(X)
+        if recalibrated:
+            gamma = self.recalibrate(gamma)
         if valid is not None:
             gamma = np.where(np.asarray(valid, dtype=bool), gamma, 0.0)
         return gamma
@@ -88,11 +99,15 @@ class TrainingRecord:
         self.training_ = {**self.training_, **info}
         return self
 
-    def set_gate_curve(self, gamma: np.ndarray, correct: np.ndarray):
-        """Remember the training queries' final γ and correctness, to pick γ0 later."""
-        return self.describe_training(gate_curve={
-            "gamma": np.asarray(gamma, float).tolist(),
-            "correct": np.asarray(correct, bool).tolist()})
+    def set_gate_curve(self, gamma: np.ndarray, correct: np.ndarray,
+                       raw: np.ndarray | None = None):
+        """Remember the training queries' final γ and correctness, to pick γ0 later (and,
+        once the model has a recalibration map, the same γ before it: `raw`)."""
+        curve = {"gamma": np.asarray(gamma, float).tolist(),
+                 "correct": np.asarray(correct, bool).tolist()}
+        if raw is not None:
+            curve["raw"] = np.asarray(raw, float).tolist()
+        return self.describe_training(gate_curve=curve)
 
     def gate_for_precision(self, target: float) -> float:
         """The smallest γ0 whose accepted training queries reach `target` precision."""
@@ -106,8 +121,9 @@ class TrainingRecord:
 
     def set_recalibration(self, gamma: np.ndarray, correct: np.ndarray,
                           method: str = "sigmoid"):
-        """Map γ to the rate of correct poses observed on labelled target queries (their
-        final poses' γ and correctness): Platt scaling (`sigmoid`, two parameters: enough
+        """Map γ to the rate of correct poses observed on labelled queries (their final
+        poses' γ before any map, `raw_gamma`, and correctness; a map set before is
+        replaced, not composed): Platt scaling (`sigmoid`, two parameters: enough
         with ~20 queries), `beta` calibration (Kull et al., AISTATS 2017: three, the
         logarithms of γ and of 1 − γ weighted apart, so the map can bend differently near 0
         and near 1; Platt's is the case of equal weights) or `isotonic` (a step function:
@@ -115,6 +131,11 @@ class TrainingRecord:
         with it."""
         gamma = np.asarray(gamma, np.float64)
         correct = np.asarray(correct, bool)
+        curve = self.training_.get("gate_curve")
+        if curve and getattr(self, "recalibration_", None) and "raw" not in curve:
+            raise ValueError("this model's gate curve was kept only after its earlier "
+                             "recalibration (an older trustloc): recalibrate the model it was "
+                             "made from instead")
         if correct.all() or not correct.any():
             raise ValueError(f"recalibration needs right and wrong poses among the "
                              f"{len(correct)} labelled queries")
@@ -141,9 +162,9 @@ class TrainingRecord:
             raise ValueError(f"recalibration method must be one of "
                              f"{', '.join(RECALIBRATION_METHODS)}, not {method!r}")
         self.recalibration_["num_queries"] = int(len(correct))
-        curve = self.training_.get("gate_curve")
         if curve:
-            self.set_gate_curve(self.recalibrate(np.array(curve["gamma"])), curve["correct"])
+            raw = np.array(curve.get("raw", curve["gamma"]))
+            self.set_gate_curve(self.recalibrate(raw), curve["correct"], raw)
         return self
 
     def recalibrate(self, gamma: np.ndarray) -> np.ndarray:

@@ -121,9 +121,13 @@ def split_by_query(table: CandidateTable, test_share: float = 0.25, seed: int = 
     return ~test, test
 
 
-def gamma_of(model, table: CandidateTable) -> np.ndarray:
-    """γ of every candidate of the table under a `ConfidenceModel` (0 where not valid)."""
-    return model.gamma(table.matrix(model.features_), valid=table.valid)
+def gamma_of(model, table: CandidateTable, recalibrated: bool = True) -> np.ndarray:
+    """γ of every candidate of the table under a `ConfidenceModel` (0 where not valid);
+    with `recalibrated=False`, before the model's recalibration map (`raw_gamma`)."""
+    matrix = table.matrix(model.features_)
+    if recalibrated:
+        return model.gamma(matrix, valid=table.valid)
+    return model.raw_gamma(matrix, table.valid)
 
 
 def rerank(table: CandidateTable, score: np.ndarray) -> np.ndarray:

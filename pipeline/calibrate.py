@@ -52,6 +52,7 @@ def main(run: str | Path, model_path: str | Path, out: str | Path, method: str =
         raise DataError(f"{run}: the run's dataset has no ground truth to calibrate on")
     every = gamma_of(model, table)
     query, gamma, correct, _ = finals(table, every, model.threshold_)
+    raw = gamma_of(model, table, recalibrated=False)  # what a map is fitted on: it replaces
     names = np.unique(query)
     count = len(names) if queries is None else queries
     if not MIN_QUERIES <= count <= len(names):
@@ -60,7 +61,7 @@ def main(run: str | Path, model_path: str | Path, out: str | Path, method: str =
     labelled = np.random.default_rng(seed).choice(names, count, replace=False)
     chosen = np.isin(query, labelled)
     before = gamma[~chosen]
-    fit_recalibration(model, table, every, labelled, model.threshold_, method, on)
+    fit_recalibration(model, table, raw, labelled, model.threshold_, method, on)
     after = model.recalibrate(before)
     report = {"run": str(Path(run).resolve()), "method": method, "on": on,
               "num_queries": int(count), "seed": seed, "num_measured": int((~chosen).sum())}
@@ -80,7 +81,8 @@ def fit_recalibration(model, table: CandidateTable, gamma: np.ndarray, labelled,
                       on: str = "candidates") -> None:
     """Set `model`'s recalibration from the `labelled` queries' ground truth at `threshold`:
     every posed candidate of theirs (`on="candidates"`) or their final poses (`"finals"`);
-    `gamma` is the model's γ of every candidate of `table`."""
+    `gamma` is the model's γ of every candidate of `table` before any recalibration map
+    (`gamma_of(..., recalibrated=False)`; the new map replaces the model's)."""
     if on == "finals":
         query, final_gamma, correct, _ = finals(table, gamma, threshold)
         chosen = np.isin(query, labelled)

@@ -204,10 +204,13 @@ def _add_confidence(sub) -> None:
                         "trees with isotonic calibration on grouped folds (OUT .skops, "
                         "skops' secure format)")
     p.add_argument("--gate-out", type=Path, default=None, metavar="GATE",
-                   help="also write a gate model (same features and kind) fitted on each "
-                        "training query's candidate chosen by the model, the population the "
-                        "gate sees; use it with `localize --gate-model` / `evaluate "
-                        "--gate-model`")
+                   help="also write a gate model fitted on each training query's candidate "
+                        "chosen by the model, the population the gate sees; use it with "
+                        "`localize --gate-model` / `evaluate --gate-model`")
+    p.add_argument("--gate-method", default="recalibrate", choices=["recalibrate", "refit"],
+                   help="the gate model: the model itself, its γ Platt-recalibrated on the "
+                        "training finals' out-of-fold γ (recalibrate), or a model of the same "
+                        "features and kind fitted on those finals (refit)")
     p = _parser(sub, "evaluate", "confidence against the inlier count on a run",
                 "EVAL/metrics.json (PR-AUC, AP, ablation, accuracy, calibration, gate) and "
                 "PNG figures.")
@@ -349,7 +352,7 @@ def _run(args) -> None:
 
         train.main(args.run, args.out, features=args.features,
                    threshold=tuple(args.threshold), split_seed=args.split_seed, kind=args.kind,
-                   gate_out=args.gate_out)
+                   gate_out=args.gate_out, gate_method=args.gate_method)
     elif args.command == "evaluate":
         from . import evaluate
 

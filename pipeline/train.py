@@ -8,7 +8,7 @@ import logging
 from pathlib import Path
 
 from confidence.boosted import SUFFIX as BOOSTED_SUFFIX
-from confidence.compare import MODEL_KINDS, fit_gate_model, fit_model, make_model
+from confidence.compare import GATE_METHODS, MODEL_KINDS, fit_gate_model, fit_model, make_model
 from confidence.model import ConfidenceModel, file_digest
 from confidence.table import extended, gamma_of, rerank, split_by_query
 from core.errors import DataError
@@ -28,11 +28,16 @@ def load_extended(run: str | Path):
 def main(run: str | Path, out: str | Path, features: str = "full",
          threshold: tuple[float, float] = (1.0, 10.0), split_seed: int = 0,
          test_share: float = 0.25, kind: str = "logistic",
-         gate_out: str | Path | None = None) -> ConfidenceModel:
+         gate_out: str | Path | None = None,
+         gate_method: str = "recalibrate") -> ConfidenceModel:
     """Fit the ranker (OUT); with `gate_out`, also a gate model fitted on each training
-    query's candidate chosen by the ranker (what the gate sees), bound to OUT."""
+    query's candidate chosen by the ranker (what the gate sees; `gate_method` as in
+    `confidence.compare.fit_gate_model`), bound to OUT."""
     if kind not in MODEL_KINDS:
         raise ValueError(f"--kind must be one of {', '.join(MODEL_KINDS)}, not {kind!r}")
+    if gate_method not in GATE_METHODS:
+        raise ValueError(f"--gate-method must be one of {', '.join(GATE_METHODS)}, not "
+                         f"{gate_method!r}")
     suffix = BOOSTED_SUFFIX if kind == "boosted" else ".json"
     for option, path in (("--out", out), ("--gate-out", gate_out)):
         if path is not None and Path(path).suffix != suffix:
@@ -49,7 +54,7 @@ def main(run: str | Path, out: str | Path, features: str = "full",
     model.describe_training(**where)
     gate = None
     if gate_out is not None:  # fitted before anything is written: a failure leaves no file
-        gate = fit_gate_model(model, train, kind, threshold)
+        gate = fit_gate_model(model, train, kind, threshold, method=gate_method)
         if gate is None:
             raise DataError(f"{run}: the ranker's choices on the training queries are all "
                             "right or all wrong; a gate model needs both")

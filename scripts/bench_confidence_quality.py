@@ -10,7 +10,9 @@ Buildings and runs are cached under OUT (a rerun resumes); `--run SEED=RUN` read
 building of SEED from RUN instead, a finished `trustloc localize` run of it (default conf).
 Prints the tables and the targets of the issue "Confidence that sees the whole candidate
 set", and writes OUT/results.json.
-No PV: the targets are about the candidates alone.
+No PV: the targets are about the candidates alone. The gate is each model's gate model of
+`confidence.compare`'s default (`recalibrate`); the gate table's `[refit gate]` rows are the
+same rankers gated by the earlier refitted gate model, as a control.
 """
 
 from __future__ import annotations
@@ -24,6 +26,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 THRESHOLD = (1.0, 10.0)
+# the gate model of the targets (`confidence.compare`'s default), then the control
+GATE_METHODS = ("recalibrate", "refit")
 
 
 def _table(out: Path, size: str, seed: int, jobs: int, runs: dict[int, Path]):
@@ -56,6 +60,8 @@ def chosen_model(cv: dict) -> str:
 def targets(result: dict, best_name: str) -> list[str]:
     """The issue's targets on one test building for the model `best_name`, each said met or
     not."""
+    from confidence.compare import control_name
+
     ranking, gate = result["ranking"], result["gate"]
     base = ranking["inliers"]["pr_auc_best"]["value"]
     need = max(0.05, (1 - base) / 2)
@@ -79,7 +85,15 @@ def targets(result: dict, best_name: str) -> list[str]:
         ("γ reranking accuracy ≥ the inlier count's", acc_new >= acc_in,
          f"{_pct(acc_new)}% vs {_pct(acc_in)}%"),
     ]
-    return [f"- [{'x' if ok else ' '}] {what}: {got}" for what, ok, got in rows]
+    lines = [f"- [{'x' if ok else ' '}] {what}: {got}" for what, ok, got in rows]
+    for method in GATE_METHODS[1:]:  # the same ranker gated by the control method
+        control = gate.get(control_name(best_name, method), {}).get("0.9")
+        if control:
+            lines.append(f"- (control: the {method} gate at 0.9 accepts "
+                         f"{_pct(control['accepted_mapped'])}% of mapped queries at "
+                         f"{_pct(control['precision'])}% precision, "
+                         f"{_pct(control['accepted_unmapped'])}% of unmapped)")
+    return lines
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -121,11 +135,13 @@ def _compute(args) -> dict:
     train = _table(args.out, args.size, args.train_seed, args.jobs, args.runs)
     results = {"size": args.size, "train_seed": args.train_seed, "threshold": THRESHOLD,
                "cv_folds": args.cv,
-               "cv": cross_validate(train, THRESHOLD, args.cv, num_samples=args.bootstrap),
+               "cv": cross_validate(train, THRESHOLD, args.cv, num_samples=args.bootstrap,
+                             gate_methods=GATE_METHODS),
                "test": {}}
     for seed in args.test_seeds:
         test = _table(args.out, args.size, seed, args.jobs, args.runs)
-        results["test"][str(seed)] = compare(train, test, THRESHOLD, num_samples=args.bootstrap)
+        results["test"][str(seed)] = compare(train, test, THRESHOLD, num_samples=args.bootstrap,
+                                             gate_methods=GATE_METHODS)
     return results
 
 

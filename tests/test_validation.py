@@ -121,6 +121,77 @@ def test_compare_and_cross_validate_report_every_model():
 
 
 @pytest.mark.parametrize("kind", ["logistic", "boosted"])
+def test_recalibrated_gate_is_the_ranker_platt_scaled_on_out_of_fold_finals(kind, tmp_path):
+    """The default gate model keeps the ranker's order, its map and gate curve come from the
+    training finals scored by rankers that never saw their query (a brute-force reference
+    refits them), it survives a round trip, and a later recalibration replaces its map."""
+    from confidence.compare import fit_gate_model, fit_model, make_model
+    from confidence.model import logit, sigmoid
+    from confidence.table import extended, gamma_of, rerank
+
+    train, test = _table(seed=0), _table(seed=1)
+    ranker = fit_model(make_model("full", kind, THRESHOLD), extended(train), "full", THRESHOLD)
+    gate = fit_gate_model(ranker, train, kind, THRESHOLD)
+    assert gate.training_["gate_method"] == "recalibrate"
+    assert gate.recalibration_["method"] == "sigmoid" and gate.recalibration_["a"] > 0
+
+    reference = np.full(len(train), np.nan)
+    for part in query_folds(train.query, 5, 0):
+        held = np.isin(train.query, part)
+        fold = fit_model(make_model("full", kind, THRESHOLD), extended(train.subset(~held)),
+                         "full", THRESHOLD)
+        reference[held] = gamma_of(fold, train.subset(held))
+    rows = rerank(train, gamma_of(ranker, train))
+    rows = rows[train.valid[rows]]
+    curve = gate.training_["gate_curve"]
+    np.testing.assert_allclose(curve["raw"], reference[rows])
+    assert not np.allclose(curve["raw"], gamma_of(ranker, train)[rows])  # not in-sample
+    np.testing.assert_allclose(curve["gamma"], gate.recalibrate(np.array(curve["raw"])))
+    assert curve["correct"] == train.labels(*THRESHOLD)[rows].tolist()
+
+    before, after = gamma_of(ranker, test), gamma_of(gate, test)
+    order = np.argsort(before, kind="stable")
+    assert np.all(np.diff(after[order]) >= 0) and not np.allclose(before, after)
+    path = tmp_path / ("gate.skops" if kind == "boosted" else "gate.json")
+    gate.save(path)
+    np.testing.assert_array_equal(gamma_of(load_model(path), test), after)
+
+    raw = gamma_of(gate, test, recalibrated=False)
+    np.testing.assert_array_equal(raw, before)
+    curve_raw = curve["raw"]
+    gate.set_recalibration(raw[test.valid], test.labels(*THRESHOLD)[test.valid])
+    rec = gate.recalibration_
+    np.testing.assert_allclose(gamma_of(gate, test),
+                               np.where(test.valid, sigmoid(rec["a"] * logit(raw) + rec["b"]),
+                                        0.0))  # replaced, not composed with the first map
+    curve = gate.training_["gate_curve"]
+    assert curve["raw"] == curve_raw
+    np.testing.assert_allclose(curve["gamma"], gate.recalibrate(np.array(curve_raw)))
+
+    refit = fit_gate_model(ranker, train, kind, THRESHOLD, method="refit")
+    assert refit.training_["gate_method"] == "refit"
+    assert not getattr(refit, "recalibration_", None)
+    with pytest.raises(ValueError, match="gate method"):
+        fit_gate_model(ranker, train, kind, THRESHOLD, method="platt")
+
+
+def test_compare_reports_a_control_gate_beside_the_default():
+    train, test = _table(seed=0), _table(seed=1)
+    models = {"full": ("full", "logistic")}
+    both = compare(train, test, THRESHOLD, models, num_samples=20,
+                   gate_methods=("recalibrate", "refit"))
+    alone = compare(train, test, THRESHOLD, models, num_samples=20, gate_methods=("refit",))
+    assert set(both["gate"]) == {"inliers", "full", "full [refit gate]"}
+    assert both["gate"]["full [refit gate]"] == alone["gate"]["full"]
+    assert both["gate"]["full"] != alone["gate"]["full"]
+    cv = cross_validate(train, THRESHOLD, 4, models, num_samples=20,
+                        gate_methods=("recalibrate", "refit"))
+    cv_alone = cross_validate(train, THRESHOLD, 4, models, num_samples=20,
+                              gate_methods=("refit",))
+    assert cv["gate"]["full [refit gate]"] == cv_alone["gate"]["full"]
+
+
+@pytest.mark.parametrize("kind", ["logistic", "boosted"])
 def test_save_load_round_trip_gives_identical_gamma(kind, tmp_path):
     table = _table()
     X, y = table.matrix(("inliers", "query_coverage", "db_coverage")), table.labels()  # noqa: N806
