@@ -130,7 +130,7 @@ def _add_localize(sub) -> None:
                         "best one's with at least R of its inliers (default 0.7)")
     p.add_argument("--gate-model", type=Path, default=None, metavar="GATE",
                    help="a gate model from `trustloc train --gate-out` for MODEL: the final "
-                        "pose is accepted on its γ (fitted on chosen candidates) and its γ0")
+                        "pose is accepted on its γ (fitted for the chosen candidates) and its γ0")
     _add_gate_options(p)
     p.add_argument("--jobs", type=int, default=1, help="processes for per-query work")
     p.add_argument("--dask-scheduler", default=None, metavar="ADDR",
