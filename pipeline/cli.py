@@ -168,6 +168,10 @@ def _add_track(sub) -> None:
                         "on the model's training queries at --target-precision; 50 with "
                         "--gate)")
     p.add_argument("--pv", action="store_true", help="pose verification of every candidate")
+    p.add_argument("--gate-model", type=Path, default=None, metavar="GATE",
+                   help="a gate model from `trustloc train --gate-out` for MODEL: each frame's "
+                        "fix is accepted and weighted on its γ and γ0, as `localize "
+                        "--gate-model` does")
     p.add_argument("--bridge", action=argparse.BooleanOptionalAction, default=BRIDGE,
                    help="where the odometry from a frame to the next fails, join the frame "
                         "to the one after the next (one bad frame need not break the walk)")
@@ -346,7 +350,8 @@ def _run(args) -> None:
 
         track.main(args.dataset, args.out, args.model, sequence=args.sequence, gate=args.gate,
                    target_precision=args.target_precision, fixes=args.fixes,
-                   min_inliers=args.min_inliers, pv=args.pv, bridge=args.bridge)
+                   min_inliers=args.min_inliers, pv=args.pv, bridge=args.bridge,
+                   gate_model=args.gate_model)
     elif args.command == "train":
         from . import train
 

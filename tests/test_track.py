@@ -239,6 +239,26 @@ def test_track_on_a_synthetic_walk(tiny_walk, tiny_run, tiny_model, tmp_path):
     assert len(errors) > len(edges) / 2
     assert np.median([t for t, _ in errors]) < 0.03 and np.median([r for _, r in errors]) < 1.0
 
+    # the same walk gated by a gate model of the same features: the fixes follow its γ and γ0
+    from confidence.model import load_model
+
+    ranker, gate = tmp_path / "ranker.json", tmp_path / "gate.json"
+    assert cli(["-q", "train", str(tiny_run), "--out", str(ranker), "--gate-out", str(gate),
+                "--features", "full"]) == 0
+    assert load_model(ranker).features_ == load_model(tiny_model).features_
+    assert cli(["-q", "track", str(tiny_walk), "--out", str(run), "--model", str(ranker),
+                "--gate-model", str(gate), "--target-precision", "0.9"]) == 0
+    gamma0 = load_model(gate).gate_for_precision(0.9)
+    records = {r["query"]: r for r in map(json.loads,
+                                          (run / "queries.jsonl").read_text().splitlines())}
+    gated = [json.loads(line) for line in (run / "frames.jsonl").read_text().splitlines()]
+    assert len(gated) == len(frames)
+    for frame in gated:
+        record = records[frame["frame"]]
+        assert record["gamma0"] == pytest.approx(gamma0)
+        assert frame["gamma"] == pytest.approx(record["gamma"])
+        assert frame["accepted"] == record["accepted"] == (record["gamma"] >= gamma0)
+
 
 def test_bad_sequences_are_named(tiny_building, tiny_model, tmp_path, capsys):
     """Frames without depth, a sequence list naming an unknown frame or a single frame: one
