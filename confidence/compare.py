@@ -76,6 +76,7 @@ class Fitted:
     """A ranker and the gate model fitted on its choices, for one feature set and kind."""
 
     features: str
+    kind: str
     ranker: object
     gate: object
 
@@ -86,10 +87,15 @@ class Fitted:
         return gamma_of(self.gate, table)
 
 
+def chosen_rows(train: CandidateTable, ranker) -> np.ndarray:
+    """The rows of each query's candidate with a pose chosen by the ranker."""
+    rows = rerank(train, gamma_of(ranker, train))
+    return rows[train.valid[rows]]
+
+
 def chosen_candidates(train: CandidateTable, ranker) -> CandidateTable:
     """Each query's candidate with a pose chosen by the ranker: what the gate sees."""
-    rows = rerank(train, gamma_of(ranker, train))
-    return train.subset(rows[train.valid[rows]])
+    return train.subset(chosen_rows(train, ranker))
 
 
 def fit_gate_model(ranker, train: CandidateTable, kind: str, threshold: tuple[float, float],
@@ -100,7 +106,8 @@ def fit_gate_model(ranker, train: CandidateTable, kind: str, threshold: tuple[fl
     if method not in GATE_METHODS:
         raise ValueError(f"gate method must be one of {', '.join(GATE_METHODS)}, not "
                          f"{method!r}")
-    chosen = chosen_candidates(train, ranker)
+    rows = chosen_rows(train, ranker)
+    chosen = train.subset(rows)
     labels = chosen.labels(*threshold)
     if labels.all() or not labels.any():
         return None
@@ -109,7 +116,7 @@ def fit_gate_model(ranker, train: CandidateTable, kind: str, threshold: tuple[fl
                          ranker.features_, threshold)
         gate.describe_training(gate_method=method)
         return gate.set_gate_curve(gamma_of(gate, chosen), labels)
-    raw = _out_of_fold_finals(ranker, train, kind, threshold, seed)
+    raw = _out_of_fold(ranker, train, kind, threshold, seed)[rows]
     gate = copy.deepcopy(ranker)
     gate.training_ = {"num_candidates": int(len(labels)), "num_correct": int(labels.sum()),
                       "gate_method": method, "recalibration_folds": RECALIBRATION_FOLDS}
@@ -120,20 +127,18 @@ def fit_gate_model(ranker, train: CandidateTable, kind: str, threshold: tuple[fl
 RECALIBRATION_FOLDS = 5
 
 
-def _out_of_fold_finals(ranker, train: CandidateTable, kind: str,
-                        threshold: tuple[float, float], seed: int) -> np.ndarray:
-    """γ (before any recalibration) of each training query's candidate chosen by `ranker`,
-    from a ranker of its features and kind fitted without that query: the ranker's γ on its
-    own training queries is overconfident (boosted trees' all but 1), so neither the map
-    nor γ0 may be fitted on it."""
+def _out_of_fold(ranker, train: CandidateTable, kind: str, threshold: tuple[float, float],
+                 seed: int) -> np.ndarray:
+    """γ (before any recalibration) of every training candidate from a ranker of `ranker`'s
+    features and kind fitted without its query: the ranker's γ on its own training queries
+    is overconfident (boosted trees' all but 1), so neither the gate's map nor γ0 may be
+    fitted on it."""
     def fit(part: CandidateTable):
         fold_ranker = fit_model(make_model(ranker.features_, kind, threshold, seed),
                                 extended(part), ranker.features_, threshold)
         return lambda table: gamma_of(fold_ranker, table, recalibrated=False)
 
-    scores, _ = out_of_fold(train, fit, min(RECALIBRATION_FOLDS, len(train.queries)), seed)
-    rows = rerank(train, gamma_of(ranker, train))
-    return scores[rows[train.valid[rows]]]
+    return out_of_fold(train, fit, min(RECALIBRATION_FOLDS, len(train.queries)), seed)[0]
 
 
 def fit_pair(train: CandidateTable, features: str, kind: str,
@@ -144,7 +149,7 @@ def fit_pair(train: CandidateTable, features: str, kind: str,
     ranker = fit_model(make_model(features, kind, threshold, seed), extended(train), features,
                        threshold)
     gate = fit_gate_model(ranker, train, kind, threshold, seed, gate_method)
-    return Fitted(features, ranker, ranker if gate is None else gate)
+    return Fitted(features, kind, ranker, ranker if gate is None else gate)
 
 
 def _final_with_gate(table: CandidateTable, fitted: Fitted | None, threshold):
@@ -180,9 +185,9 @@ def usable(models: dict[str, tuple[str, str]], *tables: CandidateTable
 def with_gate(fitted: Fitted, train: CandidateTable, threshold: tuple[float, float],
               method: str, seed: int = 0) -> Fitted:
     """The same ranker with a gate model fitted by `method` (a control beside the default)."""
-    kind = "boosted" if isinstance(fitted.ranker, BoostedConfidenceModel) else "logistic"
-    gate = fit_gate_model(fitted.ranker, train, kind, threshold, seed, method)
-    return Fitted(fitted.features, fitted.ranker, fitted.ranker if gate is None else gate)
+    gate = fit_gate_model(fitted.ranker, train, fitted.kind, threshold, seed, method)
+    return Fitted(fitted.features, fitted.kind, fitted.ranker,
+                  fitted.ranker if gate is None else gate)
 
 
 def control_name(name: str, method: str) -> str:

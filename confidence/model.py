@@ -68,6 +68,10 @@ def _validate(path: Path, data: dict, model: ConfidenceModel) -> None:
             raise bad("gate_curve correct must be true/false values")
 
 
+def _zero_where_invalid(gamma: np.ndarray, valid: np.ndarray | None) -> np.ndarray:
+    return gamma if valid is None else np.where(np.asarray(valid, dtype=bool), gamma, 0.0)
+
+
 class TrainingRecord:
     """What every confidence model shares: γ from its `probability(X)` through an optional
     recalibration map, and what it keeps of its training (`training_`): counts, where it was
@@ -75,18 +79,12 @@ class TrainingRecord:
 
     def gamma(self, X, valid: np.ndarray | None = None) -> np.ndarray:  # noqa: N803
         """γ per row, in [0, 1]; rows with `valid` False get 0."""
-        return self.raw_gamma(X, valid, recalibrated=True)
+        return _zero_where_invalid(self.recalibrate(self.probability(X)), valid)
 
-    def raw_gamma(self, X, valid: np.ndarray | None = None,  # noqa: N803
-                  recalibrated: bool = False) -> np.ndarray:
+    def raw_gamma(self, X, valid: np.ndarray | None = None) -> np.ndarray:  # noqa: N803
         """The model's probability before any recalibration map (what `set_recalibration`
         fits the map on); rows with `valid` False get 0."""
-        gamma = self.probability(X)
-        if recalibrated:
-            gamma = self.recalibrate(gamma)
-        if valid is not None:
-            gamma = np.where(np.asarray(valid, dtype=bool), gamma, 0.0)
-        return gamma
+        return _zero_where_invalid(self.probability(X), valid)
 
     def predict_proba(self, X) -> np.ndarray:  # noqa: N803
         """N×2: [1 − γ, γ]."""
