@@ -50,9 +50,11 @@ def main(run: str | Path, model_path: str | Path, out: str | Path, method: str =
     _, table = run_table(run)
     if table.t_err is None:
         raise DataError(f"{run}: the run's dataset has no ground truth to calibrate on")
-    every = gamma_of(model, table)
-    query, gamma, correct, _ = finals(table, every, model.threshold_)
     raw = gamma_of(model, table, recalibrated=False)  # what a map is fitted on: it replaces
+    every = np.where(table.valid, model.recalibrate(raw), 0.0)
+    # each query's final pose: its γ now, and before any map (what the new map is applied to)
+    query, gamma, correct, _ = finals(table, every, model.threshold_)
+    raw_final = finals(table, every, model.threshold_, raw)[1]
     names = np.unique(query)
     count = len(names) if queries is None else queries
     if not MIN_QUERIES <= count <= len(names):
@@ -62,7 +64,7 @@ def main(run: str | Path, model_path: str | Path, out: str | Path, method: str =
     chosen = np.isin(query, labelled)
     before = gamma[~chosen]
     fit_recalibration(model, table, raw, labelled, model.threshold_, method, on)
-    after = model.recalibrate(before)
+    after = model.recalibrate(raw_final[~chosen])
     report = {"run": str(Path(run).resolve()), "method": method, "on": on,
               "num_queries": int(count), "seed": seed, "num_measured": int((~chosen).sum())}
     if (~chosen).any():

@@ -315,6 +315,21 @@ def test_calibrate_cli_writes_a_model_that_ranks_the_same(tiny_run, tiny_model, 
     assert np.all(np.diff(again[order]) >= -1e-12)
     assert main(["-q", "calibrate", str(tiny_run), "--model", str(tiny_model), "--out",
                  str(tmp_path / "x.json"), "--queries", "3"]) == 2
+    # a recalibrated model recalibrated again: the new map replaces the first, and the ECE
+    # it reports after is the written model's own on the queries it did not label
+    from confidence.table import gamma_of
+    from confidence.validation import finals
+
+    twice = tmp_path / "twice.json"
+    assert main(["-q", "calibrate", str(tiny_run), "--model", str(out), "--out", str(twice),
+                 "--queries", "10", "--seed", "1"]) == 0
+    report = json.loads(twice.read_text())["training"]["recalibration"]
+    query, gamma, correct, _ = finals(table, gamma_of(load_model(twice), table),
+                                      load_model(twice).threshold_)
+    labelled = np.random.default_rng(1).choice(np.unique(query), 10, replace=False)
+    unlabelled = ~np.isin(query, labelled)
+    assert report["ece_after"] == pytest.approx(
+        cm.reliability(gamma[unlabelled], correct[unlabelled])["ece"])
 
 
 def test_evaluate_cv_tests_every_query_once_with_intervals(tiny_run, tiny_model, tmp_path):
