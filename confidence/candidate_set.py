@@ -26,6 +26,12 @@ can have the same inliers and coverage; what tells them apart is that the set ho
   repeated ceiling has its inliers there and nothing of the rest of its map in the query.
   0 without a pose or with nothing projected into the view; NaN for a posed candidate of a
   run localized before it was kept.
+- Planar support (`PLANE`, apart from `all` too): `log_off_plane`, log(1 + the inliers off
+  the plane that holds most of them), the plane found by RANSAC on the inliers' 3D points
+  with a tolerance of 2% of their median depth in the camera. Inliers on one plane fix the
+  pose by a homography of one flat thing — a poster, a sign, a patterned wall —, which a
+  building can repeat anywhere; support off that plane is what one flat copy cannot fake.
+  Computed from the stored inliers, so every run has it.
 Candidates without a pose count in no rival or agreement; their own values are 0 where
 undefined (they get γ = 0 anyway). A query with one candidate has no rival: ratio 0.
 """
@@ -33,6 +39,8 @@ undefined (they get γ = 0 anyway). A query with one candidate has no rival: rat
 from __future__ import annotations
 
 from collections.abc import Sequence
+from itertools import combinations
+from math import comb
 
 import numpy as np
 
@@ -47,6 +55,10 @@ PNP = ("inlier_ratio", "reproj_median", "depth_range", "extent_3d", "retrieval_r
 SET_FEATURES = RIVAL + AGREEMENT + PNP
 COVARIANCE = ("log_rot_std", "log_t_std")
 PROJECTION = ("projected_support",)
+PLANE = ("log_off_plane",)
+PLANE_TOLERANCE = 0.02  # of the inliers' median depth in the camera
+PLANE_HYPOTHESES = 100  # RANSAC planes tried; every plane of 3 inliers when there are fewer
+PLANE_SEED = 0
 STD_CLIP = (1e-4, 1e3)  # no pose is surer than 1e-4 °/m, none vaguer than 1000 °/m
 DEFAULT_THRESHOLD = (1.0, 10.0)  # the correctness threshold the models are trained at
 
@@ -128,6 +140,7 @@ def query_set_features(candidates: Sequence[Candidate], camera: Camera,
         out[name] = np.array([s[name] for s in stats], np.float64)
     out.update(covariance_features(candidates))
     out.update(projection_features(candidates))
+    out.update(plane_features(candidates))
     return out
 
 
@@ -150,3 +163,46 @@ def projection_features(candidates: Sequence[Candidate]) -> dict[str, np.ndarray
             values[i] = (np.nan if c.projection is None else
                          c.projection[1] / c.projection[0] if c.projection[0] else 0.0)
     return {"projected_support": values}
+
+
+def plane_features(candidates: Sequence[Candidate]) -> dict[str, np.ndarray]:
+    """Each candidate's `log_off_plane` (0 without a pose)."""
+    values = np.zeros(len(candidates))
+    for i, c in enumerate(candidates):
+        if c.pose is not None and len(c.inliers_points3d):
+            points = np.asarray(c.inliers_points3d, np.float64)
+            depth = np.median(np.abs(c.pose.transform(points)[:, 2]))
+            values[i] = np.log1p(off_plane_count(points, PLANE_TOLERANCE * depth))
+    return {"log_off_plane": values}
+
+
+def off_plane_count(points: np.ndarray, tolerance: float,
+                    hypotheses: int = PLANE_HYPOTHESES, seed: int = PLANE_SEED) -> int:
+    """How many of `points` (N×3) lie farther than `tolerance` from the plane through three
+    of them that holds the most (RANSAC: `hypotheses` triplets drawn with `seed`, or every
+    triplet when there are no more). Points that span no plane (fewer than 4, or all on a
+    line) are all on one: 0."""
+    points = np.asarray(points, np.float64)
+    n = len(points)
+    if n < 4:
+        return 0
+    triplets = _triplets(n, hypotheses, seed)
+    a, b, c = (points[triplets[:, k]] for k in range(3))
+    normals = np.cross(b - a, c - a)
+    length = np.linalg.norm(normals, axis=1)
+    spans = length > 1e-12 * max(np.ptp(points, axis=0).max(), 1e-12) ** 2
+    if not spans.any():
+        return 0
+    normals = normals[spans] / length[spans, None]
+    offsets = np.einsum("hk,hk->h", a[spans], normals)
+    distance = np.abs(points @ normals.T - offsets)  # N × planes
+    return int(n - (distance <= tolerance).sum(axis=0).max())
+
+
+def _triplets(n: int, hypotheses: int, seed: int) -> np.ndarray:
+    """Every index triplet of `n` points when there are at most `hypotheses`, else that
+    many drawn with `seed` (one that repeats a point spans no plane and is left out by the
+    caller)."""
+    if comb(n, 3) <= hypotheses:
+        return np.array(list(combinations(range(n), 3)))
+    return np.random.default_rng(seed).integers(0, n, size=(hypotheses, 3))

@@ -44,6 +44,7 @@ CANDIDATE_MODELS: dict[str, tuple[str, str]] = {
     "all+covariance": ("all+covariance", "logistic"),
     "all+projection": ("all+projection", "logistic"),
     "all+projection/boosted": ("all+projection", "boosted"),
+    "all+projection+plane": ("all+projection+plane", "logistic"),
 }
 
 

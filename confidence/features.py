@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from .candidate_set import AGREEMENT, COVARIANCE, PNP, PROJECTION, RIVAL, SET_FEATURES
+from .candidate_set import AGREEMENT, COVARIANCE, PLANE, PNP, PROJECTION, RIVAL, SET_FEATURES
 from .coverage import DEFAULT_FRACTION, coverage_scores
 
 PAPER_FEATURES = ("inliers", "query_coverage", "db_coverage")
-FEATURES = PAPER_FEATURES + SET_FEATURES + COVARIANCE + PROJECTION + ("pv",)
+FEATURES = PAPER_FEATURES + SET_FEATURES + COVARIANCE + PROJECTION + PLANE + ("pv",)
 FEATURE_SETS: dict[str, tuple[str, ...]] = {
     # the paper's (Sec. 4 and Table III)
     "inliers": ("inliers",),
@@ -30,6 +30,9 @@ FEATURE_SETS: dict[str, tuple[str, ...]] = {
     "full+projection": PAPER_FEATURES + PROJECTION,
     "all+projection": PAPER_FEATURES + SET_FEATURES + PROJECTION,
     "all+projection+pv": PAPER_FEATURES + SET_FEATURES + PROJECTION + ("pv",),
+    # the inliers' support off their dominant plane (`candidate_set`), apart from `all` too
+    "full+plane": PAPER_FEATURES + PLANE,
+    "all+projection+plane": PAPER_FEATURES + SET_FEATURES + PROJECTION + PLANE,
 }
 
 

@@ -14,12 +14,12 @@ from core.errors import DataError
 from core.pose import Pose, pose_error
 from localizer.candidate import Candidate
 
-from .candidate_set import COVARIANCE, PROJECTION, SET_FEATURES, query_set_features
+from .candidate_set import COVARIANCE, PLANE, PROJECTION, SET_FEATURES, query_set_features
 from .features import query_features
 
 MIN_CORRESPONDENCES = 3  # the paper drops pairs with fewer: trivially failed estimates
 FEATURE_COLUMNS = (("inliers", "query_coverage", "db_coverage") + SET_FEATURES + COVARIANCE
-                   + PROJECTION)
+                   + PROJECTION + PLANE)
 
 
 @dataclass

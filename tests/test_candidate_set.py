@@ -3,11 +3,17 @@
 from __future__ import annotations
 
 import numpy as np
-from hypothesis import given
+from hypothesis import assume, given
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
-from confidence.candidate_set import SET_FEATURES, pnp_statistics, set_features
+from confidence.candidate_set import (
+    SET_FEATURES,
+    off_plane_count,
+    plane_features,
+    pnp_statistics,
+    set_features,
+)
 from core.camera import Camera
 from core.pose import Pose, rotation_angle_deg
 from localizer.candidate import Candidate
@@ -93,6 +99,64 @@ def test_pnp_statistics_of_an_exact_pose():
     assert set(unposed) == set(SET_FEATURES) - {"rival_ratio", "rival_margin", "agree_count",
                                                  "agree_inliers", "support_share"}
     assert all(np.isfinite(v) for v in unposed.values())
+
+
+grid_points = st.lists(st.tuples(*[st.integers(-4, 4)] * 3), min_size=0, max_size=7)
+
+
+@given(grid_points)
+def test_off_plane_count_matches_brute_force(points):
+    """Up to 7 points every plane through three of them is tried: the fewest points off
+    any such plane, by the plain point-to-plane distance."""
+    points = np.array(points, float).reshape(-1, 3)
+    tolerance = 0.37
+    fewest = 0
+    if len(points) >= 4:
+        spanned = []
+        for i in range(len(points)):
+            for j in range(i + 1, len(points)):
+                for k in range(j + 1, len(points)):
+                    normal = np.cross(points[j] - points[i], points[k] - points[i])
+                    if np.linalg.norm(normal) > 0:
+                        d = np.abs((points - points[i]) @ normal) / np.linalg.norm(normal)
+                        assume(np.all(np.abs(d - tolerance) > 1e-9))
+                        spanned.append(int((d > tolerance).sum()))
+        fewest = min(spanned, default=0)  # all on one line: on every plane through it
+    assert off_plane_count(points, tolerance) == fewest
+
+
+def test_off_plane_count_finds_the_plane_among_many_points():
+    """More points than hypotheses: RANSAC's triplets find the plane holding 40 of 46."""
+    rng = np.random.default_rng(3)
+    basis = Rotation.from_euler("xyz", [20, 40, 70], degrees=True).as_matrix()
+    on = np.column_stack([rng.uniform(-2, 2, (40, 2)), rng.normal(0, 0.01, 40)])
+    off = np.column_stack([rng.uniform(-2, 2, (6, 2)), rng.uniform(0.5, 2.0, 6)])
+    points = np.vstack([on, off]) @ basis.T + [3.0, -1.0, 7.0]
+    assert off_plane_count(points, 0.05) == 6
+    assert off_plane_count(points, 0.05) == off_plane_count(points[::-1].copy(), 0.05)
+    line = np.outer(np.linspace(0, 1, 30), [1.0, 2.0, 3.0])
+    assert off_plane_count(line, 1e-3) == 0
+
+
+def test_plane_feature_of_a_poster_a_room_and_no_pose():
+    """Inliers on one flat poster (1 cm of depth noise at 4 m): nothing off its plane; a
+    wall and the floor: the floor's points; the tolerance follows the depth, so the same view
+    ten times larger is the same; no pose: 0."""
+    pose = _pose([0.0, 0.0, 1.5], 30.0)
+    rng = np.random.default_rng(1)
+    poster = np.column_stack([rng.uniform(-0.4, 0.4, (60, 2)), rng.normal(4.0, 0.01, 60)])
+    floor = np.column_stack([rng.uniform(-1, 1, 12), np.full(12, 1.2),
+                             rng.uniform(2.5, 3.8, 12)])
+    room = np.vstack([poster[:30], floor])
+
+    def candidate(in_camera, scale=1.0):
+        world = pose.inverse().transform(in_camera * scale)
+        return Candidate("q", "db", 0, 0.5, 90, 90, len(world), pose,
+                         inliers_points3d=world.astype(np.float32))
+
+    f = plane_features([candidate(poster), candidate(room), candidate(room, 10.0),
+                        Candidate("q", "db", 1, 0.5, 9, 9, 9, None)])["log_off_plane"]
+    np.testing.assert_allclose(f, [0.0, np.log1p(12), np.log1p(12), 0.0])
 
 
 def test_a_twin_on_the_other_floor_is_a_rival_and_lowers_gamma(tiny_run):

@@ -294,7 +294,8 @@ def test_benchmark_compares_every_model_on_another_dataset(tiny_benchmark):
     result = metrics["generalization"]["fast"]["compare"]
     assert set(result["ranking"]) == {"inliers", "full", "full+rival", "full+agreement",
                                       "full+pnp", "all", "all/boosted", "all+covariance",
-                                      "all+projection", "all+projection/boosted"}
+                                      "all+projection", "all+projection/boosted",
+                                      "all+projection+plane"}
     _, table = run_table(out / "generalization" / "fast" / "run")
     ext = extended(table)
     best = rerank(ext, ext.features["inliers"])
