@@ -29,7 +29,8 @@ sys.path.insert(0, str(ROOT))
 SEVEN_SCENES = ROOT.parent / "shared" / "data" / "7scenes_redkitchen_0-499"
 REAL_THRESHOLD = (0.25, 10.0)
 MODELS = {"full": ("full", "logistic"), "all": ("all", "logistic"),
-          "all/boosted": ("all", "boosted"), "all+projection": ("all+projection", "logistic")}
+          "all/boosted": ("all", "boosted"), "all+projection": ("all+projection", "logistic"),
+          "all+projection+plane": ("all+projection+plane", "logistic")}
 FLOOR_DRAWS = 1000  # label draws for the ECE a perfectly calibrated γ would show
 
 
