@@ -50,6 +50,7 @@ CANDIDATE_MODELS: dict[str, tuple[str, str]] = {
 
 MODEL_KINDS = ("logistic", "boosted")
 GATE_METHODS = ("recalibrate", "refit")
+RECALIBRATION_FOLDS = 5  # grouped folds of the out-of-fold γ a recalibrated gate is fitted on
 
 
 def make_model(features: str | tuple[str, ...], kind: str, threshold: tuple[float, float],
@@ -123,9 +124,6 @@ def fit_gate_model(ranker, train: CandidateTable, kind: str, threshold: tuple[fl
                       "gate_method": method, "recalibration_folds": RECALIBRATION_FOLDS}
     gate.set_gate_curve(raw, labels)
     return gate.set_recalibration(raw, labels, "sigmoid")
-
-
-RECALIBRATION_FOLDS = 5
 
 
 def _out_of_fold(ranker, train: CandidateTable, kind: str, threshold: tuple[float, float],
