@@ -162,7 +162,9 @@ def _add_track(sub) -> None:
     _add_gate_options(p)
     p.add_argument("--fixes", default="gamma", choices=FIXES,
                    help="which fixes the pose graph uses: every one, those on at least "
-                        "--min-inliers inliers, or those the gate accepts weighted by γ")
+                        "--min-inliers inliers, those the gate accepts weighted by γ, or "
+                        "(weighted) every one weighted by γ in the odometry segments that "
+                        "hold an accepted one")
     p.add_argument("--min-inliers", type=int, default=None,
                    help="the inlier count a fix needs with --fixes inliers (default: chosen "
                         "on the model's training queries at --target-precision; 50 with "

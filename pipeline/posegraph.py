@@ -9,9 +9,12 @@ Variables are camera-to-world poses (gtsam's convention). Each working odometry 
 between-factor whose standard deviations shrink with its inlier count (σ = σ_odo ·
 √(100 / inliers)); each fix used is a prior on its frame with a Cauchy kernel, so a fix far
 from what the odometry and the other fixes agree on pulls little. A fix's weight w scales its
-standard deviations as σ_fix / w: with `--fixes gamma`, w = γ (a fix at γ = 0.5 counts a
-quarter as much as one at γ = 1); with `all` and `inliers`, w = 1. A segment (frames joined by
-working edges) without any fix used cannot be placed in the map: its frames get no pose.
+standard deviations as σ_fix / w: with `--fixes gamma` and `weighted`, w = γ (a fix at
+γ = 0.5 counts a quarter as much as one at γ = 1); with `all` and `inliers`, w = 1. A
+segment (frames joined by working edges) without any fix used cannot be placed in the map:
+its frames get no pose.
+The solver (Levenberg–Marquardt) starts from the odometry chained from one fix, the one the
+most fix weight agrees with (`consensus_anchor`).
 """
 
 from __future__ import annotations
@@ -30,6 +33,10 @@ from localizer.odometry import Edge
 FIX_SIGMA_T, FIX_SIGMA_R = 0.1, np.radians(2.0)
 ODO_SIGMA_T, ODO_SIGMA_R = 0.01, np.radians(0.5)
 ODO_REFERENCE_INLIERS = 100
+# where the solver starts: a fix agrees with a placement of its segment within this (the
+# benchmarks' 1 m, a fix's σ ten times over)
+AGREE_M = 1.0
+ANCHOR_CHUNK = 256  # placements scored at once (memory: chunk × frames × 3 floats)
 
 
 @dataclass
@@ -105,6 +112,30 @@ def chain(joined: Mapping[tuple[int, int], Edge], frames: Sequence[int], anchor:
     return poses
 
 
+def consensus_anchor(joined: Mapping[tuple[int, int], Edge], frames: Sequence[int],
+                     fixes: Mapping[int, Fix]) -> int:
+    """The fix the solver starts from: the one whose placement of the segment (chained by
+    the odometry from it) puts the most fix weight within AGREE_M of the poses those fixes
+    give (ties: the heavier fix, then the earlier frame). The Cauchy kernel makes the fused
+    poses depend on the start where the fixes disagree: started on a few confident wrong
+    fixes that agree with each other, it keeps them and discounts the many right ones that
+    disagree with them."""
+    ids = sorted(fixes)
+    base = chain(joined, frames, ids[0], fixes[ids[0]].pose)
+    chained = np.array([base[i].center for i in ids])
+    given = np.array([fixes[i].pose.center for i in ids])
+    weight = np.array([fixes[i].weight for i in ids])
+    score = np.empty(len(ids))
+    for start in range(0, len(ids), ANCHOR_CHUNK):
+        # world_from_chain of the placement from each fix: its pose, and the chain's there
+        moves = [fixes[b].pose.inverse() * base[b] for b in ids[start:start + ANCHOR_CHUNK]]
+        rotation, shift = np.stack([m.R for m in moves]), np.stack([m.t for m in moves])
+        placed = np.einsum("bjk,ik->bij", rotation, chained) + shift[:, None, :]
+        score[start:start + len(moves)] = (
+            np.linalg.norm(placed - given[None], axis=2) < AGREE_M) @ weight
+    return ids[min(range(len(ids)), key=lambda k: (-score[k], -weight[k], k))]
+
+
 def fuse(edges: Sequence[Edge | None], fixes: dict[int, Fix],
          bridges: Bridges | None = None) -> list[Pose | None]:
     """The fused pose of every frame (None for frames of a segment without a fix)."""
@@ -138,7 +169,7 @@ def _solve(joined: Mapping[tuple[int, int], Edge], frames: list[int], fixes: dic
         # T_wc(a)⁻¹ · T_wc(b) maps cam_b's points into cam_a's: the inverse of the edge's
         # cam_b ← cam_a, which is how _gtsam_pose turns a cam_from_world around
         graph.add(gtsam.BetweenFactorPose3(a, b, _gtsam_pose(edge.relative), noise))
-    anchor = max(fixes, key=lambda i: fixes[i].weight)
+    anchor = consensus_anchor(joined, frames, fixes)
     initial = gtsam.Values()
     for i, pose in chain(joined, frames, anchor, fixes[anchor].pose).items():
         initial.insert(i, _gtsam_pose(pose))

@@ -24,7 +24,8 @@ Writes, beside what `localize --model` writes into RUN (the per-frame candidates
   frames' fixes coloured by accepted or rejected): ATE RMSE (no alignment: the map frame is
   known) and the share of all frames within 0.25 m, 10° and 1 m, 10°, for localization
   alone, odometry alone (chained from the first accepted fix of each segment), and fusion
-  with every fix, with fixes gated by inlier count, and with fixes gated and weighted by γ.
+  with every fix, with fixes gated by inlier count, with fixes gated and weighted by γ, and
+  with every fix weighted by γ in the segments the gate anchors (`--fixes weighted`).
 """
 
 from __future__ import annotations
@@ -54,7 +55,7 @@ from .posegraph import Fix, chain, fuse, links, segments
 
 logger = logging.getLogger("pipeline")
 
-FIXES = ("all", "inliers", "gamma")
+FIXES = ("all", "inliers", "gamma", "weighted")
 ODOMETRY, ODOMETRY_JOURNAL = "odometry.jsonl", "odometry.journal"
 EDGE_BATCH = 16  # edges per journal shard: a kill loses at most this many
 THRESHOLDS = ((0.25, 10.0), (1.0, 10.0))
@@ -89,11 +90,26 @@ def read_sequence(dataset, listing: Path | None) -> list[str]:
     return names
 
 
-def select_fixes(fixes: list[FrameFix], mode: str, min_inliers: float) -> dict[int, Fix]:
+def select_fixes(fixes: list[FrameFix], mode: str, min_inliers: float,
+                 groups: list[list[int]] | None = None) -> dict[int, Fix]:
     """The fixes the fusion uses: every pose (`all`), those on at least `min_inliers` inliers
-    (`inliers`), or those the gate accepts, weighted by their γ (`gamma`)."""
+    (`inliers`), those the gate accepts, weighted by their γ (`gamma`), or every pose of each
+    of the `groups` (the odometry's segments) that holds one the gate accepts, weighted by
+    its γ (`weighted`).
+
+    `weighted` lets the gate decide where the map may place the walk at all and γ how hard
+    each fix pulls: a rejected fix still counts a little, so the many right fixes just below
+    γ0 along a segment out-vote (with the pose graph's Cauchy kernel) a few confident wrong
+    ones, where `gamma`, which drops them, can be carried off by those few."""
     if mode not in FIXES:
         raise ValueError(f"--fixes must be one of {', '.join(FIXES)}, not {mode!r}")
+    if mode == "weighted":
+        if groups is None:
+            raise ValueError("--fixes weighted needs the odometry's segments")
+        anchored = [i for g in groups
+                    if any(fixes[k].accepted and fixes[k].pose is not None for k in g) for i in g]
+        return {i: Fix(fixes[i].pose, max(fixes[i].gamma, 1e-3)) for i in sorted(anchored)
+                if fixes[i].pose is not None}
     out = {}
     for i, f in enumerate(fixes):
         if f.pose is None:
@@ -311,7 +327,8 @@ def main(dataset: str | Path, out: str | Path, model: str | Path,
     edges, bridges = compute_odometry(data, names, out, bridge=bridge)
     odometry_s = time.perf_counter() - start
     start = time.perf_counter()
-    selected = {mode: select_fixes(frame_fixes, mode, min_inliers) for mode in FIXES}
+    groups = segments(edges, bridges)
+    selected = {mode: select_fixes(frame_fixes, mode, min_inliers, groups) for mode in FIXES}
     fused = {mode: fuse(edges, used, bridges) for mode, used in selected.items()}
     fusion_s = (time.perf_counter() - start) / len(FIXES)
     _write_outputs(out, names, fused[fixes], frame_fixes, edges, selected[fixes])
@@ -323,7 +340,7 @@ def main(dataset: str | Path, out: str | Path, model: str | Path,
                  **{f"fusion_{mode}": fused[mode] for mode in FIXES}}
     errors = {key: frame_errors(poses, truth) for key, poses in estimates.items()}
     metrics = {"frames": len(names), "fixes": fixes, "min_inliers": min_inliers,
-               "segments": len(segments(edges, bridges)),
+               "segments": len(groups),
                "bridges": {"tried": len(bridges), "working": sum(e.ok for e in bridges.values())},
                # beyond localization, per frame: odometry (≈ 0 where the journal had the
                # edges) and one fusion

@@ -1,6 +1,6 @@
 """Sequence mode on datasets with RGB-D queries (7-Scenes; the synthetic building made with
 `--trajectory`): `trustloc track` on each, then the trajectory error of localization alone,
-odometry alone and the three fusions side by side, the time per frame beyond localization,
+odometry alone and the four fusions side by side, the time per frame beyond localization,
 and paired comparisons with 95% block-bootstrap intervals (blocks of consecutive frames, so
 that the frames' correlation along the walk is kept). Prints a table and writes JSON.
 
@@ -10,9 +10,11 @@ that the frames' correlation along the walk is kept). Prints a table and writes 
 Each dataset's run folder is DIR/<dataset folder's name> (a rerun reuses its candidates and
 its odometry journal; remove odometry.journal/ to time the odometry again).
 
-The comparisons: the ATE of two fusions on the frames both place (γ against every fix: the
-relative reduction; γ against the inlier-count gate: the difference), and the share of all
-frames within 1 m, 10° of the γ fusion against localization alone.
+The comparisons, for each of the two γ fusions (`gamma`: the accepted fixes weighted by γ;
+`weighted`: every fix weighted by γ in the segments holding an accepted one): its ATE and
+every fix's on the frames both place (the relative reduction), its ATE and the inlier-count
+gate's (the difference), and its share of all frames within 1 m, 10° against localization
+alone's.
 """
 
 from __future__ import annotations
@@ -31,7 +33,10 @@ from pipeline import track  # noqa: E402
 
 ROWS = {"localization": "localization alone", "odometry": "odometry alone (first fix)",
         "fusion_all": "fusion, every fix", "fusion_inliers": "fusion, fixes by inliers",
-        "fusion_gamma": "fusion, fixes by γ"}
+        "fusion_gamma": "fusion, fixes by γ",
+        "fusion_weighted": "fusion, weighted by γ"}
+GAMMA_FUSIONS = ("gamma", "weighted")  # each compared with every fix, the inlier gate and
+# localization alone
 BLOCK = 25  # frames per bootstrap block (2.5 m of walk)
 RESAMPLES = 2000
 
@@ -61,20 +66,23 @@ def comparisons(errors: dict[str, list], within: tuple[float, float] = (1.0, 10.
     def ate(e: np.ndarray, idx: np.ndarray) -> float:
         return float(np.sqrt(np.mean(e[idx] ** 2)))
 
-    out = {}
-    g, a = common("fusion_gamma", "fusion_all")
-    if len(g):
-        out["gamma_vs_all_ate_reduction"] = _interval(
-            lambda i: 1.0 - ate(g, i) / ate(a, i), len(g))
-    g, b = common("fusion_gamma", "fusion_inliers")
-    if len(g):
-        out["gamma_minus_inliers_ate_m"] = _interval(lambda i: ate(g, i) - ate(b, i), len(g))
-    inside = {k: np.array([e is not None and e[0] <= within[0] and e[1] <= within[1]
-                           for e in errors[k]], float)
-              for k in ("fusion_gamma", "localization")}
-    out["gamma_minus_localization_within_1m"] = _interval(
-        lambda i: inside["fusion_gamma"][i].mean() - inside["localization"][i].mean(),
-        len(inside["localization"]))
+    def inside(key: str) -> np.ndarray:
+        return np.array([e is not None and e[0] <= within[0] and e[1] <= within[1]
+                         for e in errors[key]], float)
+
+    out, alone = {}, inside("localization")
+    for mode in (m for m in GAMMA_FUSIONS if f"fusion_{m}" in errors):
+        g, a = common(f"fusion_{mode}", "fusion_all")
+        if len(g):
+            out[f"{mode}_vs_all_ate_reduction"] = _interval(
+                lambda i, g=g, a=a: 1.0 - ate(g, i) / ate(a, i), len(g))
+        g, b = common(f"fusion_{mode}", "fusion_inliers")
+        if len(g):
+            out[f"{mode}_minus_inliers_ate_m"] = _interval(
+                lambda i, g=g, b=b: ate(g, i) - ate(b, i), len(g))
+        fused = inside(f"fusion_{mode}")
+        out[f"{mode}_minus_localization_within_1m"] = _interval(
+            lambda i, fused=fused: fused[i].mean() - alone[i].mean(), len(alone))
     return out
 
 

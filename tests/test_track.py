@@ -6,6 +6,8 @@ import json
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
 from core.pose import Pose, pose_error
@@ -114,6 +116,83 @@ def test_a_wrong_fix_among_many_right_ones_is_outvoted_even_when_used():
     fixes[15] = _wrong(truth[15])
     every = _errors(posegraph.fuse(edges, track.select_fixes(fixes, "all", 100)), truth)
     assert max(every) < 0.03
+
+
+def _shifted(pose: Pose, metres: float) -> Pose:
+    return Pose.from_center(pose.R, pose.center + [metres, 0.0, 0.0])
+
+
+def test_the_solver_starts_from_the_fix_most_fixes_agree_with():
+    """Two wrong fixes that agree with each other (5 m off) come first in the walk, then 13
+    right ones, all of weight 1: started from the first fix (the heaviest, ties to the
+    earliest), the Cauchy kernel would keep the wrong pair and discount the rest; the
+    consensus start places the walk where the right fixes say."""
+    truth = _walk(30)
+    edges = _edges(truth, noise=0.002)
+    fixes = {i: posegraph.Fix(_shifted(truth[i], 5.0)) for i in (0, 1)}
+    fixes.update({i: posegraph.Fix(truth[i]) for i in range(4, 30, 2)})
+    joined = posegraph.links(edges)
+    assert posegraph.consensus_anchor(joined, list(range(30)), fixes) == 4
+    assert max(_errors(posegraph.fuse(edges, fixes), truth)) < 0.03
+
+
+# shifts of the fixes whose differences stay 0.7 m or more from AGREE_M (1 m), so that
+# rounding cannot tip a fix in or out of agreement
+SHIFTS = (0.0, 0.3, 2.5, 4.2, -2.0)
+
+
+def _brute_force_anchor(joined, frames, fixes) -> int:
+    """The consensus start by its definition: chain the segment from each fix, count."""
+    def score(b):
+        placed = posegraph.chain(joined, frames, b, fixes[b].pose)
+        return sum(f.weight for i, f in fixes.items()
+                   if np.linalg.norm(placed[i].center - f.pose.center) < posegraph.AGREE_M)
+
+    return min(sorted(fixes), key=lambda b: (-score(b), -fixes[b].weight, b))
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(2, 25),
+       st.lists(st.tuples(st.integers(0, 24), st.sampled_from(SHIFTS),
+                          st.sampled_from([0.2, 0.5, 1.0])), min_size=1, max_size=12),
+       st.integers(0, 2**16))
+def test_consensus_anchor_against_brute_force(n, fix_specs, seed):
+    """On random noisy walks with fixes shifted by up to 4 m and weights that tie, the
+    vectorised placements pick the fix that chaining from each one in turn picks."""
+    truth = _walk(n)
+    joined = posegraph.links(_edges(truth, noise=0.01, seed=seed))
+    fixes = {i % n: posegraph.Fix(_shifted(truth[i % n], shift), weight)
+             for i, shift, weight in fix_specs}
+    frames = list(range(n))
+    assert posegraph.consensus_anchor(joined, frames, fixes) == _brute_force_anchor(
+        joined, frames, fixes)
+
+
+def test_weighted_fixes_outvote_a_few_confident_wrong_ones():
+    """Two consecutive wrong fixes (5 m off, γ 0.9) are the only ones the gate accepts in a
+    segment whose other fixes are right but below γ0 (γ 0.4); a second segment holds wrong
+    fixes alone, all rejected. `gamma` (the accepted fixes alone) carries the first
+    segment 5 m off; `weighted` keeps the rejected fixes at their γ, places the first
+    segment where they say and leaves the second unplaced (`all` places it 8 m off)."""
+    truth = _walk(40)
+    edges = _edges(truth, noise=0.002)
+    edges[29] = Edge(None, 5, 30, "broken")
+    fixes = [track.FrameFix(None, 0.0, False, 0) for _ in truth]
+    for i in range(0, 26, 2):
+        fixes[i] = track.FrameFix(truth[i], 0.4, False, 60)
+    for i in (26, 27):
+        fixes[i] = track.FrameFix(_shifted(truth[i], 5.0), 0.9, True, 120)
+    for i in range(30, 40, 2):
+        fixes[i] = track.FrameFix(_shifted(truth[i], 8.0), 0.1, False, 40)
+    groups = posegraph.segments(edges)
+    fused = {mode: posegraph.fuse(edges, track.select_fixes(fixes, mode, 100, groups))
+             for mode in ("gamma", "weighted", "all")}
+    assert max(_errors(fused["weighted"][:30], truth[:30])) < 0.05
+    assert min(_errors(fused["gamma"][:30], truth[:30])) > 4.0
+    assert all(p is None for mode in ("gamma", "weighted") for p in fused[mode][30:])
+    assert min(_errors(fused["all"][30:], truth[30:])) > 7.0
+    with pytest.raises(ValueError, match="segments"):
+        track.select_fixes(fixes, "weighted", 100)
 
 
 def test_a_broken_odometry_edge_splits_the_sequence():
