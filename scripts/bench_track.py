@@ -5,7 +5,7 @@ and paired comparisons with 95% block-bootstrap intervals (blocks of consecutive
 that the frames' correlation along the walk is kept). Prints a table and writes JSON.
 
     python scripts/bench_track.py DATASET [DATASET ...] --model MODEL.json --out DIR
-        [--target-precision 0.95] [--json bench_track.json]
+        [--gate-model GATE] [--target-precision 0.95] [--json bench_track.json]
 
 Each dataset's run folder is DIR/<dataset folder's name> (a rerun reuses its candidates and
 its odometry journal; remove odometry.journal/ to time the odometry again).
@@ -112,15 +112,20 @@ def main() -> None:
                         help="default: chosen on the model's training queries")
     parser.add_argument("--bridge", action=argparse.BooleanOptionalAction, default=track.BRIDGE,
                         help="odometry bridges over a frame where the next edge fails")
+    parser.add_argument("--gate-model", type=Path, default=None,
+                        help="a gate model of MODEL (`train --gate-out`) that accepts and "
+                             "weighs the fixes, as `track --gate-model`")
     parser.add_argument("--json", type=Path, default=Path("bench_track.json"))
     args = parser.parse_args()
-    report = {"model": str(args.model), "target_precision": args.target_precision,
+    report = {"model": str(args.model), "gate_model": args.gate_model and str(args.gate_model),
+              "target_precision": args.target_precision,
               "bridge": args.bridge,
               "block_frames": BLOCK, "resamples": RESAMPLES, "runs": {}}
     for dataset in args.datasets:
         metrics = track.main(dataset, args.out / dataset.name, args.model,
                              target_precision=args.target_precision,
-                             min_inliers=args.min_inliers, bridge=args.bridge)
+                             min_inliers=args.min_inliers, bridge=args.bridge,
+                             gate_model=args.gate_model)
         if not metrics:
             raise SystemExit(f"{dataset}: no ground truth, nothing to measure")
         paired = comparisons(metrics["errors"])

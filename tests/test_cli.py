@@ -109,9 +109,11 @@ def test_demo_runs_end_to_end_on_tiny(tiny_building, tiny_run, tmp_path, capsys)
 
 def test_every_option_and_positional_has_a_help_line():
     """Each subcommand says what it writes; every argument says what it is; --format lists
-    the formats."""
+    the formats; --gate-method's choices (written out so that the parser imports no
+    scikit-learn) are the confidence module's."""
     import argparse
 
+    from confidence.compare import GATE_METHODS
     from pipeline.cli import build_parser
 
     def subparsers(parser):
@@ -132,5 +134,7 @@ def test_every_option_and_positional_has_a_help_line():
             assert action.help, (name, action.dest)
             if action.dest == "format":
                 assert "colmap" in sub.format_help() and action.choices
+            if action.dest == "gate_method":
+                assert tuple(action.choices) == GATE_METHODS, name
     assert {"dataset", "synthetic", "localize", "train", "evaluate", "benchmark",
             "demo"} <= seen
