@@ -13,8 +13,9 @@ standard deviations as σ_fix / w: with `--fixes gamma` and `weighted`, w = γ (
 γ = 0.5 counts a quarter as much as one at γ = 1); with `all` and `inliers`, w = 1. A
 segment (frames joined by working edges) without any fix used cannot be placed in the map:
 its frames get no pose.
-The solver (Levenberg–Marquardt) starts from the odometry chained from one fix, the one the
-most fix weight agrees with (`consensus_anchor`).
+The solver (Levenberg–Marquardt) starts from the odometry chained from a fix: from the
+heaviest and from the one the most fix weight agrees with (`consensus_anchor`), the solution
+of lower robust cost kept (`starts`).
 """
 
 from __future__ import annotations
@@ -169,9 +170,24 @@ def _solve(joined: Mapping[tuple[int, int], Edge], frames: list[int], fixes: dic
         # T_wc(a)⁻¹ · T_wc(b) maps cam_b's points into cam_a's: the inverse of the edge's
         # cam_b ← cam_a, which is how _gtsam_pose turns a cam_from_world around
         graph.add(gtsam.BetweenFactorPose3(a, b, _gtsam_pose(edge.relative), noise))
-    anchor = consensus_anchor(joined, frames, fixes)
-    initial = gtsam.Values()
-    for i, pose in chain(joined, frames, anchor, fixes[anchor].pose).items():
-        initial.insert(i, _gtsam_pose(pose))
-    result = gtsam.LevenbergMarquardtOptimizer(graph, initial).optimize()
-    return {i: _from_gtsam(result.atPose3(i)) for i in frames}
+    best = None
+    for anchor in starts(joined, frames, fixes):
+        initial = gtsam.Values()
+        for i, pose in chain(joined, frames, anchor, fixes[anchor].pose).items():
+            initial.insert(i, _gtsam_pose(pose))
+        result = gtsam.LevenbergMarquardtOptimizer(graph, initial).optimize()
+        if best is None or graph.error(result) < graph.error(best):
+            best = result
+    return {i: _from_gtsam(best.atPose3(i)) for i in frames}
+
+
+def starts(joined: Mapping[tuple[int, int], Edge], frames: Sequence[int],
+           fixes: Mapping[int, Fix]) -> list[int]:
+    """The fixes the solver starts from, each start solved and the lowest robust cost kept:
+    the heaviest fix (ties: the earliest) and the consensus anchor, where they differ. The
+    consensus counts agreement through the chained odometry, whose drift along a long
+    segment can make a compact cluster of wrong fixes agree better than right ones spread
+    along it; the cost of the solution, which weighs every fix and edge, decides."""
+    heaviest = max(sorted(fixes), key=lambda i: fixes[i].weight)
+    consensus = consensus_anchor(joined, frames, fixes)
+    return [heaviest] if consensus == heaviest else [heaviest, consensus]

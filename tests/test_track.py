@@ -141,6 +141,21 @@ def test_the_solver_starts_from_the_fix_most_fixes_agree_with():
 SHIFTS = (0.0, 0.3, 2.5, 4.2, -2.0)
 
 
+def test_of_two_starts_the_solution_of_lower_cost_is_kept(monkeypatch):
+    """Whatever the consensus proposes, the heaviest fix is tried too and the solution of
+    the lower robust cost wins: with the consensus made to propose one of two wrong fixes
+    (5 m off, weight 0.5) among 13 right ones, the fused walk is still the right one."""
+    truth = _walk(30)
+    edges = _edges(truth, noise=0.002)
+    fixes = {i: posegraph.Fix(truth[i]) for i in range(0, 26, 2)}
+    fixes.update({i: posegraph.Fix(_shifted(truth[i], 5.0), 0.5) for i in (27, 28)})
+    monkeypatch.setattr(posegraph, "consensus_anchor", lambda joined, frames, fixes: 27)
+    assert posegraph.starts(posegraph.links(edges), list(range(30)), fixes) == [0, 27]
+    assert max(_errors(posegraph.fuse(edges, fixes), truth)) < 0.03
+    monkeypatch.setattr(posegraph, "starts", lambda joined, frames, fixes: [27])
+    assert min(_errors(posegraph.fuse(edges, fixes), truth)) > 4.0  # that start alone
+
+
 def _brute_force_anchor(joined, frames, fixes) -> int:
     """The consensus start by its definition: chain the segment from each fix, count."""
     def score(b):
