@@ -115,7 +115,7 @@ def chain(joined: Mapping[tuple[int, int], Edge], frames: Sequence[int], anchor:
 
 def consensus_anchor(joined: Mapping[tuple[int, int], Edge], frames: Sequence[int],
                      fixes: Mapping[int, Fix]) -> int:
-    """The fix the solver starts from: the one whose placement of the segment (chained by
+    """A start for the solver (`starts`): the fix whose placement of the segment (chained by
     the odometry from it) puts the most fix weight within AGREE_M of the poses those fixes
     give (ties: the heavier fix, then the earlier frame). The Cauchy kernel makes the fused
     poses depend on the start where the fixes disagree: started on a few confident wrong
@@ -170,14 +170,14 @@ def _solve(joined: Mapping[tuple[int, int], Edge], frames: list[int], fixes: dic
         # T_wc(a)⁻¹ · T_wc(b) maps cam_b's points into cam_a's: the inverse of the edge's
         # cam_b ← cam_a, which is how _gtsam_pose turns a cam_from_world around
         graph.add(gtsam.BetweenFactorPose3(a, b, _gtsam_pose(edge.relative), noise))
-    best = None
+    best, best_cost = None, np.inf
     for anchor in starts(joined, frames, fixes):
         initial = gtsam.Values()
         for i, pose in chain(joined, frames, anchor, fixes[anchor].pose).items():
             initial.insert(i, _gtsam_pose(pose))
         result = gtsam.LevenbergMarquardtOptimizer(graph, initial).optimize()
-        if best is None or graph.error(result) < graph.error(best):
-            best = result
+        if best is None or graph.error(result) < best_cost:
+            best, best_cost = result, graph.error(result)
     return {i: _from_gtsam(best.atPose3(i)) for i in frames}
 
 
