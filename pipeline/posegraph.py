@@ -176,8 +176,9 @@ def _solve(joined: Mapping[tuple[int, int], Edge], frames: list[int], fixes: dic
         for i, pose in chain(joined, frames, anchor, fixes[anchor].pose).items():
             initial.insert(i, _gtsam_pose(pose))
         result = gtsam.LevenbergMarquardtOptimizer(graph, initial).optimize()
-        if best is None or graph.error(result) < best_cost:
-            best, best_cost = result, graph.error(result)
+        cost = graph.error(result)
+        if best is None or cost < best_cost:
+            best, best_cost = result, cost
     return {i: _from_gtsam(best.atPose3(i)) for i in frames}
 
 

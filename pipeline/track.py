@@ -103,13 +103,16 @@ def select_fixes(fixes: list[FrameFix], mode: str, min_inliers: float,
     ones, where `gamma`, which drops them, can be carried off by those few."""
     if mode not in FIXES:
         raise ValueError(f"--fixes must be one of {', '.join(FIXES)}, not {mode!r}")
+
+    def by_gamma(f: FrameFix) -> Fix:
+        return Fix(f.pose, max(f.gamma, 1e-3))
+
     if mode == "weighted":
         if groups is None:
             raise ValueError("--fixes weighted needs the odometry's segments")
-        anchored = [i for g in groups
-                    if any(fixes[k].accepted and fixes[k].pose is not None for k in g) for i in g]
-        return {i: Fix(fixes[i].pose, max(fixes[i].gamma, 1e-3)) for i in sorted(anchored)
-                if fixes[i].pose is not None}
+        return {i: by_gamma(fixes[i]) for g in groups
+                if any(fixes[k].accepted and fixes[k].pose is not None for k in g)
+                for i in g if fixes[i].pose is not None}
     out = {}
     for i, f in enumerate(fixes):
         if f.pose is None:
@@ -117,7 +120,7 @@ def select_fixes(fixes: list[FrameFix], mode: str, min_inliers: float,
         if mode == "all" or (mode == "inliers" and f.inliers >= min_inliers):
             out[i] = Fix(f.pose)
         elif mode == "gamma" and f.accepted:
-            out[i] = Fix(f.pose, max(f.gamma, 1e-3))
+            out[i] = by_gamma(f)
     return out
 
 

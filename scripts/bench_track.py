@@ -71,7 +71,7 @@ def comparisons(errors: dict[str, list], within: tuple[float, float] = (1.0, 10.
                          for e in errors[key]], float)
 
     out, alone = {}, inside("localization")
-    for mode in (m for m in GAMMA_FUSIONS if f"fusion_{m}" in errors):
+    for mode in GAMMA_FUSIONS:
         g, a = common(f"fusion_{mode}", "fusion_all")
         if len(g):
             out[f"{mode}_vs_all_ate_reduction"] = _interval(
