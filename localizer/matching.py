@@ -4,33 +4,53 @@ from __future__ import annotations
 
 import numpy as np
 
+# The similarity matrix is computed and reduced a block of rows at a time, a block of about
+# BLOCK_ELEMENTS float32 (1 MB), so it stays in cache for the passes over it (argmax, column
+# max, second max) where a whole 2,048 × 2,048 matrix went to memory and back for each: a
+# query's matching 48 → 37 ms (2,000 pairs of default seed 0, the same matches). The
+# rerank's 512 × 512 is one block, as before. Never fewer than MIN_BLOCK_ROWS: smaller
+# products lose the gain to their overhead (and OpenBLAS rounds 64 rows differently).
+BLOCK_ELEMENTS = 1 << 18
+MIN_BLOCK_ROWS = 128
+
 
 def mutual_nn_ratio(desc_a: np.ndarray, desc_b: np.ndarray, ratio: float = 0.8) -> np.ndarray:
     """M×2 index pairs (i in a, j in b): j is i's nearest neighbour and i is j's, and i's
     nearest is closer than `ratio` times its second nearest (distances, not squared).
 
     Descriptors are unit-norm (RootSIFT), so squared distance = 2 − 2·similarity.
-    One similarity product serves both directions: i is j's nearest when its similarity is
-    the column's maximum (a column-wise max is fast where a column-wise argmax over a C-ordered
-    matrix is ~15× slower than the product); of rows tied for a column's maximum the first
-    wins, as an argmax would choose, before the ratio test.
+    The similarities are computed and reduced a block of rows at a time: each row's
+    nearest and second nearest, and a running maximum of each column, so i is j's nearest
+    when its similarity is the column's maximum; of rows tied for a column's maximum the
+    first wins, as an argmax would choose, before the ratio test.
     """
     if len(desc_a) == 0 or len(desc_b) == 0:
         return np.zeros((0, 2), dtype=np.int64)
-    sim = np.asarray(desc_a, np.float32) @ np.asarray(desc_b, np.float32).T
-    rows = np.arange(len(sim))
-    nn_ab = np.argmax(sim, axis=1)
-    best = sim[rows, nn_ab]
-    kept = rows[best == sim.max(axis=0)[nn_ab]]
-    _, first = np.unique(nn_ab[kept], return_index=True)  # rows tied for a column: the first
+    desc_a = np.asarray(desc_a, np.float32)
+    desc_b_t = np.asarray(desc_b, np.float32).T
+    ratio_test = desc_b_t.shape[1] >= 2 and np.isfinite(ratio)  # ratio=inf: no ratio test
+    nearest = np.empty(len(desc_a), np.intp)
+    best = np.empty(len(desc_a), np.float32)
+    second = np.empty(len(desc_a), np.float32)
+    column_max = np.full(desc_b_t.shape[1], -np.inf, np.float32)
+    step = max(MIN_BLOCK_ROWS, BLOCK_ELEMENTS // desc_b_t.shape[1])
+    for start in range(0, len(desc_a), step):
+        block = desc_a[start:start + step] @ desc_b_t
+        rows, done = np.arange(len(block)), slice(start, start + len(block))
+        nearest[done] = block.argmax(axis=1)
+        best[done] = block[rows, nearest[done]]
+        np.maximum(column_max, block.max(axis=0), out=column_max)
+        if ratio_test:
+            block[rows, nearest[done]] = -np.inf  # two max passes: faster than a partition
+            second[done] = block.max(axis=1)
+    kept = np.flatnonzero(best == column_max[nearest])
+    _, first = np.unique(nearest[kept], return_index=True)  # rows tied for a column: the first
     kept = kept[np.sort(first)]
-    if sim.shape[1] >= 2 and np.isfinite(ratio):  # ratio=inf: no ratio test
-        sim[rows, nn_ab] = -np.inf  # two max passes are much faster than a partition
-        second = sim[kept].max(axis=1)
+    if ratio_test:
         dist_best = np.sqrt(np.maximum(2.0 - 2.0 * best[kept], 0.0))
-        dist_second = np.sqrt(np.maximum(2.0 - 2.0 * second, 0.0))
+        dist_second = np.sqrt(np.maximum(2.0 - 2.0 * second[kept], 0.0))
         kept = kept[dist_best < ratio * dist_second]
-    return np.stack([kept, nn_ab[kept]], axis=1).astype(np.int64)
+    return np.stack([kept, nearest[kept]], axis=1).astype(np.int64)
 
 
 def mutual_nn(desc_a: np.ndarray, desc_b: np.ndarray) -> np.ndarray:

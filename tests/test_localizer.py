@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import re
+from unittest import mock
 
 import h5py
 import numpy as np
@@ -14,7 +15,7 @@ from scipy.spatial.transform import Rotation
 
 from core.camera import Camera
 from core.pose import Pose, pose_error
-from localizer import localize, pairs_from_retrieval
+from localizer import localize, matching, pairs_from_retrieval
 from localizer.candidate import read_candidates, read_error
 from localizer.features import SiftExtractor, make_extractor
 from localizer.lifting import lift_keypoints
@@ -261,12 +262,21 @@ def _unit_rows(n, d=8):
         lambda a: a / np.linalg.norm(a, axis=1, keepdims=True))
 
 
-@settings(max_examples=50, deadline=None)
+def _blocks_of(rows: int):
+    """The matcher's similarities reduced `rows` rows at a time (its blocks shrunk to the
+    size of a test's matrices, so a column's nearest row and its ties span blocks)."""
+    return mock.patch.multiple(matching, MIN_BLOCK_ROWS=rows, BLOCK_ELEMENTS=0)
+
+
+@settings(max_examples=80, deadline=None)
 @given(st.data())
 def test_mutual_nn_ratio_matches_brute_force(data):
+    """Against distances in float64, whatever the blocks of rows the similarities are
+    reduced in (one block, as the rerank's 512 × 512, or several, as a full match's)."""
     a = data.draw(_unit_rows(data.draw(st.integers(1, 12))))
     b = data.draw(_unit_rows(data.draw(st.integers(1, 12))))
     ratio = data.draw(st.floats(0.5, 1.0))
+    block_rows = data.draw(st.integers(1, 13))
     dist = np.linalg.norm(a[:, None, :].astype(np.float64) - b[None, :, :], axis=2)
     expected = set()
     for i in range(len(a)):
@@ -277,7 +287,8 @@ def test_mutual_nn_ratio_matches_brute_force(data):
         if len(b) > 1 and not dist[i, j] < ratio * dist[i, order[1]]:
             continue
         expected.add((i, int(j)))
-    got = {tuple(m) for m in mutual_nn_ratio(a, b, ratio).tolist()}
+    with _blocks_of(block_rows):
+        got = {tuple(m) for m in mutual_nn_ratio(a, b, ratio).tolist()}
     # near-ties can flip between float32 and float64; allow only those
     def near_tie(values):
         values = np.sort(values)
@@ -401,14 +412,31 @@ def _query_error(candidates_file, query: str) -> str:
         return read_error(h5, query)
 
 
-def test_mutual_nn_ratio_gives_a_tied_column_to_its_first_row():
+@pytest.mark.parametrize("block_rows", [1, 2, 3, 128])
+def test_mutual_nn_ratio_gives_a_tied_column_to_its_first_row(block_rows):
     """Two identical query descriptors tie for the same database descriptor: only the first
-    is its nearest neighbour (as an argmax chooses), and the second is not matched to it."""
+    is its nearest neighbour (as an argmax chooses), and the second is not matched to it —
+    also where the two rows fall in different blocks of the similarities."""
     rng = np.random.default_rng(0)
     b = rng.normal(size=(6, 16)).astype(np.float32)
     b /= np.linalg.norm(b, axis=1, keepdims=True)
     a = np.stack([b[3], b[1], b[3], b[0]])
-    assert mutual_nn_ratio(a, b, 0.9).tolist() == [[0, 3], [1, 1], [3, 0]]
+    with _blocks_of(block_rows):
+        assert mutual_nn_ratio(a, b, 0.9).tolist() == [[0, 3], [1, 1], [3, 0]]
+
+
+def test_mutual_nn_ratio_gives_one_block_the_matches_of_many():
+    """A full match's 2,000 × 2,000 descriptors, reduced in blocks of rows as the matcher
+    does, give the matches of one block (the rerank's way) exactly."""
+    rng = np.random.default_rng(1)
+    b = rng.normal(size=(2000, 128)).astype(np.float32)
+    b /= np.linalg.norm(b, axis=1, keepdims=True)
+    a = b[rng.permutation(2000)] + 0.12 * rng.normal(size=(2000, 128)).astype(np.float32)
+    a /= np.linalg.norm(a, axis=1, keepdims=True)
+    matches = mutual_nn_ratio(a, b, 0.8)
+    assert 1000 < len(matches) < 2000
+    with _blocks_of(len(a)):
+        np.testing.assert_array_equal(mutual_nn_ratio(a, b, 0.8), matches)
 
 
 def test_oracle_ceiling_finds_the_image_that_localizes_a_missed_query(tiny_building, tiny_run,
