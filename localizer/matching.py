@@ -6,10 +6,11 @@ import numpy as np
 
 # The similarity matrix is computed and reduced a block of rows at a time, a block of about
 # BLOCK_ELEMENTS float32 (1 MB), so it stays in cache for the passes over it (argmax, column
-# max, second max) where a whole 2,048 × 2,048 matrix went to memory and back for each: a
-# query's matching 48 → 37 ms (2,000 pairs of default seed 0, the same matches). The
-# rerank's 512 × 512 is one block, as before. Never fewer than MIN_BLOCK_ROWS: smaller
-# products lose the gain to their overhead (and OpenBLAS rounds 64 rows differently).
+# max, second max) where a whole 2,048 × 2,048 matrix went to memory and back for each. On
+# 1,000 pairs of default seed 0 (the same matches) a query's matching took 48 → 41 ms while
+# the machine's memory was slow and 31 → 30 ms while it was not. The rerank's 512 × 512 is
+# one block, as before. Never fewer than MIN_BLOCK_ROWS: smaller products lose the gain to
+# their overhead (and OpenBLAS rounds 64 rows differently).
 BLOCK_ELEMENTS = 1 << 18
 MIN_BLOCK_ROWS = 128
 
@@ -31,18 +32,22 @@ def mutual_nn_ratio(desc_a: np.ndarray, desc_b: np.ndarray, ratio: float = 0.8) 
     ratio_test = desc_b_t.shape[1] >= 2 and np.isfinite(ratio)  # ratio=inf: no ratio test
     nearest = np.empty(len(desc_a), np.intp)
     best = np.empty(len(desc_a), np.float32)
-    second = np.empty(len(desc_a), np.float32)
+    second = np.full(len(desc_a), -np.inf, np.float32)
     column_max = np.full(desc_b_t.shape[1], -np.inf, np.float32)
     step = max(MIN_BLOCK_ROWS, BLOCK_ELEMENTS // desc_b_t.shape[1])
     for start in range(0, len(desc_a), step):
         block = desc_a[start:start + step] @ desc_b_t
         rows, done = np.arange(len(block)), slice(start, start + len(block))
-        nearest[done] = block.argmax(axis=1)
-        best[done] = block[rows, nearest[done]]
+        nearest[done] = block_nearest = block.argmax(axis=1)
+        best[done] = block_best = block[rows, block_nearest]
         np.maximum(column_max, block.max(axis=0), out=column_max)
         if ratio_test:
-            block[rows, nearest[done]] = -np.inf  # two max passes: faster than a partition
-            second[done] = block.max(axis=1)
+            # the second nearest, only of the rows that hold their column's maximum so far
+            # (no other row can be kept); two max passes are faster than a partition
+            maybe = rows[block_best == column_max[block_nearest]]
+            rivals = block[maybe]
+            rivals[np.arange(len(maybe)), block_nearest[maybe]] = -np.inf
+            second[start + maybe] = rivals.max(axis=1)
     kept = np.flatnonzero(best == column_max[nearest])
     _, first = np.unique(nearest[kept], return_index=True)  # rows tied for a column: the first
     kept = kept[np.sort(first)]

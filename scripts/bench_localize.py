@@ -9,9 +9,13 @@ Prints a table and writes JSON.
 
 `--baseline REV` also runs each conf with the code of git revision REV (exported to a
 temporary folder, the same dataset and queries, one after the other in this run), so a change
-is measured beside what it replaced; the rows are named `conf@REV`. `--jobs N` also times
-the same queries localized in N processes (`localize --jobs N`, from a copy of the database
-stages) and prints the wall time a query of both (peak memory is the one process's).
+is measured beside what it replaced; the rows are named `conf@REV`. `--repeat R` runs each
+(conf, code) R times, the baseline and the change alternately, and reports each figure's
+median over the R runs (every run's total in the JSON): the machine's speed drifts by 10–20%
+within minutes, as much as a change gains, and alternating spreads the drift over both.
+`--jobs N` also times the same queries localized in N processes (`localize --jobs N`, from a
+copy of the database stages) and prints the wall time a query of both (peak memory is the
+one process's).
 
 `--scale` measures the retrieval index alone against the database size: a features store of
 N images (1024 random unit RootSIFT-like descriptors each: the index's cost does not depend
@@ -23,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -153,8 +158,29 @@ def run_conf(dataset: Path, conf: str, queries: int, code: Path = ROOT, jobs: in
     return json.loads(result.stdout.strip().splitlines()[-1])
 
 
+def medians(runs: list[dict]) -> dict:
+    """One (conf, code)'s runs as one row: each time the median over the runs, the peak
+    memory the largest, the candidates the first run's (and whether every run gave them)."""
+    def median(values):
+        return float(statistics.median(values))
+
+    stages = sorted({s for r in runs for s in r["s_per_query"]})
+    return {**runs[0],
+            "index_images_per_s": median([r["index_images_per_s"] for r in runs]),
+            "s_per_query": {s: median([r["s_per_query"].get(s, 0.0) for r in runs])
+                            for s in stages},
+            "total_s_per_query": median([r["total_s_per_query"] for r in runs]),
+            "wall_s_per_query": {j: median([r["wall_s_per_query"][j] for r in runs])
+                                 for j in runs[0]["wall_s_per_query"]},
+            "peak_rss_mb": max(r["peak_rss_mb"] for r in runs),
+            "runs_total_s_per_query": [r["total_s_per_query"] for r in runs],
+            "same_candidates_every_run": all(r["candidates"] == runs[0]["candidates"]
+                                             for r in runs)}
+
+
 def export_revision(rev: str, folder: Path) -> Path:
     """The tracked files of git revision `rev`, written under `folder`."""
+    folder.mkdir(parents=True, exist_ok=True)
     archive = subprocess.run(["git", "archive", rev], cwd=ROOT, capture_output=True, check=True)
     subprocess.run(["tar", "-x", "-C", str(folder)], input=archive.stdout, check=True)
     return folder.resolve()
@@ -173,6 +199,8 @@ def main() -> None:
                         help="database sizes for the index memory benchmark")
     parser.add_argument("--jobs", type=int, default=1,
                         help="also localize the queries in this many processes (wall time)")
+    parser.add_argument("--repeat", type=int, default=1,
+                        help="runs of each conf and code, alternating; medians reported")
     args = parser.parse_args()
     if args.scale:
         args.out.write_text(json.dumps({"scale": scale(args.scale)}, indent=1))
@@ -187,16 +215,17 @@ def main() -> None:
             from pipeline.synthetic import generate
 
             dataset = generate.main(Path(tmp) / args.size, size=args.size, seed=0)
+        codes = {"": ROOT}
+        if args.baseline:
+            codes = {f"@{args.baseline}": export_revision(args.baseline, Path(tmp) / "base"),
+                     **codes}
         results = {}
         for conf in args.confs:
-            if args.baseline:
-                code = Path(tmp) / "baseline"
-                if not code.is_dir():
-                    code.mkdir()
-                    export_revision(args.baseline, code)
-                results[f"{conf}@{args.baseline}"] = run_conf(dataset, conf, args.queries,
-                                                              code.resolve(), args.jobs)
-            results[conf] = run_conf(dataset, conf, args.queries, jobs=args.jobs)
+            runs = {suffix: [] for suffix in codes}
+            for _ in range(args.repeat):
+                for suffix, code in codes.items():
+                    runs[suffix].append(run_conf(dataset, conf, args.queries, code, args.jobs))
+            results.update({conf + suffix: medians(r) for suffix, r in runs.items()})
     stages = ["features", "retrieval", "rerank", "matching", "pnp", "projection"]
     print(f"{'conf':16s} {'index img/s':>11s} " + " ".join(f"{s + ' ms':>12s}" for s in stages)
           + f" {'total ms':>9s} {'peak MB':>8s}")
@@ -209,12 +238,17 @@ def main() -> None:
         same = sum(a == b for a, b in zip(new, old, strict=True))
         print(f"{conf} against {conf}@{args.baseline}: candidates identical for {same} of "
               f"{len(new)} queries")
+    for conf, r in results.items() if args.repeat > 1 else ():
+        totals = ", ".join(f"{1000 * s:.0f}" for s in r["runs_total_s_per_query"])
+        print(f"{conf}: total ms of each run {totals}; the same candidates in every run: "
+              f"{r['same_candidates_every_run']}")
     for conf, r in results.items():
         walls = ", ".join(f"{1000 * s:.0f} ms with {j} process{'es' if int(j) > 1 else ''}"
                           for j, s in r.get("wall_s_per_query", {}).items())
         print(f"{conf}: wall time a query, {walls}")
     args.out.write_text(json.dumps({"dataset": str(args.dataset or args.size),
-                                    "baseline": args.baseline, "results": results}, indent=1))
+                                    "baseline": args.baseline, "repeat": args.repeat,
+                                    "results": results}, indent=1))
     print(f"wrote {args.out}")
 
 
