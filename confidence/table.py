@@ -149,15 +149,17 @@ def build_table(candidates: Mapping[str, Sequence[Candidate]],
                 db_size: Callable[[str], tuple[int, int]],
                 pv: Mapping[str, Mapping[int, float]] | None = None,
                 truth: Mapping[str, Pose] | None = None,
-                unmapped: Collection[str] = ()) -> CandidateTable:
+                unmapped: Collection[str] = (), progress: bool = True) -> CandidateTable:
     """One row per candidate with its features (inliers, the two coverage scores, the
     candidate-set features of `candidate_set`, PV where given); with `truth` (every query's
     pose), its pose errors. `query_camera(query)` gives the query's camera, `db_size(database
-    name)` a database image's (width, height)."""
+    name)` a database image's (width, height). `progress`: a progress bar over the queries
+    (not for one frame of a live loop)."""
     rows, inliers_query = [], []
     feats: dict[str, list[float]] = {k: [] for k in FEATURE_COLUMNS + (("pv",) if pv else ())}
     errors = []
-    for query in tqdm(sorted(candidates), desc="confidence features", unit="query"):
+    for query in tqdm(sorted(candidates), desc="confidence features", unit="query",
+                      disable=not progress):
         cands = candidates[query]
         if not cands:  # a failed query (its image could not be read): no rows
             continue

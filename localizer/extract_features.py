@@ -108,7 +108,7 @@ def extract_database(dataset: MapDataset, out: Path, conf: str = "sift", jobs: i
     return folder
 
 
-class _QueryExtractor:
+class QueryExtractor:
     """One worker's query extraction: (keypoints, descriptors, seconds, error)."""
 
     def __init__(self, dataset: MapDataset, conf: str, max_side: int) -> None:
@@ -122,10 +122,14 @@ class _QueryExtractor:
         except ValueError as err:  # the dataset's error names the file
             logger.warning("query %s failed: %s", query, err)
             return None, None, 0.0, str(err)
+        kp, desc = self.features_of(image)
+        return kp, desc, time.perf_counter() - start, None
+
+    def features_of(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """A query image's (keypoints N×2 in its own COLMAP pixels, descriptors N×D)."""
         image, factors = fit_to_database(image, self.max_side)
         kp, desc, _ = self.extractor(image)
-        kp = kp / factors  # COLMAP pixels scale with the image's borders
-        return kp, desc, time.perf_counter() - start, None
+        return kp / factors, desc  # COLMAP pixels scale with the image's borders
 
     def close(self) -> None:
         pass
@@ -160,7 +164,7 @@ def extract_queries(dataset: MapDataset, out: Path, conf: str = "sift",
     params = {"features": conf, "params": confs[conf], "max_side": max_side,
               "downscale_above": DOWNSCALE_ABOVE}
     return stages.run_stage(stages.query_features(out, conf), params,
-                            functools.partial(_QueryExtractor, dataset, conf, max_side), queries,
+                            functools.partial(QueryExtractor, dataset, conf, max_side), queries,
                             digests, _write_query, "query features", jobs, client, recompute)
 
 

@@ -81,7 +81,7 @@ CONF_FILE = "localizer_conf.json"  # the conf whose candidates candidates.h5 hol
 LEGACY = ("features", "retrieval.h5", "candidates.journal", "sfm_matches", "triangulation.h5")
 
 
-class _PoseEstimator:
+class PoseEstimator:
     """One worker's pose stage: a query's candidates from its pairs' matches. With
     `threads` > 1 the PnPs of a query's pairs run in that many threads (pycolmap's runs
     without the GIL), each from its own seed, so the candidates are the same. (Only the
@@ -134,9 +134,17 @@ class _PoseEstimator:
                 self.retrieval_queries[query].attrs.get("time_features", 0.0))
         seen = projection.QueryFeatures(features["keypoints"][()], features["descriptors"][()],
                                         self.dataset.query_camera(query))
-        by_db = match_features.read_matches(matched)
-        scores = pairs["scores"][()]
-        db_names = decode_names(pairs["db_names"][()])
+        candidates = self.estimate(query, seen, decode_names(pairs["db_names"][()]),
+                                   pairs["scores"][()], match_features.read_matches(matched),
+                                   timings)
+        return candidates, timings, None
+
+    def estimate(self, query: str, seen: projection.QueryFeatures, db_names: list[str],
+                 scores: np.ndarray, by_db: dict[str, np.ndarray],
+                 timings: dict[str, float]) -> list[Candidate]:
+        """A query's candidates from its features, its ranked database images with their
+        scores, and its matches with each; adds the time of each step to `timings`."""
+        timings.setdefault("matching", 0.0)
         start = time.perf_counter()
         lifted = [self._lifted(rank, db_name, float(scores[rank]), by_db[db_name])
                   for rank, db_name in enumerate(db_names)]
@@ -149,7 +157,7 @@ class _PoseEstimator:
         candidates = [self._candidate(query, seen, pair, result)
                       for pair, result in zip(lifted, posed, strict=True)]
         timings["projection"] = time.perf_counter() - start
-        return candidates, timings, None
+        return candidates
 
     def _lifted(self, rank: int, db_name: str, score: float, matches: np.ndarray) -> _Pair:
         db_kp, db_xyz = self.database[db_name]["keypoints"][()], self.points3d(db_name)
@@ -195,7 +203,7 @@ def estimate_poses(dataset: MapDataset, out: Path, conf: dict, name: str, querie
     shard per query (an interrupted run loses none); returns the journal."""
     return stages.run_stage(stages.candidates_journal(out, name),
                             stages.stage_params(conf, "candidates"),
-                            functools.partial(_PoseEstimator, dataset, out, conf,
+                            functools.partial(PoseEstimator, dataset, out, conf,
                                               POSE_THREADS if jobs <= 1 and client is None
                                               else 1), queries,
                             digests, _write_candidates, "localize", jobs, client, recompute)
@@ -206,7 +214,7 @@ def _write_candidates(group: h5py.Group, result: tuple, digest: str) -> None:
     write_query(group, candidates, timings, inputs=digest, error=error)
 
 
-def _resolve(conf: dict | str, top_k: int | None) -> tuple[dict, str]:
+def resolve_conf(conf: dict | str, top_k: int | None) -> tuple[dict, str]:
     """The conf's values and its name (the preset's, `{preset}-top{k}` with another `top_k`,
     or `custom-…`)."""
     conf = dict(confs[conf] if isinstance(conf, str) else conf)
@@ -392,7 +400,7 @@ def main(dataset: MapDataset, out: str | Path, conf: dict | str = "default",
     `before_work`, if given, is called once the inputs are checked, before anything is
     computed (the pipeline removes the previous run's results files there).
     """
-    conf, name = _resolve(conf, top_k)
+    conf, name = resolve_conf(conf, top_k)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     _refuse_legacy(out, recompute)

@@ -29,7 +29,7 @@ from .matching import MATCHERS
 logger = logging.getLogger("localizer")
 
 
-class _Matcher:
+class Matcher:
     """One worker's matching: a query's matches with each image of its pairs."""
 
     def __init__(self, out: Path, conf: dict) -> None:
@@ -46,9 +46,14 @@ class _Matcher:
         """None for a query with no pairs (its features failed)."""
         if query not in self.pairs or "error" in self.queries[query].attrs:
             return None
+        return self.match_all(self.queries[query]["descriptors"][()],
+                              decode_names(self.pairs[query]["db_names"][()]))
+
+    def match_all(self, desc: np.ndarray, db_names: list[str]
+                  ) -> tuple[list[str], list[np.ndarray], float]:
+        """A query's descriptors matched with each of `db_names`' (and the seconds taken)."""
         start = time.perf_counter()
-        desc = as_float32(self.queries[query]["descriptors"][()])  # once for every pair
-        db_names = decode_names(self.pairs[query]["db_names"][()])
+        desc = as_float32(desc)  # once for every pair
         matches = [self.match(desc, as_float32(self.database[db]["descriptors"][()]),
                               self.conf) for db in db_names]
         return db_names, matches, time.perf_counter() - start
@@ -80,7 +85,7 @@ def main(out: str | Path, conf: dict, queries: list[str] | None = None,
         digests = stages.extracted_queries(Path(out), conf["features"])
     queries = list(digests) if queries is None else queries
     return stages.run_stage(stages.matches_store(out, conf), stages.stage_params(conf, "matches"),
-                            functools.partial(_Matcher, Path(out), conf), queries, digests,
+                            functools.partial(Matcher, Path(out), conf), queries, digests,
                             _write_matches, "matching", jobs, client, recompute)
 
 

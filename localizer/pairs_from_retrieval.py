@@ -93,7 +93,7 @@ def _fit_whitening(index, feats: ShardedH5, names: list[str], rconf: dict,
     index.fit_whitening(vlads, rconf["whiten"])
 
 
-class _Retriever:
+class Retriever:
     """One worker's retrieval: a query's ranked database images, scores and timings."""
 
     def __init__(self, out: Path, conf: dict) -> None:
@@ -139,7 +139,10 @@ class _Retriever:
         group = self.queries[query]
         if "error" in group.attrs:
             return None
-        desc = group["descriptors"][()]
+        return self.retrieve(group["descriptors"][()])
+
+    def retrieve(self, desc: np.ndarray) -> tuple[list[str], np.ndarray, dict[str, float]]:
+        """The ranked database images of a query's descriptors, their scores and timings."""
         timings = {}
         start = time.perf_counter()
         top_k, shortlist = int(self.conf["top_k"]), stages.shortlist_size(self.conf)
@@ -199,7 +202,7 @@ def main(dataset: MapDataset, out: str | Path, conf: dict, queries: list[str] | 
     build_index(dataset, out, conf)
     journal = stages.run_stage(stages.pairs_journal(out, conf),
                                stages.stage_params(conf, "pairs"),
-                               functools.partial(_Retriever, out, conf), queries, digests,
+                               functools.partial(Retriever, out, conf), queries, digests,
                                _write_pairs, "retrieval", jobs, client, recompute)
     return write_pairs_file(journal, stages.pairs_file(out, conf))
 

@@ -81,7 +81,7 @@ def _check_cascade(pv_mode, loaded, pv_model, gate_model, gate, target_precision
     return checked, resolve_gate(checked, gate, target_precision)
 
 
-def _check_arguments(conf, model, pv, gate, target_precision, gate_model=None):
+def check_arguments(conf, model, pv, gate, target_precision, gate_model=None):
     """The ranker, the gate model (None without one) and γ0 (all None without a model),
     before any work. With a gate model, γ0 is the gate model's."""
     check_gate(gate)
@@ -118,7 +118,7 @@ def main(dataset: str | Path, out: str | Path, top_k: int = 10, conf: str = "def
     a changed database image or query is refused unless `recompute`. `pv`: False, True or
     'full' (verify every candidate), 'cascade' (with `model` and `pv_model`)."""
     pv = _pv_mode(pv)
-    confidence_model, gater, gamma0 = _check_arguments(conf, model, pv, gate, target_precision,
+    confidence_model, gater, gamma0 = check_arguments(conf, model, pv, gate, target_precision,
                                                        gate_model)
     pv_ranker, pv_gamma0 = _check_cascade(pv, confidence_model, pv_model, gate_model, gate,
                                           target_precision, (pv_margin, pv_rival_ratio))

@@ -77,11 +77,32 @@ with h5py.File(Path(out) / "candidates.h5") as h5:
     digests = [digest(read_candidates(h5, q)) for q in queries]
 stages = {s: sum(t.get(s, 0.0) for t in timings) / len(timings)
           for s in sorted({s for t in timings for s in t})}
+live = None
+try:  # the same queries as frames in memory (pipeline.live; code before it has none)
+    from pipeline.live import LiveLocalizer
+    from localizer.candidate import write_query
+except ImportError:
+    LiveLocalizer = None
+if LiveLocalizer is not None and jobs == 1:
+    with LiveLocalizer(dataset, out, conf) as localizer:
+        frames = [(dataset.query_image(q), dataset.query_camera(q)) for q in queries]
+        t = time.perf_counter()
+        results = [localizer.localize(image, camera, q)
+                   for q, (image, camera) in zip(queries, frames)]
+        live_s = (time.perf_counter() - t) / len(queries)
+    with h5py.File("live.h5", "w", driver="core", backing_store=False) as h5:
+        same = 0
+        for q, r, d in zip(queries, results, digests):
+            write_query(h5.create_group(q), r.candidates, {}, inputs="")
+            same += digest(read_candidates(h5, q)) == d
+    live = {"wall_s_per_query": live_s, "same_candidates": same,
+            "s_per_query": {s: sum(r.timings.get(s, 0.0) for r in results) / len(results)
+                            for s in stages}}
 print(json.dumps({"database_images": len(dataset.database_names()),
                   "index_images_per_s": len(dataset.database_names()) / index_s,
                   "queries": len(queries), "s_per_query": stages,
                   "total_s_per_query": sum(stages.values()), "wall_s_per_query": wall,
-                  "peak_rss_mb": peak_mb, "candidates": digests}))
+                  "peak_rss_mb": peak_mb, "candidates": digests, "live": live}))
 """
 
 
@@ -165,7 +186,12 @@ def medians(runs: list[dict]) -> dict:
         return float(statistics.median(values))
 
     stages = sorted({s for r in runs for s in r["s_per_query"]})
-    return {**runs[0],
+    lives = [r["live"] for r in runs if r.get("live")]
+    live = lives and {"wall_s_per_query": median([v["wall_s_per_query"] for v in lives]),
+                      "s_per_query": {s: median([v["s_per_query"][s] for v in lives])
+                                      for s in lives[0]["s_per_query"]},
+                      "same_candidates": min(v["same_candidates"] for v in lives)}
+    return {**runs[0], "live": live or None,
             "index_images_per_s": median([r["index_images_per_s"] for r in runs]),
             "s_per_query": {s: median([r["s_per_query"].get(s, 0.0) for r in runs])
                             for s in stages},
@@ -242,6 +268,12 @@ def main() -> None:
         totals = ", ".join(f"{1000 * s:.0f}" for s in r["runs_total_s_per_query"])
         print(f"{conf}: total ms of each run {totals}; the same candidates in every run: "
               f"{r['same_candidates_every_run']}")
+    for conf, r in results.items():
+        if r.get("live"):
+            steps = ", ".join(f"{s} {1000 * v:.1f}" for s, v in r["live"]["s_per_query"].items())
+            print(f"{conf}: in memory (pipeline.live), {1000 * r['live']['wall_s_per_query']:.0f}"
+                  f" ms a query ({steps}); candidates the stages' for "
+                  f"{r['live']['same_candidates']} of {r['queries']} queries")
     for conf, r in results.items():
         walls = ", ".join(f"{1000 * s:.0f} ms with {j} process{'es' if int(j) > 1 else ''}"
                           for j, s in r.get("wall_s_per_query", {}).items())

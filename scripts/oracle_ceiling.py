@@ -45,7 +45,7 @@ def _open_worker(dataset_dir: str, run: str, conf: dict) -> None:
     logging.disable(logging.INFO)
     dataset = load_dataset(dataset_dir)
     _WORKER.update(dataset=dataset, conf=conf,
-                   stores=localize._PoseEstimator(dataset, Path(run), conf))
+                   stores=localize.PoseEstimator(dataset, Path(run), conf))
 
 
 def first_right_image(query: str) -> tuple[str, dict | None]:

@@ -193,8 +193,8 @@ def spies(monkeypatch) -> dict[str, list[str]]:
     from localizer import extract_features, localize, match_features, pairs_from_retrieval
 
     calls: dict[str, list[str]] = {}
-    for stage in (extract_features._QueryExtractor, pairs_from_retrieval._Retriever,
-                  match_features._Matcher, localize._PoseEstimator):
+    for stage in (extract_features.QueryExtractor, pairs_from_retrieval.Retriever,
+                  match_features.Matcher, localize.PoseEstimator):
         original = stage.__call__
 
         def spy(self, query, original=original, name=stage.__name__):

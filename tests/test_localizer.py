@@ -156,8 +156,8 @@ def test_rerun_skips_finished_queries(near_run, tiny_run, tmp_path, spies):
     localize.main(dataset, out)
     rest = [q for q in dataset.query_names() if q != "blank.png"]
     assert {stage: sorted(queries) for stage, queries in spies.items()} == {
-        stage: rest for stage in ("_QueryExtractor", "_Retriever", "_Matcher",
-                                  "_PoseEstimator")}
+        stage: rest for stage in ("QueryExtractor", "Retriever", "Matcher",
+                                  "PoseEstimator")}
 
 
 @pytest.mark.slow
@@ -170,7 +170,7 @@ def test_shortlist_rerank_orders_by_matches_and_keeps_top_k(near_run, tiny_run, 
     conf = dict(localize.confs["default"], shortlist=20, top_k=5)
     path = localize.main(dataset, with_database_of(tiny_run, tmp_path / "short"), conf=conf,
                          queries=[query])
-    worker = pairs_from_retrieval._Retriever(tmp_path / "short", conf)
+    worker = pairs_from_retrieval.Retriever(tmp_path / "short", conf)
     try:
         _, desc, _ = make_extractor("sift")(dataset.query_image(query))
         idx, _ = top_k(worker.index.describe(desc), chunks(worker.index_file["descriptors"]), 20)
@@ -188,7 +188,7 @@ def test_shortlist_rerank_orders_by_matches_and_keeps_top_k(near_run, tiny_run, 
     # the rerank's descriptors come from its in-memory cache as they were read: the same
     # order with a cache of one image, and the cache stays within its budget
     monkeypatch.setattr(pairs_from_retrieval, "RERANK_CACHE_BYTES", 1)
-    worker = pairs_from_retrieval._Retriever(tmp_path / "short", conf)
+    worker = pairs_from_retrieval.Retriever(tmp_path / "short", conf)
     try:
         order = worker.rerank(desc, idx)
         assert len(worker._rerank_cache) == 1

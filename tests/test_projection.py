@@ -140,7 +140,7 @@ def test_a_changed_projection_preset_is_refused_or_localized_again(tiny_dataset,
         localize.main(tiny_dataset, run, queries=queries)
     spies.clear()
     localize.main(tiny_dataset, run, queries=queries, recompute=True)
-    assert list(spies) == ["_PoseEstimator"] and sorted(spies["_PoseEstimator"]) == queries
+    assert list(spies) == ["PoseEstimator"] and sorted(spies["PoseEstimator"]) == queries
     with h5py.File(run / "candidates.h5", "r") as h5:
         after = {q: [(c.db_name, c.num_inliers) for c in read_candidates(h5, q)] for q in h5}
         posed = _posed(h5)

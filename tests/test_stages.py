@@ -61,7 +61,7 @@ def test_each_stage_file_and_a_second_run_reads_them(tiny_dataset, tiny_run, tmp
                 np.testing.assert_array_equal(by_db[cand.db_name], expected)
                 assert cand.num_matches == len(expected)
     # a second run computes nothing and gives the same candidates
-    assert sorted(spies["_PoseEstimator"]) == queries
+    assert sorted(spies["PoseEstimator"]) == queries
     spies.clear()
     localize.main(tiny_dataset, run, queries=queries)
     assert spies == {}
@@ -69,7 +69,7 @@ def test_each_stage_file_and_a_second_run_reads_them(tiny_dataset, tiny_run, tmp
     # the pose stage alone, rerun from the other stages' files, gives the same candidates
     stages.candidates_journal(run, "default").rename(tmp_path / "old-journal")
     localize.main(tiny_dataset, run, queries=queries)
-    assert list(spies) == ["_PoseEstimator"]
+    assert list(spies) == ["PoseEstimator"]
     assert _candidates(run / "candidates.h5") == candidates
 
 
@@ -83,7 +83,7 @@ def test_two_confs_side_by_side_share_only_their_common_stages(tiny_dataset, tin
     default = _candidates(run / "candidates.h5")
     spies.clear()
     localize.main(tiny_dataset, run, conf="vlad", queries=queries)
-    assert "_QueryExtractor" not in spies and sorted(spies["_Retriever"]) == queries
+    assert "QueryExtractor" not in spies and sorted(spies["Retriever"]) == queries
     vlad = _candidates(run / "candidates.h5")
     assert vlad != default
     with h5py.File(run / "candidates.h5", "r") as h5:  # VLAD's own order, not the rerank's
@@ -91,7 +91,7 @@ def test_two_confs_side_by_side_share_only_their_common_stages(tiny_dataset, tin
     assert scores == sorted(scores, reverse=True)
     spies.clear()
     localize.main(tiny_dataset, run, conf="fast", queries=queries)
-    assert sorted(spies["_QueryExtractor"]) == queries
+    assert sorted(spies["QueryExtractor"]) == queries
     assert stages.database_features(run, "sift-1k").is_dir()
     spies.clear()
     localize.main(tiny_dataset, run, conf="default", queries=queries)
@@ -138,7 +138,7 @@ def test_inloc_conf_matches_dense_features_on_the_default_pairs(tiny_dataset, ti
     localize.main(tiny_dataset, run, queries=queries)
     spies.clear()
     localize.main(tiny_dataset, run, conf="inloc", queries=queries)
-    assert "_Retriever" not in spies and sorted(spies["_Matcher"]) == queries
+    assert "Retriever" not in spies and sorted(spies["Matcher"]) == queries
     conf = localize.confs["inloc"]
     assert stages.pairs_file(run, conf) == stages.pairs_file(run, localize.confs["default"])
     with ShardedH5(stages.matches_store(run, conf)) as matches, \
