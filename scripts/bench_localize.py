@@ -190,7 +190,8 @@ def medians(runs: list[dict]) -> dict:
     live = lives and {"wall_s_per_query": median([v["wall_s_per_query"] for v in lives]),
                       "s_per_query": {s: median([v["s_per_query"][s] for v in lives])
                                       for s in lives[0]["s_per_query"]},
-                      "same_candidates": min(v["same_candidates"] for v in lives)}
+                      "same_candidates": min(v["same_candidates"] for v in lives),
+                      "runs_wall_s_per_query": [v["wall_s_per_query"] for v in lives]}
     return {**runs[0], "live": live or None,
             "index_images_per_s": median([r["index_images_per_s"] for r in runs]),
             "s_per_query": {s: median([r["s_per_query"].get(s, 0.0) for r in runs])
