@@ -13,7 +13,7 @@ import pytest
 
 from core.camera import Camera
 from localizer.candidate import read_candidates, write_query
-from pipeline import localize
+from pipeline import localize, train
 from pipeline.live import LiveLocalizer
 
 FRAMES = 4
@@ -52,13 +52,24 @@ def test_frames_get_the_stages_candidates_and_nothing_is_written(tiny_dataset, t
                 "projection"} <= set(frame.timings)
 
 
+@pytest.mark.parametrize("features", ["full", "all+projection+plane"])
 def test_a_frame_gets_the_final_pose_and_gamma_of_localize_with_the_model(
-        tiny_building, tiny_dataset, tiny_run, tiny_model, tmp_path):
+        tiny_building, tiny_dataset, tiny_run, tmp_path, features):
+    """The paper's features, and the candidate set's (rival, agreement, PnP statistics,
+    projected and planar support) with a gate model as well as the ranker."""
     run = Path(shutil.copytree(tiny_run, tmp_path / "run"))
-    localize.main(tiny_building, run, model=tiny_model, target_precision=0.9)
+    model, gate_model = tmp_path / "model.json", None
+    if features == "full":
+        train.main(run, model, features)
+    else:
+        gate_model = tmp_path / "gate.json"
+        train.main(run, model, features, gate_out=gate_model)
+    localize.main(tiny_building, run, model=model, gate_model=gate_model,
+                  target_precision=0.9)
     rows = {r["query"]: r for r in map(json.loads, (run / "queries.jsonl").open())}
     queries = tiny_dataset.query_names()[:FRAMES]
-    with LiveLocalizer(tiny_dataset, run, model=tiny_model, target_precision=0.9) as live:
+    with LiveLocalizer(tiny_dataset, run, model=model, gate_model=gate_model,
+                       target_precision=0.9) as live:
         for query in queries:
             final = live.localize(tiny_dataset.query_image(query),
                                   tiny_dataset.query_camera(query), query).final
@@ -66,6 +77,7 @@ def test_a_frame_gets_the_final_pose_and_gamma_of_localize_with_the_model(
             assert (final.rank, final.accepted) == (expected["chosen_rank"],
                                                     expected["accepted"])
             assert final.gamma == pytest.approx(expected["gamma"], rel=1e-12)
+            assert final.rank_gamma == pytest.approx(expected["rank_gamma"], rel=1e-12)
             assert final.gamma0 == pytest.approx(expected["gamma0"], rel=1e-12)
     assert len({rows[q]["chosen_rank"] for q in queries}) > 1 or any(
         rows[q]["accepted"] for q in queries)
