@@ -115,8 +115,10 @@ def _add_localize(sub) -> None:
                    help="pose verification (DensePV; needs a dense model): of every "
                         "candidate (--pv), or only where γ without PV is unsure (--pv "
                         "cascade, with --model and --pv-model)")
-    p.add_argument("--pv-conf", default="default", choices=["default", "fast", "inloc"],
-                   help="DensePV preset: render resolution and descriptor grid")
+    p.add_argument("--pv-conf", default="default",
+                   choices=["default", "fast", "inloc", "colour"],
+                   help="PV preset: DensePV's render resolution and descriptor grid, or "
+                        "`colour` (the database RGB-D's colour agreement; no rendering)")
     p.add_argument("--model", type=Path, default=None, metavar="MODEL.json",
                    help="confidence model: rerank by γ and gate the final pose")
     p.add_argument("--pv-model", type=Path, default=None, metavar="PV_MODEL",

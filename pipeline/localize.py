@@ -124,7 +124,7 @@ def main(dataset: str | Path, out: str | Path, top_k: int = 10, conf: str = "def
                                           target_precision, (pv_margin, pv_rival_ratio))
     data = open_dataset(dataset, format, queries, exclude_database)
     if pv:
-        verify.load_dense_model(data)  # fail before any work
+        verify.load_dense_model(data, pv_conf)  # fail before any work
     _check_query_names(data, Path(queries) if queries is not None else Path(dataset))
     out = Path(out)
     client = _dask_client(dask_scheduler)

@@ -109,12 +109,13 @@ def test_demo_runs_end_to_end_on_tiny(tiny_building, tiny_run, tmp_path, capsys)
 
 def test_every_option_and_positional_has_a_help_line():
     """Each subcommand says what it writes; every argument says what it is; --format lists
-    the formats; --gate-method's choices (written out so that the parser imports no
-    scikit-learn) are the confidence module's."""
+    the formats; --gate-method's and --pv-conf's choices (written out so that the parser
+    imports no scikit-learn or pyrender) are the confidence and verification modules'."""
     import argparse
 
     from confidence.compare import GATE_METHODS
     from pipeline.cli import build_parser
+    from verification.verify import confs as pv_confs
 
     def subparsers(parser):
         for action in parser._actions:
@@ -136,5 +137,7 @@ def test_every_option_and_positional_has_a_help_line():
                 assert "colmap" in sub.format_help() and action.choices
             if action.dest == "gate_method":
                 assert tuple(action.choices) == GATE_METHODS, name
+            if action.dest == "pv_conf":
+                assert list(action.choices) == list(pv_confs), name
     assert {"dataset", "synthetic", "localize", "train", "evaluate", "benchmark",
             "demo"} <= seen

@@ -5,7 +5,10 @@ for the same candidates and PV conf).
 The dense model is the dataset's mesh (`dataset.dense_model`: synthetic GLB, 7-Scenes TSDF
 PLY), rendered with one pyrender renderer for the whole run, or, for a dataset that
 `has_scans` (InLoc: `scan_for(db_name) -> (scan file, 4×4 alignment)`), the laser scan each
-candidate's database image was cut from, projected with a z-buffer as InLoc does."""
+candidate's database image was cut from, projected with a z-buffer as InLoc does.
+
+The `colour` conf verifies without a dense model: the colour agreement of the candidate's
+database RGB-D with the query (`colour.py`), for datasets with database depth."""
 
 from __future__ import annotations
 
@@ -25,7 +28,9 @@ from tqdm import tqdm
 
 from core.dataset import MapDataset
 
-from .densepv import DensePV, confs
+from . import colour
+from .densepv import DensePV
+from .densepv import confs as dense_confs
 from .model import DenseModelError, load_mesh
 from .pointcloud import PointCloudRenderer, read_ptx_mat
 from .render import Renderer
@@ -34,6 +39,7 @@ logger = logging.getLogger("verification")
 
 PV_FILE = "pv.h5"
 PV_JOURNAL = "pv.journal"
+confs = {**dense_confs, **colour.confs}  # every PV conf, DensePV's and the colour check's
 
 
 def check_dense_model(dataset: MapDataset) -> Path:
@@ -50,10 +56,15 @@ def check_dense_model(dataset: MapDataset) -> Path:
     return Path(path)
 
 
-def load_dense_model(dataset: MapDataset) -> Path:
-    """Check the dense model can be used before any work: a mesh is loaded whole (a corrupt
-    GLB is refused now, not after every query was localized); scans are checked per cutout
-    when rendered."""
+def load_dense_model(dataset: MapDataset, conf: str = "default") -> Path | None:
+    """Check the dense model `conf` verifies with can be used before any work: a mesh is
+    loaded whole (a corrupt GLB is refused now, not after every query was localized); scans
+    are checked per cutout when rendered; the colour check needs the database's depth."""
+    if conf in colour.confs:
+        if not dataset.has_depth:
+            raise DenseModelError(f"{dataset.root}: --pv-conf {conf} needs the database "
+                                  "images' depth, which this dataset has not")
+        return None
     path = check_dense_model(dataset)
     if not dataset.has_scans:
         load_mesh(path)
@@ -161,8 +172,12 @@ class _Scorer:
     a (query, candidates) → (query, PV results, seconds) callable on it."""
 
     def __init__(self, dataset: MapDataset, conf: str, platform: str | None) -> None:
-        self.dataset, self.pv = dataset, DensePV(**confs[conf])
-        self.model = open_dense_model(dataset, platform)
+        self.dataset = dataset
+        if conf in colour.confs:
+            self.pv = colour.ColourPV(**colour.confs[conf])
+            self.model = colour.DatabaseSamples(dataset, colour.confs[conf]["step"])
+        else:
+            self.pv, self.model = DensePV(**confs[conf]), open_dense_model(dataset, platform)
 
     def __call__(self, item: tuple[str, list]) -> tuple[str, list, float]:
         query, cands = item

@@ -1,0 +1,112 @@
+"""The colour check (`--pv-conf colour`): colour agreement of a candidate's database RGB-D
+with the query, against a sample-by-sample reference and on the tiny building's run."""
+
+from __future__ import annotations
+
+import h5py
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.spatial.transform import Rotation
+
+from core.camera import Camera
+from core.pose import Pose, pose_error
+from localizer.candidate import read_candidates
+from pipeline.cli import main as cli
+from verification import verify
+from verification.colour import ColourPV, chroma
+
+
+def _chroma_of(rgb: np.ndarray) -> np.ndarray:
+    rgb = rgb.astype(np.float64) + 1
+    return rgb / rgb.sum()
+
+
+def _reference(image: np.ndarray, camera: Camera, pose: Pose, xyz: np.ndarray,
+               rgb: np.ndarray, max_gap: float, min_samples: int) -> float:
+    """The share, one sample at a time: its pixel at the pose (rounded), if in front and in
+    the image, agrees when its chroma is within `max_gap` (L1) of that pixel's."""
+    seen = agree = 0
+    for point, colour in zip(xyz, rgb, strict=True):
+        x, y, z = pose.R @ point + pose.t
+        if z <= 0.1:
+            continue
+        u, v = camera.project(np.array([[x, y, z]]))[0]
+        col, row = int(np.rint(u)), int(np.rint(v))
+        if not (0 <= col < camera.width and 0 <= row < camera.height):
+            continue
+        seen += 1
+        q, d = _chroma_of(image[row, col]), _chroma_of(colour)
+        agree += abs(q[0] - d[0]) + abs(q[1] - d[1]) < max_gap
+    return 0.0 if seen < min_samples else agree / seen
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.integers(1, 60))
+def test_colour_agreement_matches_a_sample_by_sample_reference(seed, samples):
+    rng = np.random.default_rng(seed)
+    camera = Camera("PINHOLE", 40, 30, np.array([30.0, 30.0, 20.0, 15.0]))
+    image = rng.integers(0, 256, (30, 40, 3), dtype=np.uint8)
+    image[:, :20] = image[0, 0]  # a flat half: samples that agree exactly
+    pose = Pose(Rotation.from_rotvec(rng.normal(scale=0.2, size=3)).as_matrix(),
+                rng.normal(scale=0.3, size=3))
+    xyz = np.column_stack([rng.uniform(-2, 2, samples), rng.uniform(-1.5, 1.5, samples),
+                           rng.uniform(0.05, 4, samples)])
+    xyz[::3] *= -1  # behind the camera, where a sample in front would land in the image
+    xyz[1::3, 2] /= 50  # closer than 0.1 m, ignored, most of them where the image is
+    xyz[1::3, :2] /= 2000
+    xyz = pose.inverse().transform(xyz)
+    rgb = rng.integers(0, 256, (samples, 3), dtype=np.uint8)
+    rgb[: samples // 2] = image[0, 0]
+    pv = ColourPV(max_gap=0.03, min_samples=5)
+    got = pv.score(chroma(image), camera, pose, (xyz, chroma(rgb))).score
+    expected = _reference(image, camera, pose, xyz, rgb, 0.03, 5)
+    # a projection within 1e-9 px of a half pixel may round either way: then only near
+    assert got == pytest.approx(expected, abs=1.5 / max(samples, 1))
+
+
+def test_right_poses_agree_and_the_check_chooses_better_than_the_inlier_count(
+        tiny_dataset, tiny_run, tmp_path):
+    """On the tiny building's run: right candidates (within 1 m, 10°) agree on most of their
+    samples, the unmapped queries' most-inliers candidates on few, and the candidate with the
+    best agreement is right for more queries than the one with the most inliers."""
+    names = tiny_dataset.query_names()
+    with h5py.File(tiny_run / "candidates.h5", "r") as h5:
+        candidates = {q: read_candidates(h5, q) for q in names}
+    scores, _ = verify.read_scores(verify.main(tiny_dataset, candidates, tmp_path,
+                                               conf="colour"), names)
+
+    def right(query, c) -> bool:
+        t, r = pose_error(c.pose, tiny_dataset.query_pose(query))
+        return t <= 1.0 and r <= 10.0
+
+    posed = {q: [c for c in cs if c.pose is not None] for q, cs in candidates.items()}
+    agreeing = [scores[q][c.rank] for q, cs in posed.items() for c in cs if right(q, c)]
+    assert len(agreeing) > 20 and np.median(agreeing) > 0.8
+    unmapped = [scores[q][max(posed[q], key=lambda c: c.num_inliers).rank]
+                for q in tiny_dataset.unmapped_queries if posed[q]]
+    assert unmapped and np.median(unmapped) < 0.3
+    by_colour = sum(right(q, max(cs, key=lambda c: (scores[q][c.rank], c.num_inliers)))
+                    for q, cs in posed.items() if cs)
+    by_inliers = sum(right(q, max(cs, key=lambda c: c.num_inliers))
+                     for q, cs in posed.items() if cs)
+    assert by_colour > by_inliers
+
+
+def test_localize_with_the_colour_check_and_a_dataset_without_depth(
+        tiny_building, tiny_run, aachen_scene, tmp_path, capsys):
+    """`localize --pv --pv-conf colour` writes PV's choice without a dense model's render;
+    on a dataset without database depth (an SfM map) it is refused before any work."""
+    import shutil
+
+    run = shutil.copytree(tiny_run, tmp_path / "run")
+    assert cli(["-q", "localize", str(tiny_building), "--out", str(run), "--pv",
+                "--pv-conf", "colour"]) == 0
+    assert (run / "results_pv.txt").read_text().strip()
+    sfm = tmp_path / "sfm"
+    assert cli(["-q", "localize", str(aachen_scene[0]), "--out", str(sfm), "--pv",
+                "--pv-conf", "colour"]) != 0
+    err = capsys.readouterr().err
+    assert "--pv-conf colour needs the database images' depth" in err
+    assert not sfm.exists() or not any(sfm.glob("features-*"))

@@ -1,0 +1,96 @@
+"""Colour agreement: a pose verification that renders nothing. SIFT, RootSIFT and DensePV
+compare grey images; many wrong poses land where the walls are of another colour (the room
+across the corridor, the unmapped wing). The candidate's database image, with its depth,
+sampled every `step` px, is projected into the query at the candidate pose; the score is the
+share of the samples landing in the view whose chroma (r, g over r + g + b: brightness does
+not count) is within `max_gap` (L1) of the query pixel's. 0 with under `min_samples` in view.
+
+Measured before it was built (`scripts/colour_agreement.py`, the development seeds 0 and 1 of
+the default building): right most-inliers finals have a median share of 0.92–0.95, wrong ones
+0.32–0.47, unmapped ones 0.15–0.25; on the real 7-Scenes kitchen, whose wrong poses are near
+misses in the same room, it adds little. `localize --pv --pv-conf colour` uses it as the PV
+score (the datasets with database depth: the synthetic buildings, 7-Scenes, InLoc's cutouts).
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from collections.abc import Iterable
+
+import numpy as np
+
+from core.camera import Camera
+from core.dataset import MapDataset
+from core.pose import Pose
+
+from .densepv import PVResult
+
+confs = {"colour": {"step": 8, "max_gap": 0.03, "min_samples": 20}}
+MIN_DEPTH_M = 0.1
+
+
+def chroma(rgb: np.ndarray) -> np.ndarray:
+    """(r, g) / (r + g + b) of uint8 RGB, with 1 added to each channel (black is grey)."""
+    rgb = np.asarray(rgb, np.float32) + 1.0
+    return rgb[..., :2] / rgb.sum(axis=-1, keepdims=True)
+
+
+class DatabaseSamples:
+    """The database images' 3D points and chroma every `step` px (those with depth): the
+    colour verifier's dense model. The `capacity` images used last stay in memory (~100 KB an
+    image at 640 × 480 and step 8)."""
+
+    def __init__(self, dataset: MapDataset, step: int, capacity: int = 512) -> None:
+        self.dataset, self.step, self.capacity = dataset, int(step), capacity
+        self._cache: OrderedDict[str, tuple[np.ndarray, np.ndarray]] = OrderedDict()
+
+    def renderer_for(self, db_name: str) -> tuple[np.ndarray, np.ndarray]:
+        if db_name in self._cache:
+            self._cache.move_to_end(db_name)
+            return self._cache[db_name]
+        xyz = self.dataset.database_xyz(db_name)[::self.step, ::self.step].reshape(-1, 3)
+        rgb = self.dataset.database_image(db_name)[::self.step, ::self.step].reshape(-1, 3)
+        has_3d = np.isfinite(xyz).all(axis=1)
+        self._cache[db_name] = (xyz[has_3d].astype(np.float64), chroma(rgb[has_3d]))
+        if len(self._cache) > self.capacity:
+            self._cache.popitem(last=False)
+        return self._cache[db_name]
+
+    def render_order(self, candidates: list) -> list[int]:
+        return list(range(len(candidates)))
+
+    def close(self) -> None:
+        self._cache.clear()
+
+
+class ColourPV:
+    """Scores candidate poses of a query by colour agreement with their database image's
+    samples (`DatabaseSamples.renderer_for`); the interface of `DensePV.score_all`."""
+
+    def __init__(self, step: int = 8, max_gap: float = 0.03, min_samples: int = 20) -> None:
+        self.step, self.max_gap, self.min_samples = step, float(max_gap), int(min_samples)
+
+    def score_all(self, query_image: np.ndarray, camera: Camera,
+                  items: Iterable[tuple[Pose | None, tuple[np.ndarray, np.ndarray] | None]]
+                  ) -> list[PVResult]:
+        query_chroma = chroma(query_image)
+        return [self.score(query_chroma, camera, pose, samples) for pose, samples in items]
+
+    def score(self, query_chroma: np.ndarray, camera: Camera, pose: Pose | None,
+              samples: tuple[np.ndarray, np.ndarray] | None) -> PVResult:
+        if pose is None or not (np.all(np.isfinite(pose.R)) and np.all(np.isfinite(pose.t))):
+            return PVResult(0.0, 0.0, None, "no finite pose")
+        xyz, db_chroma = samples
+        in_camera = pose.transform(xyz)
+        front = in_camera[:, 2] > MIN_DEPTH_M
+        pixels = np.rint(camera.project(in_camera[front])).astype(np.int64)
+        height, width = query_chroma.shape[:2]
+        inside = ((pixels[:, 0] >= 0) & (pixels[:, 1] >= 0) & (pixels[:, 0] < width)
+                  & (pixels[:, 1] < height))
+        seen = int(inside.sum())
+        if seen < self.min_samples:
+            return PVResult(0.0, seen / max(len(xyz), 1), None, "the database image is not in view")
+        pixels = pixels[inside]
+        gap = np.abs(query_chroma[pixels[:, 1], pixels[:, 0]] - db_chroma[front][inside])
+        agree = gap.sum(axis=1) < self.max_gap
+        return PVResult(float(agree.mean()), seen / len(xyz), None)
