@@ -137,6 +137,7 @@ def main(dataset: str | Path, out: str | Path, top_k: int = 10, conf: str = "def
             client.close()
     run_info = {"dataset": str(Path(dataset).resolve()), "format": format, "conf": conf,
                 "top_k": top_k, "pv": pv is not None, "pv_mode": pv,
+                "pv_conf": pv_conf if pv else None,
                 "queries": str(Path(queries).resolve()) if queries is not None else None,
                 "exclude_database": sorted(exclude_database or [])}
     write_json(out / RUN_INFO, run_info)

@@ -3,6 +3,8 @@ with the query, against a sample-by-sample reference and on the tiny building's 
 
 from __future__ import annotations
 
+import json
+
 import h5py
 import numpy as np
 import pytest
@@ -104,6 +106,8 @@ def test_localize_with_the_colour_check_and_a_dataset_without_depth(
     assert cli(["-q", "localize", str(tiny_building), "--out", str(run), "--pv",
                 "--pv-conf", "colour"]) == 0
     assert (run / "results_pv.txt").read_text().strip()
+    info = json.loads((run / "run.json").read_text())
+    assert (info["pv_mode"], info["pv_conf"]) == ("full", "colour")
     sfm = tmp_path / "sfm"
     assert cli(["-q", "localize", str(aachen_scene[0]), "--out", str(sfm), "--pv",
                 "--pv-conf", "colour"]) != 0
