@@ -62,7 +62,7 @@ def test_colour_agreement_matches_a_sample_by_sample_reference(seed, samples):
     rgb = rng.integers(0, 256, (samples, 3), dtype=np.uint8)
     rgb[: samples // 2] = image[0, 0]
     pv = ColourPV(max_gap=0.03, min_samples=5)
-    got = pv.score(chroma(image), camera, pose, (xyz, chroma(rgb))).score
+    got = pv.score(image, camera, pose, (xyz, chroma(rgb))).score
     expected = _reference(image, camera, pose, xyz, rgb, 0.03, 5)
     # a projection within 1e-9 px of a half pixel may round either way: then only near
     assert got == pytest.approx(expected, abs=1.5 / max(samples, 1))

@@ -48,8 +48,11 @@ class DatabaseSamples:
         if db_name in self._cache:
             self._cache.move_to_end(db_name)
             return self._cache[db_name]
-        xyz = self.dataset.database_xyz(db_name)[::self.step, ::self.step].reshape(-1, 3)
         rgb = self.dataset.database_image(db_name)[::self.step, ::self.step].reshape(-1, 3)
+        points = self.dataset.database_points(db_name)  # only the samples' pixels computed
+        rows, cols = np.meshgrid(np.arange(0, points.shape[0], self.step),
+                                 np.arange(0, points.shape[1], self.step), indexing="ij")
+        xyz = np.asarray(points[rows.ravel(), cols.ravel()]).reshape(-1, 3)
         has_3d = np.isfinite(xyz).all(axis=1)
         self._cache[db_name] = (xyz[has_3d].astype(np.float64), chroma(rgb[has_3d]))
         if len(self._cache) > self.capacity:
@@ -73,24 +76,25 @@ class ColourPV:
     def score_all(self, query_image: np.ndarray, camera: Camera,
                   items: Iterable[tuple[Pose | None, tuple[np.ndarray, np.ndarray] | None]]
                   ) -> list[PVResult]:
-        query_chroma = chroma(query_image)
-        return [self.score(query_chroma, camera, pose, samples) for pose, samples in items]
+        return [self.score(query_image, camera, pose, samples) for pose, samples in items]
 
-    def score(self, query_chroma: np.ndarray, camera: Camera, pose: Pose | None,
+    def score(self, query_image: np.ndarray, camera: Camera, pose: Pose | None,
               samples: tuple[np.ndarray, np.ndarray] | None) -> PVResult:
+        """The share of a candidate's samples in view that agree with the query image's
+        chroma there (computed at those pixels only)."""
         if pose is None or not (np.all(np.isfinite(pose.R)) and np.all(np.isfinite(pose.t))):
             return PVResult(0.0, 0.0, None, "no finite pose")
         xyz, db_chroma = samples
         in_camera = pose.transform(xyz)
         front = in_camera[:, 2] > MIN_DEPTH_M
         pixels = np.rint(camera.project(in_camera[front])).astype(np.int64)
-        height, width = query_chroma.shape[:2]
+        height, width = query_image.shape[:2]
         inside = ((pixels[:, 0] >= 0) & (pixels[:, 1] >= 0) & (pixels[:, 0] < width)
                   & (pixels[:, 1] < height))
         seen = int(inside.sum())
         if seen < self.min_samples:
             return PVResult(0.0, seen / max(len(xyz), 1), None, "the database image is not in view")
         pixels = pixels[inside]
-        gap = np.abs(query_chroma[pixels[:, 1], pixels[:, 0]] - db_chroma[front][inside])
+        gap = np.abs(chroma(query_image[pixels[:, 1], pixels[:, 0]]) - db_chroma[front][inside])
         agree = gap.sum(axis=1) < self.max_gap
         return PVResult(float(agree.mean()), seen / len(xyz), None)
