@@ -1,8 +1,7 @@
-"""Colour agreement at a candidate pose, measured on a localized run (a one-off measurement of
-a cue trustloc does not use yet; the README's "Colour agreement"). SIFT, RootSIFT and DensePV
-see no colour. The database image's RGB-D, sampled every STEP px, is projected into the query
-at each candidate's pose; its score is the share of the samples landing in the image whose
-chroma (r, g over r + g + b) is within 0.03 of the query pixel's.
+"""The colour check (`verification.colour`, `--pv-conf colour`) of every candidate of a
+localized run, against the inlier count (the README's "Colour agreement"): the database
+image's RGB-D, sampled every STEP px, projected into the query at each candidate's pose; its
+score is the share of the samples in view whose chroma agrees with the query pixel's.
 
     python scripts/colour_agreement.py DATASET RUN [--step 8] [--max-t 1.0] [--out FILE.json]
 
@@ -24,43 +23,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-MAX_CHROMA_GAP = 0.03
-MIN_SAMPLES = 20
 MAX_R_DEG = 10.0
-
-
-def chroma(rgb: np.ndarray) -> np.ndarray:
-    rgb = rgb.astype(np.float32) + 1.0
-    return rgb[..., :2] / rgb.sum(-1, keepdims=True)
-
-
-class DatabaseSamples:
-    """Each database image's 3D points and chroma every `step` px (those with depth)."""
-
-    def __init__(self, dataset, step: int) -> None:
-        self.dataset, self.step, self._cache = dataset, step, {}
-
-    def __getitem__(self, name: str) -> tuple[np.ndarray, np.ndarray]:
-        if name not in self._cache:
-            xyz = self.dataset.database_xyz(name)[::self.step, ::self.step].reshape(-1, 3)
-            rgb = self.dataset.database_image(name)[::self.step, ::self.step].reshape(-1, 3)
-            has_3d = np.isfinite(xyz).all(axis=1)
-            self._cache[name] = (xyz[has_3d].astype(np.float64), chroma(rgb[has_3d]))
-        return self._cache[name]
-
-
-def agreement(candidate, query_chroma: np.ndarray, camera, samples: DatabaseSamples) -> float:
-    xyz, db_chroma = samples[candidate.db_name]
-    in_camera = candidate.pose.transform(xyz)
-    front = in_camera[:, 2] > 0.1
-    pixels = camera.project(in_camera[front])
-    inside = ((pixels[:, 0] >= 0) & (pixels[:, 1] >= 0) & (pixels[:, 0] < camera.width - 1)
-              & (pixels[:, 1] < camera.height - 1))
-    if inside.sum() < MIN_SAMPLES:
-        return 0.0
-    ij = np.rint(pixels[inside]).astype(int)
-    gap = np.abs(query_chroma[ij[:, 1], ij[:, 0]] - db_chroma[front][inside]).sum(axis=1)
-    return float(np.mean(gap < MAX_CHROMA_GAP))
 
 
 def score_run(dataset, run: Path, step: int, max_t: float) -> list[dict]:
@@ -68,7 +31,9 @@ def score_run(dataset, run: Path, step: int, max_t: float) -> list[dict]:
 
     from core.pose import pose_error
     from localizer.candidate import read_candidates
+    from verification.colour import ColourPV, DatabaseSamples, confs
 
+    check = ColourPV(**{**confs["colour"], "step": step})
     pv = {}
     if (run / "queries.jsonl").is_file():
         for row in map(json.loads, (run / "queries.jsonl").open()):
@@ -80,10 +45,10 @@ def score_run(dataset, run: Path, step: int, max_t: float) -> list[dict]:
             if not posed:
                 continue
             camera, truth = dataset.query_camera(query), dataset.query_pose(query)
-            query_chroma = chroma(dataset.query_image(query))
+            image = dataset.query_image(query)
             for c in posed:
                 start = time.perf_counter()
-                score = agreement(c, query_chroma, camera, samples)
+                score = check.score(image, camera, c.pose, samples.renderer_for(c.db_name)).score
                 t_err, r_err = pose_error(c.pose, truth)
                 rows.append({"query": query, "rank": c.rank, "inliers": c.num_inliers,
                              "colour": score, "seconds": time.perf_counter() - start,
