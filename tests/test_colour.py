@@ -114,3 +114,18 @@ def test_localize_with_the_colour_check_and_a_dataset_without_depth(
     err = capsys.readouterr().err
     assert "--pv-conf colour needs the database images' depth" in err
     assert not sfm.exists() or not any(sfm.glob("features-*"))
+
+
+def test_a_grey_query_is_scored_as_three_equal_channels():
+    """A grey query (or database image) has no colour: the check scores it as three equal
+    channels — grey samples agree with it, coloured ones do not — instead of failing."""
+    camera = Camera("PINHOLE", 40, 30, np.array([30.0, 30.0, 20.0, 15.0]))
+    grey = np.full((30, 40), 90, np.uint8)
+    xyz = np.column_stack([np.linspace(-1, 1, 40), np.zeros(40), np.full(40, 2.0)])
+    colours = np.zeros((40, 3), np.uint8)
+    colours[:, :] = 200  # grey samples
+    colours[:10] = (200, 40, 40)  # a quarter of them red
+    pv = ColourPV(min_samples=5)
+    (result,) = pv.score_all(grey, camera, [(Pose(np.eye(3), np.zeros(3)),
+                                             (xyz, chroma(colours)))])
+    assert result.score == pytest.approx(0.75)

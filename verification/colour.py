@@ -35,9 +35,15 @@ def chroma(rgb: np.ndarray) -> np.ndarray:
     return rgb[..., :2] / rgb.sum(axis=-1, keepdims=True)
 
 
+def as_rgb(image: np.ndarray) -> np.ndarray:
+    """A grey image as three equal channels (every chroma then agrees: no colour, no cue)."""
+    image = np.asarray(image)
+    return np.repeat(image[..., None], 3, axis=-1) if image.ndim == 2 else image
+
+
 class DatabaseSamples:
     """The database images' 3D points and chroma every `step` px (those with depth): the
-    colour verifier's dense model. The `capacity` images used last stay in memory (~100 KB an
+    colour verifier's dense model. The `capacity` images used last stay in memory (~150 KB an
     image at 640 × 480 and step 8)."""
 
     def __init__(self, dataset: MapDataset, step: int, capacity: int = 512) -> None:
@@ -48,7 +54,8 @@ class DatabaseSamples:
         if db_name in self._cache:
             self._cache.move_to_end(db_name)
             return self._cache[db_name]
-        rgb = self.dataset.database_image(db_name)[::self.step, ::self.step].reshape(-1, 3)
+        rgb = as_rgb(self.dataset.database_image(db_name))[::self.step, ::self.step]
+        rgb = rgb.reshape(-1, 3)
         points = self.dataset.database_points(db_name)  # only the samples' pixels computed
         rows, cols = np.meshgrid(np.arange(0, points.shape[0], self.step),
                                  np.arange(0, points.shape[1], self.step), indexing="ij")
@@ -76,6 +83,7 @@ class ColourPV:
     def score_all(self, query_image: np.ndarray, camera: Camera,
                   items: Iterable[tuple[Pose | None, tuple[np.ndarray, np.ndarray] | None]]
                   ) -> list[PVResult]:
+        query_image = as_rgb(query_image)
         return [self.score(query_image, camera, pose, samples) for pose, samples in items]
 
     def score(self, query_image: np.ndarray, camera: Camera, pose: Pose | None,
