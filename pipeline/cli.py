@@ -112,7 +112,8 @@ def _add_localize(sub) -> None:
                    help="localizer preset (README: Localizer confs)")
     p.add_argument("--format", default=None, choices=FORMATS, help=FORMATS_HELP)
     p.add_argument("--pv", nargs="?", const="full", default=None, choices=["full", "cascade"],
-                   help="pose verification (DensePV; needs a dense model): of every "
+                   help="pose verification (DensePV, which needs a dense model, or "
+                        "--pv-conf colour, which needs database depth): of every "
                         "candidate (--pv), or only where γ without PV is unsure (--pv "
                         "cascade, with --model and --pv-model)")
     p.add_argument("--pv-conf", default="default",
