@@ -53,7 +53,18 @@ def _pv_mode(pv: bool | str | None) -> str | None:
     return pv
 
 
-def _check_cascade(pv_mode, loaded, pv_model, gate_model, gate, target_precision, rule):
+def check_pv_conf(path, model, pv_conf: str) -> None:
+    """A model whose PV feature was learnt from one PV conf's scores (DensePV's or the colour
+    check's, which are on other scales) is refused with another: its γ would be wrong, not
+    fail. Models trained before `run.json` recorded the conf are not checked."""
+    trained = model.training_.get("pv_conf")
+    if "pv" in model.features_ and trained is not None and trained != pv_conf:
+        raise ValueError(f"{path}: its PV feature was learnt from --pv-conf {trained} scores; "
+                         f"run with --pv-conf {trained}, not {pv_conf}")
+
+
+def _check_cascade(pv_mode, loaded, pv_model, gate_model, gate, target_precision, rule,
+                   pv_conf="default"):
     """The PV model and its γ0 for `--pv cascade` (None, None otherwise), before any work;
     `rule` is (margin, rival ratio)."""
     from confidence.cascade import check_cascade
@@ -78,10 +89,12 @@ def _check_cascade(pv_mode, loaded, pv_model, gate_model, gate, target_precision
     if "pv" not in checked.features_:
         raise ValueError(f"{pv_model}: --pv-model must use the PV score (e.g. features "
                          "full+pv or all+pv)")
+    check_pv_conf(pv_model, checked, pv_conf)
     return checked, resolve_gate(checked, gate, target_precision)
 
 
-def check_arguments(conf, model, pv, gate, target_precision, gate_model=None):
+def check_arguments(conf, model, pv, gate, target_precision, gate_model=None,
+                    pv_conf="default"):
     """The ranker, the gate model (None without one) and γ0 (all None without a model),
     before any work. With a gate model, γ0 is the gate model's."""
     check_gate(gate)
@@ -99,6 +112,7 @@ def check_arguments(conf, model, pv, gate, target_precision, gate_model=None):
     loaded = load_model(model)
     if "pv" in loaded.features_ and not pv:
         raise ValueError(f"{model}: the model uses the PV score; run with --pv")
+    check_pv_conf(model, loaded, pv_conf)
     gater = None if gate_model is None else load_gate_model(gate_model, model, loaded)
     return loaded, gater, resolve_gate(gater or loaded, gate, target_precision)
 
@@ -119,9 +133,10 @@ def main(dataset: str | Path, out: str | Path, top_k: int = 10, conf: str = "def
     'full' (verify every candidate), 'cascade' (with `model` and `pv_model`)."""
     pv = _pv_mode(pv)
     confidence_model, gater, gamma0 = check_arguments(conf, model, pv, gate, target_precision,
-                                                       gate_model)
+                                                       gate_model, pv_conf)
     pv_ranker, pv_gamma0 = _check_cascade(pv, confidence_model, pv_model, gate_model, gate,
-                                          target_precision, (pv_margin, pv_rival_ratio))
+                                          target_precision, (pv_margin, pv_rival_ratio),
+                                          pv_conf)
     data = open_dataset(dataset, format, queries, exclude_database)
     if pv:
         verify.load_dense_model(data, pv_conf)  # fail before any work

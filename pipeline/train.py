@@ -12,7 +12,9 @@ from confidence.compare import GATE_METHODS, MODEL_KINDS, fit_gate_model, fit_mo
 from confidence.model import ConfidenceModel, file_digest
 from confidence.table import extended, gamma_of, rerank, split_by_query
 from core.errors import DataError
+from core.jsonfile import read_json_object
 
+from .run_folder import RUN_INFO
 from .runs import run_table
 
 logger = logging.getLogger("pipeline")
@@ -50,6 +52,9 @@ def main(run: str | Path, out: str | Path, features: str = "full",
     where = {"run": str(Path(run).resolve()), "split_seed": split_seed,
              "test_share": test_share, "num_queries": int(len(train.queries))}
     model = fit_on(train, features, threshold, kind)
+    if "pv" in model.features_:  # which verifier's scores its PV feature learnt
+        where["pv_conf"] = read_json_object(Path(run) / RUN_INFO, "a run's record").get(
+            "pv_conf")
     _gate_curve(model, train, threshold)
     model.describe_training(**where)
     gate = None

@@ -98,8 +98,9 @@ def test_right_poses_agree_and_the_check_chooses_better_than_the_inlier_count(
 
 def test_localize_with_the_colour_check_and_a_dataset_without_depth(
         tiny_building, tiny_run, aachen_scene, tmp_path, capsys):
-    """`localize --pv --pv-conf colour` writes PV's choice without a dense model's render;
-    on a dataset without database depth (an SfM map) it is refused before any work."""
+    """`localize --pv --pv-conf colour` writes PV's choice without a dense model's render; a
+    model trained on its scores is refused with DensePV's; on a dataset without database
+    depth (an SfM map) it is refused before any work."""
     import shutil
 
     run = shutil.copytree(tiny_run, tmp_path / "run")
@@ -108,6 +109,15 @@ def test_localize_with_the_colour_check_and_a_dataset_without_depth(
     assert (run / "results_pv.txt").read_text().strip()
     info = json.loads((run / "run.json").read_text())
     assert (info["pv_mode"], info["pv_conf"]) == ("full", "colour")
+    model = tmp_path / "colour.json"  # its PV feature is the colour check's share
+    assert cli(["-q", "train", str(run), "--out", str(model), "--features", "full+pv"]) == 0
+    again = ["-q", "localize", str(tiny_building), "--out", str(run), "--pv", "--model",
+             str(model)]
+    capsys.readouterr()
+    assert cli(again) == 2  # DensePV's scores on another scale: refused before any work
+    assert "learnt from --pv-conf colour scores; run with --pv-conf colour, not default" in \
+        capsys.readouterr().err
+    assert cli(again + ["--pv-conf", "colour"]) == 0
     sfm = tmp_path / "sfm"
     assert cli(["-q", "localize", str(aachen_scene[0]), "--out", str(sfm), "--pv",
                 "--pv-conf", "colour"]) != 0
