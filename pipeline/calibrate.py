@@ -28,7 +28,7 @@ from confidence.table import CandidateTable, gamma_of
 from confidence.validation import finals
 from core.errors import DataError
 
-from .runs import run_table
+from .runs import check_model_for_run, run_table
 
 logger = logging.getLogger("pipeline")
 
@@ -47,6 +47,7 @@ def main(run: str | Path, model_path: str | Path, out: str | Path, method: str =
         raise ValueError(f"--out {out}: the recalibrated model keeps the model's file type "
                          f"({Path(model_path).suffix})")
     model = load_model(model_path)
+    check_model_for_run(model_path, model, run)
     _, table = run_table(run)
     if table.t_err is None:
         raise DataError(f"{run}: the run's dataset has no ground truth to calibrate on")

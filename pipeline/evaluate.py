@@ -23,7 +23,13 @@ from core.jsonfile import write_json
 from core.pose import threshold_key
 
 from .run_folder import RUN_INFO
-from .runs import candidate_table, open_run, pv_scores, read_run_candidates
+from .runs import (
+    candidate_table,
+    check_model_for_run,
+    open_run,
+    pv_scores,
+    read_run_candidates,
+)
 from .train import fit_on
 
 logger = logging.getLogger("pipeline")
@@ -215,6 +221,7 @@ def main(run: str | Path, model_path: str | Path, out: str | Path, split: str = 
     run, out = Path(run), Path(out)
     check_output(out, run, overwrite)
     model = load_model(model_path)
+    check_model_for_run(model_path, model, run)
     gater = None if gate_model is None else load_gate_model(gate_model, model_path, model)
     _warn_if_trained_elsewhere(model, run, split)
     dataset, _ = open_run(run)

@@ -32,7 +32,13 @@ from confidence.table import gamma_of
 from core.errors import DataError
 from localizer.candidate import Candidate, pick_by_inliers
 
-from .runs import candidate_table, open_run, pv_scores, read_run_candidates
+from .runs import (
+    candidate_table,
+    check_model_for_run,
+    open_run,
+    pv_scores,
+    read_run_candidates,
+)
 
 logger = logging.getLogger("pipeline")
 
@@ -91,6 +97,8 @@ def main(run: str | Path, out: str | Path, model: str | Path | None = None,
     if out.resolve() == run.resolve():
         raise ValueError(f"--out {out}: the site goes into a folder of its own, not the run")
     loaded = load_model(model) if model is not None else None
+    if loaded is not None:
+        check_model_for_run(model, loaded, run)
     gamma0 = resolve_gate(loaded, gate, target_precision) if loaded is not None else None
     dataset, _ = open_run(run)
     names = _chosen_queries(dataset.query_names(), queries, limit, run)

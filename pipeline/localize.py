@@ -35,7 +35,7 @@ from verification import verify
 from .datasets import DatasetError, open_dataset
 from .metrics import accuracy, localization_metrics, median_error
 from .run_folder import RESULTS, RUN_INFO
-from .runs import candidate_table, read_run_candidates
+from .runs import candidate_table, check_pv_conf, read_run_candidates
 
 logger = logging.getLogger("pipeline")
 
@@ -51,16 +51,6 @@ def _pv_mode(pv: bool | str | None) -> str | None:
     if pv not in PV_MODES:
         raise ValueError(f"--pv must be one of {', '.join(PV_MODES)}, got {pv!r}")
     return pv
-
-
-def check_pv_conf(path, model, pv_conf: str) -> None:
-    """A model whose PV feature was learnt from one PV conf's scores (DensePV's or the colour
-    check's, which are on other scales) is refused with another: its γ would be wrong, not
-    fail. Models trained before `run.json` recorded the conf are not checked."""
-    trained = model.training_.get("pv_conf")
-    if "pv" in model.features_ and trained is not None and trained != pv_conf:
-        raise ValueError(f"{path}: its PV feature was learnt from --pv-conf {trained} scores; "
-                         f"run with --pv-conf {trained}, not {pv_conf}")
 
 
 def _check_cascade(pv_mode, loaded, pv_model, gate_model, gate, target_precision, rule,

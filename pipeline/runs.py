@@ -87,6 +87,25 @@ def pv_scores(run: str | Path, queries) -> dict[str, dict[int, float]] | None:
     return found[0] if found else None
 
 
+def check_pv_conf(path, model, pv_conf: str | None) -> None:
+    """A model whose PV feature was learnt from one PV conf's scores (DensePV's or the colour
+    check's, which are on other scales) is refused with another: its γ would be wrong, not
+    fail. Models and runs made before the conf was recorded are not checked."""
+    trained = model.training_.get("pv_conf")
+    if "pv" in model.features_ and None not in (trained, pv_conf) and trained != pv_conf:
+        raise ValueError(f"{path}: its PV feature was learnt from --pv-conf {trained} scores; "
+                         f"run with --pv-conf {trained}, not {pv_conf}")
+
+
+def check_model_for_run(path, model, run: str | Path) -> None:
+    """`check_pv_conf` of a model applied to a finished run, against the PV conf it recorded
+    (a folder that is no run is left to `open_run` to name)."""
+    path_info = Path(run) / RUN_INFO
+    info = read_json_object(path_info, "a run's record", RunError) if path_info.is_file() else {}
+    if info.get("pv"):
+        check_pv_conf(path, model, info.get("pv_conf"))
+
+
 def run_table(run: str | Path) -> tuple[Dataset, CandidateTable]:
     """A run's dataset and its candidate table, with the PV feature when the run has it."""
     dataset, _ = open_run(run)

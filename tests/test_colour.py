@@ -118,6 +118,15 @@ def test_localize_with_the_colour_check_and_a_dataset_without_depth(
     assert "learnt from --pv-conf colour scores; run with --pv-conf colour, not default" in \
         capsys.readouterr().err
     assert cli(again + ["--pv-conf", "colour"]) == 0
+    dense = shutil.copytree(tiny_run, tmp_path / "dense")  # verified by DensePV
+    assert cli(["-q", "localize", str(tiny_building), "--out", str(dense), "--pv"]) == 0
+    for command in (["evaluate", str(dense), "--model", str(model), "--out",
+                     str(tmp_path / "eval")],
+                    ["inspect", str(dense), "--model", str(model), "--out",
+                     str(tmp_path / "site")]):
+        capsys.readouterr()
+        assert cli(["-q", *command]) == 2, command
+        assert "learnt from --pv-conf colour scores" in capsys.readouterr().err, command
     sfm = tmp_path / "sfm"
     assert cli(["-q", "localize", str(aachen_scene[0]), "--out", str(sfm), "--pv",
                 "--pv-conf", "colour"]) != 0
