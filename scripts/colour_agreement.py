@@ -31,14 +31,14 @@ def score_run(dataset, run: Path, step: int, max_t: float) -> list[dict]:
 
     from core.pose import pose_error
     from localizer.candidate import read_candidates
-    from verification.colour import ColourPV, DatabaseSamples, confs
+    from verification.colour import confs, make_check
 
-    check = ColourPV(**{**confs["colour"], "step": step})
+    check, samples = make_check(dataset, **{**confs["colour"], "step": step})
     pv = {}
     if (run / "queries.jsonl").is_file():
         for row in map(json.loads, (run / "queries.jsonl").open()):
             pv[row["query"]] = {c["rank"]: c.get("pv") for c in row["candidates"]}
-    samples, unmapped, rows = DatabaseSamples(dataset, step), set(dataset.unmapped_queries), []
+    unmapped, rows = set(dataset.unmapped_queries), []
     with h5py.File(run / "candidates.h5", "r") as h5:
         for query in dataset.query_names():
             posed = [c for c in read_candidates(h5, query) if c.pose is not None]

@@ -73,12 +73,18 @@ class DatabaseSamples:
         self._cache.clear()
 
 
+def make_check(dataset: MapDataset, step: int, max_gap: float, min_samples: int
+               ) -> tuple[ColourPV, DatabaseSamples]:
+    """The check of a conf's values and the database samples it scores against."""
+    return ColourPV(max_gap, min_samples), DatabaseSamples(dataset, step)
+
+
 class ColourPV:
     """Scores candidate poses of a query by colour agreement with their database image's
     samples (`DatabaseSamples.renderer_for`); the interface of `DensePV.score_all`."""
 
-    def __init__(self, step: int = 8, max_gap: float = 0.03, min_samples: int = 20) -> None:
-        self.step, self.max_gap, self.min_samples = step, float(max_gap), int(min_samples)
+    def __init__(self, max_gap: float = 0.03, min_samples: int = 20) -> None:
+        self.max_gap, self.min_samples = float(max_gap), int(min_samples)
 
     def score_all(self, query_image: np.ndarray, camera: Camera,
                   items: Iterable[tuple[Pose | None, tuple[np.ndarray, np.ndarray] | None]]

@@ -174,8 +174,7 @@ class _Scorer:
     def __init__(self, dataset: MapDataset, conf: str, platform: str | None) -> None:
         self.dataset = dataset
         if conf in colour.confs:
-            self.pv = colour.ColourPV(**colour.confs[conf])
-            self.model = colour.DatabaseSamples(dataset, colour.confs[conf]["step"])
+            self.pv, self.model = colour.make_check(dataset, **colour.confs[conf])
         else:
             self.pv, self.model = DensePV(**confs[conf]), open_dense_model(dataset, platform)
 
