@@ -272,7 +272,8 @@ def _add_inspect(sub) -> None:
                 "or rejected",
                 "DIR/index.html (every query, sortable and filterable) and a page per query "
                 "(its candidates, inlier matches, coverage maps, γ, with --pv the render and "
-                "DensePV's error map); static files, nothing loaded from the internet.")
+                "DensePV's error map, or for a run verified by --pv-conf colour the colour "
+                "check's samples); static files, nothing loaded from the internet.")
     p.add_argument("run", type=Path, help="a finished `trustloc localize` run")
     p.add_argument("--out", type=Path, required=True, metavar="DIR",
                    help="the site's folder (not the run; a rerun keeps the images it has)")

@@ -100,13 +100,14 @@ def main(run: str | Path, out: str | Path, model: str | Path | None = None,
     if loaded is not None:
         check_model_for_run(model, loaded, run)
     gamma0 = resolve_gate(loaded, gate, target_precision) if loaded is not None else None
-    dataset, _ = open_run(run)
+    dataset, info = open_run(run)
     names = _chosen_queries(dataset.query_names(), queries, limit, run)
     candidates = read_run_candidates(run, names)
     scores = pv_scores(run, names)
     table = candidate_table(dataset, candidates, pv=scores)
     views = _query_views(dataset, table, candidates, loaded, gamma0)
-    _write_all_images(out, dataset, views, candidates, _PVImages(dataset) if pv else None)
+    _write_all_images(out, dataset, views, candidates,
+                      _pv_images(dataset, info.get("pv_conf")) if pv else None)
     summary = _summary(views, loaded, gamma0)
     _figures(out, views)
     return _write_pages(out, run, views, summary, loaded)
@@ -260,7 +261,8 @@ def _digest(name: str) -> str:
 
 
 def _write_all_images(out: Path, dataset, views: list[QueryView],
-                      candidates: dict[str, list[Candidate]], pv_images: _PVImages | None,
+                      candidates: dict[str, list[Candidate]],
+                      pv_images: _PVImages | _ColourImages | None,
                       backlog: int = 2 * THREADS) -> None:
     """Every query's images, written by THREADS threads while this one reads the queries
     and, with `pv_images`, renders and verifies their candidates (at most `backlog` queries
@@ -321,46 +323,94 @@ def _write_images(out: Path, dataset, view: QueryView, cands: list[Candidate],
         cv.images["coverage_db"] = _write(out, f"{stem}_cov_db.jpg",
                                           lambda c=c, db=db: coverage_image(db(), c.inliers_db))
         if c.rank in verified:
-            color, error, score = verified[c.rank]
-            cv.images["render"] = _write(out, f"{stem}_render.jpg", lambda color=color: color)
-            cv.images["pv_error"] = _write(out, f"{stem}_pv_error.png", lambda error=error: error)
+            images, score = verified[c.rank]
+            for key, image in images.items():
+                cv.images[key] = _write(out, f"{stem}_{key}{PV_IMAGE_SUFFIX[key]}",
+                                        lambda image=image: image)
             cv.pv = score if cv.pv is None else cv.pv  # the run's own score where it has one
+
+
+# the PV images of a candidate: DensePV's render and error map, or the colour check's samples
+PV_IMAGE_SUFFIX = {"render": ".jpg", "pv_error": ".png", "colour": ".jpg"}
+_BLANK = np.zeros((8, 8, 3), np.uint8)
+
+
+def _pv_images(dataset, pv_conf: str | None) -> _PVImages | _ColourImages:
+    """The images of the verification the run used: the colour check's samples for a run
+    localized with `--pv-conf colour`, DensePV's render and error map otherwise (a run
+    without PV is verified by DensePV's default conf, as `--pv` does)."""
+    from verification.colour import confs as colour_confs
+
+    if pv_conf in colour_confs:
+        return _ColourImages(dataset, pv_conf)
+    return _PVImages(dataset, pv_conf or "default")
 
 
 class _PVImages:
     """The view rendered at a candidate pose and DensePV's error map, at PV's resolution."""
 
-    def __init__(self, dataset) -> None:
+    def __init__(self, dataset, conf: str = "default") -> None:
         from verification.densepv import DensePV, confs
         from verification.verify import open_dense_model
 
         self.dataset = dataset
         self.model = open_dense_model(dataset)
-        self.pv = DensePV(**confs["default"])
+        self.pv = DensePV(**confs[conf])
 
     def __call__(self, query_name: str, query: np.ndarray, candidates: list[Candidate]
-                 ) -> list[tuple[np.ndarray, np.ndarray, float]]:
-        """(render, error map, PV score) of each of a query's posed `candidates`, from one
-        DensePV pass over them (renders and comparisons overlapped; each keeps its render)."""
+                 ) -> list[tuple[dict[str, np.ndarray], float]]:
+        """({"render", "pv_error"}, PV score) of each of a query's posed `candidates`, from
+        one DensePV pass over them (renders and comparisons overlapped; each keeps its
+        render)."""
         camera = self.dataset.query_camera(query_name)
         results = self.pv.score_all(query, camera, (
             (c.pose, self.model.renderer_for(c.db_name)) for c in candidates))
         return [self._images(result) for result in results]
 
     @staticmethod
-    def _images(result) -> tuple[np.ndarray, np.ndarray, float]:
-        color = (np.zeros((8, 8, 3), np.uint8) if result.rendered is None  # no finite pose
+    def _images(result) -> tuple[dict[str, np.ndarray], float]:
+        color = (_BLANK if result.rendered is None  # no finite pose
                  else np.asarray(result.rendered, np.uint8))
         if result.error_map is None:
-            return color, np.zeros((8, 8, 3), np.uint8), result.score
+            return {"render": color, "pv_error": _BLANK}, result.score
         error = result.error_map
         scaled = np.nan_to_num(error / max(float(np.nanmax(error)), 1e-9), nan=0.0)
         heat = cv2.applyColorMap((255 * scaled).astype(np.uint8), cv2.COLORMAP_INFERNO)
         heat[np.isnan(error)] = 0  # at the descriptor grid's resolution: the page scales it
-        return color, cv2.cvtColor(heat, cv2.COLOR_BGR2RGB), result.score
+        return {"render": color, "pv_error": cv2.cvtColor(heat, cv2.COLOR_BGR2RGB)}, result.score
 
     def close(self) -> None:
         self.model.close()
+
+
+class _ColourImages:
+    """The colour check's database samples drawn into the query at a candidate pose (green:
+    chroma agrees, red: it does not), with the check's score."""
+
+    def __init__(self, dataset, conf: str) -> None:
+        from verification.colour import confs, make_check
+
+        self.dataset = dataset
+        self.check, self.samples = make_check(dataset, **confs[conf])
+
+    def __call__(self, query_name: str, query: np.ndarray, candidates: list[Candidate]
+                 ) -> list[tuple[dict[str, np.ndarray], float]]:
+        from verification.colour import agreement_image, as_rgb
+
+        camera = self.dataset.query_camera(query_name)
+        query = as_rgb(query)
+        out = []
+        for c in candidates:
+            samples = self.samples.renderer_for(c.db_name)
+            result = self.check.score(query, camera, c.pose, samples)
+            image = (_BLANK if result.valid_fraction == 0.0 and result.reason else
+                     agreement_image(query, *self.check.agreement(query, camera, c.pose,
+                                                                  samples)))
+            out.append(({"colour": image}, result.score))
+        return out
+
+    def close(self) -> None:
+        self.samples.close()
 
 
 # --- pages ----------------------------------------------------------------------------------

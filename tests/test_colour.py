@@ -96,16 +96,25 @@ def test_right_poses_agree_and_the_check_chooses_better_than_the_inlier_count(
     assert by_colour > by_inliers
 
 
+@pytest.fixture(scope="module")
+def colour_run(tiny_building, tiny_run, tmp_path_factory):
+    """`tiny_run` verified by the colour check (tests copy it, never change it)."""
+    import shutil
+
+    run = shutil.copytree(tiny_run, tmp_path_factory.mktemp("colour") / "run")
+    assert cli(["-q", "localize", str(tiny_building), "--out", str(run), "--pv",
+                "--pv-conf", "colour"]) == 0
+    return run
+
+
 def test_localize_with_the_colour_check_and_a_dataset_without_depth(
-        tiny_building, tiny_run, aachen_scene, tmp_path, capsys):
+        tiny_building, tiny_run, colour_run, aachen_scene, tmp_path, capsys):
     """`localize --pv --pv-conf colour` writes PV's choice without a dense model's render; a
     model trained on its scores is refused with DensePV's; on a dataset without database
     depth (an SfM map) it is refused before any work."""
     import shutil
 
-    run = shutil.copytree(tiny_run, tmp_path / "run")
-    assert cli(["-q", "localize", str(tiny_building), "--out", str(run), "--pv",
-                "--pv-conf", "colour"]) == 0
+    run = shutil.copytree(colour_run, tmp_path / "run")
     assert (run / "results_pv.txt").read_text().strip()
     info = json.loads((run / "run.json").read_text())
     assert (info["pv_mode"], info["pv_conf"]) == ("full", "colour")
@@ -148,3 +157,43 @@ def test_a_grey_query_is_scored_as_three_equal_channels():
     (result,) = pv.score_all(grey, camera, [(Pose(np.eye(3), np.zeros(3)),
                                              (xyz, chroma(colours)))])
     assert result.score == pytest.approx(0.75)
+
+
+def _green_share(rgb: np.ndarray) -> float | None:
+    rgb = rgb.astype(int)
+    green = ((rgb[..., 1] > 150) & (rgb[..., 0] < 110)).sum()
+    red = ((rgb[..., 0] > 150) & (rgb[..., 1] < 110)).sum()
+    return green / (green + red) if green + red else None
+
+
+def test_the_inspection_site_shows_the_colour_check_of_a_colour_run(colour_run, tmp_path):
+    """`inspect --pv` of a run verified by the colour check draws the check's samples (green
+    where they agree, red where not) instead of DensePV's renders; the share of green in a
+    candidate's drawing follows the run's colour score of it."""
+    from pipeline.inspection import _ColourImages
+    from pipeline.inspection import main as inspect
+    from pipeline.runs import open_run, pv_scores, read_run_candidates
+
+    inspect(colour_run, tmp_path / "site", pv=True, limit=3)
+    images = tmp_path / "site" / "img"
+    assert not list(images.rglob("*_render.jpg")) and not list(images.rglob("*_pv_error.png"))
+    assert list(images.rglob("*_colour.jpg"))
+    page = next((tmp_path / "site" / "q").glob("*.html")).read_text()
+    assert "The colour check" in page and "_colour.jpg" in page
+    dataset, _ = open_run(colour_run)
+    names = dataset.query_names()[:8]
+    candidates, scores = read_run_candidates(colour_run, names), pv_scores(colour_run, names)
+    drawing = _ColourImages(dataset, "colour")
+    pairs = []
+    for name in names:
+        posed = [c for c in candidates[name] if c.pose is not None]
+        for c, (image, score) in zip(posed, drawing(name, dataset.query_image(name), posed),
+                                     strict=True):
+            assert score == pytest.approx(scores[name][c.rank])
+            share = _green_share(image["colour"])
+            if share is not None:
+                pairs.append((score, share))
+    score, share = np.array(pairs).T
+    assert min(score) < 0.3 and max(score) > 0.8
+    # dots drawn over each other (samples that land close) blur it a little
+    assert np.median(np.abs(share - score)) < 0.05 and np.corrcoef(share, score)[0, 1] > 0.9

@@ -17,6 +17,7 @@ from __future__ import annotations
 from collections import OrderedDict
 from collections.abc import Iterable
 
+import cv2
 import numpy as np
 
 from core.camera import Camera
@@ -98,6 +99,17 @@ class ColourPV:
         chroma there (computed at those pixels only)."""
         if pose is None or not (np.all(np.isfinite(pose.R)) and np.all(np.isfinite(pose.t))):
             return PVResult(0.0, 0.0, None, "no finite pose")
+        pixels, agree = self.agreement(query_image, camera, pose, samples)
+        seen_fraction = len(pixels) / max(len(samples[0]), 1)
+        if len(pixels) < self.min_samples:
+            return PVResult(0.0, seen_fraction, None, "the database image is not in view")
+        return PVResult(float(agree.mean()), seen_fraction, None)
+
+    def agreement(self, query_image: np.ndarray, camera: Camera, pose: Pose,
+                  samples: tuple[np.ndarray, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+        """(query pixels (x, y) of the samples in view at `pose`, whether each one's chroma
+        agrees with the query's there): what `score` counts, and what the inspection site
+        draws."""
         xyz, db_chroma = samples
         in_camera = pose.transform(xyz)
         front = in_camera[:, 2] > MIN_DEPTH_M
@@ -105,10 +117,20 @@ class ColourPV:
         height, width = query_image.shape[:2]
         inside = ((pixels[:, 0] >= 0) & (pixels[:, 1] >= 0) & (pixels[:, 0] < width)
                   & (pixels[:, 1] < height))
-        seen = int(inside.sum())
-        if seen < self.min_samples:
-            return PVResult(0.0, seen / max(len(xyz), 1), None, "the database image is not in view")
         pixels = pixels[inside]
         gap = np.abs(chroma(query_image[pixels[:, 1], pixels[:, 0]]) - db_chroma[front][inside])
-        agree = gap.sum(axis=1) < self.max_gap
-        return PVResult(float(agree.mean()), seen / len(xyz), None)
+        return pixels, gap.sum(axis=1) < self.max_gap
+
+
+AGREE_RGB, DISAGREE_RGB = (40, 220, 60), (235, 40, 40)
+
+
+def agreement_image(query_image: np.ndarray, pixels: np.ndarray, agree: np.ndarray,
+                    radius: int = 3) -> np.ndarray:
+    """The query, dimmed, with each sample in view drawn at its pixel: green where its
+    chroma agrees with the query's, red where it does not (the inspection site's view of the
+    check)."""
+    canvas = (0.45 * as_rgb(query_image).astype(np.float32)).astype(np.uint8)
+    for (x, y), ok in zip(pixels.tolist(), agree.tolist(), strict=True):
+        cv2.circle(canvas, (x, y), radius, AGREE_RGB if ok else DISAGREE_RGB, -1)
+    return canvas
