@@ -5,7 +5,7 @@ Prints a table and writes JSON.
 
     python scripts/bench_localize.py [--dataset DIR | --size small] [--queries 40]
         [--baseline REV] [--jobs 2]
-    python scripts/bench_localize.py --scale 500 1000 2000 5000
+    python scripts/bench_localize.py --scale 500 1000 2000 5000 [--confs default vlad64]
 
 `--baseline REV` also runs each conf with the code of git revision REV (exported to a
 temporary folder, the same dataset and queries, one after the other in this run), so a change
@@ -117,10 +117,9 @@ class Names:  # build_index needs only the database's names
     def database_names(self):
         return self._names
 
-out, n = Path(sys.argv[1]), int(sys.argv[2])
+out, n, conf = Path(sys.argv[1]), int(sys.argv[2]), localize.confs[sys.argv[3]]
 start = time.perf_counter()
-pairs_from_retrieval.build_index(Names([f"img{i:05d}" for i in range(n)]), out,
-                                 localize.confs["default"])
+pairs_from_retrieval.build_index(Names([f"img{i:05d}" for i in range(n)]), out, conf)
 print(json.dumps({"seconds": time.perf_counter() - start,
                   "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
 """
@@ -146,22 +145,29 @@ def make_store(folder: Path, n: int, per_image: int = 1024, seed: int = 0) -> No
         write_shard(folder, items)
 
 
-def scale(sizes: list[int]) -> dict:
-    results = {}
+def scale(sizes: list[int], confs: list[str]) -> dict:
+    """Per localizer conf (its retrieval index), per database size: time and peak memory."""
+    from localizer import localize, stages
+
+    results = {conf: {} for conf in confs}
     with tempfile.TemporaryDirectory() as tmp:
         for n in sorted(sizes):
             make_store(Path(tmp) / "features-sift-database", n)
-            (Path(tmp) / "retrieval-sift-vlad64.h5").unlink(missing_ok=True)
-            child = subprocess.run([sys.executable, "-c", SCALE_CHILD, tmp, str(n)],
-                                   capture_output=True, text=True, cwd=ROOT)
-            if child.returncode != 0:
-                raise RuntimeError(child.stderr.strip().splitlines()[-1])
-            r = json.loads(child.stdout.strip().splitlines()[-1])
-            r["all_descriptors_mb"] = n * 1024 * 128 * 4 / 2**20
-            results[n] = r
-    print(f"{'images':>7s} {'index s':>8s} {'peak MB':>8s} {'all descriptors MB':>19s}")
-    for n, r in results.items():
-        print(f"{n:7d} {r['seconds']:8.1f} {r['peak_rss_mb']:8.0f} {r['all_descriptors_mb']:19.0f}")
+            for conf in confs:
+                stages.index_file(Path(tmp), localize.confs[conf]).unlink(missing_ok=True)
+                child = subprocess.run([sys.executable, "-c", SCALE_CHILD, tmp, str(n), conf],
+                                       capture_output=True, text=True, cwd=ROOT)
+                if child.returncode != 0:
+                    raise RuntimeError(child.stderr.strip().splitlines()[-1])
+                r = json.loads(child.stdout.strip().splitlines()[-1])
+                r["all_descriptors_mb"] = n * 1024 * 128 * 4 / 2**20
+                results[conf][n] = r
+    print(f"{'conf':>10s} {'images':>7s} {'index s':>8s} {'peak MB':>8s} "
+          f"{'all descriptors MB':>19s}")
+    for conf, by_size in results.items():
+        for n, r in by_size.items():
+            print(f"{conf:>10s} {n:7d} {r['seconds']:8.1f} {r['peak_rss_mb']:8.0f} "
+                  f"{r['all_descriptors_mb']:19.0f}")
     return results
 
 
@@ -218,7 +224,9 @@ def main() -> None:
     parser.add_argument("--dataset", type=Path, default=None)
     parser.add_argument("--size", default="small", help="synthetic size when no --dataset")
     parser.add_argument("--queries", type=int, default=40)
-    parser.add_argument("--confs", nargs="*", default=["fast", "vlad", "default"])
+    parser.add_argument("--confs", nargs="*", default=None,
+                        help="localizer confs (fast vlad default; with --scale: default "
+                             "vlad64, each on the `sift` features)")
     parser.add_argument("--baseline", default=None, metavar="REV",
                         help="also run every conf with the code of this git revision")
     parser.add_argument("--out", type=Path, default=Path("bench_localize.json"))
@@ -230,9 +238,11 @@ def main() -> None:
                         help="runs of each conf and code, alternating; medians reported")
     args = parser.parse_args()
     if args.scale:
-        args.out.write_text(json.dumps({"scale": scale(args.scale)}, indent=1))
+        args.out.write_text(json.dumps({"scale": scale(args.scale, args.confs or
+                                                       ["default", "vlad64"])}, indent=1))
         print(f"wrote {args.out}")
         return
+    args.confs = args.confs or ["fast", "vlad", "default"]
     with tempfile.TemporaryDirectory() as tmp:
         dataset = args.dataset and args.dataset.resolve()  # the children run elsewhere
         if dataset is None:

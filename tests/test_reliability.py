@@ -91,6 +91,13 @@ def _edit_line(path: Path, index: int, edit) -> str:
 # --- 1. a run folder bound to its inputs -------------------------------------------------
 
 @pytest.mark.slow
+def _index_file(run: Path) -> Path:
+    """The retrieval index of a run of the default localizer conf."""
+    from localizer import localize, stages
+
+    return stages.index_file(run, localize.confs["default"])
+
+
 def test_changed_database_is_refused_and_recompute_equals_a_fresh_run(
         tiny_building, tiny_run, tmp_path, capsys):
     """One pose changed and one image renamed to a non-ASCII name: the copied run is refused,
@@ -119,7 +126,7 @@ def test_changed_database_is_refused_and_recompute_equals_a_fresh_run(
     fresh = tmp_path / "fresh"
     assert cli(["-q", "localize", str(data), "--out", str(fresh)]) == 0
     assert _candidates(run / "candidates.h5") == _candidates(fresh / "candidates.h5")
-    with h5py.File(fresh / "retrieval-sift-vlad64.h5", "r") as h5:
+    with h5py.File(_index_file(fresh), "r") as h5:
         assert new in [n.decode() for n in h5["names"][()]]
 
 
@@ -189,7 +196,7 @@ def test_truncated_database_image_is_named_and_can_be_excluded(tiny_building, tm
     _one_line_error(capsys, name, "truncated", f"--exclude-database {name}")
     assert cli(["-q", "localize", str(data), "--out", str(tmp_path / "R"),
                 "--exclude-database", name]) == 0
-    with h5py.File(tmp_path / "R" / "retrieval-sift-vlad64.h5", "r") as h5:
+    with h5py.File(_index_file(tmp_path / "R"), "r") as h5:
         names = [n.decode() for n in h5["names"][()]]
     assert name not in names and len(names) == len(load_dataset(data).database_names()) - 1
     assert cli(["-q", "train", str(tmp_path / "R"), "--out", str(tmp_path / "m.json")]) == 0
