@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import functools
 import logging
+import tempfile
 import time
 from pathlib import Path
 
@@ -86,11 +87,17 @@ def build_index(dataset: MapDataset, out: Path, conf: dict) -> Path:
 def _fit_whitening(index, feats: ShardedH5, names: list[str], rconf: dict,
                    rng: np.random.Generator) -> None:
     """The whitening, from the VLADs of at most MAX_WHITENING_SAMPLES database images (they
-    are computed again for the index: cheaper than holding every VLAD)."""
+    are computed again for the index: cheaper than holding every VLAD), kept in column
+    blocks in a temporary folder while it is learnt (`ColumnBlocks`)."""
     take = np.sort(rng.permutation(len(names))[:retrieval_mod.MAX_WHITENING_SAMPLES])
-    vlads = np.stack([index.vlad(feats[names[i]]["descriptors"][()])
-                      for i in tqdm(take, desc="whitening", unit="img")])
-    index.fit_whitening(vlads, rconf["whiten"])
+    with tempfile.TemporaryDirectory(prefix="trustloc-whitening-") as tmp:
+        vlads = retrieval_mod.ColumnBlocks(Path(tmp), index.centroids.size)
+        try:
+            for i in tqdm(take, desc="whitening", unit="img"):
+                vlads.append(index.vlad(feats[names[i]]["descriptors"][()]))
+            index.fit_whitening(vlads, rconf["whiten"])
+        finally:
+            vlads.close()
 
 
 class Retriever:

@@ -13,6 +13,7 @@ repeated texture fills many words at once — stop dominating the cosine.
 from __future__ import annotations
 
 from collections.abc import Iterable, Iterator
+from pathlib import Path
 
 import numpy as np
 
@@ -31,6 +32,49 @@ confs = {
 # The whitening is learnt on at most this many database VLADs (drawn with the conf's seed):
 # 1,000 × 32,768 floats for 256 words is 128 MiB.
 MAX_WHITENING_SAMPLES = 1000
+
+
+WHITENING_BLOCK = 2048  # columns of the VLAD sample the whitening holds at a time
+
+
+class ColumnBlocks:
+    """Rows of float32 stored as blocks of `block` columns, each in a file of `folder` (or,
+    from `of`, an array in memory), read back one block of every row at a time: the
+    whitening's sample of 1,000 VLADs of 32,768 dimensions is 128 MiB, a block of it 16 MiB,
+    so indexing a large database holds the one, not the other."""
+
+    def __init__(self, folder: Path | None, width: int, block: int = WHITENING_BLOCK) -> None:
+        self.width, self.rows = int(width), 0
+        self.slices = [slice(c, min(c + block, self.width)) for c in range(0, self.width, block)]
+        self._array: np.ndarray | None = None
+        self._paths = [] if folder is None else [Path(folder) / f"columns{j}.f32"
+                                                 for j in range(len(self.slices))]
+        self._files = [path.open("wb") for path in self._paths]
+
+    @classmethod
+    def of(cls, array: np.ndarray, block: int = WHITENING_BLOCK) -> ColumnBlocks:
+        """An array's rows as blocks (read without copying the array's other columns)."""
+        blocks = cls(None, array.shape[1], block)
+        blocks._array, blocks.rows = np.asarray(array, np.float32), len(array)
+        return blocks
+
+    def append(self, row: np.ndarray) -> None:
+        row = np.asarray(row, np.float32)
+        for file, columns in zip(self._files, self.slices, strict=True):
+            file.write(np.ascontiguousarray(row[columns]).tobytes())
+        self.rows += 1
+
+    def __getitem__(self, j: int) -> np.ndarray:
+        """Block j of every row: a fresh rows × block array (the caller may change it)."""
+        if self._array is not None:
+            return self._array[:, self.slices[j]].copy()
+        self._files[j].flush()
+        width = self.slices[j].stop - self.slices[j].start
+        return np.fromfile(self._paths[j], np.float32).reshape(self.rows, width)
+
+    def close(self) -> None:
+        for file in self._files:
+            file.close()
 
 
 class VladIndex:
@@ -79,30 +123,36 @@ class VladIndex:
         out = out.ravel()
         return out / max(float(np.linalg.norm(out)), 1e-12)
 
-    def fit_whitening(self, vlads: np.ndarray, dims: int) -> VladIndex:
-        """PCA whitening learnt on database VLADs (rows, float32; centred in place): at most
-        `dims` axes, and fewer than there are VLADs (the centred rows span one dimension
-        less). The axes come from the n×n Gram matrix, accumulated in float64 over column
-        blocks, so memory stays at the VLADs' own size (an SVD of 1,000 × 32,768 in float64
-        needs a gigabyte)."""
-        x = np.asarray(vlads, np.float32)
-        self.mean = x.mean(axis=0, dtype=np.float64).astype(np.float32)
-        x -= self.mean
-        blocks = [slice(c, c + 4096) for c in range(0, x.shape[1], 4096)]
-        gram = sum(x[:, b].astype(np.float64) @ x[:, b].T.astype(np.float64) for b in blocks)
+    def fit_whitening(self, vlads: np.ndarray | ColumnBlocks, dims: int) -> VladIndex:
+        """PCA whitening learnt on database VLADs (rows, float32: an array, or `ColumnBlocks`
+        read a block at a time): at most `dims` axes, and fewer than there are VLADs (the
+        centred rows span one dimension less). The axes come from the n×n Gram matrix,
+        accumulated in float64 over column blocks (an SVD of 1,000 × 32,768 in float64 needs a
+        gigabyte), each block centred on its columns' mean as it is read."""
+        blocks = vlads if isinstance(vlads, ColumnBlocks) else ColumnBlocks.of(vlads)
+        means, gram = [], None
+        for j in range(len(blocks.slices)):
+            x = blocks[j]
+            means.append(x.mean(axis=0, dtype=np.float64).astype(np.float32))
+            x -= means[-1]
+            part = x.astype(np.float64) @ x.T.astype(np.float64)
+            gram = part if gram is None else gram + part
+        self.mean = np.concatenate(means)
         eig, vec = np.linalg.eigh(gram)
         order = np.argsort(eig)[::-1]
         s = np.sqrt(np.maximum(eig[order], 0.0))
-        keep = min(int(dims), len(x) - 1, int(np.sum(s > 1e-6 * s[0])) if len(s) else 0)
+        n = blocks.rows
+        keep = min(int(dims), n - 1, int(np.sum(s > 1e-6 * s[0])) if len(s) else 0)
         if keep < 1:
-            raise DataError(f"whitening needs at least two different database images, got "
-                            f"{len(x)}")
+            raise DataError(f"whitening needs at least two different database images, got {n}")
         vec, s = vec[:, order[:keep]], s[:keep]
-        std = s / np.sqrt(len(x))
+        std = s / np.sqrt(n)
         scale = 1.0 / (s * (std + 1e-6 * std[0]))  # unit axes (vecᵀx / s), then 1 / std
-        self.projection = np.empty((keep, x.shape[1]), np.float32)
-        for b in blocks:
-            self.projection[:, b] = (vec.T @ x[:, b].astype(np.float64)) * scale[:, None]
+        self.projection = np.empty((keep, blocks.width), np.float32)
+        for j, b in enumerate(blocks.slices):
+            x = blocks[j]
+            x -= means[j]
+            self.projection[:, b] = (vec.T @ x.astype(np.float64)) * scale[:, None]
         return self
 
     def describe(self, descriptors: np.ndarray) -> np.ndarray:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import re
+from pathlib import Path
 from unittest import mock
 
 import h5py
@@ -350,6 +351,34 @@ def test_whitening_decorrelates_the_database_on_at_most_n_minus_1_axes(seed, n, 
     again = VladIndex(1).load_state(index.state())
     np.testing.assert_array_equal(again.describe(desc), index.describe(desc))
     assert np.isclose(np.linalg.norm(index.describe(desc)), 1.0, atol=1e-5)
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.integers(3, 12), st.integers(1, 9))
+def test_whitening_of_column_blocks_on_disk_is_the_arrays_and_decorrelates(seed, n, block):
+    """The whitening learnt a few columns at a time from files (`ColumnBlocks`, as indexing
+    does) is the one learnt from the array in memory, bit for bit, and decorrelates the
+    database over every block (numpy's covariance of the whitened rows is the identity)."""
+    import tempfile
+
+    from localizer.retrieval import ColumnBlocks
+
+    rng = np.random.default_rng(seed)
+    vlads = (rng.normal(size=(n, 20)) @ rng.normal(size=(20, 20))).astype(np.float32)
+    with tempfile.TemporaryDirectory() as folder:
+        stored = ColumnBlocks(Path(folder), 20, block)
+        for row in vlads:
+            stored.append(row)
+        on_disk = VladIndex(1).fit_whitening(stored, 6)
+        stored.close()
+    in_memory = VladIndex(1).fit_whitening(ColumnBlocks.of(vlads, block), 6)
+    np.testing.assert_array_equal(on_disk.projection, in_memory.projection)
+    np.testing.assert_array_equal(on_disk.mean, in_memory.mean)
+    kept = min(6, n - 1)
+    white = (vlads - vlads.mean(axis=0, dtype=np.float64)) @ on_disk.projection.T.astype(
+        np.float64)
+    np.testing.assert_allclose(np.cov(white.T, bias=True).reshape(kept, kept), np.eye(kept),
+                               atol=1e-3)
 
 
 def test_vlad_refuses_more_assignments_than_words():
