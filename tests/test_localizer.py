@@ -381,6 +381,24 @@ def test_whitening_of_column_blocks_on_disk_is_the_arrays_and_decorrelates(seed,
                                atol=1e-3)
 
 
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.integers(1, 300), st.integers(1, 40))
+def test_residuals_summed_by_word_are_np_add_at_bit_for_bit(seed, n, num_words):
+    """The VLAD's sums of each word's residuals (a sparse one-hot product) have the bits of
+    `np.add.at` on zeros, which adds them one at a time in their order."""
+    from localizer.retrieval import _sum_by_word
+
+    rng = np.random.default_rng(seed)
+    words = rng.integers(0, num_words, n)
+    residuals = (rng.normal(size=(n, 16)) * 10.0 ** rng.integers(-3, 4, (n, 1))).astype(
+        np.float32)
+    expected = np.zeros((num_words, 16), np.float32)
+    np.add.at(expected, words, residuals)
+    got = _sum_by_word(words, residuals, num_words)
+    assert got.dtype == np.float32
+    np.testing.assert_array_equal(got, expected)
+
+
 def test_vlad_refuses_more_assignments_than_words():
     with pytest.raises(ValueError, match="assignments must be in"):
         VladIndex(4, assignments=5)
