@@ -51,20 +51,19 @@ logger = logging.getLogger("localizer")
 # `pairs_from_retrieval`); `retrieval_features`: the features preset retrieval uses, when not
 # `features` (the one matched); `matcher` names one of `matching.MATCHERS` (`mnn-ratio` uses
 # `ratio`, as the rerank does).
-_WHITENED = {"features": "sift", "retrieval": "vlad256-w400", "matcher": "mnn-ratio",
-             "ratio": 0.8, "max_error": 8.0, "top_k": 10, "shortlist": 30,
-             "rerank_keypoints": 512, "seed": 0, "triangulation": "default"}
+_VLAD64 = {"features": "sift", "retrieval": "vlad64", "matcher": "mnn-ratio", "ratio": 0.8,
+           "max_error": 8.0, "top_k": 10, "shortlist": 100, "rerank_keypoints": 512, "seed": 0,
+           "triangulation": "default"}
 confs = {
-    # PCA-whitened VLAD (256 words), whose first ranking is good enough to rerank 30 images
-    # instead of 100: more right candidates on 5 of 6 unseen buildings in a quarter less
-    # time (scripts/bench_retrieval.py; the README); the default since 2026-12-20
-    "default": dict(_WHITENED),
-    "whitened": dict(_WHITENED),  # its name before it was the default
-    # the default until 2026-12-20 (64-word VLAD, 100 images reranked): most of the README's
-    # figures of before that day were measured with it
-    "vlad64": {"features": "sift", "retrieval": "vlad64", "matcher": "mnn-ratio",
-               "ratio": 0.8, "max_error": 8.0, "top_k": 10, "shortlist": 100,
-               "rerank_keypoints": 512, "seed": 0, "triangulation": "default"},
+    "default": dict(_VLAD64),
+    "vlad64": dict(_VLAD64),  # `default` by the name of its retrieval
+    # `default` with PCA-whitened VLAD (256 words), whose first ranking is good enough to
+    # rerank 30 images instead of 100 (scripts/bench_retrieval.py). Not the default: on
+    # seven unseen buildings the gate of a model trained on it accepted 19 of 140 unmapped
+    # queries where `default`'s accepted 7 (the README)
+    "whitened": {"features": "sift", "retrieval": "vlad256-w400", "matcher": "mnn-ratio",
+                 "ratio": 0.8, "max_error": 8.0, "top_k": 10, "shortlist": 30,
+                 "rerank_keypoints": 512, "seed": 0, "triangulation": "default"},
     "vlad": {"features": "sift", "retrieval": "vlad64", "matcher": "mnn-ratio", "ratio": 0.8,
              "max_error": 8.0, "top_k": 10, "shortlist": None, "rerank_keypoints": None,
              "seed": 0, "triangulation": "default"},
@@ -72,8 +71,7 @@ confs = {
              "ratio": 0.8, "max_error": 8.0, "top_k": 10, "shortlist": None,
              "rerank_keypoints": None, "seed": 0, "triangulation": "default"},
     # the paper's localizer, classical: dense RootSIFT matched by mutual nearest neighbours
-    # without a ratio test (InLoc's dense matching), on `vlad64`'s pairs (the default's when
-    # its figures were measured)
+    # without a ratio test (InLoc's dense matching), on `default`'s pairs
     "inloc": {"features": "dense", "retrieval_features": "sift", "retrieval": "vlad64",
               "matcher": "mnn", "ratio": 0.8, "max_error": 8.0, "top_k": 10, "shortlist": 100,
               "rerank_keypoints": 512, "seed": 0, "triangulation": "default"},

@@ -27,8 +27,6 @@ from localizer.candidate import read_candidates, read_timings  # noqa: E402
 from pipeline.datasets import load_dataset  # noqa: E402
 from pipeline.metrics import localization_metrics  # noqa: E402
 
-# overrides of the `vlad64` conf (the default until 2026-12-20, when these were measured;
-# `w400+shortlist30` is today's `default`)
 VARIANTS = {
     "default": {},
     "vlad128": {"retrieval": "vlad128"},
@@ -53,7 +51,7 @@ KEY = "1.0m_10deg"
 
 def run_variant(dataset, run: Path, overrides: dict, jobs: int) -> tuple[dict, dict]:
     """The variant's metrics, and per query whether any candidate is right."""
-    path = localize.main(dataset, run, conf={**localize.confs["vlad64"], **overrides},
+    path = localize.main(dataset, run, conf={**localize.confs["default"], **overrides},
                          jobs=jobs)
     names = dataset.query_names()
     with h5py.File(path, "r") as h5:

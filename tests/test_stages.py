@@ -128,20 +128,19 @@ def test_mutual_nn_matches_brute_force(data):
     assert [tuple(m) for m in mutual_nn(a, b)] == expected
 
 
-def test_inloc_conf_matches_dense_features_on_the_vlad64_pairs(tiny_dataset, tiny_run,
-                                                               tmp_path, spies):
-    """`inloc` reuses `vlad64`'s pairs (the default's when its figures were measured; no
-    retrieval of its own), matches dense RootSIFT by mutual nearest neighbours alone (the
-    brute-force matcher on the stored descriptors), and gives right poses with many inliers
-    where `vlad64` does (three such queries)."""
+def test_inloc_conf_matches_dense_features_on_the_default_pairs(tiny_dataset, tiny_run,
+                                                                tmp_path, spies):
+    """`inloc` reuses `default`'s pairs (no retrieval of its own), matches dense RootSIFT by
+    mutual nearest neighbours alone (the brute-force matcher on the stored descriptors), and
+    gives right poses with many inliers where `default` does (three such queries)."""
     queries = [tiny_dataset.query_names()[i] for i in (1, 4, 5)]
     run = with_database_of(tiny_run, tmp_path / "run")
-    localize.main(tiny_dataset, run, conf="vlad64", queries=queries)
+    localize.main(tiny_dataset, run, queries=queries)
     spies.clear()
     localize.main(tiny_dataset, run, conf="inloc", queries=queries)
     assert "Retriever" not in spies and sorted(spies["Matcher"]) == queries
     conf = localize.confs["inloc"]
-    assert stages.pairs_file(run, conf) == stages.pairs_file(run, localize.confs["vlad64"])
+    assert stages.pairs_file(run, conf) == stages.pairs_file(run, localize.confs["default"])
     with ShardedH5(stages.matches_store(run, conf)) as matches, \
             ShardedH5(stages.query_features(run, "dense")) as qf, \
             ShardedH5(stages.database_features(run, "dense")) as dbf:
