@@ -127,11 +127,13 @@ def _site(run: Path, out: Path, model_path: Path, pv: bool) -> Path:
 
 def main(dataset: str | Path, out: str | Path, pv: bool = False, jobs: int = 1,
          conf: str = "default", generalize: list[tuple[str, Path, str]] | None = None,
-         format: str | None = None) -> dict:  # noqa: A002
-    """`generalize`: (name, dataset, localizer conf) to evaluate the trained model on."""
+         format: str | None = None, pv_conf: str = "default") -> dict:  # noqa: A002
+    """`generalize`: (name, dataset, localizer conf) to evaluate the trained model on;
+    `pv_conf`: DensePV's preset, or `colour` for the colour check (with `pv`)."""
     out = Path(out)
     run = out / "run"
-    loc = localize.main(dataset, run, conf=conf, pv=pv, jobs=jobs, format=format)
+    loc = localize.main(dataset, run, conf=conf, pv=pv, jobs=jobs, format=format,
+                        pv_conf=pv_conf)
     model_path = out / "model.json"
     train.main(run, model_path, features="full")
     metrics = evaluate.main(run, model_path, out / "eval", cv=CV_FOLDS)
@@ -140,6 +142,7 @@ def main(dataset: str | Path, out: str | Path, pv: bool = False, jobs: int = 1,
     metrics["taxonomy"] = {k: v for k, v in found.items() if k != "failures"}
     metrics["timing_s_per_query"] = {**loc.get("timing_s_per_query", {}),
                                      **metrics.get("timing_s_per_query", {})}
+    metrics["pv_conf"] = pv_conf if pv else None
     metrics["site"] = str(_site(run, out / "site", model_path, pv))
     if generalize:
         metrics["generalization"] = {}
@@ -201,7 +204,8 @@ def report(m: dict, dataset) -> str:
                      f"{_pct(a['confidence'])} | {_pct(a['oracle'])} |")
     if "pv" in acc:
         a = acc["pv"]
-        lines.append(f"| with PV (PV vs γ with PV) | {_pct(PAPER['accuracy_pv'][0])} | "
+        pv_name = "PV" if m.get("pv_conf") in (None, "default") else f"PV `{m['pv_conf']}`"
+        lines.append(f"| with {pv_name} (PV vs γ with PV) | {_pct(PAPER['accuracy_pv'][0])} | "
                      f"{_pct(PAPER['accuracy_pv'][1])} | {_pct(a['pv'])} | "
                      f"{_pct(a['confidence+pv'])} | {_pct(acc.get('oracle'))} |")
     if "pv_feature" in m:

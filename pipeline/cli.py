@@ -116,10 +116,7 @@ def _add_localize(sub) -> None:
                         "--pv-conf colour, which needs database depth): of every "
                         "candidate (--pv), or only where γ without PV is unsure (--pv "
                         "cascade, with --model and --pv-model)")
-    p.add_argument("--pv-conf", default="default",
-                   choices=["default", "fast", "inloc", "colour"],
-                   help="PV preset: DensePV's render resolution and descriptor grid, or "
-                        "`colour` (the database RGB-D's colour agreement; no rendering)")
+    _add_pv_conf(p)
     p.add_argument("--model", type=Path, default=None, metavar="MODEL.json",
                    help="confidence model: rerank by γ and gate the final pose")
     p.add_argument("--pv-model", type=Path, default=None, metavar="PV_MODEL",
@@ -290,6 +287,13 @@ def _add_inspect(sub) -> None:
                         "dataset's dense model; about 50 ms a candidate)")
 
 
+def _add_pv_conf(p) -> None:
+    p.add_argument("--pv-conf", default="default",
+                   choices=["default", "fast", "inloc", "colour"],
+                   help="PV preset: DensePV's render resolution and descriptor grid, or "
+                        "`colour` (the database RGB-D's colour agreement; no rendering)")
+
+
 def _add_benchmark(sub) -> None:
     from localizer.localize import confs
 
@@ -302,6 +306,7 @@ def _add_benchmark(sub) -> None:
     p.add_argument("dataset", type=Path, help="the dataset folder (any supported format)")
     p.add_argument("--out", type=Path, required=True, help="the benchmark folder")
     p.add_argument("--pv", action="store_true", help="with pose verification")
+    _add_pv_conf(p)
     p.add_argument("--conf", default="default", choices=list(confs),
                    help="localizer preset of the run the model is trained on")
     p.add_argument("--jobs", type=int, default=1, help="processes for per-query work")
@@ -387,7 +392,8 @@ def _run(args) -> None:
 
         generalize = [(n, Path(d), c) for n, d, c in (args.generalize or [])]
         metrics = benchmark.main(args.dataset, args.out, pv=args.pv, jobs=args.jobs,
-                                 conf=args.conf, generalize=generalize, format=args.format)
+                                 conf=args.conf, generalize=generalize, format=args.format,
+                                 pv_conf=args.pv_conf)
         print(f"report: {args.out / 'report.html'}\nheld-out queries: {metrics['site']}")
     elif args.command == "demo":
         from . import demo

@@ -197,3 +197,20 @@ def test_the_inspection_site_shows_the_colour_check_of_a_colour_run(colour_run, 
     assert min(score) < 0.3 and max(score) > 0.8
     # dots drawn over each other (samples that land close) blur it a little
     assert np.median(np.abs(share - score)) < 0.05 and np.corrcoef(share, score)[0, 1] > 0.9
+
+
+def test_benchmark_with_the_colour_check(tiny_building, colour_run, tmp_path):
+    """`benchmark --pv --pv-conf colour` (on a copy of the colour run, which it resumes):
+    the report names the check in its PV row, the metrics record it, and the site of the
+    held-out queries draws the check's samples, no DensePV render."""
+    import shutil
+
+    out = tmp_path / "bench"
+    shutil.copytree(colour_run, out / "run")
+    assert cli(["-q", "benchmark", str(tiny_building), "--out", str(out), "--pv",
+                "--pv-conf", "colour"]) == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["pv_conf"] == "colour"
+    assert "| with PV `colour` (PV vs γ with PV) |" in (out / "report.md").read_text()
+    site = out / "site" / "img"
+    assert list(site.rglob("*_colour.jpg")) and not list(site.rglob("*_render.jpg"))
