@@ -18,7 +18,7 @@ from sklearn.model_selection import GroupKFold, StratifiedKFold
 from sklearn.utils.multiclass import check_classification_targets
 from sklearn.utils.validation import check_is_fitted, validate_data
 
-from .features import resolve_features
+from .features import MONOTONE, resolve_features
 from .model import ModelFileError, TrainingRecord, logit
 
 KIND = "trustloc.confidence.boosted"
@@ -41,15 +41,21 @@ class BoostedConfidenceModel(TrainingRecord, ClassifierMixin, BaseEstimator):
         when `fit` is given them, else stratified folds.
     seed : random_state of the trees and of the folds.
     threshold : (metres, degrees) of the training labels, kept with the model.
+    monotone : keep γ monotone in each feature of `features.MONOTONE` (its trees' monotonic
+        constraints; the isotonic or sigmoid calibration keeps the order): without it the
+        trees learn the training building's accidents, and on seven unseen buildings its
+        gate at 0.9 accepted 27% of the unmapped queries at 84% precision; with it 7% at 91%
+        (the README).
     """
 
     kind = KIND
+    monotone = False  # models saved before the parameter existed were fitted without it
 
     def __init__(self, features: str | tuple[str, ...] | None = None, max_iter: int = 150,
                  learning_rate: float = 0.05, max_leaf_nodes: int = 15,
                  min_samples_leaf: int = 20, l2_regularization: float = 1.0,
                  calibration: str = "isotonic", cv: int = 5, seed: int = 0,
-                 threshold: tuple[float, float] = (1.0, 10.0)) -> None:
+                 threshold: tuple[float, float] = (1.0, 10.0), monotone: bool = False) -> None:
         self.features = features
         self.max_iter = max_iter
         self.learning_rate = learning_rate
@@ -60,18 +66,20 @@ class BoostedConfidenceModel(TrainingRecord, ClassifierMixin, BaseEstimator):
         self.cv = cv
         self.seed = seed
         self.threshold = threshold
+        self.monotone = monotone
 
     def __sklearn_tags__(self):
         tags = super().__sklearn_tags__()
         tags.classifier_tags.multi_class = False
         return tags
 
-    def _booster(self) -> HistGradientBoostingClassifier:
+    def _booster(self, names: tuple[str, ...]) -> HistGradientBoostingClassifier:
+        constraints = [MONOTONE.get(n, 0) for n in names] if self.monotone else None
         return HistGradientBoostingClassifier(
             max_iter=self.max_iter, learning_rate=self.learning_rate,
             max_leaf_nodes=self.max_leaf_nodes, min_samples_leaf=self.min_samples_leaf,
             l2_regularization=self.l2_regularization, early_stopping=False,
-            random_state=self.seed)
+            random_state=self.seed, monotonic_cst=constraints)
 
     def _folds(self, X, y, groups):  # noqa: N803
         if groups is not None:
@@ -103,15 +111,15 @@ class BoostedConfidenceModel(TrainingRecord, ClassifierMixin, BaseEstimator):
         positive = (y == classes[1]).astype(int)
         out_of_fold = np.empty(len(y))
         for train, test in self._folds(X, positive, groups):
-            booster = self._booster().fit(X[train], positive[train])
+            booster = self._booster(names).fit(X[train], positive[train])
             out_of_fold[test] = booster.predict_proba(X[test])[:, 1]
         self.calibrator_ = self._calibrator(out_of_fold, positive)
-        self.booster_ = self._booster().fit(X, positive)
+        self.booster_ = self._booster(names).fit(X, positive)
         self.features_ = names
         self.classes_ = classes
         self.threshold_ = (float(self.threshold[0]), float(self.threshold[1]))
         self.training_ = {"num_candidates": int(len(y)), "num_correct": int(positive.sum()),
-                          "calibration": self.calibration}
+                          "calibration": self.calibration, "monotone": bool(self.monotone)}
         return self
 
     def _calibrator(self, scores: np.ndarray, positive: np.ndarray):

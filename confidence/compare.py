@@ -45,22 +45,32 @@ CANDIDATE_MODELS: dict[str, tuple[str, str]] = {
     "all+projection": ("all+projection", "logistic"),
     "all+projection/boosted": ("all+projection", "boosted"),
     "all+projection+plane": ("all+projection+plane", "logistic"),
+    "all+projection+plane/monotone": ("all+projection+plane", "boosted-monotone"),
 }
 
 
-MODEL_KINDS = ("logistic", "boosted")
+MODEL_KINDS = ("logistic", "boosted", "boosted-monotone")
 GATE_METHODS = ("recalibrate", "refit")
 RECALIBRATION_FOLDS = 5  # grouped folds of the out-of-fold γ a recalibrated gate is fitted on
 
 
 def make_model(features: str | tuple[str, ...], kind: str, threshold: tuple[float, float],
                seed: int = 0):
-    """An unfitted model of `kind`: the paper's logistic regression, or boosted trees."""
+    """An unfitted model of `kind`: the paper's logistic regression, or boosted trees (with
+    `boosted-monotone`, kept monotone in the features of `features.MONOTONE`)."""
     if kind == "logistic":
         return ConfidenceModel(features, threshold=threshold, seed=seed)
-    if kind == "boosted":
-        return BoostedConfidenceModel(features, threshold=threshold, seed=seed)
-    raise ValueError(f"unknown model kind {kind!r}; choose logistic or boosted")
+    if kind in ("boosted", "boosted-monotone"):
+        return BoostedConfidenceModel(features, threshold=threshold, seed=seed,
+                                      monotone=kind == "boosted-monotone")
+    raise ValueError(f"unknown model kind {kind!r}; choose one of {', '.join(MODEL_KINDS)}")
+
+
+def kind_of(model) -> str:
+    """The kind (`MODEL_KINDS`) of a fitted or loaded model."""
+    if not isinstance(model, BoostedConfidenceModel):
+        return "logistic"
+    return "boosted-monotone" if model.monotone else "boosted"
 
 
 def fit_model(model, table: CandidateTable, features: str | tuple[str, ...], threshold):

@@ -36,6 +36,18 @@ FEATURE_SETS: dict[str, tuple[str, ...]] = {
 }
 
 
+# The direction in which each feature may move γ when a model is asked to keep to it (the
+# boosted model's `monotone`): more inliers, coverage, agreement, support or retrieval score
+# can only make a pose likelier right, a stronger far rival, a larger reprojection error or a
+# later retrieval rank only less. Features not named here are left free.
+MONOTONE: dict[str, int] = {
+    "inliers": 1, "query_coverage": 1, "db_coverage": 1, "agree_count": 1,
+    "agree_inliers": 1, "support_share": 1, "inlier_ratio": 1, "projected_support": 1,
+    "rival_margin": 1, "retrieval_score": 1, "log_off_plane": 1,
+    "rival_ratio": -1, "reproj_median": -1, "retrieval_rank": -1,
+}
+
+
 def resolve_features(features: str | tuple[str, ...] | list[str]) -> tuple[str, ...]:
     """A feature-set name or an explicit list, validated."""
     if isinstance(features, str):

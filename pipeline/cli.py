@@ -205,10 +205,12 @@ def _add_confidence(sub) -> None:
                    metavar=("T_M", "R_DEG"), help="correct at T_M metres and R_DEG degrees")
     p.add_argument("--split-seed", type=int, default=0,
                    help="seed of the train/test split of the run's queries")
-    p.add_argument("--kind", default="logistic", choices=["logistic", "boosted"],
+    p.add_argument("--kind", default="logistic", choices=["logistic", "boosted",
+                                                          "boosted-monotone"],
                    help="logistic: the paper's model (OUT .json); boosted: gradient-boosted "
                         "trees with isotonic calibration on grouped folds (OUT .skops, "
-                        "skops' secure format)")
+                        "skops' secure format); boosted-monotone: the same, γ kept monotone "
+                        "in inliers, coverage, agreement, rival and the like")
     p.add_argument("--gate-out", type=Path, default=None, metavar="GATE",
                    help="also write a gate model fitted on each training query's candidate "
                         "chosen by the model, the population the gate sees; use it with "

@@ -198,10 +198,9 @@ def _cross_validation(full: CandidateTable, model, threshold, k: int) -> dict:
     """Grouped K-fold over the run's queries with the model's features and kind (each query
     tested once, by a model fitted without it), the inlier count beside it, with bootstrap
     intervals and paired differences; the gate's γ0 from each fold's training queries."""
-    from confidence.boosted import BoostedConfidenceModel
-    from confidence.compare import cross_validate
+    from confidence.compare import cross_validate, kind_of
 
-    kind = "boosted" if isinstance(model, BoostedConfidenceModel) else "logistic"
+    kind = kind_of(model)
     name = "+".join(model.features_)
     result = cross_validate(full, threshold, k, {name: (model.features_, kind)})
     result["model"] = {"features": list(model.features_), "kind": kind}

@@ -40,7 +40,7 @@ def main(run: str | Path, out: str | Path, features: str = "full",
     if gate_method not in GATE_METHODS:
         raise ValueError(f"--gate-method must be one of {', '.join(GATE_METHODS)}, not "
                          f"{gate_method!r}")
-    suffix = BOOSTED_SUFFIX if kind == "boosted" else ".json"
+    suffix = ".json" if kind == "logistic" else BOOSTED_SUFFIX
     for option, path in (("--out", out), ("--gate-out", gate_out)):
         if path is not None and Path(path).suffix != suffix:
             raise ValueError(f"{option} {path}: a {kind} model is written as {suffix}")

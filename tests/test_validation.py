@@ -7,7 +7,7 @@ import json
 
 import numpy as np
 import pytest
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from confidence import metrics as cm
@@ -191,23 +191,59 @@ def test_compare_reports_a_control_gate_beside_the_default():
     assert cv["gate"]["full [refit gate]"] == cv_alone["gate"]["full"]
 
 
-@pytest.mark.parametrize("kind", ["logistic", "boosted"])
+@pytest.mark.parametrize("kind", ["logistic", "boosted", "boosted-monotone"])
 def test_save_load_round_trip_gives_identical_gamma(kind, tmp_path):
     table = _table()
     X, y = table.matrix(("inliers", "query_coverage", "db_coverage")), table.labels()  # noqa: N806
     if kind == "logistic":
         model, path = ConfidenceModel("full").fit(X, y), tmp_path / "m.json"
     else:
-        model = BoostedConfidenceModel("full", max_iter=30).fit(X, y, groups=table.query)
+        model = BoostedConfidenceModel("full", max_iter=30, monotone=kind != "boosted").fit(
+            X, y, groups=table.query)
         path = tmp_path / "m.skops"
     model.set_gate_curve(np.array([0.2, 0.9]), np.array([False, True]))
     model.save(path)
     loaded = load_model(path)
     assert type(loaded) is type(model)
+    assert getattr(loaded, "monotone", False) == (kind == "boosted-monotone")
     np.testing.assert_array_equal(loaded.gamma(X), model.gamma(X))
     assert loaded.gate_for_precision(1.0) == 0.9
     with pytest.raises(ModelFileError, match="uses features"):
         load_model(path, features=("inliers",))
+
+
+def _banded(seed: int, n: int = 800):
+    """Candidates right only in a band of inliers (50–150) without a strong rival: a
+    relation no sensible confidence should learn to be non-monotone in."""
+    rng = np.random.default_rng(seed)
+    X = np.column_stack([rng.uniform(0, 300, n), rng.uniform(0, 3, n), rng.uniform(0, 10, n)])  # noqa: N806
+    y = (X[:, 0] > 50) & (X[:, 0] < 150) & (X[:, 1] < 1.0)
+    return X, y ^ (rng.random(n) < 0.05)
+
+
+@settings(max_examples=8, deadline=None)
+@given(st.integers(0, 2**31 - 1))
+def test_a_monotone_boosted_model_keeps_gamma_monotone_where_the_plain_one_does_not(seed):
+    """`monotone`: on data right only in a band of inliers, γ still never falls as inliers
+    grow nor rises as the far rival grows (each swept with the other features fixed), while
+    the unconstrained trees follow the band down."""
+    X, y = _banded(seed)  # noqa: N806
+    names = ("inliers", "rival_ratio", "depth_range")
+    monotone = BoostedConfidenceModel(names, max_iter=40, monotone=True).fit(X, y)
+    plain = BoostedConfidenceModel(names, max_iter=40).fit(X, y)
+    rng = np.random.default_rng(seed + 1)
+    grid = np.linspace(0, 300, 61)
+    drops = []
+    for base in X[rng.choice(len(X), 5, replace=False)]:
+        sweep = np.repeat(base[None], len(grid), axis=0)
+        sweep[:, 0] = grid
+        assert np.all(np.diff(monotone.gamma(sweep)) >= -1e-12)
+        drops.append(np.diff(plain.gamma(sweep)).min())
+        sweep = np.repeat(base[None], 31, axis=0)
+        sweep[:, 1] = np.linspace(0, 3, 31)
+        assert np.all(np.diff(monotone.gamma(sweep)) <= 1e-12)
+    assert min(drops) < -0.05  # the constraint is what keeps it monotone
+    assert monotone.training_["monotone"] and not plain.training_["monotone"]
 
 
 def test_a_model_file_of_another_kind_or_schema_is_refused(tmp_path):
