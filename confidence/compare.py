@@ -45,6 +45,10 @@ CANDIDATE_MODELS: dict[str, tuple[str, str]] = {
     "all+projection": ("all+projection", "logistic"),
     "all+projection/boosted": ("all+projection", "boosted"),
     "all+projection+plane": ("all+projection+plane", "logistic"),
+}
+# beside them in the benchmark scripts (not in every `benchmark` and test: a boosted model's
+# grouped-fold calibration is the costliest fit of a comparison)
+MONOTONE_MODELS: dict[str, tuple[str, str]] = {
     "all+projection+plane/monotone": ("all+projection+plane", "boosted-monotone"),
 }
 

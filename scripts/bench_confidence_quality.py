@@ -130,17 +130,19 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 def _compute(args) -> dict:
-    from confidence.compare import compare, cross_validate
+    from confidence.compare import CANDIDATE_MODELS, MONOTONE_MODELS, compare, cross_validate
 
+    models = {**CANDIDATE_MODELS, **MONOTONE_MODELS}
     train = _table(args.out, args.size, args.train_seed, args.jobs, args.runs)
     results = {"size": args.size, "train_seed": args.train_seed, "threshold": THRESHOLD,
                "cv_folds": args.cv,
-               "cv": cross_validate(train, THRESHOLD, args.cv, num_samples=args.bootstrap,
-                             gate_methods=GATE_METHODS),
+               "cv": cross_validate(train, THRESHOLD, args.cv, models, num_samples=args.bootstrap,
+                                    gate_methods=GATE_METHODS),
                "test": {}}
     for seed in args.test_seeds:
         test = _table(args.out, args.size, seed, args.jobs, args.runs)
-        results["test"][str(seed)] = compare(train, test, THRESHOLD, num_samples=args.bootstrap,
+        results["test"][str(seed)] = compare(train, test, THRESHOLD, models,
+                                             num_samples=args.bootstrap,
                                              gate_methods=GATE_METHODS)
     return results
 
