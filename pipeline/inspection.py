@@ -401,11 +401,10 @@ class _ColourImages:
         query = as_rgb(query)
         out = []
         for c in candidates:
-            samples = self.samples.renderer_for(c.db_name)
-            result = self.check.score(query, camera, c.pose, samples)
-            image = (_BLANK if result.valid_fraction == 0.0 and result.reason else
-                     agreement_image(query, *self.check.agreement(query, camera, c.pose,
-                                                                  samples)))
+            result, agreement = self.check.score_with_agreement(
+                query, camera, c.pose, self.samples.renderer_for(c.db_name))
+            image = (_BLANK if agreement is None or not len(agreement[0])  # nothing to draw
+                     else agreement_image(query, *agreement))
             out.append(({"colour": image}, result.score))
         return out
 

@@ -97,13 +97,18 @@ def check_pv_conf(path, model, pv_conf: str | None) -> None:
                          f"run with --pv-conf {trained}, not {pv_conf}")
 
 
-def check_model_for_run(path, model, run: str | Path) -> None:
-    """`check_pv_conf` of a model applied to a finished run, against the PV conf it recorded
-    (a folder that is no run is left to `open_run` to name)."""
+def recorded_pv_conf(run: str | Path) -> str | None:
+    """The PV conf a run verified with, as its record says (None: no PV, a run made before
+    the conf was recorded, or a folder that is no run, which `open_run` names)."""
     path_info = Path(run) / RUN_INFO
     info = read_json_object(path_info, "a run's record", RunError) if path_info.is_file() else {}
-    if info.get("pv"):
-        check_pv_conf(path, model, info.get("pv_conf"))
+    return info.get("pv_conf") if info.get("pv") else None
+
+
+def check_model_for_run(path, model, run: str | Path) -> None:
+    """`check_pv_conf` of a model applied to a finished run, against the PV conf it
+    recorded."""
+    check_pv_conf(path, model, recorded_pv_conf(run))
 
 
 def run_table(run: str | Path) -> tuple[Dataset, CandidateTable]:

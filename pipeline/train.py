@@ -12,10 +12,8 @@ from confidence.compare import GATE_METHODS, MODEL_KINDS, fit_gate_model, fit_mo
 from confidence.model import ConfidenceModel, file_digest
 from confidence.table import extended, gamma_of, rerank, split_by_query
 from core.errors import DataError
-from core.jsonfile import read_json_object
 
-from .run_folder import RUN_INFO
-from .runs import run_table
+from .runs import recorded_pv_conf, run_table
 
 logger = logging.getLogger("pipeline")
 
@@ -53,8 +51,7 @@ def main(run: str | Path, out: str | Path, features: str = "full",
              "test_share": test_share, "num_queries": int(len(train.queries))}
     model = fit_on(train, features, threshold, kind)
     if "pv" in model.features_:  # which verifier's scores its PV feature learnt
-        where["pv_conf"] = read_json_object(Path(run) / RUN_INFO, "a run's record").get(
-            "pv_conf")
+        where["pv_conf"] = recorded_pv_conf(run)
     _gate_curve(model, train, threshold)
     model.describe_training(**where)
     gate = None

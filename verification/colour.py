@@ -24,7 +24,7 @@ from core.camera import Camera
 from core.dataset import MapDataset
 from core.pose import Pose
 
-from .densepv import PVResult
+from .densepv import PVResult, finite_pose
 
 confs = {"colour": {"step": 8, "max_gap": 0.03, "min_samples": 20}}
 MIN_DEPTH_M = 0.1
@@ -97,13 +97,21 @@ class ColourPV:
               samples: tuple[np.ndarray, np.ndarray] | None) -> PVResult:
         """The share of a candidate's samples in view that agree with the query image's
         chroma there (computed at those pixels only)."""
-        if pose is None or not (np.all(np.isfinite(pose.R)) and np.all(np.isfinite(pose.t))):
-            return PVResult(0.0, 0.0, None, "no finite pose")
+        return self.score_with_agreement(query_image, camera, pose, samples)[0]
+
+    def score_with_agreement(self, query_image: np.ndarray, camera: Camera, pose: Pose | None,
+                             samples: tuple[np.ndarray, np.ndarray] | None
+                             ) -> tuple[PVResult, tuple[np.ndarray, np.ndarray] | None]:
+        """`score`, and the `agreement` it counted (None without a finite pose): the
+        inspection site draws the one it scores."""
+        if not finite_pose(pose):
+            return PVResult(0.0, 0.0, None, "no finite pose"), None
         pixels, agree = self.agreement(query_image, camera, pose, samples)
         seen_fraction = len(pixels) / max(len(samples[0]), 1)
         if len(pixels) < self.min_samples:
-            return PVResult(0.0, seen_fraction, None, "the database image is not in view")
-        return PVResult(float(agree.mean()), seen_fraction, None)
+            return (PVResult(0.0, seen_fraction, None, "the database image is not in view"),
+                    (pixels, agree))
+        return PVResult(float(agree.mean()), seen_fraction, None), (pixels, agree)
 
     def agreement(self, query_image: np.ndarray, camera: Camera, pose: Pose,
                   samples: tuple[np.ndarray, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:

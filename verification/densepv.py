@@ -38,6 +38,12 @@ class PVResult:
     rendered: np.ndarray | None = None  # the RGB render at PV's resolution, where one was made
 
 
+def finite_pose(pose: Pose | None) -> bool:
+    """Whether a candidate has a pose PV can score (one with a finite rotation and
+    translation)."""
+    return pose is not None and bool(np.all(np.isfinite(pose.R)) and np.all(np.isfinite(pose.t)))
+
+
 def _normalised(gray: np.ndarray, valid: np.ndarray) -> np.ndarray:
     """Zero mean, unit std over the valid pixels."""
     values = gray[valid]
@@ -112,7 +118,7 @@ class DensePV:
                 ) -> tuple[np.ndarray, np.ndarray] | PVResult:
         """The flat render (colour, depth) at PV's resolution, or the result of a pose that
         cannot be scored."""
-        if pose is None or not (np.all(np.isfinite(pose.R)) and np.all(np.isfinite(pose.t))):
+        if not finite_pose(pose):
             return PVResult(0.0, 0.0, None, "no finite pose")
         return renderer.render(self._small(camera), pose, flat=True)
 
