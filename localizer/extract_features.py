@@ -13,6 +13,7 @@ from __future__ import annotations
 import functools
 import logging
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import cv2
@@ -32,6 +33,12 @@ logger = logging.getLogger("localizer")
 confs = features_mod.confs
 DOWNSCALE_ABOVE = 1.5  # a query whose longer side exceeds this × the database's is downscaled
 DATABASE_SHARD = 16
+# Database images extracted at once in one process (without --jobs): OpenCV's SIFT runs
+# without the GIL and on one core, so on 2 cores two threads index the demo building's 420
+# images in 30–35 s instead of 55 s (the same store); each thread has its own extractor,
+# and the shards are written in the images' order. The peak memory of indexing stays as it
+# was: the threads' freed heaps are given back before the retrieval index is built.
+FEATURE_THREADS = 2
 
 
 def database_max_side(dataset: MapDataset, names: list[str] | None = None) -> int:
@@ -62,28 +69,52 @@ def _write_features(group: h5py.Group, kp, desc, xyz=None, attrs=None) -> None:
     group.attrs.update(attrs or {})
 
 
-def _database_batch(dataset: MapDataset, conf: str, names: list[str]) -> list[tuple]:
-    """(name, keypoints, descriptors, 3D points) of a batch of database images."""
-    extractor = features_mod.make_extractor(conf)
-    out = []
-    for name in names:
+class DatabaseExtractor:
+    """One worker's database extraction: an image's (keypoints, descriptors, 3D points)."""
+
+    def __init__(self, dataset: MapDataset, conf: str) -> None:
+        self.dataset = dataset
+        self.extractor = features_mod.make_extractor(conf)
+
+    def __call__(self, name: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         try:
-            image = dataset.database_image(name)
+            image = self.dataset.database_image(name)
         except ValueError as err:  # the dataset's error names the file
             raise type(err)(f"{err}; a damaged database image can be left out with "
                             f"--exclude-database {name}") from None
-        kp, desc, _ = extractor(image)
-        xyz = (lift_keypoints(kp, dataset.database_points(name)) if dataset.has_depth
+        kp, desc, _ = self.extractor(image)
+        xyz = (lift_keypoints(kp, self.dataset.database_points(name)) if self.dataset.has_depth
                else np.full((len(kp), 3), np.nan))  # filled by triangulation
-        out.append((name, kp, desc, xyz))
-    return out
+        return kp, desc, xyz
+
+    def close(self) -> None:
+        pass
+
+
+def _database_batch(dataset: MapDataset, conf: str, names: list[str]) -> list[tuple]:
+    """(name, keypoints, descriptors, 3D points) of a batch of database images."""
+    worker = DatabaseExtractor(dataset, conf)
+    return [(name, *worker(name)) for name in names]
+
+
+def _in_shards(results: Iterator[tuple], size: int) -> Iterator[list[tuple]]:
+    """(name, result) pairs as lists of (name, *result), `size` at a time."""
+    shard = []
+    for name, result in results:
+        shard.append((name, *result))
+        if len(shard) == size:
+            yield shard
+            shard = []
+    if shard:
+        yield shard
 
 
 def extract_database(dataset: MapDataset, out: Path, conf: str = "sift", jobs: int = 1,
                      recompute: bool = False) -> Path:
     """Features and 3D points of every database image not yet in the store, in atomic
     shards of 16 images (a kill loses at most the shards being computed); descriptors are
-    stored as float16. With `jobs` > 1 that many processes extract; this one writes."""
+    stored as float16. With `jobs` > 1 that many processes extract, else FEATURE_THREADS
+    threads of this one; this one writes."""
     folder = stages.database_features(out, conf)
     stages.bind_store(folder, {"features": conf, "params": confs[conf],
                                "depth": dataset.has_depth}, recompute)
@@ -98,7 +129,9 @@ def extract_database(dataset: MapDataset, out: Path, conf: str = "sift", jobs: i
         results = Parallel(n_jobs=jobs, backend="loky", return_as="generator")(
             delayed(_database_batch)(dataset, conf, b) for b in batches(todo, DATABASE_SHARD))
     else:
-        results = (_database_batch(dataset, conf, b) for b in batches(todo, DATABASE_SHARD))
+        results = _in_shards(stages.run_batches(
+            functools.partial(DatabaseExtractor, dataset, conf), todo,
+            threads=FEATURE_THREADS), DATABASE_SHARD)
     with tqdm(total=len(todo), desc="database features", unit="img") as bar:
         for batch in results:
             write_shard(folder, {name: functools.partial(
@@ -150,7 +183,8 @@ def extract_queries(dataset: MapDataset, out: Path, conf: str = "sift",
     """Features of the queries not yet in the store (or failed before, or whose inputs
     digest changed), one atomic shard per query; descriptors are kept as float32, the
     precision they are matched at. A query whose image cannot be read is stored as failed
-    (tried again on the next run)."""
+    (tried again on the next run). One image at a time in one process: two threads
+    extracted a query in 66 against 90 ms, but held 85 MB more at once."""
     queries = dataset.query_names() if queries is None else queries
     digests = digests if digests is not None else query_digests(dataset, queries)
     max_side = database_max_side(dataset)

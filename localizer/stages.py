@@ -28,7 +28,10 @@ import functools
 import hashlib
 import json
 import logging
+import threading
+from collections import deque
 from collections.abc import Callable, Iterable, Iterator
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 from tqdm import tqdm
@@ -219,10 +222,12 @@ def run_stage(folder: Path, params: dict, make_worker: Callable, queries: list[s
 
 
 def run_batches(make_worker: Callable, todo: list[str], jobs: int = 1,
-                client=None) -> Iterator[tuple]:
+                client=None, threads: int = 1) -> Iterator[tuple]:
     """Yield each query's result as batches finish: serially with one worker, with joblib
     processes, or on a Dask cluster (`client`). `make_worker()` (picklable) returns a
-    callable on one query with a `close()`; results do not depend on how they are run."""
+    callable on one query with a `close()`; results do not depend on how they are run.
+    In one process (`jobs` ≤ 1, no client), `threads` > 1 runs that many workers in
+    threads, in order: for work that runs without the GIL (OpenCV's SIFT)."""
     if client is not None:
         from dask.distributed import as_completed
 
@@ -237,12 +242,65 @@ def run_batches(make_worker: Callable, todo: list[str], jobs: int = 1,
         for batch in parallel(delayed(_run_batch)(make_worker, b)
                               for b in batches(todo, QUERY_BATCH)):
             yield from batch
+    elif todo and threads > 1:
+        yield from _in_worker_threads(make_worker, todo, threads)
     elif todo:
         worker = make_worker()
         try:
             for query in todo:
                 yield query, worker(query)
         finally:
+            worker.close()
+
+
+def _in_threads(work: Callable, items: Iterable, threads: int) -> Iterator:
+    """`work(item)` of each item, in the items' order, computed in `threads` threads with
+    at most two results a thread computed ahead of the consumer (the memory stays that of a
+    few items however many there are). An exception is raised where its item's result
+    would have been yielded; the items not yet started are then not computed."""
+    pending: deque = deque()
+    with ThreadPoolExecutor(threads) as pool:  # leaving waits for the items running
+        try:
+            for item in items:
+                pending.append(pool.submit(work, item))
+                if len(pending) >= 2 * threads:
+                    yield pending.popleft().result()
+            while pending:
+                yield pending.popleft().result()
+        finally:
+            for future in pending:
+                future.cancel()
+    _trim_heap()
+
+
+def _trim_heap() -> None:
+    """Give the memory the threads freed back to the system (glibc keeps each thread's heap
+    for reuse by that thread alone, which would stay in the process's size), where the C
+    library has `malloc_trim`."""
+    import ctypes
+
+    try:
+        ctypes.CDLL(None).malloc_trim(0)
+    except (OSError, AttributeError):
+        pass
+
+
+def _in_worker_threads(make_worker: Callable, todo: list[str], threads: int
+                       ) -> Iterator[tuple]:
+    """(query, result) of each query in order, by one worker per thread."""
+    local, made, lock = threading.local(), [], threading.Lock()
+
+    def run(query: str) -> tuple:
+        if not hasattr(local, "worker"):
+            local.worker = make_worker()
+            with lock:
+                made.append(local.worker)
+        return query, local.worker(query)
+
+    try:
+        yield from _in_threads(run, todo, threads)
+    finally:
+        for worker in made:
             worker.close()
 
 

@@ -73,6 +73,60 @@ def test_each_stage_file_and_a_second_run_reads_them(tiny_dataset, tiny_run, tmp
     assert _candidates(run / "candidates.h5") == candidates
 
 
+def test_database_features_in_threads_are_the_ones_extracted_one_at_a_time(
+        tiny_dataset, tiny_run, tmp_path, monkeypatch):
+    from localizer import extract_features
+
+    assert extract_features.FEATURE_THREADS > 1  # what made the session's run
+    monkeypatch.setattr(extract_features, "FEATURE_THREADS", 1)
+    folder = extract_features.extract_database(tiny_dataset, tmp_path, "sift")
+    with ShardedH5(folder) as serial, \
+            ShardedH5(stages.database_features(tiny_run, "sift")) as threaded:
+        assert serial.names() == threaded.names() == tiny_dataset.database_names()
+        for name in tiny_dataset.database_names():
+            for key in ("keypoints", "descriptors", "points3d"):
+                np.testing.assert_array_equal(serial[name][key][()], threaded[name][key][()])
+
+
+class _SlowWorker:
+    """A per-query worker whose queries take unequal times, so that threads finish out of
+    order; records the thread it ran each query in, and whether it was closed."""
+
+    made: list = []
+
+    def __init__(self) -> None:
+        self.closed, self.done = False, []
+        _SlowWorker.made.append(self)
+
+    def __call__(self, query: str) -> tuple[str, int]:
+        import threading
+        import time
+
+        if query == "fail":
+            raise ValueError("query fail: unreadable")
+        time.sleep(0.002 * (int(query) % 5))
+        self.done.append(query)
+        return query, threading.get_ident()
+
+    def close(self) -> None:
+        self.closed = True
+
+
+def test_worker_threads_yield_in_order_with_a_worker_each_and_close_them(monkeypatch):
+    monkeypatch.setattr(_SlowWorker, "made", [])
+    todo = [str(i) for i in range(40)]
+    results = list(stages.run_batches(_SlowWorker, todo, threads=3))
+    assert [q for q, _ in results] == todo and [r[0] for _, r in results] == todo
+    assert 1 < len(_SlowWorker.made) <= 3 and all(w.closed for w in _SlowWorker.made)
+    assert len({thread for _, (_, thread) in results}) == len(_SlowWorker.made)
+    # a failing query raises where its result comes, its workers closed, the rest not run
+    monkeypatch.setattr(_SlowWorker, "made", [])
+    with pytest.raises(ValueError, match="query fail"):
+        list(stages.run_batches(_SlowWorker, [*todo[:5], "fail", *todo[5:]], threads=2))
+    assert all(w.closed for w in _SlowWorker.made)
+    assert sum(len(w.done) for w in _SlowWorker.made) <= 5 + 2 * 2
+
+
 def test_two_confs_side_by_side_share_only_their_common_stages(tiny_dataset, tiny_run, tmp_path,
                                                                spies):
     """`vlad` shares `default`'s features and index but not its pairs, matches or
