@@ -24,10 +24,13 @@ per-query entry carries the digest of the query's inputs (`inputs` attribute).
 from __future__ import annotations
 
 import argparse
+import contextlib
+import ctypes
 import functools
 import hashlib
 import json
 import logging
+import os
 import threading
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator
@@ -259,7 +262,8 @@ def _in_threads(work: Callable, items: Iterable, threads: int) -> Iterator:
     few items however many there are). An exception is raised where its item's result
     would have been yielded; the items not yet started are then not computed."""
     pending: deque = deque()
-    with ThreadPoolExecutor(threads) as pool:  # leaving waits for the items running
+    # leaving waits for the items running
+    with _one_heap(), ThreadPoolExecutor(threads) as pool:
         try:
             for item in items:
                 pending.append(pool.submit(work, item))
@@ -270,19 +274,30 @@ def _in_threads(work: Callable, items: Iterable, threads: int) -> Iterator:
         finally:
             for future in pending:
                 future.cancel()
-    _trim_heap()
 
 
-def _trim_heap() -> None:
-    """Give the memory the threads freed back to the system (glibc keeps each thread's heap
-    for reuse by that thread alone, which would stay in the process's size), where the C
-    library has `malloc_trim`."""
-    import ctypes
+M_ARENA_MAX = -8  # glibc's mallopt parameter
 
+
+@contextlib.contextmanager
+def _one_heap() -> Iterator[None]:
+    """Threads started inside allocate from the process's main heap, and what they freed is
+    given back to the system on leaving. glibc gives each thread a heap of its own that only
+    it reuses, which the process then keeps: the demo building's indexing in two threads
+    peaked 140 MB above one thread's, as much as one thread's with this. Where the C library
+    is not glibc, nothing changes."""
     try:
-        ctypes.CDLL(None).malloc_trim(0)
+        libc = ctypes.CDLL(None)
+        mallopt, trim = libc.mallopt, libc.malloc_trim
     except (OSError, AttributeError):
-        pass
+        yield
+        return
+    mallopt(M_ARENA_MAX, 1)
+    try:
+        yield
+    finally:
+        mallopt(M_ARENA_MAX, 8 * (os.cpu_count() or 1))  # glibc's default on 64 bits
+        trim(0)
 
 
 def _in_worker_threads(make_worker: Callable, todo: list[str], threads: int
