@@ -115,7 +115,9 @@ def _add_localize(sub) -> None:
                    help="pose verification (DensePV, which needs a dense model, or "
                         "--pv-conf colour, which needs database depth): of every "
                         "candidate (--pv), or only where γ without PV is unsure (--pv "
-                        "cascade, with --model and --pv-model)")
+                        "cascade, with --model and --pv-model; a --model trained with "
+                        "--pv-conf colour makes the colour check of every candidate the "
+                        "cascade's first stage)")
     _add_pv_conf(p)
     p.add_argument("--model", type=Path, default=None, metavar="MODEL.json",
                    help="confidence model: rerank by γ and gate the final pose")

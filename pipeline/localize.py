@@ -40,6 +40,9 @@ from .runs import candidate_table, check_pv_conf, read_run_candidates
 logger = logging.getLogger("pipeline")
 
 PV_MODES = ("full", "cascade")
+# the folder of a cascade's first-stage scores (the colour check of every candidate: its own
+# pv.h5 and journal, resumed as the verification's are)
+FIRST_STAGE = "cascade-first"
 
 
 def _pv_mode(pv: bool | str | None) -> str | None:
@@ -55,24 +58,22 @@ def _pv_mode(pv: bool | str | None) -> str | None:
 
 def _check_cascade(pv_mode, loaded, pv_model, gate_model, gate, target_precision, rule,
                    pv_conf="default"):
-    """The PV model and its γ0 for `--pv cascade` (None, None otherwise), before any work;
-    `rule` is (margin, rival ratio)."""
+    """The PV model, its γ0 and the PV conf of the first stage (`first_stage_conf`) for `--pv
+    cascade` (all None otherwise), before any work; `rule` is (margin, rival ratio)."""
     from confidence.cascade import check_cascade
 
     check_cascade(*rule)
     if pv_mode != "cascade":
         if pv_model is not None:
             raise ValueError("--pv-model is for --pv cascade")
-        return None, None
+        return None, None, None
     if loaded is None or pv_model is None:
         raise ValueError("--pv cascade needs --model (a model without PV, which decides what "
                          "to verify) and --pv-model (a model with PV, which chooses among the "
                          "verified candidates)")
     if gate_model is not None:
         raise ValueError("--gate-model is not used with --pv cascade")
-    if "pv" in loaded.features_:
-        raise ValueError("--pv cascade: --model must be a model without PV (features "
-                         f"{'+'.join(loaded.features_)})")
+    first = first_stage_conf(loaded)
     from confidence.model import load_model
 
     checked = load_model(pv_model)
@@ -80,7 +81,21 @@ def _check_cascade(pv_mode, loaded, pv_model, gate_model, gate, target_precision
         raise ValueError(f"{pv_model}: --pv-model must use the PV score (e.g. features "
                          "full+pv or all+pv)")
     check_pv_conf(pv_model, checked, pv_conf)
-    return checked, resolve_gate(checked, gate, target_precision)
+    return checked, resolve_gate(checked, gate, target_precision), first
+
+
+def first_stage_conf(model) -> str | None:
+    """The PV conf the cascade's first stage computes for every candidate: None for a model
+    without PV; a colour check's conf (no render) for a model whose PV feature it is."""
+    if "pv" not in model.features_:
+        return None
+    trained = model.training_.get("pv_conf")
+    if trained not in verify.colour.confs:
+        raise ValueError("--pv cascade: --model must be a model without PV, or one whose PV "
+                         "feature is the colour check's (trained on a run verified with "
+                         f"--pv-conf colour), not features {'+'.join(model.features_)} "
+                         f"learnt from --pv-conf {trained} scores")
+    return trained
 
 
 def check_arguments(conf, model, pv, gate, target_precision, gate_model=None,
@@ -102,7 +117,8 @@ def check_arguments(conf, model, pv, gate, target_precision, gate_model=None,
     loaded = load_model(model)
     if "pv" in loaded.features_ and not pv:
         raise ValueError(f"{model}: the model uses the PV score; run with --pv")
-    check_pv_conf(model, loaded, pv_conf)
+    if pv != "cascade":  # the cascade's --model is checked by _check_cascade
+        check_pv_conf(model, loaded, pv_conf)
     gater = None if gate_model is None else load_gate_model(gate_model, model, loaded)
     return loaded, gater, resolve_gate(gater or loaded, gate, target_precision)
 
@@ -124,12 +140,13 @@ def main(dataset: str | Path, out: str | Path, top_k: int = 10, conf: str = "def
     pv = _pv_mode(pv)
     confidence_model, gater, gamma0 = check_arguments(conf, model, pv, gate, target_precision,
                                                        gate_model, pv_conf)
-    pv_ranker, pv_gamma0 = _check_cascade(pv, confidence_model, pv_model, gate_model, gate,
-                                          target_precision, (pv_margin, pv_rival_ratio),
-                                          pv_conf)
+    pv_ranker, pv_gamma0, first_conf = _check_cascade(
+        pv, confidence_model, pv_model, gate_model, gate, target_precision,
+        (pv_margin, pv_rival_ratio), pv_conf)
     data = open_dataset(dataset, format, queries, exclude_database)
     if pv:
-        verify.load_dense_model(data, pv_conf)  # fail before any work
+        for needed in {pv_conf, first_conf} - {None}:
+            verify.load_dense_model(data, needed)  # fail before any work
     _check_query_names(data, Path(queries) if queries is not None else Path(dataset))
     out = Path(out)
     client = _dask_client(dask_scheduler)
@@ -155,8 +172,8 @@ def main(dataset: str | Path, out: str | Path, top_k: int = 10, conf: str = "def
     write_poses(out / "results_inliers.txt", by_inliers)
     final, cascade_info = None, None
     if pv == "cascade":
-        final, by_pv, cascade_info = _cascade(data, candidates, out, pv_conf, timings,
-                                              (confidence_model, gamma0),
+        final, by_pv, cascade_info = _cascade(data, candidates, out, (first_conf, pv_conf),
+                                              timings, (confidence_model, gamma0),
                                               (pv_ranker, pv_gamma0),
                                               (pv_margin, pv_rival_ratio), jobs)
     else:
@@ -269,18 +286,28 @@ def _confidence_stage(data, candidates: dict[str, list[Candidate]], pv_scores, r
     return finals
 
 
-def _cascade(data, candidates: dict[str, list[Candidate]], out: Path, pv_conf: str, timings,
+def _cascade(data, candidates: dict[str, list[Candidate]], out: Path, pv_confs, timings,
              without_pv, with_pv, rule: tuple[float, float], jobs: int = 1):
-    """The PV cascade (`confidence.cascade`): γ without PV, PV of the candidates it is unsure
-    of, the final poses. `without_pv` and `with_pv` are (model, γ0), `rule` (margin, rival
-    ratio). Returns the final poses, PV's choice per query (γ's without PV where nothing was
-    verified) and what it did."""
+    """The PV cascade (`confidence.cascade`): γ of the first model (without PV, or with the
+    colour check of every candidate), PV of the candidates it is unsure of, the final poses.
+    `pv_confs` are (the first stage's PV conf or None, the verification's), `without_pv` and
+    `with_pv` (model, γ0), `rule` (margin, rival ratio). Returns the final poses, PV's choice
+    per query (the first model's where nothing was verified) and what it did."""
     from confidence import cascade
     from confidence.table import gamma_of
 
+    first_conf, pv_conf = pv_confs
+    first_seconds = dict.fromkeys(candidates, 0.0)
     start = time.perf_counter()
     table = candidate_table(data, candidates)
-    gamma = gamma_of(without_pv[0], table)
+    if first_conf is None:
+        gamma = gamma_of(without_pv[0], table)
+    else:  # the colour check of every candidate (no render), in a store of its own
+        (out / FIRST_STAGE).mkdir(exist_ok=True)
+        first, first_seconds = verify.read_scores(
+            verify.main(data, candidates, out / FIRST_STAGE, conf=first_conf, jobs=jobs),
+            list(candidates))
+        gamma = gamma_of(without_pv[0], cascade.with_pv(table, first))
     plan = cascade.to_verify(table, gamma, candidates, without_pv[1], *rule)
     chosen = {q: [c for c in candidates[q] if c.rank in plan[q]] for q in candidates}
     seconds = time.perf_counter() - start
@@ -293,14 +320,16 @@ def _cascade(data, candidates: dict[str, list[Candidate]], out: Path, pv_conf: s
         table, candidates, gamma, without_pv[1], with_pv[0], with_pv[1], plan)
     per_query = (seconds + time.perf_counter() - start) / max(len(candidates), 1)
     for query in candidates:
-        timings[query].update(pv=pv_seconds[query], confidence=per_query)
+        timings[query].update(pv=pv_seconds[query] + first_seconds[query],
+                              confidence=per_query)
     _write_finals(out, table, decided, finals, timings, verified)
     # a query not verified keeps γ's choice without PV, which is its final pose
     by_pv = {q: f.pose for q, f in finals.items() if not plan[q] and f.pose is not None}
     by_pv.update({q: c.pose for q in candidates
                   if plan[q] and (c := pick_by_score(chosen[q], scores[q]))})
     write_poses(out / "results_pv.txt", by_pv)
-    info = {"margin": rule[0], "rival_ratio": rule[1], "gamma0_without_pv": without_pv[1],
+    info = {"margin": rule[0], "rival_ratio": rule[1], "first_stage_pv_conf": first_conf,
+            "gamma0_without_pv": without_pv[1],
             "gamma0_with_pv": with_pv[1],
             "queries": len(candidates), "queries_verified": sum(bool(p) for p in plan.values()),
             "renders_per_query": sum(map(len, plan.values())) / max(len(candidates), 1)}

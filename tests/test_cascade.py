@@ -150,3 +150,48 @@ def test_cascade_verifies_fewer_candidates_with_the_scores_of_full_pv(
     # a model must not learn from the cascade's partial scores
     assert cli(["-q", "train", str(cascade), "--out", str(tmp_path / "m.json"),
                 "--features", "full+pv"]) != 0
+
+
+@pytest.mark.slow
+def test_cascade_whose_first_stage_is_the_colour_check_of_every_candidate(
+        tiny_building, tiny_run, tmp_path, capsys):
+    """A --model trained on colour-check scores: the cascade first checks the colour of every
+    posed candidate (the scores of a full colour run), decides with that model's γ what to
+    render, and renders only that; a --model trained on DensePV's scores is refused."""
+    from confidence.cascade import to_verify, with_pv
+    from confidence.model import load_model
+    from confidence.table import gamma_of
+    from pipeline.runs import read_run_candidates, run_table
+    from verification.verify import read_scores
+
+    colour, dense, cascade = tmp_path / "colour", tmp_path / "dense", tmp_path / "cascade"
+    models = {}
+    for run, conf, features in ((colour, "colour", "full+pv"), (dense, "fast", "full+pv")):
+        shutil.copytree(tiny_run, run)
+        assert cli(["-q", "localize", str(tiny_building), "--out", str(run), "--pv",
+                    "--pv-conf", conf]) == 0
+        models[conf] = tmp_path / f"model_{conf}.json"
+        assert cli(["-q", "train", str(run), "--out", str(models[conf]), "--features",
+                    features]) == 0
+    shutil.copytree(tiny_run, cascade)
+    args = ["-q", "localize", str(tiny_building), "--out", str(cascade), "--pv", "cascade",
+            "--pv-conf", "fast", "--pv-model", str(models["fast"]), "--target-precision", "0.9"]
+    assert cli(args + ["--model", str(models["fast"])]) == 2  # DensePV's feature: refused
+    assert "colour check" in capsys.readouterr().err and not (cascade / "pv.h5").exists()
+    assert cli(args + ["--model", str(models["colour"])]) == 0
+    info = json.loads((cascade / "metrics.json").read_text())["pv_cascade"]
+    assert info["first_stage_pv_conf"] == "colour"
+    _, table = run_table(colour)  # the colour run's table: its scores as the PV feature
+    names = sorted(set(table.query.tolist()))
+    first, _ = read_scores(cascade / "cascade-first" / "pv.h5", names)
+    assert first == read_scores(colour / "pv.h5", names)[0]
+    ranker = load_model(models["colour"])
+    plan = to_verify(with_pv(table, first), gamma_of(ranker, table),
+                     read_run_candidates(colour, names), ranker.gate_for_precision(0.9))
+    lines = _jsonl(cascade / "queries.jsonl")
+    verified = {q: sorted(c["rank"] for c in d["candidates"] if c["verified"])
+                for q, d in lines.items()}
+    assert verified == {q: sorted(ranks) for q, ranks in plan.items()}
+    posed = sum(c["has_pose"] for d in lines.values() for c in d["candidates"]) / len(lines)
+    assert info["renders_per_query"] == pytest.approx(
+        sum(map(len, plan.values())) / len(lines)) and info["renders_per_query"] < posed
