@@ -13,6 +13,11 @@ cascade's choices follow from the scores full PV already computed (a candidate's
 not depend on which others are verified); with the default rule the cascade is also run for
 real (`localize --pv cascade` on a copy of the run without its PV scores), its PV time
 measured and its final poses checked to be the simulated ones.
+
+`--colour R` adds the cascade whose first stage is the colour check of every candidate: each
+run is copied and verified with `--pv-conf colour` (no render; into OUT), a third model
+(`+pv`) is fitted on RUN0's copy, and its γ decides what to render; rival ratio R is the rule
+also run for real (with the default margin).
 """
 
 from __future__ import annotations
@@ -39,13 +44,28 @@ from pipeline.runs import read_run_candidates, run_table  # noqa: E402
 from verification.verify import read_scores  # noqa: E402
 
 
-def _models(train_run: Path, out: Path, features: str, target: float):
+def _models(train_run: Path, out: Path, features: str, target: float, colour: bool = False):
     paths = {"without": out / "model.json", "with": out / "model_pv.json"}
-    for key, feats in (("without", features), ("with", features + "+pv")):
-        if not paths[key].is_file():
-            train.main(train_run, paths[key], features=feats)
+    runs = {"without": train_run, "with": train_run}
+    if colour:
+        paths["colour"], runs["colour"] = out / "model_colour.json", _colour_copy(train_run, out)
+    for key, path in paths.items():
+        if not path.is_file():
+            train.main(runs[key], path, features=features + ("" if key == "without" else "+pv"))
     models = {k: load_model(p) for k, p in paths.items()}
     return paths, models, {k: m.gate_for_precision(target) for k, m in models.items()}
+
+
+def _colour_copy(run: Path, out: Path) -> Path:
+    """A copy of `run`'s stages under `out`, verified with the colour check (made once)."""
+    copy = out / f"{run.name}-colour"
+    if not (copy / "pv.h5").is_file():
+        shutil.rmtree(copy, ignore_errors=True)
+        shutil.copytree(run, copy, ignore=shutil.ignore_patterns(
+            "pv.h5", "pv.journal", "results_pv.txt", "cascade-first"))
+        info = json.loads((run / "run.json").read_text())
+        localize.main(info["dataset"], copy, conf=info["conf"], pv=True, pv_conf="colour")
+    return copy
 
 
 def _summary(finals, table, renders: float, pv_seconds: float | None) -> dict:
@@ -64,14 +84,15 @@ def _summary(finals, table, renders: float, pv_seconds: float | None) -> dict:
             "precision": float(correct[accepted].mean()) if accepted.any() else None}
 
 
-def _real_cascade(run: Path, out: Path, paths, target: float, rule: tuple[float, float]):
-    """`localize --pv cascade` on a copy of `run` without its PV scores: its final poses
-    (query → rank) and its PV seconds per query."""
+def _real_cascade(run: Path, out: Path, paths, target: float, rule: tuple[float, float],
+                  first: str = "without"):
+    """`localize --pv cascade` (its first model `paths[first]`) on a copy of `run` without its
+    PV scores: its final poses (query → rank) and its PV seconds per query."""
     info = json.loads((run / "run.json").read_text())
     shutil.rmtree(out, ignore_errors=True)
     shutil.copytree(run, out, ignore=shutil.ignore_patterns("pv.h5", "pv.journal"))
     metrics = localize.main(info["dataset"], out, conf=info["conf"], pv="cascade",
-                            model=paths["without"], pv_model=paths["with"],
+                            model=paths[first], pv_model=paths["with"],
                             target_precision=target, pv_margin=rule[0],
                             pv_rival_ratio=rule[1])
     chosen = {}
@@ -81,7 +102,26 @@ def _real_cascade(run: Path, out: Path, paths, target: float, rule: tuple[float,
     return chosen, metrics["timing_s_per_query"]["pv"], metrics["pv_cascade"]
 
 
-def bench_run(run: Path, out: Path, paths, models, gamma0, rules, target):
+def _cascade_row(table, candidates, scores, gamma, first_gamma0, models, gamma0, rule):
+    """The cascade of `rule` whose first γ is `gamma` (held to `first_gamma0`), its choices
+    from full PV's `scores`: (final poses, its summary row)."""
+    names = sorted(candidates)
+    plan = cascade.to_verify(table, gamma, candidates, first_gamma0, *rule)
+    partial = {q: {r: scores[q][r] for r in plan[q]} for q in names}
+    finals, _, _ = cascade.cascade_final_poses(
+        cascade.with_pv(table, partial), candidates, gamma, first_gamma0, models["with"],
+        gamma0["with"], plan)
+    return finals, _summary(finals, table, sum(map(len, plan.values())) / len(names), None)
+
+
+def _checked_real_run(row, finals, run, out, paths, target, rule, first="without") -> None:
+    chosen, pv_time, _ = _real_cascade(run, out, paths, target, rule, first)
+    row["pv_s_per_query"] = pv_time
+    row["real_run_identical"] = chosen == {q: f.rank for q, f in finals.items()}
+
+
+def bench_run(run: Path, out: Path, paths, models, gamma0, rules, target,
+              colour_ratio: float | None = None):
     table = run_table(run)[1]
     names = sorted(set(table.query.tolist()))
     candidates = read_run_candidates(run, names)
@@ -96,18 +136,24 @@ def bench_run(run: Path, out: Path, paths, models, gamma0, rules, target):
                                        full_seconds)}
     default = (cascade.DEFAULT_MARGIN, cascade.DEFAULT_RIVAL_RATIO)
     for rule in rules:
-        plan = cascade.to_verify(table, gamma, candidates, gamma0["without"], *rule)
-        partial = {q: {r: scores[q][r] for r in plan[q]} for q in names}
-        finals, _, _ = cascade.cascade_final_poses(
-            cascade.with_pv(table, partial), candidates, gamma, gamma0["without"],
-            models["with"], gamma0["with"], plan)
-        renders = sum(map(len, plan.values())) / len(names)
-        row = _summary(finals, table, renders, None)
+        finals, row = _cascade_row(table, candidates, scores, gamma, gamma0["without"],
+                                   models, gamma0, rule)
         if rule == default:
-            chosen, pv_time, _ = _real_cascade(run, out / "cascade", paths, target, rule)
-            row["pv_s_per_query"] = pv_time
-            row["real_run_identical"] = chosen == {q: f.rank for q, f in finals.items()}
+            _checked_real_run(row, finals, run, out / "cascade", paths, target, rule)
         rows[f"cascade m={rule[0]:g} r={rule[1]:g}"] = row
+    if colour_ratio is None:
+        return rows
+    first = cascade.with_pv(table, read_scores(_colour_copy(run, out) / "pv.h5", names)[0])
+    rows["γ with the colour check"] = _summary(
+        final_poses(first, candidates, models["colour"], gamma0["colour"])[0], table, 0.0, 0.0)
+    gamma = gamma_of(models["colour"], first)
+    for rule in rules:
+        finals, row = _cascade_row(table, candidates, scores, gamma, gamma0["colour"],
+                                   models, gamma0, rule)
+        if rule == (cascade.DEFAULT_MARGIN, colour_ratio):
+            _checked_real_run(row, finals, run, out / "cascade-colour", paths, target, rule,
+                              "colour")
+        rows[f"colour cascade m={rule[0]:g} r={rule[1]:g}"] = row
     return rows
 
 
@@ -121,14 +167,20 @@ def main() -> None:
     parser.add_argument("--margins", type=float, nargs="+", default=[0.1, 0.2, 0.3])
     parser.add_argument("--rival-ratios", type=float, nargs="+", default=[0.5, 0.7, 1.0])
     parser.add_argument("--target-precision", type=float, default=0.9)
+    parser.add_argument("--colour", type=float, default=None, metavar="R",
+                        help="also the cascade whose first stage is the colour check; its "
+                             "rule with rival ratio R is run for real")
     args = parser.parse_args()
     logging.disable(logging.WARNING)
     args.out.mkdir(parents=True, exist_ok=True)
-    paths, models, gamma0 = _models(args.train, args.out, args.features, args.target_precision)
+    paths, models, gamma0 = _models(args.train, args.out, args.features, args.target_precision,
+                                    args.colour is not None)
     rules = sorted({(m, r) for m in args.margins for r in args.rival_ratios}
-                   | {(cascade.DEFAULT_MARGIN, cascade.DEFAULT_RIVAL_RATIO)})
+                   | {(cascade.DEFAULT_MARGIN, cascade.DEFAULT_RIVAL_RATIO)}
+                   | ({(cascade.DEFAULT_MARGIN, args.colour)} if args.colour is not None
+                      else set()))
     results = {run.name: bench_run(run, args.out / run.name, paths, models, gamma0, rules,
-                                   args.target_precision) for run in args.test}
+                                   args.target_precision, args.colour) for run in args.test}
     print(f"γ0 without PV {gamma0['without']:.3f}, with PV {gamma0['with']:.3f} "
           f"(target precision {args.target_precision} on {args.train.name}'s training queries)")
     print(f"{'run':16s} {'path':20s} {'renders/q':>9s} {'PV s/q':>7s} {'acc':>6s} "
