@@ -172,6 +172,7 @@ def _add_track(sub) -> None:
                         "on the model's training queries at --target-precision; 50 with "
                         "--gate)")
     p.add_argument("--pv", action="store_true", help="pose verification of every candidate")
+    _add_pv_conf(p)
     p.add_argument("--gate-model", type=Path, default=None, metavar="GATE",
                    help="a gate model from `trustloc train --gate-out` for MODEL: each frame's "
                         "fix is accepted and weighted on its γ and γ0, as `localize "
@@ -366,7 +367,7 @@ def _run(args) -> None:
         track.main(args.dataset, args.out, args.model, sequence=args.sequence, gate=args.gate,
                    target_precision=args.target_precision, fixes=args.fixes,
                    min_inliers=args.min_inliers, pv=args.pv, bridge=args.bridge,
-                   gate_model=args.gate_model)
+                   gate_model=args.gate_model, pv_conf=args.pv_conf)
     elif args.command == "train":
         from . import train
 

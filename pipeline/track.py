@@ -304,13 +304,15 @@ def main(dataset: str | Path, out: str | Path, model: str | Path,
          sequence: str | Path | None = None, gate: float | None = None,
          target_precision: float | None = None, fixes: str = "gamma",
          min_inliers: float | None = None, pv: bool = False, conf: str = "default",
-         bridge: bool = BRIDGE, gate_model: str | Path | None = None) -> dict:
+         bridge: bool = BRIDGE, gate_model: str | Path | None = None,
+         pv_conf: str = "default") -> dict:
     """Track the sequence into `out`; returns the metrics (empty without ground truth).
     `min_inliers` (the `inliers` fusion's gate): by default chosen on the model's training
     queries at `target_precision` (`inlier_gate`), or DEFAULT_MIN_INLIERS with `gate`.
     `bridge`: where the odometry from one frame to the next fails, join the frame to the
     one after the next (`compute_odometry`). `gate_model`: a gate model of `model`
-    (`train --gate-out`) whose γ and γ0 accept and weight the fixes, as in `localize`."""
+    (`train --gate-out`) whose γ and γ0 accept and weight the fixes, as in `localize`.
+    `pv_conf`: the PV conf with `pv` (`colour`: the colour check, no render)."""
     if fixes not in FIXES:
         raise ValueError(f"--fixes must be one of {', '.join(FIXES)}, not {fixes!r}")
     data = open_dataset(dataset)
@@ -320,7 +322,7 @@ def main(dataset: str | Path, out: str | Path, model: str | Path,
     names = read_sequence(data, Path(sequence) if sequence else None)
     out = Path(out)
     localize.main(dataset, out, model=model, gate=gate, target_precision=target_precision,
-                  pv=pv, conf=conf, gate_model=gate_model)
+                  pv=pv, pv_conf=pv_conf, conf=conf, gate_model=gate_model)
     frame_fixes = _frame_fixes(out, names)
     if min_inliers is None:
         min_inliers = (DEFAULT_MIN_INLIERS if target_precision is None

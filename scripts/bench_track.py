@@ -115,17 +115,21 @@ def main() -> None:
     parser.add_argument("--gate-model", type=Path, default=None,
                         help="a gate model of MODEL (`train --gate-out`) that accepts and "
                              "weighs the fixes, as `track --gate-model`")
+    parser.add_argument("--pv-conf", default=None,
+                        help="verify every candidate with this PV conf (a MODEL with the PV "
+                             "feature needs it; `colour`: the colour check, no render)")
     parser.add_argument("--json", type=Path, default=Path("bench_track.json"))
     args = parser.parse_args()
     report = {"model": str(args.model), "gate_model": args.gate_model and str(args.gate_model),
-              "target_precision": args.target_precision,
+              "target_precision": args.target_precision, "pv_conf": args.pv_conf,
               "bridge": args.bridge,
               "block_frames": BLOCK, "resamples": RESAMPLES, "runs": {}}
     for dataset in args.datasets:
         metrics = track.main(dataset, args.out / dataset.name, args.model,
                              target_precision=args.target_precision,
                              min_inliers=args.min_inliers, bridge=args.bridge,
-                             gate_model=args.gate_model)
+                             gate_model=args.gate_model, pv=args.pv_conf is not None,
+                             pv_conf=args.pv_conf or "default")
         if not metrics:
             raise SystemExit(f"{dataset}: no ground truth, nothing to measure")
         paired = comparisons(metrics["errors"])

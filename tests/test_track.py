@@ -500,3 +500,31 @@ def test_a_blank_frame_is_bridged_by_odometry_from_the_frame_before_to_the_one_a
                         lambda self, a, b: calls.append(1) or original(self, a, b))
     again, bridged = track.compute_odometry(frames, names, tmp_path, bridge=True)
     assert calls == [] and bridged[1].inliers == bridges[1].inliers
+
+
+@pytest.mark.slow
+def test_track_verifies_with_the_pv_conf_its_model_learnt(tiny_walk, tiny_building, tiny_run,
+                                                         tmp_path, capsys):
+    """A model whose PV feature is the colour check's: `track --pv` with DensePV is refused
+    before any work; with `--pv-conf colour` every frame's candidates get the colour check
+    and the fixes are gated on that model's γ."""
+    import shutil
+
+    colour = shutil.copytree(tiny_run, tmp_path / "colour")
+    assert cli(["-q", "localize", str(tiny_building), "--out", str(colour), "--pv",
+                "--pv-conf", "colour"]) == 0
+    model = tmp_path / "model.json"
+    assert cli(["-q", "train", str(colour), "--out", str(model), "--features",
+                "full+pv"]) == 0
+    run = with_database_of(tiny_run, tmp_path / "run")
+    args = ["-q", "track", str(tiny_walk), "--out", str(run), "--model", str(model), "--pv"]
+    assert cli(args) == 2
+    assert "--pv-conf colour" in capsys.readouterr().err and not (run / "pv.h5").exists()
+    assert cli(args + ["--pv-conf", "colour"]) == 0
+    assert json.loads((run / "run.json").read_text())["pv_conf"] == "colour"
+    records = [json.loads(line) for line in (run / "queries.jsonl").read_text().splitlines()]
+    frames = [json.loads(line) for line in (run / "frames.jsonl").read_text().splitlines()]
+    assert len(frames) == len(records) and any(c["pv"] > 0 for r in records
+                                               for c in r["candidates"])
+    by_name = {r["query"]: r for r in records}
+    assert all(f["gamma"] == pytest.approx(by_name[f["frame"]]["gamma"]) for f in frames)
