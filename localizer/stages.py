@@ -279,6 +279,11 @@ def _in_threads(work: Callable, items: Iterable, threads: int) -> Iterator:
 M_ARENA_MAX = -8  # glibc's mallopt parameter
 
 
+def _environment_arena_max() -> int | None:
+    value = os.environ.get("MALLOC_ARENA_MAX", "")
+    return int(value) if value.isdigit() and int(value) > 0 else None
+
+
 @contextlib.contextmanager
 def _one_heap() -> Iterator[None]:
     """Threads started inside allocate from the process's main heap, and what they freed is
@@ -296,7 +301,8 @@ def _one_heap() -> Iterator[None]:
     try:
         yield
     finally:
-        mallopt(M_ARENA_MAX, 8 * (os.cpu_count() or 1))  # glibc's default on 64 bits
+        # as before: the environment's limit, or glibc's default on 64 bits
+        mallopt(M_ARENA_MAX, _environment_arena_max() or 8 * (os.cpu_count() or 1))
         trim(0)
 
 
