@@ -289,8 +289,8 @@ def _one_heap() -> Iterator[None]:
     """Threads started inside allocate from the process's main heap, and what they freed is
     given back to the system on leaving. glibc gives each thread a heap of its own that only
     it reuses, which the process then keeps: the demo building's indexing in two threads
-    peaked 140 MB above one thread's, as much as one thread's with this. Where the C library
-    is not glibc, nothing changes."""
+    peaked 140 MB above one thread's that way, and no higher than one thread's with this.
+    Where the C library is not glibc, nothing changes."""
     try:
         libc = ctypes.CDLL(None)
         mallopt, trim = libc.mallopt, libc.malloc_trim
