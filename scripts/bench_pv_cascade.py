@@ -56,14 +56,19 @@ def _models(train_run: Path, out: Path, features: str, target: float, colour: bo
     return paths, models, {k: m.gate_for_precision(target) for k, m in models.items()}
 
 
+def _copy_without_pv(run: Path, out: Path) -> dict:
+    """`run` copied to `out` (replacing it) without its PV scores; returns its record."""
+    shutil.rmtree(out, ignore_errors=True)
+    shutil.copytree(run, out, ignore=shutil.ignore_patterns(
+        "pv.h5", "pv.journal", "results_pv.txt", localize.FIRST_STAGE))
+    return json.loads((run / "run.json").read_text())
+
+
 def _colour_copy(run: Path, out: Path) -> Path:
     """A copy of `run`'s stages under `out`, verified with the colour check (made once)."""
     copy = out / f"{run.name}-colour"
     if not (copy / "pv.h5").is_file():
-        shutil.rmtree(copy, ignore_errors=True)
-        shutil.copytree(run, copy, ignore=shutil.ignore_patterns(
-            "pv.h5", "pv.journal", "results_pv.txt", "cascade-first"))
-        info = json.loads((run / "run.json").read_text())
+        info = _copy_without_pv(run, copy)
         localize.main(info["dataset"], copy, conf=info["conf"], pv=True, pv_conf="colour")
     return copy
 
@@ -88,9 +93,7 @@ def _real_cascade(run: Path, out: Path, paths, target: float, rule: tuple[float,
                   first: str = "without"):
     """`localize --pv cascade` (its first model `paths[first]`) on a copy of `run` without its
     PV scores: its final poses (query → rank) and its PV seconds per query."""
-    info = json.loads((run / "run.json").read_text())
-    shutil.rmtree(out, ignore_errors=True)
-    shutil.copytree(run, out, ignore=shutil.ignore_patterns("pv.h5", "pv.journal"))
+    info = _copy_without_pv(run, out)
     metrics = localize.main(info["dataset"], out, conf=info["conf"], pv="cascade",
                             model=paths[first], pv_model=paths["with"],
                             target_precision=target, pv_margin=rule[0],
