@@ -10,6 +10,7 @@ own pixels.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import logging
 import time
@@ -132,7 +133,10 @@ def extract_database(dataset: MapDataset, out: Path, conf: str = "sift", jobs: i
         results = _in_shards(stages.run_batches(
             functools.partial(DatabaseExtractor, dataset, conf), todo,
             threads=FEATURE_THREADS), DATABASE_SHARD)
-    with tqdm(total=len(todo), desc="database features", unit="img") as bar:
+    # closed here, not whenever an exception's traceback lets go of it: a signal or an error
+    # leaves the stage with its threads ended
+    with contextlib.closing(results), \
+            tqdm(total=len(todo), desc="database features", unit="img") as bar:
         for batch in results:
             write_shard(folder, {name: functools.partial(
                 _write_features, kp=kp, desc=desc.astype(np.float16), xyz=xyz)

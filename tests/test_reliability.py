@@ -495,13 +495,32 @@ def test_corrupt_mesh_is_refused_before_any_work(tiny_building, tmp_path, capsys
 
 # --- 12. interrupts ---------------------------------------------------------------------------
 
+# the CLI, whose threads' Python tracebacks SIGUSR1 writes to stderr
+CLI_DUMPING_ON_SIGUSR1 = (
+    "import faulthandler, runpy, signal, sys; "
+    "faulthandler.register(signal.SIGUSR1, all_threads=True); "
+    "sys.argv[0] = 'trustloc'; runpy.run_module('pipeline.cli', run_name='__main__')")
+
+
+def _stderr_or_its_threads(proc: subprocess.Popen, timeout: float) -> str:
+    """The process's stderr once it ends; a failure with every thread's traceback where it
+    has not ended within `timeout` seconds."""
+    try:
+        return proc.communicate(timeout=timeout)[1]
+    except subprocess.TimeoutExpired:
+        proc.send_signal(signal.SIGUSR1)
+        time.sleep(2)
+        proc.kill()
+        pytest.fail(f"still running {timeout} s after the signal:\n{proc.communicate()[1]}")
+
+
 @pytest.mark.slow
 def test_interrupt_prints_one_line_and_the_rerun_resumes(aachen_scene, aachen_run, tmp_path):
     """SIGINT during database features, SIGTERM during the queries: one line each, exit 130
     and 143, and the last rerun ends with an uninterrupted run's candidates (on the small
     Aachen-layout scene: the signals' handling is the same for every dataset)."""
     run = tmp_path / "R"
-    args = [sys.executable, "-m", "pipeline.cli", "-q", "localize", str(aachen_scene[0]),
+    args = [sys.executable, "-c", CLI_DUMPING_ON_SIGUSR1, "-q", "localize", str(aachen_scene[0]),
             "--out", str(run)]
     for signum, code, store, word in ((signal.SIGINT, 130, "features-sift-database",
                                        "interrupted"),
@@ -513,7 +532,7 @@ def test_interrupt_prints_one_line_and_the_rerun_resumes(aachen_scene, aachen_ru
         while not list((run / store).glob("shard-*.h5")) and time.monotonic() < deadline:
             time.sleep(0.05)  # interrupt once the stage has a shard on disk
         proc.send_signal(signum)
-        _, err = proc.communicate(timeout=120)
+        err = _stderr_or_its_threads(proc, timeout=120)
         assert proc.returncode == code, err[-2000:]
         assert err.strip().splitlines() == [
             f"trustloc: {word}; rerun the same command to resume"], err[-2000:]
