@@ -29,6 +29,16 @@ from .table import CandidateTable, gamma_of, rerank
 # chosen on the default building, seeds 0 and 1 (scripts/bench_pv_cascade.py)
 DEFAULT_MARGIN = 0.2
 DEFAULT_RIVAL_RATIO = 0.7
+# with the colour check of every candidate as the first stage: chosen on default seed 1
+# (scripts/bench_pv_cascade.py --colour; the γ that sees the colour check ranks most twins
+# low already, so only rivals with as many inliers as the best are rendered)
+COLOUR_FIRST_RIVAL_RATIO = 1.0
+
+
+def default_rival_ratio(first_stage_conf: str | None) -> float:
+    """The rival ratio of a cascade whose first stage computes `first_stage_conf` for every
+    candidate (None: no first stage, γ without PV)."""
+    return DEFAULT_RIVAL_RATIO if first_stage_conf is None else COLOUR_FIRST_RIVAL_RATIO
 
 
 def check_cascade(margin: float, rival_ratio: float) -> None:

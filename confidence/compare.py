@@ -165,22 +165,25 @@ def fit_pair(train: CandidateTable, features: str, kind: str,
     return Fitted(features, kind, ranker, ranker if gate is None else gate)
 
 
-def _final_with_gate(table: CandidateTable, fitted: Fitted | None, threshold):
-    """Finals chosen by the ranker (or by inliers), gated by the gate model's γ on them."""
+def final_with_gate(table: CandidateTable, fitted: Fitted | None,
+                    threshold: tuple[float, float]
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Finals chosen by the ranker (or by inliers), gated by the gate model's γ on them:
+    (query, γ, correct, unmapped) a query, as `validation.finals`."""
     if fitted is None:
         return finals(table, table.features["inliers"], threshold)
     return finals(table, fitted.rank_scores(table), threshold, fitted.gate_scores(table))
 
 
-def _gate_training_curve(train: CandidateTable, fitted: Fitted | None, threshold
-                         ) -> tuple[np.ndarray, np.ndarray]:
+def gate_training_curve(train: CandidateTable, fitted: Fitted | None,
+                        threshold: tuple[float, float]) -> tuple[np.ndarray, np.ndarray]:
     """(γ, correct) of the training finals that γ0 is chosen on: the gate model's own gate
     curve where it has one (what `localize --gate-model` chooses γ0 from; out-of-fold γ for a
     recalibrated gate), else the finals' γ."""
     curve = fitted.gate.training_.get("gate_curve") if fitted is not None else None
     if curve:
         return np.asarray(curve["gamma"], np.float64), np.asarray(curve["correct"], bool)
-    _, score, correct, _ = _final_with_gate(train, fitted, threshold)
+    _, score, correct, _ = final_with_gate(train, fitted, threshold)
     return score, correct
 
 
@@ -227,8 +230,8 @@ def compare(train: CandidateTable, test: CandidateTable, threshold: tuple[float,
               for method in controls for name, f in fitted.items()]
     gates = {}
     for name, f in gated:
-        _, s_test, y_test, unmapped = _final_with_gate(test, f, threshold)
-        gates[name] = gate_metrics(_gate_training_curve(train, f, threshold),
+        _, s_test, y_test, unmapped = final_with_gate(test, f, threshold)
+        gates[name] = gate_metrics(gate_training_curve(train, f, threshold),
                                    (s_test, y_test, unmapped))
     return {"ranking": ranking, "gate": gates,
             "num_train_queries": int(len(train.queries)),
@@ -278,8 +281,8 @@ def _cv_gate(table, fold_models, folds, threshold, k, seed) -> dict:
     for i, test_queries in enumerate(folds):
         in_test = np.isin(table.query, test_queries)
         fitted = fold_models[i] if fold_models is not None else None
-        train_curve = _gate_training_curve(table.subset(~in_test), fitted, threshold)
-        test_f = _final_with_gate(table.subset(in_test), fitted, threshold)
+        train_curve = gate_training_curve(table.subset(~in_test), fitted, threshold)
+        test_f = final_with_gate(table.subset(in_test), fitted, threshold)
         for target, m in gate_metrics(train_curve, test_f[1:]).items():
             pooled.setdefault(target, []).append((m, test_f))
     out = {}

@@ -129,7 +129,8 @@ def _add_localize(sub) -> None:
                         "query's best (default 0.2, confidence.cascade.DEFAULT_MARGIN)")
     p.add_argument("--pv-rival-ratio", type=float, default=None, metavar="R",
                    help="--pv cascade: also verify the candidates whose pose is far from the "
-                        "best one's with at least R of its inliers (default 0.7)")
+                        "best one's with at least R of its inliers (default 0.7; 1.0 where "
+                        "the first stage is the colour check, as measured)")
     p.add_argument("--gate-model", type=Path, default=None, metavar="GATE",
                    help="a gate model from `trustloc train --gate-out` for MODEL: the final "
                         "pose is accepted on its γ (fitted for the chosen candidates) and its γ0")

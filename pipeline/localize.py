@@ -10,13 +10,14 @@ benchmarks that withhold it (InLoc, Aachen)."""
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from pathlib import Path
 
 import h5py
 
-from confidence.cascade import DEFAULT_MARGIN, DEFAULT_RIVAL_RATIO
+from confidence.cascade import DEFAULT_MARGIN, default_rival_ratio
 from confidence.gate import check_gate, check_target_precision, resolve_gate
 from confidence.stage import FinalPose, final_poses
 from core.atomic import atomic_write_text
@@ -43,6 +44,8 @@ PV_MODES = ("full", "cascade")
 # the folder of a cascade's first-stage scores (the colour check of every candidate: its own
 # pv.h5 and journal, resumed as the verification's are)
 FIRST_STAGE = "cascade-first"
+# queries.jsonl's name for that score, beside DensePV's `pv` of the candidates rendered
+FIRST_STAGE_FEATURE = "first_stage_pv"
 
 
 def _pv_mode(pv: bool | str | None) -> str | None:
@@ -60,9 +63,9 @@ def _check_cascade(pv_mode, loaded, pv_model, gate_model, gate, target_precision
                    pv_conf="default"):
     """The PV model, its γ0 and the PV conf of the first stage (`first_stage_conf`) for `--pv
     cascade` (all None otherwise), before any work; `rule` is (margin, rival ratio)."""
-    from confidence.cascade import check_cascade
+    from confidence.cascade import DEFAULT_RIVAL_RATIO, check_cascade
 
-    check_cascade(*rule)
+    check_cascade(rule[0], DEFAULT_RIVAL_RATIO if rule[1] is None else rule[1])
     if pv_mode != "cascade":
         if pv_model is not None:
             raise ValueError("--pv-model is for --pv cascade")
@@ -132,17 +135,20 @@ def main(dataset: str | Path, out: str | Path, top_k: int = 10, conf: str = "def
          exclude_database: list[str] | None = None,
          gate_model: str | Path | None = None, pv_model: str | Path | None = None,
          pv_margin: float = DEFAULT_MARGIN,
-         pv_rival_ratio: float = DEFAULT_RIVAL_RATIO) -> dict:
+         pv_rival_ratio: float | None = None) -> dict:
     """Localize all queries of `dataset` (or the images of the folder `queries`) into `out`;
     returns the metrics (empty without ground truth). The run folder is bound to its inputs:
     a changed database image or query is refused unless `recompute`. `pv`: False, True or
-    'full' (verify every candidate), 'cascade' (with `model` and `pv_model`)."""
+    'full' (verify every candidate), 'cascade' (with `model` and `pv_model`; the rival ratio
+    by default `confidence.cascade.default_rival_ratio` of its first stage)."""
     pv = _pv_mode(pv)
     confidence_model, gater, gamma0 = check_arguments(conf, model, pv, gate, target_precision,
                                                        gate_model, pv_conf)
     pv_ranker, pv_gamma0, first_conf = _check_cascade(
         pv, confidence_model, pv_model, gate_model, gate, target_precision,
         (pv_margin, pv_rival_ratio), pv_conf)
+    rule = (pv_margin,
+            default_rival_ratio(first_conf) if pv_rival_ratio is None else pv_rival_ratio)
     data = open_dataset(dataset, format, queries, exclude_database)
     if pv:
         for needed in {pv_conf, first_conf} - {None}:
@@ -174,8 +180,7 @@ def main(dataset: str | Path, out: str | Path, top_k: int = 10, conf: str = "def
     if pv == "cascade":
         final, by_pv, cascade_info = _cascade(data, candidates, out, (first_conf, pv_conf),
                                               timings, (confidence_model, gamma0),
-                                              (pv_ranker, pv_gamma0),
-                                              (pv_margin, pv_rival_ratio), jobs)
+                                              (pv_ranker, pv_gamma0), rule, jobs)
     else:
         pv_scores, by_pv = (_verify(data, candidates, out, pv_conf, timings, jobs) if pv
                             else (None, None))
@@ -300,14 +305,14 @@ def _cascade(data, candidates: dict[str, list[Candidate]], out: Path, pv_confs, 
     first_seconds = dict.fromkeys(candidates, 0.0)
     start = time.perf_counter()
     table = candidate_table(data, candidates)
-    if first_conf is None:
-        gamma = gamma_of(without_pv[0], table)
-    else:  # the colour check of every candidate (no render), in a store of its own
-        (out / FIRST_STAGE).mkdir(exist_ok=True)
+    first_table = table
+    if first_conf is not None:  # the colour check of every candidate (no render), in a store
+        (out / FIRST_STAGE).mkdir(exist_ok=True)  # of its own
         first, first_seconds = verify.read_scores(
             verify.main(data, candidates, out / FIRST_STAGE, conf=first_conf, jobs=jobs),
             list(candidates))
-        gamma = gamma_of(without_pv[0], cascade.with_pv(table, first))
+        first_table = cascade.with_pv(table, first)
+    gamma = gamma_of(without_pv[0], first_table)
     plan = cascade.to_verify(table, gamma, candidates, without_pv[1], *rule)
     chosen = {q: [c for c in candidates[q] if c.rank in plan[q]] for q in candidates}
     seconds = time.perf_counter() - start
@@ -316,6 +321,9 @@ def _cascade(data, candidates: dict[str, list[Candidate]], out: Path, pv_confs, 
         partial=True)
     start = time.perf_counter()
     table = cascade.with_pv(table, scores)
+    if first_conf is not None:  # what each γ without DensePV was computed from
+        table = dataclasses.replace(table, features={
+            **table.features, FIRST_STAGE_FEATURE: first_table.features["pv"]})
     finals, decided, verified = cascade.cascade_final_poses(
         table, candidates, gamma, without_pv[1], with_pv[0], with_pv[1], plan)
     per_query = (seconds + time.perf_counter() - start) / max(len(candidates), 1)

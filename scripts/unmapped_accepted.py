@@ -34,10 +34,10 @@ SHOWN = ("inliers", "query_coverage", "db_coverage", "rival_ratio", "agree_count
 
 def accepted_unmapped(fitted, gamma0: float, test) -> list[dict]:
     """The unmapped queries of `test` whose final pose the gate accepts at `gamma0`."""
-    from confidence.compare import _final_with_gate
+    from confidence.compare import final_with_gate
     from confidence.table import rerank
 
-    queries, gamma, _, unmapped = _final_with_gate(test, fitted, THRESHOLD)
+    queries, gamma, _, unmapped = final_with_gate(test, fitted, THRESHOLD)
     rows = rerank(test, fitted.rank_scores(test))
     return [{"query": str(queries[i]), "db_name": str(test.db_name[rows[i]]),
              "gamma": float(gamma[i]),
@@ -61,13 +61,13 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=Path("outputs/unmapped_accepted"))
     args = parser.parse_args()
     logging.basicConfig(level=logging.WARNING)
-    from confidence.compare import _gate_training_curve, fit_pair
+    from confidence.compare import fit_pair, gate_training_curve
     from confidence.gate import gate_for_precision
     from pipeline.runs import run_table
 
     train = run_table(args.train)[1]
     fitted = fit_pair(train, args.features, "logistic", THRESHOLD)
-    gamma0 = gate_for_precision(*_gate_training_curve(train, fitted, THRESHOLD), args.target)
+    gamma0 = gate_for_precision(*gate_training_curve(train, fitted, THRESHOLD), args.target)
     found, tiles = {}, []
     for run in args.test:
         dataset, test = run_table(run)

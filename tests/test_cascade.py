@@ -158,7 +158,7 @@ def test_cascade_whose_first_stage_is_the_colour_check_of_every_candidate(
     """A --model trained on colour-check scores: the cascade first checks the colour of every
     posed candidate (the scores of a full colour run), decides with that model's γ what to
     render, and renders only that; a --model trained on DensePV's scores is refused."""
-    from confidence.cascade import to_verify, with_pv
+    from confidence.cascade import COLOUR_FIRST_RIVAL_RATIO, to_verify, with_pv
     from confidence.model import load_model
     from confidence.table import gamma_of
     from pipeline.runs import read_run_candidates, run_table
@@ -181,17 +181,24 @@ def test_cascade_whose_first_stage_is_the_colour_check_of_every_candidate(
     assert cli(args + ["--model", str(models["colour"])]) == 0
     info = json.loads((cascade / "metrics.json").read_text())["pv_cascade"]
     assert info["first_stage_pv_conf"] == "colour"
+    assert info["rival_ratio"] == COLOUR_FIRST_RIVAL_RATIO  # its default, chosen for it
     _, table = run_table(colour)  # the colour run's table: its scores as the PV feature
     names = sorted(set(table.query.tolist()))
     first, _ = read_scores(cascade / "cascade-first" / "pv.h5", names)
     assert first == read_scores(colour / "pv.h5", names)[0]
     ranker = load_model(models["colour"])
     plan = to_verify(with_pv(table, first), gamma_of(ranker, table),
-                     read_run_candidates(colour, names), ranker.gate_for_precision(0.9))
+                     read_run_candidates(colour, names), ranker.gate_for_precision(0.9),
+                     rival_ratio=COLOUR_FIRST_RIVAL_RATIO)
     lines = _jsonl(cascade / "queries.jsonl")
     verified = {q: sorted(c["rank"] for c in d["candidates"] if c["verified"])
                 for q, d in lines.items()}
     assert verified == {q: sorted(ranks) for q, ranks in plan.items()}
+    # each candidate's colour score, which its γ without DensePV came from, beside DensePV's
+    assert {(q, c["rank"]): c["first_stage_pv"] for q, d in lines.items()
+            for c in d["candidates"]} == {
+        (q, c["rank"]): first[q].get(c["rank"], 0.0) for q, d in lines.items()
+        for c in d["candidates"]}
     posed = sum(c["has_pose"] for d in lines.values() for c in d["candidates"]) / len(lines)
     assert info["renders_per_query"] == pytest.approx(
         sum(map(len, plan.values())) / len(lines)) and info["renders_per_query"] < posed

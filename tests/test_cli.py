@@ -109,11 +109,11 @@ def test_demo_runs_end_to_end_on_tiny(tiny_building, tiny_run, tmp_path, capsys)
 
 def test_every_option_and_positional_has_a_help_line():
     """Each subcommand says what it writes; every argument says what it is; --format lists
-    the formats; --gate-method's and --pv-conf's choices (written out so that the parser
-    imports no scikit-learn or pyrender) are the confidence and verification modules'."""
+    the formats; --kind's, --gate-method's and --pv-conf's choices (written out so that the
+    parser imports no scikit-learn or pyrender) are the confidence and verification modules'."""
     import argparse
 
-    from confidence.compare import GATE_METHODS
+    from confidence.compare import GATE_METHODS, MODEL_KINDS
     from pipeline.cli import build_parser
     from verification.verify import confs as pv_confs
 
@@ -135,6 +135,8 @@ def test_every_option_and_positional_has_a_help_line():
             assert action.help, (name, action.dest)
             if action.dest == "format":
                 assert "colmap" in sub.format_help() and action.choices
+            if action.dest == "kind" and name == "train":
+                assert tuple(action.choices) == MODEL_KINDS, name
             if action.dest == "gate_method":
                 assert tuple(action.choices) == GATE_METHODS, name
             if action.dest == "pv_conf":
