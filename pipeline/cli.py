@@ -4,7 +4,6 @@ Python API. Exit codes: 0 done, 1 bad data or a failed run, 2 bad usage."""
 from __future__ import annotations
 
 import argparse
-import functools
 import logging
 import signal
 import sys
@@ -12,6 +11,8 @@ from pathlib import Path
 
 from core.errors import DataError
 from verification.model import DenseModelError
+
+from . import interrupts
 
 logger = logging.getLogger("pipeline")
 
@@ -418,57 +419,31 @@ def _silence_progress_bars() -> None:
     tqdm.tqdm.__init__ = partialmethod(tqdm.tqdm.__init__, disable=True)
 
 
-class Terminated(BaseException):
-    """SIGTERM, raised in the main thread like KeyboardInterrupt is for SIGINT."""
-
-
-_SIGNALLED: list[int] = []  # the signals received, even where their exception was lost
-
-
-def _on_signal(signum, frame) -> None:
-    _SIGNALLED.append(signum)
-    raise KeyboardInterrupt if signum == signal.SIGINT else Terminated
-
-
-def _quiet_lost_signal(hook, previous=sys.__unraisablehook__) -> None:
-    """A signal's exception raised inside a finalizer (a weakref callback, `__del__`) is
-    lost, not propagated: say nothing there; `main` answers the signal when the run ends."""
-    if not isinstance(hook.exc_value, (KeyboardInterrupt, Terminated)):
-        previous(hook)
-
-
-def _install_signal_handlers() -> None:
-    """One line and exit 130 (SIGINT) or 143 (SIGTERM), never a traceback or glog's native
-    stack dump: pycolmap's glog installs a failure handler for SIGTERM when imported, so it is
-    imported first and Python's own handler is put back over it. Every cache is an atomic
-    shard, so the rerun resumes where the run stopped."""
-    import pycolmap  # noqa: F401  (its import installs glog's handler, replaced below)
-
-    signal.signal(signal.SIGINT, _on_signal)
-    signal.signal(signal.SIGTERM, _on_signal)
-    if getattr(sys.unraisablehook, "func", None) is not _quiet_lost_signal:  # once a process
-        sys.unraisablehook = functools.partial(_quiet_lost_signal, previous=sys.unraisablehook)
-
-
 INTERRUPTED = "interrupted; rerun the same command to resume"
 
 
 def main(argv: list[str] | None = None) -> int:
-    _SIGNALLED.clear()
-    _install_signal_handlers()
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    level = logging.DEBUG if args.verbose else logging.WARNING if args.quiet else logging.INFO
-    if args.quiet:
-        _silence_progress_bars()
-    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
-    logging.getLogger("OpenGL").setLevel(logging.WARNING)
+    with interrupts.answered() as received:
+        parser = build_parser()
+        args = parser.parse_args(argv)
+        level = (logging.DEBUG if args.verbose else logging.WARNING if args.quiet
+                 else logging.INFO)
+        if args.quiet:
+            _silence_progress_bars()
+        logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
+        logging.getLogger("OpenGL").setLevel(logging.WARNING)
+        code = _answer(args)
+        if code == 0 and received:  # one still being sent again as the command ended
+            return _said_interrupted(received[-1])
+        return code
+
+
+def _answer(args) -> int:
+    """The exit code of the command, with one line on stderr where it is not 0."""
     try:
         _run(args)
-    except KeyboardInterrupt:
-        return _said_interrupted(signal.SIGINT)
-    except Terminated:
-        return _said_interrupted(signal.SIGTERM)
+    except (KeyboardInterrupt, interrupts.Terminated) as err:
+        return _said_interrupted(interrupts.signum_of(err))
     except ValueError as err:
         if args.verbose:
             raise
@@ -485,8 +460,6 @@ def main(argv: list[str] | None = None) -> int:
             raise
         print(f"trustloc: error: {err}", file=sys.stderr)
         return 1
-    if _SIGNALLED:  # its exception was lost in a finalizer: the run went on to its end
-        return _said_interrupted(_SIGNALLED[-1])
     return 0
 
 

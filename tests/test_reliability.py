@@ -565,6 +565,65 @@ def test_a_signal_lost_in_a_finalizer_still_ends_the_run_with_its_code(tmp_path,
         "trustloc: terminated; rerun the same command to resume"]
 
 
+def test_a_signal_lost_in_a_finalizer_is_raised_soon_after(monkeypatch, capsys):
+    """SIGINT handled inside a finalizer mid-run is sent again and stops the run within a
+    moment, not when the run would have ended, and the handlers before are restored."""
+    from pipeline import cli as cli_module
+
+    class Finalized:
+        def __del__(self):
+            os.kill(os.getpid(), signal.SIGINT)
+            for _ in range(100_000):  # the handler runs here, inside the finalizer
+                pass
+
+    steps = []
+
+    def run(args):
+        Finalized()
+        for _ in range(500):  # 5 s of work, in steps
+            steps.append(time.sleep(0.01))
+
+    monkeypatch.setattr(cli_module, "_run", run)
+    before = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
+    assert cli(["-q", "dataset", "synthetic", "x"]) == 130
+    assert len(steps) < 100, len(steps)
+    assert (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)) == before
+    assert capsys.readouterr().err.strip().splitlines() == [
+        "trustloc: interrupted; rerun the same command to resume"]
+
+
+def test_a_signal_inside_an_h5py_call_is_raised_once_it_returns(tmp_path, monkeypatch,
+                                                                  capsys):
+    """SIGTERM handled while h5py runs Python code under HDF5 (a visit's callback) is raised
+    once h5py has returned: h5py finishes its call, and the run ends with the one line and
+    143 (raised inside, it came out of HDF5's attribute iteration as a SystemError)."""
+    from pipeline import cli as cli_module
+
+    with h5py.File(tmp_path / "s.h5", "w") as h5:
+        for i in range(20):
+            h5.create_group(f"g{i}")
+    visited, after = [], []
+
+    def visit(name, obj):
+        if not visited:
+            os.kill(os.getpid(), signal.SIGTERM)
+        visited.append(name)
+        for _ in range(100_000):  # the handler runs here, h5py's visit below it
+            pass
+
+    def run(args):
+        with h5py.File(tmp_path / "s.h5", "r") as h5:
+            h5.visititems(visit)
+        for _ in range(500):
+            after.append(time.sleep(0.01))
+
+    monkeypatch.setattr(cli_module, "_run", run)
+    assert cli(["-q", "dataset", "synthetic", "x"]) == 143
+    assert len(visited) == 20 and len(after) < 100, (len(visited), len(after))
+    assert capsys.readouterr().err.strip().splitlines() == [
+        "trustloc: terminated; rerun the same command to resume"]
+
+
 # --- 13. minor ------------------------------------------------------------------------------
 
 @pytest.mark.parametrize("listing", ["database/poses.txt", "database/cameras.txt"])
