@@ -110,7 +110,9 @@ def answered() -> Iterator[list[int]]:
     """SIGINT and SIGTERM raised as above while inside; yields the signals received (a
     signal still being sent again when the command ends is in it). The handlers before are
     restored on leaving. pycolmap's glog installs a failure handler for SIGTERM when
-    imported (a native stack dump), so pycolmap is imported first and replaced here."""
+    imported (a native stack dump), so pycolmap is imported first and replaced here. (Holding
+    the signals back in the main thread during that import would not close the moment
+    glog's handler is in place: the kernel then gives them to another thread, OpenBLAS's.)"""
     global _ANSWERING
     import pycolmap  # noqa: F401  (its import installs glog's handler, replaced below)
 

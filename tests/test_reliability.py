@@ -536,6 +536,8 @@ def test_interrupt_prints_one_line_and_the_rerun_resumes(aachen_scene, aachen_ru
         assert proc.returncode == code, err[-2000:]
         assert err.strip().splitlines() == [
             f"trustloc: {word}; rerun the same command to resume"], err[-2000:]
+        # it stopped there, not at the end (else the next signal lands as Python starts)
+        assert not (run / "candidates.h5").exists()
     assert subprocess.run(args, cwd=ROOT).returncode == 0
     assert _candidates(run / "candidates.h5") == _candidates(aachen_run / "candidates.h5")
 
