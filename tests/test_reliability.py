@@ -567,6 +567,25 @@ def test_a_signal_lost_in_a_finalizer_still_ends_the_run_with_its_code(tmp_path,
         "trustloc: terminated; rerun the same command to resume"]
 
 
+def test_a_signal_while_the_command_line_is_read_gets_the_one_line(monkeypatch, capsys):
+    """SIGTERM while the parser is built (it imports each stage's module): the one line and
+    143, not a traceback and exit 1 (12 of 30 SIGTERMs sent in a cached run's first 2.5 s)."""
+    from pipeline import cli as cli_module
+
+    build = cli_module.build_parser
+
+    def slow_build():
+        os.kill(os.getpid(), signal.SIGTERM)
+        for _ in range(100_000):  # the handler runs here
+            pass
+        return build()
+
+    monkeypatch.setattr(cli_module, "build_parser", slow_build)
+    assert cli(["-q", "dataset", "synthetic", "x"]) == 143
+    assert capsys.readouterr().err.strip().splitlines() == [
+        "trustloc: terminated; rerun the same command to resume"]
+
+
 def test_a_signal_lost_in_a_finalizer_is_raised_soon_after(monkeypatch, capsys):
     """SIGINT handled inside a finalizer mid-run is sent again and stops the run within a
     moment, not when the run would have ended, and the handlers before are restored."""
