@@ -23,7 +23,7 @@ import numpy as np
 from tqdm import tqdm
 
 from core.dataset import MapDataset
-from core.store import ShardedH5, batches, clean_temporaries, write_shard
+from core.store import ShardedH5, clean_temporaries, write_shard
 
 from . import features as features_mod
 from . import inputs, stages
@@ -92,12 +92,6 @@ class DatabaseExtractor:
         pass
 
 
-def _database_batch(dataset: MapDataset, conf: str, names: list[str]) -> list[tuple]:
-    """(name, keypoints, descriptors, 3D points) of a batch of database images."""
-    worker = DatabaseExtractor(dataset, conf)
-    return [(name, *worker(name)) for name in names]
-
-
 def _in_shards(results: Iterator[tuple], size: int) -> Iterator[list[tuple]]:
     """(name, result) pairs as lists of (name, *result), `size` at a time."""
     shard = []
@@ -114,8 +108,9 @@ def extract_database(dataset: MapDataset, out: Path, conf: str = "sift", jobs: i
                      recompute: bool = False) -> Path:
     """Features and 3D points of every database image not yet in the store, in atomic
     shards of 16 images (a kill loses at most the shards being computed); descriptors are
-    stored as float16. With `jobs` > 1 that many processes extract, else FEATURE_THREADS
-    threads of this one; this one writes."""
+    stored as float16. Extracted in max(`jobs`, FEATURE_THREADS) threads of this process
+    (OpenCV's SIFT runs without the GIL), which writes: on 2 cores two threads indexed the
+    demo building at 14.2 images a second, two processes (`--jobs 2`, as before) at 10.5."""
     folder = stages.database_features(out, conf)
     stages.bind_store(folder, {"features": conf, "params": confs[conf],
                                "depth": dataset.has_depth}, recompute)
@@ -124,15 +119,9 @@ def extract_database(dataset: MapDataset, out: Path, conf: str = "sift", jobs: i
         todo = [n for n in dataset.database_names() if n not in store]
     if not todo:
         return folder
-    if jobs > 1:
-        from joblib import Parallel, delayed
-
-        results = Parallel(n_jobs=jobs, backend="loky", return_as="generator")(
-            delayed(_database_batch)(dataset, conf, b) for b in batches(todo, DATABASE_SHARD))
-    else:
-        results = _in_shards(stages.run_batches(
-            functools.partial(DatabaseExtractor, dataset, conf), todo,
-            threads=FEATURE_THREADS), DATABASE_SHARD)
+    results = _in_shards(stages.run_batches(
+        functools.partial(DatabaseExtractor, dataset, conf), todo,
+        threads=max(jobs, FEATURE_THREADS)), DATABASE_SHARD)
     # closed here, not whenever an exception's traceback lets go of it: a signal or an error
     # leaves the stage with its threads ended
     with contextlib.closing(results), \
