@@ -425,7 +425,7 @@ INTERRUPTED = "interrupted; rerun the same command to resume"
 def main(argv: list[str] | None = None) -> int:
     with interrupts.answered() as received:
         try:
-            code = _parsed_and_run(argv)
+            code = _answer(argv)
         except (KeyboardInterrupt, interrupts.Terminated) as err:
             return _said_interrupted(interrupts.signum_of(err))
         if code == 0 and received:  # one still being sent again as the command ended
@@ -433,18 +433,15 @@ def main(argv: list[str] | None = None) -> int:
         return code
 
 
-def _parsed_and_run(argv: list[str] | None) -> int:
+def _answer(argv: list[str] | None) -> int:
+    """The exit code of the command, with one line on stderr where it is not 0 (a signal's
+    is `main`'s)."""
     args = build_parser().parse_args(argv)
     level = logging.DEBUG if args.verbose else logging.WARNING if args.quiet else logging.INFO
     if args.quiet:
         _silence_progress_bars()
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
     logging.getLogger("OpenGL").setLevel(logging.WARNING)
-    return _answer(args)
-
-
-def _answer(args) -> int:
-    """The exit code of the command, with one line on stderr where it is not 0."""
     try:
         _run(args)
     except ValueError as err:

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import h5py
 
-from confidence.cascade import DEFAULT_MARGIN, default_rival_ratio
+from confidence.cascade import DEFAULT_MARGIN, check_cascade, default_rival_ratio
 from confidence.gate import check_gate, check_target_precision, resolve_gate
 from confidence.stage import FinalPose, final_poses
 from core.atomic import atomic_write_text
@@ -59,13 +59,10 @@ def _pv_mode(pv: bool | str | None) -> str | None:
     return pv
 
 
-def _check_cascade(pv_mode, loaded, pv_model, gate_model, gate, target_precision, rule,
+def _check_cascade(pv_mode, loaded, pv_model, gate_model, gate, target_precision,
                    pv_conf="default"):
     """The PV model, its γ0 and the PV conf of the first stage (`first_stage_conf`) for `--pv
-    cascade` (all None otherwise), before any work; `rule` is (margin, rival ratio)."""
-    from confidence.cascade import DEFAULT_RIVAL_RATIO, check_cascade
-
-    check_cascade(rule[0], DEFAULT_RIVAL_RATIO if rule[1] is None else rule[1])
+    cascade` (all None otherwise), before any work."""
     if pv_mode != "cascade":
         if pv_model is not None:
             raise ValueError("--pv-model is for --pv cascade")
@@ -145,10 +142,10 @@ def main(dataset: str | Path, out: str | Path, top_k: int = 10, conf: str = "def
     confidence_model, gater, gamma0 = check_arguments(conf, model, pv, gate, target_precision,
                                                        gate_model, pv_conf)
     pv_ranker, pv_gamma0, first_conf = _check_cascade(
-        pv, confidence_model, pv_model, gate_model, gate, target_precision,
-        (pv_margin, pv_rival_ratio), pv_conf)
+        pv, confidence_model, pv_model, gate_model, gate, target_precision, pv_conf)
     rule = (pv_margin,
             default_rival_ratio(first_conf) if pv_rival_ratio is None else pv_rival_ratio)
+    check_cascade(*rule)
     data = open_dataset(dataset, format, queries, exclude_database)
     if pv:
         for needed in {pv_conf, first_conf} - {None}:
