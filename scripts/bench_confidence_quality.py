@@ -25,9 +25,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from confidence.compare import GATE_METHODS  # noqa: E402  (the targets' gate, then the control)
+
 THRESHOLD = (1.0, 10.0)
-# the gate model of the targets (`confidence.compare`'s default), then the control
-GATE_METHODS = ("recalibrate", "refit")
 
 
 def _table(out: Path, size: str, seed: int, jobs: int, runs: dict[int, Path]):

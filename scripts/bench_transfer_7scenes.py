@@ -5,10 +5,12 @@ real queries and measure on the others.
 
     python scripts/bench_transfer_7scenes.py SYNTHETIC_RUN [--out outputs/bench_transfer]
         [--recalibrate 20] [--seeds 0 1 2 3 4] [--jobs 2] [--method sigmoid|beta|isotonic]
-        [--split dev-hard|dev-hard-odd]
+        [--split dev-hard|dev-hard-odd] [--train-threshold 1.0 10]
 
 `--split dev-hard-odd` takes the frames 251–499 that dev-hard's every 2nd leaves out as the
 queries: where a recalibration method is chosen before it is measured on dev-hard.
+`--train-threshold M DEG` is what "right" means when γ is fitted on the synthetic run (1 m,
+10° by default, the synthetic benchmarks' threshold; the real frames are judged at 0.25 m, 10°).
 
 Prints a table and the issue's targets; writes OUT/results.json. Needs ../shared/data.
 """
@@ -155,6 +157,8 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--jobs", type=int, default=2)
     parser.add_argument("--method", default="sigmoid", choices=["sigmoid", "beta", "isotonic"])
     parser.add_argument("--split", default="dev-hard", choices=["dev-hard", "dev-hard-odd"])
+    parser.add_argument("--train-threshold", type=float, nargs=2, default=[1.0, 10.0],
+                        metavar=("M", "DEG"))
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     if not SEVEN_SCENES.is_dir():
@@ -163,13 +167,17 @@ def main(argv: list[str] | None = None) -> dict:
     from pipeline.runs import run_table
 
     _, synthetic = run_table(args.synthetic_run)
-    models = _models(synthetic, (1.0, 10.0))
+    train_threshold = tuple(args.train_threshold)
+    models = _models(synthetic, train_threshold)
     _, real = run_table(_split_run(args.out, args.jobs, args.split))
     result = measure(real, models, args.recalibrate, args.seeds, args.method)
-    result["split"] = args.split
-    # results.json for dev-hard with Platt; results-{split}-{method}.json for the others
+    result["split"], result["train_threshold"] = args.split, list(train_threshold)
+    # results.json for dev-hard with Platt trained at 1 m, 10°; results-{split}-{method}
+    # [-trained{M}m{DEG}deg].json for the others
     stem = ("results" if (args.split, args.method) == ("dev-hard", "sigmoid")
             else f"results-{args.split}-{args.method}")
+    if train_threshold != (1.0, 10.0):
+        stem = f"{stem}-trained{train_threshold[0]:g}m{train_threshold[1]:g}deg"
     write_json(args.out / f"{stem}.json", result)
     lines = report(result)
     (args.out / f"{stem}.md").write_text("\n".join(lines) + "\n", encoding="utf-8")
