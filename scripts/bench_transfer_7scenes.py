@@ -5,7 +5,7 @@ real queries and measure on the others.
 
     python scripts/bench_transfer_7scenes.py SYNTHETIC_RUN [--out outputs/bench_transfer]
         [--recalibrate 20] [--seeds 0 1 2 3 4] [--jobs 2] [--method sigmoid|beta|isotonic]
-        [--split dev-hard|dev-hard-odd] [--train-threshold 1.0 10]
+        [--split dev-hard|dev-hard-odd] [--train-threshold 1.0 10] [--conf default]
 
 `--split dev-hard-odd` takes the frames 251–499 that dev-hard's every 2nd leaves out as the
 queries: where a recalibration method is chosen before it is measured on dev-hard.
@@ -36,7 +36,7 @@ MODELS = {"full": ("full", "logistic"), "all": ("all", "logistic"),
 FLOOR_DRAWS = 1000  # label draws for the ECE a perfectly calibrated γ would show
 
 
-def _split_run(out: Path, jobs: int, split: str = "dev-hard") -> Path:
+def _split_run(out: Path, jobs: int, split: str = "dev-hard", conf: str = "default") -> Path:
     from pipeline import localize
 
     spec = importlib.util.spec_from_file_location("make_7scenes_split",
@@ -47,7 +47,7 @@ def _split_run(out: Path, jobs: int, split: str = "dev-hard") -> Path:
     if not folder.is_dir():
         module.main(SEVEN_SCENES, folder, split, 1, 2)
     run = out / ("run_7scenes" if split == "dev-hard" else f"run_7scenes_{split}")
-    localize.main(folder, run, jobs=jobs)
+    localize.main(folder, run, conf=conf, jobs=jobs)
     return run
 
 
@@ -157,6 +157,9 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--jobs", type=int, default=2)
     parser.add_argument("--method", default="sigmoid", choices=["sigmoid", "beta", "isotonic"])
     parser.add_argument("--split", default="dev-hard", choices=["dev-hard", "dev-hard-odd"])
+    parser.add_argument("--conf", default="default",
+                        help="the localizer conf of the real frames' run (the synthetic run's own "
+                        "should match it)")
     parser.add_argument("--train-threshold", type=float, nargs=2, default=[1.0, 10.0],
                         metavar=("M", "DEG"))
     args = parser.parse_args(argv)
@@ -169,9 +172,10 @@ def main(argv: list[str] | None = None) -> dict:
     _, synthetic = run_table(args.synthetic_run)
     train_threshold = tuple(args.train_threshold)
     models = _models(synthetic, train_threshold)
-    _, real = run_table(_split_run(args.out, args.jobs, args.split))
+    _, real = run_table(_split_run(args.out, args.jobs, args.split, args.conf))
     result = measure(real, models, args.recalibrate, args.seeds, args.method)
     result["split"], result["train_threshold"] = args.split, list(train_threshold)
+    result["conf"] = args.conf
     # results.json for dev-hard with Platt trained at 1 m, 10°; results-{split}-{method}
     # [-trained{M}m{DEG}deg].json for the others
     stem = ("results" if (args.split, args.method) == ("dev-hard", "sigmoid")
