@@ -75,17 +75,21 @@ def measure(real, models: dict, num_labelled: int, seeds: list[int],
     for name, model in models.items():
         query, gamma, correct, _ = finals(real, scores[name], REAL_THRESHOLD)
         gamma0 = model.gate_for_precision(0.95)
-        after, after_all, floor = [], [], []
+        after, after_all, floor, unfitted = [], [], [], 0
         for seed in seeds:
             rng = np.random.default_rng(seed)
             chosen = rng.choice(np.unique(query), num_labelled, replace=False)
             labelled = np.isin(query, chosen)
             copy = deepcopy(model)
-            fit_recalibration(copy, real, scores[name], chosen, REAL_THRESHOLD, method,
-                              on="finals")
-            mapped = copy.recalibrate(gamma[~labelled])
-            after.append(cm.reliability(mapped, correct[~labelled])["ece"])
-            floor.append(ece_floor(mapped, rng))
+            try:
+                fit_recalibration(copy, real, scores[name], chosen, REAL_THRESHOLD, method,
+                                  on="finals")
+            except ValueError:  # every labelled final right (or wrong): no map to fit
+                unfitted += 1
+            else:
+                mapped = copy.recalibrate(gamma[~labelled])
+                after.append(cm.reliability(mapped, correct[~labelled])["ece"])
+                floor.append(ece_floor(mapped, rng))
             # every posed candidate of the labelled queries: ten labels a query, not one
             copy = deepcopy(model)
             fit_recalibration(copy, real, scores[name], chosen, REAL_THRESHOLD, method)
@@ -100,12 +104,12 @@ def measure(real, models: dict, num_labelled: int, seeds: list[int],
             if (gamma >= gamma0).any() else None,
             "median_gamma_right": float(np.median(gamma[correct])) if correct.any() else None,
             "ece_after_recalibration": {"num_labelled": num_labelled, "seeds": seeds,
-                                        "method": method,
-                                        "mean": float(np.mean(after)),
-                                        "max": float(np.max(after))},
+                                        "method": method, "draws_unfitted": unfitted,
+                                        "mean": float(np.mean(after)) if after else None,
+                                        "max": float(np.max(after)) if after else None},
             "ece_after_recalibration_on_candidates": {"mean": float(np.mean(after_all)),
                                                       "max": float(np.max(after_all))},
-            "ece_floor_after_recalibration": float(np.mean(floor)),
+            "ece_floor_after_recalibration": float(np.mean(floor)) if floor else None,
         }
     return result
 
@@ -135,9 +139,9 @@ def report(result: dict) -> list[str]:
         lines.append(f"| {name} | {100 * b['value']:.1f} [{100 * lo:.1f}, {100 * hi:.1f}] | "
                      f"{100 * b['difference']:+.1f} [{100 * dlo:+.1f}, {100 * dhi:+.1f}] | "
                      f"{m['ece']:.3f} | {_pct(m['accepted_of_right'])} | "
-                     f"{m['median_gamma_right']:.2f} | {rec['mean']:.3f} / {rec['max']:.3f} | "
-                     f"{rec_all['mean']:.3f} / {rec_all['max']:.3f} | "
-                     f"{m['ece_floor_after_recalibration']:.3f} |")
+                     f"{m['median_gamma_right']:.2f} | {_num(rec['mean'])} / {_num(rec['max'])}"
+                     f"{_unfitted(rec)} | {rec_all['mean']:.3f} / {rec_all['max']:.3f} | "
+                     f"{_num(m['ece_floor_after_recalibration'])} |")
     base = r["inliers"]["pr_auc_best"]
     lines.append(f"| inliers | {100 * base['value']:.1f} | | | | | | | |")
     return lines
@@ -145,6 +149,16 @@ def report(result: dict) -> list[str]:
 
 def _pct(v) -> str:
     return "—" if v is None else f"{100 * v:.1f}%"
+
+
+def _num(v) -> str:
+    return "—" if v is None else f"{v:.3f}"
+
+
+def _unfitted(rec: dict) -> str:
+    """Draws whose labelled finals were all right (or all wrong): no map could be fitted."""
+    n = rec.get("draws_unfitted", 0)
+    return f" ({n} of {len(rec['seeds'])} draws with finals of one kind only: no map)" if n else ""
 
 
 def main(argv: list[str] | None = None) -> dict:
