@@ -132,8 +132,9 @@ def main(dataset: str | Path, out: str | Path, top_k: int = 10, conf: str = "def
          exclude_database: list[str] | None = None,
          gate_model: str | Path | None = None, pv_model: str | Path | None = None,
          pv_margin: float = DEFAULT_MARGIN,
-         pv_rival_ratio: float | None = None) -> dict:
-    """Localize all queries of `dataset` (or the images of the folder `queries`) into `out`;
+         pv_rival_ratio: float | None = None, only: list[str] | None = None) -> dict:
+    """Localize all queries of `dataset` (or the images of the folder `queries`; of either
+    `only` those named, in that order) into `out`;
     returns the metrics (empty without ground truth). The run folder is bound to its inputs:
     a changed database image or query is refused unless `recompute`. `pv`: False, True or
     'full' (verify every candidate), 'cascade' (with `model` and `pv_model`; the rival ratio
@@ -146,7 +147,7 @@ def main(dataset: str | Path, out: str | Path, top_k: int = 10, conf: str = "def
     rule = (pv_margin,
             default_rival_ratio(first_conf) if pv_rival_ratio is None else pv_rival_ratio)
     check_cascade(*rule)
-    data = open_dataset(dataset, format, queries, exclude_database)
+    data = open_dataset(dataset, format, queries, exclude_database, only)
     if pv:
         for needed in {pv_conf, first_conf} - {None}:
             verify.load_dense_model(data, needed)  # fail before any work
@@ -164,7 +165,8 @@ def main(dataset: str | Path, out: str | Path, top_k: int = 10, conf: str = "def
                 "top_k": top_k, "pv": pv is not None, "pv_mode": pv,
                 "pv_conf": pv_conf if pv else None,
                 "queries": str(Path(queries).resolve()) if queries is not None else None,
-                "exclude_database": sorted(exclude_database or [])}
+                "exclude_database": sorted(exclude_database or []),
+                "only": data.query_names() if only is not None else None}
     write_json(out / RUN_INFO, run_info)
     names = data.query_names()
     candidates = read_run_candidates(out, names)  # read once for the stages after it too

@@ -35,7 +35,8 @@ def open_run(run: str | Path, dataset: str | Path | None = None) -> tuple[Datase
     queries = field(info, "queries", (str, type(None)), info_path, RunError, None)
     field(info, "pv", bool, info_path, RunError, False)
     excluded = field(info, "exclude_database", list, info_path, RunError, [])
-    data = open_dataset(dataset_path, fmt, queries or None, excluded)
+    only = field(info, "only", (list, type(None)), info_path, RunError, None)
+    data = open_dataset(dataset_path, fmt, queries or None, excluded, only)
     if not (run / CANDIDATES).is_file():
         raise RunError(f"{run / CANDIDATES}: missing; run `trustloc localize` first")
     check_inputs(data, run, data.query_names())

@@ -5,7 +5,7 @@ the ones whose pose is reliable.
 
 The frames: `--sequence LIST` (a frame name per line, in time order), else a trustloc-layout
 dataset's `queries/sequence.txt`, else the dataset's queries in their order (7-Scenes: its
-query list, frames in time order). Every frame needs depth (`has_query_depth`: 7-Scenes,
+query list, frames in time order); only those frames are localized. Every frame needs depth (`has_query_depth`: 7-Scenes,
 and the synthetic building made with `--trajectory`).
 
 Writes, beside what `localize --model` writes into RUN (the per-frame candidates, γ, gate):
@@ -322,7 +322,7 @@ def main(dataset: str | Path, out: str | Path, model: str | Path,
     names = read_sequence(data, Path(sequence) if sequence else None)
     out = Path(out)
     localize.main(dataset, out, model=model, gate=gate, target_precision=target_precision,
-                  pv=pv, pv_conf=pv_conf, conf=conf, gate_model=gate_model)
+                  pv=pv, pv_conf=pv_conf, conf=conf, gate_model=gate_model, only=names)
     frame_fixes = _frame_fixes(out, names)
     if min_inliers is None:
         min_inliers = (DEFAULT_MIN_INLIERS if target_precision is None

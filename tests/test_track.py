@@ -507,7 +507,8 @@ def test_track_verifies_with_the_pv_conf_its_model_learnt(tiny_walk, tiny_buildi
                                                          tmp_path, capsys):
     """A model whose PV feature is the colour check's: `track --pv` with DensePV is refused
     before any work; with `--pv-conf colour` every frame's candidates get the colour check
-    and the fixes are gated on that model's γ."""
+    and the fixes are gated on that model's γ. `--sequence` names the walk's first frames:
+    only those are localized, and the run reopens with them."""
     import shutil
 
     colour = shutil.copytree(tiny_run, tmp_path / "colour")
@@ -517,14 +518,37 @@ def test_track_verifies_with_the_pv_conf_its_model_learnt(tiny_walk, tiny_buildi
     assert cli(["-q", "train", str(colour), "--out", str(model), "--features",
                 "full+pv"]) == 0
     run = with_database_of(tiny_run, tmp_path / "run")
-    args = ["-q", "track", str(tiny_walk), "--out", str(run), "--model", str(model), "--pv"]
+    first = tmp_path / "first.txt"
+    first.write_text("\n".join(
+        (tiny_walk / "queries" / "sequence.txt").read_text().split()[:16]) + "\n")
+    args = ["-q", "track", str(tiny_walk), "--out", str(run), "--model", str(model), "--pv",
+            "--sequence", str(first)]
     assert cli(args) == 2
     assert "--pv-conf colour" in capsys.readouterr().err and not (run / "pv.h5").exists()
     assert cli(args + ["--pv-conf", "colour"]) == 0
     assert json.loads((run / "run.json").read_text())["pv_conf"] == "colour"
     records = [json.loads(line) for line in (run / "queries.jsonl").read_text().splitlines()]
     frames = [json.loads(line) for line in (run / "frames.jsonl").read_text().splitlines()]
-    assert len(frames) == len(records) and any(c["pv"] > 0 for r in records
+    assert len(frames) == len(records) == 16 and any(c["pv"] > 0 for r in records
                                                for c in r["candidates"])
     by_name = {r["query"]: r for r in records}
     assert all(f["gamma"] == pytest.approx(by_name[f["frame"]]["gamma"]) for f in frames)
+    from pipeline.runs import open_run
+
+    assert open_run(run)[0].query_names() == first.read_text().split()
+
+
+def test_some_queries_keeps_the_order_named_and_refuses_a_name_it_lacks(tiny_walk):
+    from pipeline.datasets import DatasetError, open_dataset
+
+    whole = open_dataset(tiny_walk)
+    names = whole.query_names()
+    some = open_dataset(tiny_walk, only=[names[3], names[1], names[3]])
+    assert some.query_names() == [names[3], names[1]]
+    assert some.query_pose(names[1]).center == pytest.approx(whole.query_pose(names[1]).center)
+    assert some.has_query_depth and some.database_names() == whole.database_names()
+    wing = sorted(whole.unmapped_queries)
+    assert open_dataset(tiny_walk, only=[wing[0], names[0]]).unmapped_queries == (
+        {wing[0]} | ({names[0]} & whole.unmapped_queries))
+    with pytest.raises(DatasetError, match="'nope.jpg' is not one of its queries"):
+        open_dataset(tiny_walk, only=["nope.jpg"])

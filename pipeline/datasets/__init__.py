@@ -5,7 +5,14 @@ from __future__ import annotations
 from pathlib import Path
 
 from .aachen import Aachen, is_aachen
-from .base import Dataset, DatasetError, WithoutDatabaseImages, depth_to_world, read_image
+from .base import (
+    Dataset,
+    DatasetError,
+    SomeQueries,
+    WithoutDatabaseImages,
+    depth_to_world,
+    read_image,
+)
 from .cambridge import Cambridge, is_cambridge
 from .colmap import ColmapModel, is_colmap
 from .inloc import InLoc, is_inloc
@@ -42,9 +49,11 @@ def load_dataset(path: str | Path, format: str | None = None) -> Dataset:  # noq
 
 def open_dataset(path: str | Path, format: str | None = None,  # noqa: A002
                  queries: str | Path | None = None,
-                 exclude_database: list[str] | None = None) -> Dataset:
+                 exclude_database: list[str] | None = None,
+                 only: list[str] | None = None) -> Dataset:
     """The dataset a run localizes: `path` in its format, less the database images the user
-    excluded, with the images of the folder `queries` as queries when given."""
+    excluded, with the images of the folder `queries` as queries when given, and of its
+    queries `only` those named, when given."""
     from .queryfolder import QueryFolder
 
     data = load_dataset(path, format)
@@ -52,6 +61,8 @@ def open_dataset(path: str | Path, format: str | None = None,  # noqa: A002
         data = WithoutDatabaseImages(data, list(exclude_database))
     if queries is not None:
         data = QueryFolder(data, queries)
+    if only is not None:
+        data = SomeQueries(data, list(only))
     return data
 
 

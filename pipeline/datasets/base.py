@@ -239,22 +239,13 @@ class MapWithQueries(Dataset):
         return self.map.dense_model
 
 
-class WithoutDatabaseImages(MapWithQueries):
-    """A dataset with some database images left out (`--exclude-database`: a damaged image
-    the user chose to do without); its queries are the dataset's own."""
+class MapWithItsQueries(MapWithQueries):
+    """Another dataset's map and queries as they are: what the views that leave some of
+    either out override."""
 
-    def __init__(self, dataset: Dataset, excluded: list[str]) -> None:
+    def __init__(self, dataset: Dataset) -> None:
         super().__init__(dataset)
         self.name = dataset.name
-        known = set(dataset.database_names())
-        unknown = [n for n in excluded if n not in known]
-        if unknown:
-            raise DatasetError(f"{dataset.root}: --exclude-database {unknown[0]}: no such "
-                               "database image")
-        self.excluded = frozenset(excluded)
-
-    def database_names(self) -> list[str]:
-        return [n for n in self.map.database_names() if n not in self.excluded]
 
     def query_names(self) -> list[str]:
         return self.map.query_names()
@@ -277,3 +268,47 @@ class WithoutDatabaseImages(MapWithQueries):
     @property
     def unmapped_queries(self) -> frozenset[str]:
         return self.map.unmapped_queries
+
+    @property
+    def has_query_depth(self) -> bool:
+        return self.map.has_query_depth
+
+    def query_depth(self, name: str) -> np.ndarray:
+        return self.map.query_depth(name)
+
+
+class WithoutDatabaseImages(MapWithItsQueries):
+    """A dataset with some database images left out (`--exclude-database`: a damaged image
+    the user chose to do without); its queries are the dataset's own."""
+
+    def __init__(self, dataset: Dataset, excluded: list[str]) -> None:
+        super().__init__(dataset)
+        known = set(dataset.database_names())
+        unknown = [n for n in excluded if n not in known]
+        if unknown:
+            raise DatasetError(f"{dataset.root}: --exclude-database {unknown[0]}: no such "
+                               "database image")
+        self.excluded = frozenset(excluded)
+
+    def database_names(self) -> list[str]:
+        return [n for n in self.map.database_names() if n not in self.excluded]
+
+
+class SomeQueries(MapWithItsQueries):
+    """A dataset with only some of its queries, in the order given (`trustloc track
+    --sequence`: the frames of a sequence, not every query of the dataset)."""
+
+    def __init__(self, dataset: Dataset, names: list[str]) -> None:
+        super().__init__(dataset)
+        known = set(dataset.query_names())
+        unknown = [n for n in names if n not in known]
+        if unknown:
+            raise DatasetError(f"{dataset.root}: {unknown[0]!r} is not one of its queries")
+        self.names = list(dict.fromkeys(names))
+
+    def query_names(self) -> list[str]:
+        return list(self.names)
+
+    @property
+    def unmapped_queries(self) -> frozenset[str]:
+        return self.map.unmapped_queries & frozenset(self.names)
