@@ -5,8 +5,8 @@ the ones whose pose is reliable.
 
 The frames: `--sequence LIST` (a frame name per line, in time order), else a trustloc-layout
 dataset's `queries/sequence.txt`, else the dataset's queries in their order (7-Scenes: its
-query list, frames in time order); only those frames are localized. Every frame needs depth (`has_query_depth`: 7-Scenes,
-and the synthetic building made with `--trajectory`).
+query list, frames in time order); only those frames are localized. Every frame needs
+depth (`has_query_depth`: 7-Scenes, and the synthetic building made with `--trajectory`).
 
 Writes, beside what `localize --model` writes into RUN (the per-frame candidates, γ, gate):
 - `odometry.journal/`: the edges in atomic shards keyed by their two frames and the
