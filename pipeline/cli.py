@@ -94,8 +94,6 @@ def _add_demo(sub) -> None:
 
 
 def _add_localize(sub) -> None:
-    from localizer.localize import confs
-
     from .datasets import FORMATS
 
     p = _parser(sub, "localize", "top-k candidate poses of every query",
@@ -109,8 +107,7 @@ def _add_localize(sub) -> None:
     p.add_argument("--out", type=Path, required=True, metavar="RUN",
                    help="the run folder (a rerun resumes; bound to the inputs it was made from)")
     p.add_argument("--top-k", type=int, default=10, help="candidate poses per query")
-    p.add_argument("--conf", default="default", choices=list(confs),
-                   help="localizer preset (README: Localizer confs)")
+    _add_conf(p, "localizer preset (README: Localizer confs)")
     p.add_argument("--format", default=None, choices=FORMATS, help=FORMATS_HELP)
     p.add_argument("--pv", nargs="?", const="full", default=None, choices=["full", "cascade"],
                    help="pose verification (DensePV, which needs a dense model, or "
@@ -173,6 +170,8 @@ def _add_track(sub) -> None:
                    help="the inlier count a fix needs with --fixes inliers (default: chosen "
                         "on the model's training queries at --target-precision; 50 with "
                         "--gate)")
+    _add_conf(p, "localizer preset of the frames (as `localize --conf`; MODEL trained on a run "
+                 "of the same conf)")
     p.add_argument("--pv", action="store_true", help="pose verification of every candidate")
     _add_pv_conf(p)
     p.add_argument("--gate-model", type=Path, default=None, metavar="GATE",
@@ -294,6 +293,12 @@ def _add_inspect(sub) -> None:
                         "dataset's dense model; about 50 ms a candidate)")
 
 
+def _add_conf(p, help: str) -> None:  # noqa: A002
+    from localizer.localize import confs
+
+    p.add_argument("--conf", default="default", choices=list(confs), help=help)
+
+
 def _add_pv_conf(p) -> None:
     p.add_argument("--pv-conf", default="default",
                    choices=["default", "fast", "inloc", "colour"],
@@ -302,8 +307,6 @@ def _add_pv_conf(p) -> None:
 
 
 def _add_benchmark(sub) -> None:
-    from localizer.localize import confs
-
     from .datasets import FORMATS
 
     p = _parser(sub, "benchmark", "the paper's experiments on one dataset",
@@ -314,8 +317,7 @@ def _add_benchmark(sub) -> None:
     p.add_argument("--out", type=Path, required=True, help="the benchmark folder")
     p.add_argument("--pv", action="store_true", help="with pose verification")
     _add_pv_conf(p)
-    p.add_argument("--conf", default="default", choices=list(confs),
-                   help="localizer preset of the run the model is trained on")
+    _add_conf(p, "localizer preset of the run the model is trained on")
     p.add_argument("--jobs", type=int, default=1, help="processes for per-query work")
     p.add_argument("--format", default=None, choices=FORMATS, help=FORMATS_HELP)
     p.add_argument("--generalize", nargs=3, action="append", default=None,
@@ -369,7 +371,7 @@ def _run(args) -> None:
         track.main(args.dataset, args.out, args.model, sequence=args.sequence, gate=args.gate,
                    target_precision=args.target_precision, fixes=args.fixes,
                    min_inliers=args.min_inliers, pv=args.pv, bridge=args.bridge,
-                   gate_model=args.gate_model, pv_conf=args.pv_conf)
+                   gate_model=args.gate_model, pv_conf=args.pv_conf, conf=args.conf)
     elif args.command == "train":
         from . import train
 

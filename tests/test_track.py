@@ -508,7 +508,7 @@ def test_track_verifies_with_the_pv_conf_its_model_learnt(tiny_walk, tiny_buildi
     """A model whose PV feature is the colour check's: `track --pv` with DensePV is refused
     before any work; with `--pv-conf colour` every frame's candidates get the colour check
     and the fixes are gated on that model's γ. `--sequence` names the walk's first frames:
-    only those are localized, and the run reopens with them."""
+    only those are localized, and the run reopens with them; `--conf` names the localizer's."""
     import shutil
 
     colour = shutil.copytree(tiny_run, tmp_path / "colour")
@@ -525,8 +525,9 @@ def test_track_verifies_with_the_pv_conf_its_model_learnt(tiny_walk, tiny_buildi
             "--sequence", str(first)]
     assert cli(args) == 2
     assert "--pv-conf colour" in capsys.readouterr().err and not (run / "pv.h5").exists()
-    assert cli(args + ["--pv-conf", "colour"]) == 0
+    assert cli(args + ["--pv-conf", "colour", "--conf", "vlad"]) == 0
     assert json.loads((run / "run.json").read_text())["pv_conf"] == "colour"
+    assert json.loads((run / "localizer_conf.json").read_text())["name"] == "vlad"
     records = [json.loads(line) for line in (run / "queries.jsonl").read_text().splitlines()]
     frames = [json.loads(line) for line in (run / "frames.jsonl").read_text().splitlines()]
     assert len(frames) == len(records) == 16 and any(c["pv"] > 0 for r in records
