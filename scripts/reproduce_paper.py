@@ -10,13 +10,16 @@ seeds (`--test-seeds`, default 1), on the same building localized with the other
 `fast`, 1k keypoints), and on the real 7-Scenes frames (the dev-hard split) when
 ../shared/data holds them; on each, every candidate model beside the inlier count, trained on
 all of seed 0's queries, with 95% intervals. The report is OUT/report.md, with
-OUT/metrics.json and the figures in OUT/eval/.
+OUT/metrics.json and the figures in OUT/eval/. A conf's run of a dataset that an earlier
+conf's benchmark already localized as a generalization row (e.g. `inloc` on seed 0) starts
+from a copy of that run: its stages are read back, bound to their inputs, not recomputed.
 """
 
 from __future__ import annotations
 
 import argparse
 import logging
+import shutil
 import sys
 from pathlib import Path
 
@@ -49,15 +52,32 @@ def main() -> None:
         return path
 
     main_building = building(0)
+    made: dict[tuple[str, str], Path] = {}  # (dataset, conf) → a generalization run made
     for conf in args.confs:
         out = args.out if conf == args.confs[0] else args.out / f"conf_{conf}"
         generalize = [(f"seed{seed}", building(seed), conf) for seed in args.test_seeds]
         generalize += [(f"{other}-localizer", main_building, other)
                        for other in ("fast", *args.confs) if other != conf]
         generalize += _seven_scenes(args.out, conf)
+        for earlier, run in reused_runs(made, out, main_building, conf, generalize):
+            shutil.copytree(earlier, run)
         benchmark.main(main_building, out, pv=not args.no_pv, jobs=args.jobs, conf=conf,
                        generalize=generalize)
+        made.update({(str(dataset), other): out / "generalization" / name / "run"
+                     for name, dataset, other in generalize})
         print(f"report ({conf}): {out / 'report.md'}")
+
+
+def reused_runs(made: dict[tuple[str, str], Path], out: Path, main_building: Path, conf: str,
+                generalize: list[tuple[str, Path, str]]) -> list[tuple[Path, Path]]:
+    """(earlier run, run to start from a copy of it) for a conf's benchmark in `out`: its
+    main run and its generalization runs whose dataset and conf an earlier benchmark's
+    generalization localized (`made`), where the earlier run exists and the new one not."""
+    wanted = [((str(main_building), conf), out / "run")]
+    wanted += [((str(dataset), other), out / "generalization" / name / "run")
+               for name, dataset, other in generalize]
+    return [(made[key], run) for key, run in wanted
+            if key in made and made[key].is_dir() and not run.exists()]
 
 
 def _seven_scenes(out: Path, conf: str) -> list[tuple[str, Path, str]]:

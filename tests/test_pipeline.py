@@ -15,7 +15,7 @@ from pipeline import localize
 from pipeline.cli import main as cli
 from pipeline.datasets import DatasetError
 
-from .conftest import every_nth_database_image, with_database_of
+from .conftest import every_nth_database_image, load_script, with_database_of
 
 
 @pytest.fixture(scope="module")
@@ -133,3 +133,25 @@ def test_a_folder_of_query_images_without_ground_truth(tiny_building, tiny_datas
     Image.new("RGB", (32, 24)).save(folder / "extra.png")  # no intrinsics, no EXIF
     with pytest.raises(DatasetError, match="extra.png: no intrinsics"):
         localize.main(tiny_building, tmp_path / "o2", queries=folder)
+
+
+def test_reproduce_paper_starts_a_conf_from_the_runs_an_earlier_conf_made(tmp_path):
+    """The second conf's main run, and a generalization row both confs have (`fast` on the
+    main building), start from the first conf's generalization runs of the same dataset and
+    conf; nothing else is copied, nor a run that exists or an earlier one that does not."""
+    reused_runs = load_script("reproduce_paper").reused_runs
+    main, other, first, second = (tmp_path / "b0", tmp_path / "b1", tmp_path / "out",
+                                  tmp_path / "out" / "conf_inloc")
+    made = {(str(main), "inloc"): first / "generalization" / "inloc-localizer" / "run",
+            (str(main), "fast"): first / "generalization" / "fast-localizer" / "run",
+            (str(other), "default"): first / "generalization" / "seed1" / "run"}
+    for run in made.values():
+        run.mkdir(parents=True)
+    generalize = [("seed1", other, "inloc"), ("fast-localizer", main, "fast"),
+                  ("default-localizer", main, "default")]
+    assert reused_runs(made, second, main, "inloc", generalize) == [
+        (made[(str(main), "inloc")], second / "run"),
+        (made[(str(main), "fast")], second / "generalization" / "fast-localizer" / "run")]
+    (second / "run").mkdir(parents=True)
+    shutil.rmtree(made[(str(main), "fast")])
+    assert reused_runs(made, second, main, "inloc", generalize) == []

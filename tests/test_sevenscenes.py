@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import math
 from pathlib import Path
 
@@ -14,18 +13,14 @@ from core.pose import pose_error
 from pipeline.datasets import DatasetError, load_dataset
 from pipeline.datasets.sevenscenes import DEPTH_TO_RGB, register_depth
 
-from .conftest import SEVEN_SCENES
+from .conftest import SEVEN_SCENES, load_script
 
 needs_shared = pytest.mark.skipif(not SEVEN_SCENES.is_dir(),
                                   reason="../shared/data/7scenes_redkitchen_0-499 is absent")
 
 
 def _split_maker():
-    path = Path(__file__).resolve().parents[1] / "scripts" / "make_7scenes_split.py"
-    spec = importlib.util.spec_from_file_location("make_7scenes_split", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script("make_7scenes_split")
 
 
 def test_registration_of_one_pixel_by_hand():
