@@ -293,10 +293,10 @@ def _add_inspect(sub) -> None:
                         "dataset's dense model; about 50 ms a candidate)")
 
 
-def _add_conf(p, help: str) -> None:  # noqa: A002
+def _add_conf(p, text: str) -> None:
     from localizer.localize import confs
 
-    p.add_argument("--conf", default="default", choices=list(confs), help=help)
+    p.add_argument("--conf", default="default", choices=list(confs), help=text)
 
 
 def _add_pv_conf(p) -> None:

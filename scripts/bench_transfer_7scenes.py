@@ -81,12 +81,11 @@ def measure(real, models: dict, num_labelled: int, seeds: list[int],
             chosen = rng.choice(np.unique(query), num_labelled, replace=False)
             labelled = np.isin(query, chosen)
             copy = deepcopy(model)
-            try:
+            if correct[labelled].all() or not correct[labelled].any():
+                unfitted += 1  # every labelled final right (or wrong): no map to fit
+            else:
                 fit_recalibration(copy, real, scores[name], chosen, REAL_THRESHOLD, method,
                                   on="finals")
-            except ValueError:  # every labelled final right (or wrong): no map to fit
-                unfitted += 1
-            else:
                 mapped = copy.recalibrate(gamma[~labelled])
                 after.append(cm.reliability(mapped, correct[~labelled])["ece"])
                 floor.append(ece_floor(mapped, rng))
