@@ -11,6 +11,18 @@ it, is exactly what PV tells apart). The query is skipped — nothing rendered �
 Otherwise its contenders and rivals are verified, and γ under a model with PV chooses among
 them and is held to that model's own γ0. A skipped query keeps the choice and the γ of the
 model without PV.
+
+The sequential cascade (`--pv sequential`) decides while it renders instead: a query's valid
+candidates are verified one at a time in order of γ without PV, a candidate whose pose is
+within `SAME_POSE` of one already verified is passed over (its render would look the same),
+and the query stops at the first candidate whose PV score brings γ with PV to `stop_gamma`,
+or after `max_verified` renders. γ with PV chooses among the verified ones, as above. Where
+the candidates γ without PV ranks first are right, one render answers; where it is unsure,
+the renders go down its list until one is convincing — the right candidate ranked far down
+that the rule above leaves unrendered is found this way, and a query with nothing convincing
+costs `max_verified` renders, not ten. A candidate's stop is a PV score (`stop_scores`): the
+lowest of `STOP_GRID` at which the PV model's γ reaches `stop_gamma`, so the rule is the same
+numbers wherever it runs (a worker process, or a benchmark replaying full PV's scores).
 """
 
 from __future__ import annotations
@@ -33,6 +45,13 @@ DEFAULT_RIVAL_RATIO = 0.7
 # (scripts/bench_pv_cascade.py --colour; the γ that sees the colour check ranks most twins
 # low already, so only rivals with as many inliers as the best are rendered)
 COLOUR_FIRST_RIVAL_RATIO = 1.0
+# the sequential cascade's rule, chosen on the default building's development seed 1
+# (scripts/bench_pv_cascade.py --sequential) before default seeds 21 and 22 were made
+DEFAULT_STOP_GAMMA = 0.5
+DEFAULT_MAX_VERIFIED = 6
+SAME_POSE = (0.5, 5.0)  # metres, degrees
+# the PV scores (1 / median descriptor distance) a candidate's stop is looked for among
+STOP_GRID = np.concatenate([[0.0], np.geomspace(1e-2, 1e3, 251)])
 
 
 def default_rival_ratio(first_stage_conf: str | None) -> float:
@@ -73,6 +92,78 @@ def to_verify(table: CandidateTable, gamma: np.ndarray,
         skip = gamma[rows[0]] >= gamma0 and not (contender & far).any() and not rival.any()
         plan[query] = [] if skip else [int(k) for k in ranks[contender | rival]]
     return plan
+
+
+def check_sequential(stop_gamma: float, max_verified: int) -> None:
+    if not (isinstance(stop_gamma, int | float) and 0.0 <= stop_gamma <= 1.0):
+        raise ValueError(f"--pv-stop-gamma must be a number in [0, 1], got {stop_gamma!r}")
+    if isinstance(max_verified, bool) or not isinstance(max_verified, int) or max_verified < 1:
+        raise ValueError(f"--pv-max-verified must be a whole number >= 1, got {max_verified!r}")
+
+
+@dataclasses.dataclass(frozen=True)
+class SequentialPlan:
+    """One query's candidates as the sequential cascade verifies them: retrieval ranks best γ
+    without PV first, the PV score at which each one stops the query, which poses are within
+    `SAME_POSE` of which (`near[i, j]`), and the most renders."""
+
+    ranks: tuple[int, ...]
+    stop_scores: tuple[float, ...]
+    near: np.ndarray
+    max_verified: int
+
+    def verify(self, score) -> list[int]:
+        """The positions (into `ranks`) verified, in turn; `score(i)` verifies the i-th
+        candidate and returns its PV score."""
+        verified: list[int] = []
+        for i in range(len(self.ranks)):
+            if len(verified) == self.max_verified:
+                break
+            if self.near[i, verified].any():
+                continue
+            verified.append(i)
+            if score(i) >= self.stop_scores[i]:
+                break
+        return verified
+
+    def digest(self) -> list:
+        """What the plan decides from, for a cache key."""
+        return [list(self.ranks), [float(s) for s in self.stop_scores],
+                self.near.astype(int).tolist(), self.max_verified]
+
+
+def stop_scores(table: CandidateTable, pv_model, stop_gamma: float) -> np.ndarray:
+    """Per row, the lowest score of `STOP_GRID` whose γ under `pv_model` reaches `stop_gamma`
+    (inf where none does)."""
+    stops = np.full(len(table.query), np.inf)
+    for score in STOP_GRID[::-1]:  # the lowest that reaches it is written last
+        column = np.full(len(table.query), score)
+        reached = gamma_of(pv_model, dataclasses.replace(
+            table, features={**table.features, "pv": column})) >= stop_gamma
+        stops[reached] = score
+    return stops
+
+
+def sequential_plans(table: CandidateTable, gamma: np.ndarray,
+                     candidates: Mapping[str, Sequence[Candidate]], pv_model,
+                     stop_gamma: float = DEFAULT_STOP_GAMMA,
+                     max_verified: int = DEFAULT_MAX_VERIFIED) -> dict[str, SequentialPlan]:
+    """Per query of `candidates`, its sequential plan (no ranks: nothing to verify). `gamma`
+    is γ without PV of every row of `table`."""
+    check_sequential(stop_gamma, max_verified)
+    stops = stop_scores(table, pv_model, stop_gamma)
+    rows_of = table.rows_by_query()
+    poses = {(q, c.rank): c.pose for q, cands in candidates.items() for c in cands}
+    plans = {}
+    for query in candidates:
+        rows = np.asarray(rows_of.get(query, []), int)
+        rows = rows[table.valid[rows]]
+        rows = rows[np.lexsort((table.rank[rows], -gamma[rows]))]  # best first
+        ranks = [int(k) for k in table.rank[rows]]
+        t, r = pose_distances([poses[(query, k)] for k in ranks])
+        plans[query] = SequentialPlan(tuple(ranks), tuple(float(s) for s in stops[rows]),
+                                      (t <= SAME_POSE[0]) & (r <= SAME_POSE[1]), max_verified)
+    return plans
 
 
 def with_pv(table: CandidateTable, scores: Mapping[str, Mapping[int, float]]) -> CandidateTable:

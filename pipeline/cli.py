@@ -109,13 +109,16 @@ def _add_localize(sub) -> None:
     p.add_argument("--top-k", type=int, default=10, help="candidate poses per query")
     _add_conf(p, "localizer preset (README: Localizer confs)")
     p.add_argument("--format", default=None, choices=FORMATS, help=FORMATS_HELP)
-    p.add_argument("--pv", nargs="?", const="full", default=None, choices=["full", "cascade"],
+    p.add_argument("--pv", nargs="?", const="full", default=None,
+                   choices=["full", "cascade", "sequential"],
                    help="pose verification (DensePV, which needs a dense model, or "
                         "--pv-conf colour, which needs database depth): of every "
                         "candidate (--pv), or only where γ without PV is unsure (--pv "
                         "cascade, with --model and --pv-model; a --model trained with "
                         "--pv-conf colour makes the colour check of every candidate the "
-                        "cascade's first stage)")
+                        "cascade's first stage), or one candidate at a time in order of "
+                        "γ without PV until one convinces (--pv sequential, with both "
+                        "models too)")
     _add_pv_conf(p)
     p.add_argument("--model", type=Path, default=None, metavar="MODEL.json",
                    help="confidence model: rerank by γ and gate the final pose")
@@ -129,6 +132,11 @@ def _add_localize(sub) -> None:
                    help="--pv cascade: also verify the candidates whose pose is far from the "
                         "best one's with at least R of its inliers (default 0.7; 1.0 where "
                         "the first stage is the colour check, as measured)")
+    p.add_argument("--pv-stop-gamma", type=float, default=None, metavar="G",
+                   help="--pv sequential: stop at the first verified candidate whose γ with "
+                        "PV reaches G (default 0.5, confidence.cascade.DEFAULT_STOP_GAMMA)")
+    p.add_argument("--pv-max-verified", type=int, default=None, metavar="N",
+                   help="--pv sequential: verify at most N candidates a query (default 6)")
     p.add_argument("--gate-model", type=Path, default=None, metavar="GATE",
                    help="a gate model from `trustloc train --gate-out` for MODEL: the final "
                         "pose is accepted on its γ (fitted for the chosen candidates) and its γ0")
@@ -293,6 +301,23 @@ def _add_inspect(sub) -> None:
                         "dataset's dense model; about 50 ms a candidate)")
 
 
+CASCADE_OPTIONS = {"cascade": ("pv_margin", "pv_rival_ratio"),
+                   "sequential": ("pv_stop_gamma", "pv_max_verified")}
+
+
+def _cascade_rule(args) -> dict:
+    """The rule options given, refusing those of the other PV mode (they would do nothing)."""
+    given = {}
+    for mode, options in CASCADE_OPTIONS.items():
+        for option in options:
+            if getattr(args, option) is None:
+                continue
+            if args.pv != mode:
+                raise UsageError(f"--{option.replace('_', '-')} is for --pv {mode}")
+            given[option] = getattr(args, option)
+    return given
+
+
 def _add_conf(p, text: str) -> None:
     from localizer.localize import confs
 
@@ -355,16 +380,14 @@ def _run(args) -> None:
             raise UsageError(f"--top-k must be at least 1, got {args.top_k}")
         if args.jobs < 1:
             raise UsageError(f"--jobs must be at least 1, got {args.jobs}")
+        rule = _cascade_rule(args)
         localize.main(args.dataset, args.out, top_k=args.top_k, conf=args.conf,
                       format=args.format, pv=args.pv, pv_conf=args.pv_conf,
                       model=args.model, gate=args.gate,
                       target_precision=args.target_precision, jobs=args.jobs,
                       dask_scheduler=args.dask_scheduler, queries=args.queries,
                       recompute=args.recompute, exclude_database=args.exclude_database,
-                      gate_model=args.gate_model, pv_model=args.pv_model,
-                      **{k: v for k, v in (("pv_margin", args.pv_margin),
-                                           ("pv_rival_ratio", args.pv_rival_ratio))
-                         if v is not None})
+                      gate_model=args.gate_model, pv_model=args.pv_model, **rule)
     elif args.command == "track":
         from . import track
 

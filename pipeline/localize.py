@@ -17,7 +17,14 @@ from pathlib import Path
 
 import h5py
 
-from confidence.cascade import DEFAULT_MARGIN, check_cascade, default_rival_ratio
+from confidence.cascade import (
+    DEFAULT_MARGIN,
+    DEFAULT_MAX_VERIFIED,
+    DEFAULT_STOP_GAMMA,
+    check_cascade,
+    check_sequential,
+    default_rival_ratio,
+)
 from confidence.gate import check_gate, check_target_precision, resolve_gate
 from confidence.stage import FinalPose, final_poses
 from core.atomic import atomic_write_text
@@ -40,7 +47,8 @@ from .runs import candidate_table, check_pv_conf, read_run_candidates
 
 logger = logging.getLogger("pipeline")
 
-PV_MODES = ("full", "cascade")
+PV_MODES = ("full", "cascade", "sequential")
+CASCADES = ("cascade", "sequential")  # the PV modes that verify where a model is unsure
 # the folder of a cascade's first-stage scores (the colour check of every candidate: its own
 # pv.h5 and journal, resumed as the verification's are)
 FIRST_STAGE = "cascade-first"
@@ -49,7 +57,7 @@ FIRST_STAGE_FEATURE = "first_stage_pv"
 
 
 def _pv_mode(pv: bool | str | None) -> str | None:
-    """None (no PV), 'full' (every candidate; also `True`) or 'cascade'."""
+    """None (no PV), 'full' (every candidate; also `True`), 'cascade' or 'sequential'."""
     if pv is None or pv is False:
         return None
     if pv is True:
@@ -62,17 +70,17 @@ def _pv_mode(pv: bool | str | None) -> str | None:
 def _check_cascade(pv_mode, loaded, pv_model, gate_model, gate, target_precision,
                    pv_conf="default"):
     """The PV model, its γ0 and the PV conf of the first stage (`first_stage_conf`) for `--pv
-    cascade` (all None otherwise), before any work."""
-    if pv_mode != "cascade":
+    cascade` or `sequential` (all None otherwise), before any work."""
+    if pv_mode not in CASCADES:
         if pv_model is not None:
-            raise ValueError("--pv-model is for --pv cascade")
+            raise ValueError("--pv-model is for --pv cascade or sequential")
         return None, None, None
     if loaded is None or pv_model is None:
-        raise ValueError("--pv cascade needs --model (a model without PV, which decides what "
-                         "to verify) and --pv-model (a model with PV, which chooses among the "
-                         "verified candidates)")
+        raise ValueError(f"--pv {pv_mode} needs --model (a model without PV, which decides "
+                         "what to verify) and --pv-model (a model with PV, which chooses "
+                         "among the verified candidates)")
     if gate_model is not None:
-        raise ValueError("--gate-model is not used with --pv cascade")
+        raise ValueError(f"--gate-model is not used with --pv {pv_mode}")
     first = first_stage_conf(loaded)
     from confidence.model import load_model
 
@@ -117,7 +125,7 @@ def check_arguments(conf, model, pv, gate, target_precision, gate_model=None,
     loaded = load_model(model)
     if "pv" in loaded.features_ and not pv:
         raise ValueError(f"{model}: the model uses the PV score; run with --pv")
-    if pv != "cascade":  # the cascade's --model is checked by _check_cascade
+    if pv not in CASCADES:  # a cascade's --model is checked by _check_cascade
         check_pv_conf(model, loaded, pv_conf)
     gater = None if gate_model is None else load_gate_model(gate_model, model, loaded)
     return loaded, gater, resolve_gate(gater or loaded, gate, target_precision)
@@ -132,13 +140,16 @@ def main(dataset: str | Path, out: str | Path, top_k: int = 10, conf: str = "def
          exclude_database: list[str] | None = None,
          gate_model: str | Path | None = None, pv_model: str | Path | None = None,
          pv_margin: float = DEFAULT_MARGIN,
-         pv_rival_ratio: float | None = None, only: list[str] | None = None) -> dict:
+         pv_rival_ratio: float | None = None, only: list[str] | None = None,
+         pv_stop_gamma: float = DEFAULT_STOP_GAMMA,
+         pv_max_verified: int = DEFAULT_MAX_VERIFIED) -> dict:
     """Localize all queries of `dataset` (or the images of the folder `queries`; of either
     `only` those named, in that order) into `out`;
     returns the metrics (empty without ground truth). The run folder is bound to its inputs:
     a changed database image or query is refused unless `recompute`. `pv`: False, True or
     'full' (verify every candidate), 'cascade' (with `model` and `pv_model`; the rival ratio
-    by default `confidence.cascade.default_rival_ratio` of its first stage)."""
+    by default `confidence.cascade.default_rival_ratio` of its first stage), 'sequential'
+    (with both models too; `pv_stop_gamma`, `pv_max_verified`: `confidence.cascade`)."""
     pv = _pv_mode(pv)
     confidence_model, gater, gamma0 = check_arguments(conf, model, pv, gate, target_precision,
                                                        gate_model, pv_conf)
@@ -147,6 +158,9 @@ def main(dataset: str | Path, out: str | Path, top_k: int = 10, conf: str = "def
     rule = (pv_margin,
             default_rival_ratio(first_conf) if pv_rival_ratio is None else pv_rival_ratio)
     check_cascade(*rule)
+    check_sequential(pv_stop_gamma, pv_max_verified)
+    if pv == "sequential":
+        rule = (pv_stop_gamma, pv_max_verified)
     data = open_dataset(dataset, format, queries, exclude_database, only)
     if pv:
         for needed in {pv_conf, first_conf} - {None}:
@@ -176,10 +190,10 @@ def main(dataset: str | Path, out: str | Path, top_k: int = 10, conf: str = "def
     by_inliers = {q: c.pose for q in names if (c := pick_by_inliers(candidates[q]))}
     write_poses(out / "results_inliers.txt", by_inliers)
     final, cascade_info = None, None
-    if pv == "cascade":
+    if pv in CASCADES:
         final, by_pv, cascade_info = _cascade(data, candidates, out, (first_conf, pv_conf),
                                               timings, (confidence_model, gamma0),
-                                              (pv_ranker, pv_gamma0), rule, jobs)
+                                              (pv_ranker, pv_gamma0), (pv, rule), jobs)
     else:
         pv_scores, by_pv = (_verify(data, candidates, out, pv_conf, timings, jobs) if pv
                             else (None, None))
@@ -291,12 +305,13 @@ def _confidence_stage(data, candidates: dict[str, list[Candidate]], pv_scores, r
 
 
 def _cascade(data, candidates: dict[str, list[Candidate]], out: Path, pv_confs, timings,
-             without_pv, with_pv, rule: tuple[float, float], jobs: int = 1):
+             without_pv, with_pv, rule: tuple[str, tuple], jobs: int = 1):
     """The PV cascade (`confidence.cascade`): γ of the first model (without PV, or with the
     colour check of every candidate), PV of the candidates it is unsure of, the final poses.
     `pv_confs` are (the first stage's PV conf or None, the verification's), `without_pv` and
-    `with_pv` (model, γ0), `rule` (margin, rival ratio). Returns the final poses, PV's choice
-    per query (the first model's where nothing was verified) and what it did."""
+    `with_pv` (model, γ0), `rule` ('cascade', (margin, rival ratio)) or ('sequential', (stop
+    γ, most renders)). Returns the final poses, PV's choice per query (the first model's
+    where nothing was verified) and what it did."""
     from confidence import cascade
     from confidence.table import gamma_of
 
@@ -312,12 +327,22 @@ def _cascade(data, candidates: dict[str, list[Candidate]], out: Path, pv_confs, 
             list(candidates))
         first_table = cascade.with_pv(table, first)
     gamma = gamma_of(without_pv[0], first_table)
-    plan = cascade.to_verify(table, gamma, candidates, without_pv[1], *rule)
-    chosen = {q: [c for c in candidates[q] if c.rank in plan[q]] for q in candidates}
+    mode, rule = rule
+    if mode == "sequential":
+        plans = cascade.sequential_plans(table, gamma, candidates, with_pv[0], *rule)
+        by_rank = {q: {c.rank: c for c in candidates[q]} for q in candidates}
+        chosen = {q: [by_rank[q][k] for k in plans[q].ranks] for q in candidates}
+    else:
+        plans = None
+        plan = cascade.to_verify(table, gamma, candidates, without_pv[1], *rule)
+        chosen = {q: [c for c in candidates[q] if c.rank in plan[q]] for q in candidates}
     seconds = time.perf_counter() - start
     scores, pv_seconds = verify.read_scores(
-        verify.main(data, chosen, out, conf=pv_conf, cascade=True, jobs=jobs), list(candidates),
-        partial=True)
+        verify.main(data, chosen, out, conf=pv_conf, cascade=True, jobs=jobs, plans=plans),
+        list(candidates), partial=True)
+    if plans is not None:  # what was verified in turn
+        plan = {q: sorted(scores[q]) for q in candidates}
+        chosen = {q: [c for c in candidates[q] if c.rank in plan[q]] for q in candidates}
     start = time.perf_counter()
     table = cascade.with_pv(table, scores)
     if first_conf is not None:  # what each γ without DensePV was computed from
@@ -335,7 +360,9 @@ def _cascade(data, candidates: dict[str, list[Candidate]], out: Path, pv_confs, 
     by_pv.update({q: c.pose for q in candidates
                   if plan[q] and (c := pick_by_score(chosen[q], scores[q]))})
     write_poses(out / "results_pv.txt", by_pv)
-    info = {"margin": rule[0], "rival_ratio": rule[1], "first_stage_pv_conf": first_conf,
+    info = {"mode": mode, **dict(zip(("stop_gamma", "max_verified") if plans is not None
+                                     else ("margin", "rival_ratio"), rule, strict=True)),
+            "first_stage_pv_conf": first_conf,
             "gamma0_without_pv": without_pv[1],
             "gamma0_with_pv": with_pv[1],
             "queries": len(candidates), "queries_verified": sum(bool(p) for p in plan.values()),

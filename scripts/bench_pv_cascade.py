@@ -5,6 +5,7 @@ rival ratios (`confidence.cascade`). Prints a table, writes JSON.
 
     python scripts/bench_pv_cascade.py --train RUN0 --test RUN2 RUN3 --out DIR
         [--margins 0.1 0.2 0.3] [--rival-ratios 0.5 0.7 1] [--target-precision 0.9]
+        [--sequential [--stop-gammas 0.5] [--max-verified 6]] [--colour R]
 
 Every run must be localized with `--pv` (every candidate verified). Two models are fitted on
 RUN0's training split, one without PV (`--features`, default `all`) and one with (`+pv`),
@@ -13,6 +14,10 @@ cascade's choices follow from the scores full PV already computed (a candidate's
 not depend on which others are verified); with the default rule the cascade is also run for
 real (`localize --pv cascade` on a copy of the run without its PV scores), its PV time
 measured and its final poses checked to be the simulated ones.
+
+`--sequential` adds the sequential cascade (`localize --pv sequential`) at each of
+`--stop-gammas` × `--max-verified`, replayed on full PV's scores the same way (what it
+verifies next depends only on the scores before), its default rule run for real.
 
 `--colour R` adds the cascade whose first stage is the colour check of every candidate: each
 run is copied and verified with `--pv-conf colour` (no render; into OUT), a third model
@@ -89,15 +94,17 @@ def _summary(finals, table, renders: float, pv_seconds: float | None) -> dict:
             "precision": float(correct[accepted].mean()) if accepted.any() else None}
 
 
-def _real_cascade(run: Path, out: Path, paths, target: float, rule: tuple[float, float],
-                  first: str = "without"):
-    """`localize --pv cascade` (its first model `paths[first]`) on a copy of `run` without its
-    PV scores: its final poses (query → rank) and its PV seconds per query."""
+def _real_cascade(run: Path, out: Path, paths, target: float, rule: tuple,
+                  first: str = "without", mode: str = "cascade"):
+    """`localize --pv MODE` (its first model `paths[first]`, `rule` the mode's two options) on
+    a copy of `run` without its PV scores: its final poses (query → rank) and its PV seconds
+    per query."""
     info = _copy_without_pv(run, out)
-    metrics = localize.main(info["dataset"], out, conf=info["conf"], pv="cascade",
+    options = ("pv_stop_gamma", "pv_max_verified") if mode == "sequential" else (
+        "pv_margin", "pv_rival_ratio")
+    metrics = localize.main(info["dataset"], out, conf=info["conf"], pv=mode,
                             model=paths[first], pv_model=paths["with"],
-                            target_precision=target, pv_margin=rule[0],
-                            pv_rival_ratio=rule[1])
+                            target_precision=target, **dict(zip(options, rule, strict=True)))
     chosen = {}
     for line in (out / "queries.jsonl").read_text().splitlines():
         record = json.loads(line)
@@ -108,8 +115,22 @@ def _real_cascade(run: Path, out: Path, paths, target: float, rule: tuple[float,
 def _cascade_row(table, candidates, scores, gamma, first_gamma0, models, gamma0, rule):
     """The cascade of `rule` whose first γ is `gamma` (held to `first_gamma0`), its choices
     from full PV's `scores`: (final poses, its summary row)."""
+    return _plan_row(table, candidates, scores, gamma, first_gamma0, models, gamma0,
+                     cascade.to_verify(table, gamma, candidates, first_gamma0, *rule))
+
+
+def _sequential_row(table, candidates, scores, gamma, first_gamma0, models, gamma0, rule):
+    """`_cascade_row` of the sequential cascade of `rule` (stop γ, most renders)."""
+    plans = cascade.sequential_plans(table, gamma, candidates, models["with"], *rule)
+    return _plan_row(table, candidates, scores, gamma, first_gamma0, models, gamma0, {
+        q: [p.ranks[i] for i in p.verify(lambda i, p=p, q=q: scores[q][p.ranks[i]])]
+        for q, p in plans.items()})
+
+
+def _plan_row(table, candidates, scores, gamma, first_gamma0, models, gamma0, plan):
+    """The final poses when `plan` (query → ranks) was verified, full PV's `scores` theirs,
+    and the summary row."""
     names = sorted(candidates)
-    plan = cascade.to_verify(table, gamma, candidates, first_gamma0, *rule)
     partial = {q: {r: scores[q][r] for r in plan[q]} for q in names}
     finals, _, _ = cascade.cascade_final_poses(
         cascade.with_pv(table, partial), candidates, gamma, first_gamma0, models["with"],
@@ -117,14 +138,15 @@ def _cascade_row(table, candidates, scores, gamma, first_gamma0, models, gamma0,
     return finals, _summary(finals, table, sum(map(len, plan.values())) / len(names), None)
 
 
-def _checked_real_run(row, finals, run, out, paths, target, rule, first="without") -> None:
-    chosen, pv_time, _ = _real_cascade(run, out, paths, target, rule, first)
+def _checked_real_run(row, finals, run, out, paths, target, rule, first="without",
+                      mode="cascade") -> None:
+    chosen, pv_time, _ = _real_cascade(run, out, paths, target, rule, first, mode)
     row["pv_s_per_query"] = pv_time
     row["real_run_identical"] = chosen == {q: f.rank for q, f in finals.items()}
 
 
 def bench_run(run: Path, out: Path, paths, models, gamma0, rules, target,
-              colour_ratio: float | None = None):
+              colour_ratio: float | None = None, sequential: list | None = None):
     table = run_table(run)[1]
     names = sorted(set(table.query.tolist()))
     candidates = read_run_candidates(run, names)
@@ -144,6 +166,14 @@ def bench_run(run: Path, out: Path, paths, models, gamma0, rules, target,
         if rule == default:
             _checked_real_run(row, finals, run, out / "cascade", paths, target, rule)
         rows[f"cascade m={rule[0]:g} r={rule[1]:g}"] = row
+    default = (cascade.DEFAULT_STOP_GAMMA, cascade.DEFAULT_MAX_VERIFIED)
+    for rule in sequential or []:
+        finals, row = _sequential_row(table, candidates, scores, gamma, gamma0["without"],
+                                      models, gamma0, rule)
+        if rule == default:
+            _checked_real_run(row, finals, run, out / "sequential", paths, target, rule,
+                              mode="sequential")
+        rows[f"sequential g={rule[0]:g} n={rule[1]}"] = row
     if colour_ratio is None:
         return rows
     first = cascade.with_pv(table, read_scores(_colour_copy(run, out) / "pv.h5", names)[0])
@@ -170,6 +200,11 @@ def main() -> None:
     parser.add_argument("--margins", type=float, nargs="+", default=[0.1, 0.2, 0.3])
     parser.add_argument("--rival-ratios", type=float, nargs="+", default=[0.5, 0.7, 1.0])
     parser.add_argument("--target-precision", type=float, default=0.9)
+    parser.add_argument("--sequential", action="store_true",
+                        help="also the sequential cascade (`--pv sequential`) at each stop γ "
+                             "and most renders; the defaults' rule is run for real")
+    parser.add_argument("--stop-gammas", type=float, nargs="+", default=[0.5])
+    parser.add_argument("--max-verified", type=int, nargs="+", default=[6])
     parser.add_argument("--colour", type=float, default=None, metavar="R",
                         help="also the cascade whose first stage is the colour check; its "
                              "rule with rival ratio R is run for real")
@@ -182,8 +217,12 @@ def main() -> None:
                    | {(cascade.DEFAULT_MARGIN, cascade.DEFAULT_RIVAL_RATIO)}
                    | ({(cascade.DEFAULT_MARGIN, args.colour)} if args.colour is not None
                       else set()))
+    sequential = sorted({(g, n) for g in args.stop_gammas for n in args.max_verified}
+                        | {(cascade.DEFAULT_STOP_GAMMA, cascade.DEFAULT_MAX_VERIFIED)}
+                        ) if args.sequential else None
     results = {run.name: bench_run(run, args.out / run.name, paths, models, gamma0, rules,
-                                   args.target_precision, args.colour) for run in args.test}
+                                   args.target_precision, args.colour, sequential)
+               for run in args.test}
     print(f"γ0 without PV {gamma0['without']:.3f}, with PV {gamma0['with']:.3f} "
           f"(target precision {args.target_precision} on {args.train.name}'s training queries)")
     print(f"{'run':16s} {'path':20s} {'renders/q':>9s} {'PV s/q':>7s} {'acc':>6s} "

@@ -202,3 +202,93 @@ def test_cascade_whose_first_stage_is_the_colour_check_of_every_candidate(
     posed = sum(c["has_pose"] for d in lines.values() for c in d["candidates"]) / len(lines)
     assert info["renders_per_query"] == pytest.approx(
         sum(map(len, plan.values())) / len(lines)) and info["renders_per_query"] < posed
+
+
+def _brute_force_in_turn(cands, gammas, scores, stops, most):
+    """The sequential rule read off its definition: valid candidates best γ first (ties: the
+    better retrieval rank), a pose within 0.5 m, 5° of a verified one passed over, stop at the
+    first whose score reaches its stop or after `most`."""
+    valid = sorted((c for c in cands if c.pose is not None and c.num_inliers > 0),
+                   key=lambda c: (-gammas[c.rank], c.rank))
+    verified = []
+    for c in valid:
+        if len(verified) == most:
+            break
+        if any(np.linalg.norm(c.pose.center - v.pose.center) <= 0.5
+               and rotation_angle_deg(c.pose.R @ v.pose.R.T) <= 5.0 for v in verified):
+            continue
+        verified.append(c)
+        if scores[c.rank] >= stops[c.rank]:
+            break
+    return [c.rank for c in verified]
+
+
+def _replay(plan, scores: dict) -> list[int]:
+    """The ranks `plan` verifies, in turn, given every candidate's score (rank → score)."""
+    return [plan.ranks[i] for i in plan.verify(lambda i: scores[plan.ranks[i]])]
+
+
+@given(queries, st.floats(0.0, 1.0), st.integers(1, 4), st.integers(0, 2**16))
+def test_what_the_sequential_cascade_verifies_matches_its_rule(spec, stop_gamma, most, seed):
+    from confidence.cascade import STOP_GRID, sequential_plans
+
+    candidates, table, gamma = _run(spec)
+    # γ with PV is the PV score: a candidate's stop is the lowest grid score >= stop_gamma
+    plans = sequential_plans(table, gamma, candidates, _PVOnly(), stop_gamma, most)
+    stop = STOP_GRID[STOP_GRID >= stop_gamma].min()
+    rng = np.random.default_rng(seed)
+    for q, cands in candidates.items():
+        scores = {c.rank: float(rng.choice([0.0, stop, 2 * stop, rng.random()]))
+                  for c in cands}
+        plan = plans[q]
+        assert set(plan.stop_scores) <= {stop}
+        verified = _replay(plan, scores)
+        g = dict(zip((c.rank for c in cands), gamma[table.query == q], strict=True))
+        assert verified == _brute_force_in_turn(cands, g, scores, dict.fromkeys(g, stop), most)
+
+
+@pytest.mark.slow
+def test_sequential_cascade_verifies_in_turn_what_its_rule_gives_with_full_pv_scores(
+        tiny_building, tiny_run, tiny_model, tmp_path, capsys):
+    """A real `--pv sequential` run: its scores are full PV's where verified, and what it
+    verified is its rule replayed on full PV's scores; the other cascade's options refused."""
+    from confidence.cascade import sequential_plans
+    from confidence.model import load_model
+    from confidence.table import gamma_of
+    from pipeline.runs import read_run_candidates, run_table
+    from verification.verify import read_scores
+
+    full, seq = tmp_path / "full", tmp_path / "seq"
+    shutil.copytree(tiny_run, full)
+    assert cli(["-q", "localize", str(tiny_building), "--out", str(full), "--pv",
+                "--pv-conf", "fast"]) == 0
+    pv_model = tmp_path / "pv_model.json"
+    assert cli(["-q", "train", str(full), "--out", str(pv_model), "--features",
+                "full+pv"]) == 0
+    shutil.copytree(tiny_run, seq)
+    args = ["-q", "localize", str(tiny_building), "--out", str(seq), "--pv", "sequential",
+            "--pv-conf", "fast", "--model", str(tiny_model), "--pv-model", str(pv_model)]
+    assert cli(args + ["--pv-margin", "0.3"]) == 2  # the other cascade's option
+    assert "--pv-margin is for --pv cascade" in capsys.readouterr().err
+    assert cli(args + ["--pv-max-verified", "2", "--pv-stop-gamma", "0.6"]) == 0
+    info = json.loads((seq / "metrics.json").read_text())["pv_cascade"]
+    assert (info["mode"], info["max_verified"], info["stop_gamma"]) == ("sequential", 2, 0.6)
+    _, table = run_table(full)
+    names = sorted(set(table.query.tolist()))
+    full_scores, _ = read_scores(full / "pv.h5", names)
+    plans = sequential_plans(table, gamma_of(load_model(tiny_model), table),
+                             read_run_candidates(full, names), load_model(pv_model), 0.6, 2)
+    replayed = {q: sorted(_replay(p, full_scores[q])) for q, p in plans.items()}
+    scores, _ = read_scores(seq / "pv.h5", names, partial=True)
+    assert {q: sorted(s) for q, s in scores.items()} == replayed
+    assert all(s == pytest.approx(full_scores[q][r]) for q in names for r, s in scores[q].items())
+    assert any(len(r) == 2 for r in replayed.values())  # some query went on to a second
+    assert info["renders_per_query"] == pytest.approx(sum(map(len, replayed.values())) / len(names))
+    lines = _jsonl(seq / "queries.jsonl")
+    assert all(c["verified"] == (c["rank"] in replayed[q]) for q, d in lines.items()
+               for c in d["candidates"])
+    # a rerun with another rule does not reuse the scores its plans did not ask for
+    assert cli(args + ["--pv-max-verified", "1", "--pv-stop-gamma", "0.6"]) == 0
+    scores, _ = read_scores(seq / "pv.h5", names, partial=True)
+    assert all(len(s) <= 1 for s in scores.values()) and sum(map(len, scores.values())) == sum(
+        bool(p.ranks) for p in plans.values())

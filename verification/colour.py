@@ -14,6 +14,7 @@ score (the datasets with database depth: the synthetic buildings, 7-Scenes, InLo
 
 from __future__ import annotations
 
+import functools
 from collections import OrderedDict
 from collections.abc import Iterable
 
@@ -90,8 +91,12 @@ class ColourPV:
     def score_all(self, query_image: np.ndarray, camera: Camera,
                   items: Iterable[tuple[Pose | None, tuple[np.ndarray, np.ndarray] | None]]
                   ) -> list[PVResult]:
-        query_image = as_rgb(query_image)
-        return [self.score(query_image, camera, pose, samples) for pose, samples in items]
+        score = self.scorer(query_image, camera)
+        return [score(pose, samples) for pose, samples in items]
+
+    def scorer(self, query_image: np.ndarray, camera: Camera):
+        """(pose, samples) → `score` of one query's candidate (`DensePV.scorer`'s interface)."""
+        return functools.partial(self.score, as_rgb(query_image), camera)
 
     def score(self, query_image: np.ndarray, camera: Camera, pose: Pose | None,
               samples: tuple[np.ndarray, np.ndarray] | None) -> PVResult:

@@ -9,6 +9,7 @@ not finite, when nothing is rendered, or when under 5% of the grid is valid.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Iterable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -94,6 +95,12 @@ class DensePV:
         d_query = (self.query_descriptors(query_image, camera) if query_descriptors is None
                    else query_descriptors)
         return self._compare(*rendered, self._small(camera), d_query)
+
+    def scorer(self, query_image: np.ndarray, camera: Camera):
+        """(pose, renderer) → `score` of one query's candidate, the query described once (for
+        candidates verified one at a time, each decided by the one before)."""
+        return functools.partial(self.score, query_image, camera,
+                                 query_descriptors=self.query_descriptors(query_image, camera))
 
     def score_all(self, query_image: np.ndarray, camera: Camera,
                   items: Iterable[tuple[Pose | None, Renderer | None]]) -> list[PVResult]:

@@ -137,18 +137,36 @@ def _renderer(model, candidate):
     return model.renderer_for(candidate.db_name) if candidate.pose is not None else None
 
 
-def _score_query(pv: DensePV, model, dataset: MapDataset, query: str, cands: list) -> list:
-    """The PV result of each of a query's candidates (the query's image is not even read
-    when there are none, as for a query the PV cascade skips)."""
+def _score_query(pv: DensePV, model, dataset: MapDataset, query: str, cands: list,
+                 plan=None) -> tuple[list[int], list]:
+    """The ranks verified and their PV results: every candidate's, or with `plan` (a
+    `confidence.cascade.SequentialPlan` of `cands` in its order) those it verifies in turn.
+    The query's image is not even read when there are none, as for a query the PV cascade
+    skips."""
     if not cands:
-        return []
+        return [], []
+    if plan is not None:
+        return _score_in_turn(pv, model, dataset, query, cands, plan)
     order = model.render_order(cands)
     scored = pv.score_all(dataset.query_image(query), dataset.query_camera(query),
                           ((cands[i].pose, _renderer(model, cands[i])) for i in order))
     results = [None] * len(cands)
     for i, result in zip(order, scored, strict=True):
         results[i] = result
-    return results
+    return [c.rank for c in cands], results
+
+
+def _score_in_turn(pv, model, dataset: MapDataset, query: str, cands: list, plan
+                   ) -> tuple[list[int], list]:
+    score = pv.scorer(dataset.query_image(query), dataset.query_camera(query))
+    results = {}
+
+    def verify(i: int) -> float:
+        results[i] = score(cands[i].pose, _renderer(model, cands[i]))
+        return results[i].score
+
+    verified = plan.verify(verify)
+    return [cands[i].rank for i in verified], [results[i] for i in verified]
 
 
 def open_dense_model(dataset: MapDataset, platform: str | None = None):
@@ -178,11 +196,11 @@ class _Scorer:
         else:
             self.pv, self.model = DensePV(**confs[conf]), open_dense_model(dataset, platform)
 
-    def __call__(self, item: tuple[str, list]) -> tuple[str, list, float]:
-        query, cands = item
+    def __call__(self, item: tuple[str, list, object]) -> tuple[str, list[int], list, float]:
+        query, cands, plan = item
         start = time.perf_counter()
-        results = _score_query(self.pv, self.model, self.dataset, query, cands)
-        return query, results, time.perf_counter() - start
+        ranks, results = _score_query(self.pv, self.model, self.dataset, query, cands, plan)
+        return query, ranks, results, time.perf_counter() - start
 
     def close(self) -> None:
         self.model.close()
@@ -199,13 +217,14 @@ def _open_worker(dataset: MapDataset, conf: str, platform: str | None) -> None:
     multiprocessing.util.Finalize(scorer, scorer.close, exitpriority=10)
 
 
-def _score_in_worker(item: tuple[str, list]) -> tuple[str, list, float]:
+def _score_in_worker(item: tuple[str, list, object]) -> tuple[str, list[int], list, float]:
     return _WORKER["scorer"](item)
 
 
 def _scored(dataset: MapDataset, candidates: dict, todo: list[str], conf: str,
-            platform: str | None, jobs: int) -> Iterator[tuple[str, list, float]]:
-    """(query, its candidates' PV results, seconds) as each query is scored: here, or in
+            platform: str | None, jobs: int, plans: dict
+            ) -> Iterator[tuple[str, list[int], list, float]]:
+    """(query, the ranks verified, their PV results, seconds) as each query is scored: here, or in
     `jobs` spawned processes that open the dense model once each (a GL context is not
     shared across a fork); the scores do not depend on which."""
     if jobs > 1 and len(todo) > 1:
@@ -213,7 +232,8 @@ def _scored(dataset: MapDataset, candidates: dict, todo: list[str], conf: str,
             min(jobs, len(todo)), initializer=_open_worker, initargs=(dataset, conf, platform))
         finished = False
         try:
-            yield from pool.imap_unordered(_score_in_worker, [(q, candidates[q]) for q in todo])
+            yield from pool.imap_unordered(_score_in_worker,
+                                           [(q, candidates[q], plans.get(q)) for q in todo])
             finished = True
         finally:
             # workers that finished end by themselves: a terminated one's SIGTERM makes glog
@@ -227,17 +247,20 @@ def _scored(dataset: MapDataset, candidates: dict, todo: list[str], conf: str,
     scorer = _Scorer(dataset, conf, platform)
     try:
         for query in todo:
-            yield scorer((query, candidates[query]))
+            yield scorer((query, candidates[query], plans.get(query)))
     finally:
         scorer.close()
 
 
 def main(dataset: MapDataset, candidates: dict, out: str | Path, conf: str = "default",
-         platform: str | None = None, cascade: bool = False, jobs: int = 1) -> Path:
+         platform: str | None = None, cascade: bool = False, jobs: int = 1,
+         plans: dict | None = None) -> Path:
     """Score `candidates` ({query: [Candidate]}) into out/pv.h5; returns its path. With
     `cascade`, `candidates` are those the PV cascade chose (some of each query's, or none),
     and pv.h5 says so: `read_scores` gives them only to a caller that asks for partial
-    scores. `jobs` > 1 scores queries in that many processes.
+    scores. `plans` ({query: `confidence.cascade.SequentialPlan`}, a cascade's) verify each
+    query's candidates (in the plan's order) in turn, as far as its plan goes.
+    `jobs` > 1 scores queries in that many processes.
 
     Each finished query is journalled in an atomic shard (out/pv.journal), so an interrupted
     run loses no finished query; pv.h5 is merged from the journal at the end.
@@ -249,20 +272,21 @@ def main(dataset: MapDataset, candidates: dict, out: str | Path, conf: str = "de
     out = Path(out)
     journal = out / PV_JOURNAL
     clean_temporaries(journal)
-    keys = {q: candidates_key(candidates[q], conf + ("+cascade" if cascade else ""))
+    plans = plans or {}
+    keys = {q: candidates_key(candidates[q], conf + ("+cascade" if cascade else "")
+                              + (json.dumps(plans[q].digest()) if q in plans else ""))
             for q in candidates}
     with ShardedH5(journal) as done:
         todo = [q for q in sorted(candidates) if q not in done or
                 done[q].attrs.get("key") != keys[q]]
     if todo:
-        scored = _scored(dataset, candidates, todo, conf, platform, jobs)
-        for query, results, seconds in tqdm(scored, total=len(todo), desc="pose verification",
-                                            unit="query"):
+        scored = _scored(dataset, candidates, todo, conf, platform, jobs, plans)
+        for query, ranks, results, seconds in tqdm(scored, total=len(todo),
+                                                   desc="pose verification", unit="query"):
             write_shard(journal, {query: functools.partial(
                 _write_scores, scores=[r.score for r in results],
-                valid=[r.valid_fraction for r in results],
-                ranks=[c.rank for c in candidates[query]], seconds=seconds, key=keys[query],
-                cascade=cascade)})
+                valid=[r.valid_fraction for r in results], ranks=ranks, seconds=seconds,
+                key=keys[query], cascade=cascade)})
     merge(journal, out / PV_FILE)
     return out / PV_FILE
 
