@@ -91,7 +91,22 @@ def _summary(finals, table, renders: float, pv_seconds: float | None) -> dict:
             "correct": int(correct.sum()), "queries": len(correct),
             "accuracy_1m_10deg": float(correct.mean()), "roc_auc": roc_auc(gamma, correct),
             "ap": average_precision(gamma, correct), "accepted": float(accepted.mean()),
-            "precision": float(correct[accepted].mean()) if accepted.any() else None}
+            "precision": float(correct[accepted].mean()) if accepted.any() else None,
+            "right_per_query": correct}
+
+
+def _with_differences(rows: dict, samples: int = 1000, seed: int = 0) -> dict:
+    """Each row's queries right minus full PV's, with its 95% paired bootstrap interval over
+    queries (the per-query columns dropped)."""
+    full = rows["γ with full PV"]["right_per_query"]
+    draws = np.random.default_rng(seed).integers(len(full), size=(samples, len(full)))
+    for row in rows.values():
+        right = row.pop("right_per_query")
+        differences = (right[draws].astype(int) - full[draws]).sum(axis=1)
+        lo, hi = np.percentile(differences, [2.5, 97.5])
+        row["right_vs_full_pv"] = {"difference": int(right.sum()) - int(full.sum()),
+                                   "interval_95": [int(lo), int(hi)]}
+    return rows
 
 
 def _real_cascade(run: Path, out: Path, paths, target: float, rule: tuple,
@@ -146,7 +161,14 @@ def _checked_real_run(row, finals, run, out, paths, target, rule, first="without
 
 
 def bench_run(run: Path, out: Path, paths, models, gamma0, rules, target,
-              colour_ratio: float | None = None, sequential: list | None = None):
+              colour_ratio: float | None = None, sequential: list | None = None) -> dict:
+    """Every path's summary row on `run`, each with its difference to full PV."""
+    return _with_differences(_bench_rows(run, out, paths, models, gamma0, rules, target,
+                                         colour_ratio, sequential))
+
+
+def _bench_rows(run: Path, out: Path, paths, models, gamma0, rules, target,
+                colour_ratio: float | None, sequential: list | None) -> dict:
     table = run_table(run)[1]
     names = sorted(set(table.query.tolist()))
     candidates = read_run_candidates(run, names)
@@ -226,12 +248,15 @@ def main() -> None:
     print(f"γ0 without PV {gamma0['without']:.3f}, with PV {gamma0['with']:.3f} "
           f"(target precision {args.target_precision} on {args.train.name}'s training queries)")
     print(f"{'run':16s} {'path':20s} {'renders/q':>9s} {'PV s/q':>7s} {'acc':>6s} "
-          f"{'right':>7s} {'ROC AUC':>8s} {'AP':>6s} {'accepted':>9s} {'precision':>9s}")
+          f"{'right':>7s} {'vs full [95%]':>14s} {'ROC AUC':>8s} {'AP':>6s} {'accepted':>9s} "
+          f"{'precision':>9s}")
     for run, rows in results.items():
         for path, r in rows.items():
             seconds = "" if r["pv_s_per_query"] is None else f"{r['pv_s_per_query']:.3f}"
             cells = [f"{100 * r['accuracy_1m_10deg']:5.1f}%",
                      f"{r['correct']:3d}/{r['queries']:<3d}",
+                     "{:+4d} [{:+d}, {:+d}]".format(r["right_vs_full_pv"]["difference"],
+                                                    *r["right_vs_full_pv"]["interval_95"]),
                      "   -" if r["roc_auc"] is None else f"{r['roc_auc']:8.3f}",
                      "   -" if r["ap"] is None else f"{r['ap']:6.3f}",
                      f"{100 * r['accepted']:8.1f}%",
