@@ -117,16 +117,23 @@ def _jsonl(path):
     return {(d := json.loads(line))["query"]: d for line in path.read_text().splitlines()}
 
 
-@pytest.mark.slow
-def test_cascade_verifies_fewer_candidates_with_the_scores_of_full_pv(
-        tiny_building, tiny_run, tiny_model, tmp_path):
-    full, cascade = tmp_path / "full", tmp_path / "cascade"
+@pytest.fixture(scope="module")
+def full_pv(tiny_building, tiny_run, tmp_path_factory):
+    """The tiny run verified in full (PV conf `fast`) and a `full+pv` model trained on it."""
+    full = tmp_path_factory.mktemp("full_pv") / "run"
     shutil.copytree(tiny_run, full)
     assert cli(["-q", "localize", str(tiny_building), "--out", str(full), "--pv",
                 "--pv-conf", "fast"]) == 0
-    pv_model = tmp_path / "pv_model.json"
+    pv_model = full.parent / "pv_model.json"
     assert cli(["-q", "train", str(full), "--out", str(pv_model), "--features",
                 "full+pv"]) == 0
+    return full, pv_model
+
+
+@pytest.mark.slow
+def test_cascade_verifies_fewer_candidates_with_the_scores_of_full_pv(
+        tiny_building, tiny_run, tiny_model, full_pv, tmp_path):
+    (full, pv_model), cascade = full_pv, tmp_path / "cascade"
     shutil.copytree(tiny_run, cascade)
     args = ["-q", "localize", str(tiny_building), "--out", str(cascade), "--pv", "cascade",
             "--pv-conf", "fast", "--model", str(tiny_model)]
@@ -249,7 +256,7 @@ def test_what_the_sequential_cascade_verifies_matches_its_rule(spec, stop_gamma,
 
 @pytest.mark.slow
 def test_sequential_cascade_verifies_in_turn_what_its_rule_gives_with_full_pv_scores(
-        tiny_building, tiny_run, tiny_model, tmp_path, capsys):
+        tiny_building, tiny_run, tiny_model, full_pv, tmp_path, capsys):
     """A real `--pv sequential` run: its scores are full PV's where verified, and what it
     verified is its rule replayed on full PV's scores; the other cascade's options refused."""
     from confidence.cascade import sequential_plans
@@ -258,13 +265,7 @@ def test_sequential_cascade_verifies_in_turn_what_its_rule_gives_with_full_pv_sc
     from pipeline.runs import read_run_candidates, run_table
     from verification.verify import read_scores
 
-    full, seq = tmp_path / "full", tmp_path / "seq"
-    shutil.copytree(tiny_run, full)
-    assert cli(["-q", "localize", str(tiny_building), "--out", str(full), "--pv",
-                "--pv-conf", "fast"]) == 0
-    pv_model = tmp_path / "pv_model.json"
-    assert cli(["-q", "train", str(full), "--out", str(pv_model), "--features",
-                "full+pv"]) == 0
+    (full, pv_model), seq = full_pv, tmp_path / "seq"
     shutil.copytree(tiny_run, seq)
     args = ["-q", "localize", str(tiny_building), "--out", str(seq), "--pv", "sequential",
             "--pv-conf", "fast", "--model", str(tiny_model), "--pv-model", str(pv_model)]
