@@ -18,7 +18,6 @@ Prints a table and the issue's targets; writes OUT/results.json. Needs ../shared
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import logging
 import sys
 from copy import deepcopy
@@ -37,12 +36,10 @@ FLOOR_DRAWS = 1000  # label draws for the ECE a perfectly calibrated γ would sh
 
 
 def _split_run(out: Path, jobs: int, split: str = "dev-hard", conf: str = "default") -> Path:
+    from core.scripts import load_script
     from pipeline import localize
 
-    spec = importlib.util.spec_from_file_location("make_7scenes_split",
-                                                  ROOT / "scripts" / "make_7scenes_split.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    module = load_script("make_7scenes_split")
     folder = out / f"7scenes_{split}"
     if not folder.is_dir():
         module.main(SEVEN_SCENES, folder, split, 1, 2)

@@ -84,13 +84,10 @@ def _seven_scenes(out: Path, conf: str) -> list[tuple[str, Path, str]]:
     """The real frames' generalization row, where ../shared/data holds them."""
     if not SEVEN_SCENES.is_dir():
         return []
-    import importlib.util
+    from core.scripts import load_script
 
-    spec = importlib.util.spec_from_file_location(
-        "make_7scenes_split", ROOT / "scripts" / "make_7scenes_split.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    split = module.main(SEVEN_SCENES, out / "7scenes_dev-hard", "dev-hard", 1, 2)
+    split = load_script("make_7scenes_split").main(SEVEN_SCENES, out / "7scenes_dev-hard",
+                                                   "dev-hard", 1, 2)
     return [("7scenes-redkitchen", split, conf)]
 
 

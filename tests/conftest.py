@@ -4,7 +4,6 @@ pytest workers of a run (`make test` runs two) and read only by the tests."""
 from __future__ import annotations
 
 import fcntl
-import importlib.util
 import json
 import os
 import shutil
@@ -102,15 +101,6 @@ def tiny_walk(tmp_path_factory) -> Path:
 
 
 WALK_STRIDE = 4
-
-
-def load_script(name: str):
-    """A module of scripts/ (not a package), imported from its file."""
-    path = Path(__file__).resolve().parents[1] / "scripts" / f"{name}.py"
-    spec = importlib.util.spec_from_file_location(name, path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 @pytest.fixture(scope="session")

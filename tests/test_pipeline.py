@@ -10,12 +10,13 @@ import numpy as np
 import pytest
 
 from core.pose import read_poses
+from core.scripts import load_script
 from localizer.candidate import read_candidates
 from pipeline import localize
 from pipeline.cli import main as cli
 from pipeline.datasets import DatasetError
 
-from .conftest import every_nth_database_image, load_script, with_database_of
+from .conftest import every_nth_database_image, with_database_of
 
 
 @pytest.fixture(scope="module")

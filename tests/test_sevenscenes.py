@@ -10,10 +10,11 @@ import numpy as np
 import pytest
 
 from core.pose import pose_error
+from core.scripts import load_script
 from pipeline.datasets import DatasetError, load_dataset
 from pipeline.datasets.sevenscenes import DEPTH_TO_RGB, register_depth
 
-from .conftest import SEVEN_SCENES, load_script
+from .conftest import SEVEN_SCENES
 
 needs_shared = pytest.mark.skipif(not SEVEN_SCENES.is_dir(),
                                   reason="../shared/data/7scenes_redkitchen_0-499 is absent")
