@@ -22,7 +22,8 @@ verifies next depends only on the scores before), its default rule run for real.
 `--colour R` adds the cascade whose first stage is the colour check of every candidate: each
 run is copied and verified with `--pv-conf colour` (no render; into OUT), a third model
 (`+pv`) is fitted on RUN0's copy, and its γ decides what to render; rival ratio R is the rule
-also run for real (with the default margin).
+also run for real (with the default margin). With `--sequential` too, the sequential cascade
+ordered by that γ as well (its default rule run for real).
 """
 
 from __future__ import annotations
@@ -209,6 +210,13 @@ def _bench_rows(run: Path, out: Path, paths, models, gamma0, rules, target,
             _checked_real_run(row, finals, run, out / "cascade-colour", paths, target, rule,
                               "colour")
         rows[f"colour cascade m={rule[0]:g} r={rule[1]:g}"] = row
+    for rule in sequential or []:
+        finals, row = _sequential_row(table, candidates, scores, gamma, gamma0["colour"],
+                                      models, gamma0, rule)
+        if rule == (cascade.DEFAULT_STOP_GAMMA, cascade.DEFAULT_MAX_VERIFIED):
+            _checked_real_run(row, finals, run, out / "sequential-colour", paths, target, rule,
+                              "colour", "sequential")
+        rows[f"colour sequential g={rule[0]:g} n={rule[1]}"] = row
     return rows
 
 
@@ -247,7 +255,7 @@ def main() -> None:
                for run in args.test}
     print(f"γ0 without PV {gamma0['without']:.3f}, with PV {gamma0['with']:.3f} "
           f"(target precision {args.target_precision} on {args.train.name}'s training queries)")
-    print(f"{'run':16s} {'path':20s} {'renders/q':>9s} {'PV s/q':>7s} {'acc':>6s} "
+    print(f"{'run':16s} {'path':28s} {'renders/q':>9s} {'PV s/q':>7s} {'acc':>6s} "
           f"{'right':>7s} {'vs full [95%]':>14s} {'ROC AUC':>8s} {'AP':>6s} {'accepted':>9s} "
           f"{'precision':>9s}")
     for run, rows in results.items():
@@ -261,7 +269,7 @@ def main() -> None:
                      "   -" if r["ap"] is None else f"{r['ap']:6.3f}",
                      f"{100 * r['accepted']:8.1f}%",
                      "   -" if r["precision"] is None else f"{100 * r['precision']:8.1f}%"]
-            print(f"{run:16s} {path:20s} {r['renders_per_query']:9.2f} {seconds:>7s} "
+            print(f"{run:16s} {path:28s} {r['renders_per_query']:9.2f} {seconds:>7s} "
                   + " ".join(cells)
                   + ("" if "real_run_identical" not in r else
                      f"  real run {'identical' if r['real_run_identical'] else 'DIFFERS'}"))
