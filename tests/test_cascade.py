@@ -209,6 +209,20 @@ def test_cascade_whose_first_stage_is_the_colour_check_of_every_candidate(
     posed = sum(c["has_pose"] for d in lines.values() for c in d["candidates"]) / len(lines)
     assert info["renders_per_query"] == pytest.approx(
         sum(map(len, plan.values())) / len(lines)) and info["renders_per_query"] < posed
+    # the sequential cascade goes down the same γ's order: its rule replayed on DensePV's
+    from confidence.cascade import sequential_plans
+
+    seq = tmp_path / "seq"
+    shutil.copytree(tiny_run, seq)
+    assert cli(["-q", "localize", str(tiny_building), "--out", str(seq), "--pv", "sequential",
+                "--pv-conf", "fast", "--pv-model", str(models["fast"]), "--model",
+                str(models["colour"])]) == 0
+    dense_scores, _ = read_scores(dense / "pv.h5", names)
+    plans = sequential_plans(table, gamma_of(ranker, table), read_run_candidates(colour, names),
+                             load_model(models["fast"]))
+    scores, _ = read_scores(seq / "pv.h5", names, partial=True)
+    assert {q: sorted(s) for q, s in scores.items()} == {
+        q: sorted(_replay(p, dense_scores[q])) for q, p in plans.items()}
 
 
 def _brute_force_in_turn(cands, gammas, scores, stops, most):
