@@ -126,6 +126,11 @@ class SequentialPlan:
                 break
         return verified
 
+    def replay(self, scores: Mapping[int, float]) -> list[int]:
+        """The ranks `verify` verifies, in turn, where each candidate's score is known
+        (rank → score; e.g. full PV's)."""
+        return [self.ranks[i] for i in self.verify(lambda i: scores[self.ranks[i]])]
+
     def digest(self) -> list:
         """What the plan decides from, for a cache key."""
         return [list(self.ranks), [float(s) for s in self.stop_scores],

@@ -301,12 +301,10 @@ def _add_inspect(sub) -> None:
                         "dataset's dense model; about 50 ms a candidate)")
 
 
-CASCADE_OPTIONS = {"cascade": ("pv_margin", "pv_rival_ratio"),
-                   "sequential": ("pv_stop_gamma", "pv_max_verified")}
-
-
 def _cascade_rule(args) -> dict:
     """The rule options given, refusing those of the other PV mode (they would do nothing)."""
+    from .localize import CASCADE_OPTIONS
+
     given = {}
     for mode, options in CASCADE_OPTIONS.items():
         for option in options:

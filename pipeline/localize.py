@@ -48,7 +48,10 @@ from .runs import candidate_table, check_pv_conf, read_run_candidates
 logger = logging.getLogger("pipeline")
 
 PV_MODES = ("full", "cascade", "sequential")
-CASCADES = ("cascade", "sequential")  # the PV modes that verify where a model is unsure
+# the PV modes that verify where a model is unsure, each with its rule's options (of `main`)
+CASCADE_OPTIONS = {"cascade": ("pv_margin", "pv_rival_ratio"),
+                   "sequential": ("pv_stop_gamma", "pv_max_verified")}
+CASCADES = tuple(CASCADE_OPTIONS)
 # the folder of a cascade's first-stage scores (the colour check of every candidate: its own
 # pv.h5 and journal, resumed as the verification's are)
 FIRST_STAGE = "cascade-first"
@@ -360,8 +363,8 @@ def _cascade(data, candidates: dict[str, list[Candidate]], out: Path, pv_confs, 
     by_pv.update({q: c.pose for q in candidates
                   if plan[q] and (c := pick_by_score(chosen[q], scores[q]))})
     write_poses(out / "results_pv.txt", by_pv)
-    info = {"mode": mode, **dict(zip(("stop_gamma", "max_verified") if plans is not None
-                                     else ("margin", "rival_ratio"), rule, strict=True)),
+    info = {"mode": mode, **{option.removeprefix("pv_"): value for option, value in zip(
+                CASCADE_OPTIONS[mode], rule, strict=True)},
             "first_stage_pv_conf": first_conf,
             "gamma0_without_pv": without_pv[1],
             "gamma0_with_pv": with_pv[1],

@@ -116,11 +116,9 @@ def _real_cascade(run: Path, out: Path, paths, target: float, rule: tuple,
     a copy of `run` without its PV scores: its final poses (query → rank) and its PV seconds
     per query."""
     info = _copy_without_pv(run, out)
-    options = ("pv_stop_gamma", "pv_max_verified") if mode == "sequential" else (
-        "pv_margin", "pv_rival_ratio")
     metrics = localize.main(info["dataset"], out, conf=info["conf"], pv=mode,
-                            model=paths[first], pv_model=paths["with"],
-                            target_precision=target, **dict(zip(options, rule, strict=True)))
+                            model=paths[first], pv_model=paths["with"], target_precision=target,
+                            **dict(zip(localize.CASCADE_OPTIONS[mode], rule, strict=True)))
     chosen = {}
     for line in (out / "queries.jsonl").read_text().splitlines():
         record = json.loads(line)
@@ -138,9 +136,8 @@ def _cascade_row(table, candidates, scores, gamma, first_gamma0, models, gamma0,
 def _sequential_row(table, candidates, scores, gamma, first_gamma0, models, gamma0, rule):
     """`_cascade_row` of the sequential cascade of `rule` (stop γ, most renders)."""
     plans = cascade.sequential_plans(table, gamma, candidates, models["with"], *rule)
-    return _plan_row(table, candidates, scores, gamma, first_gamma0, models, gamma0, {
-        q: [p.ranks[i] for i in p.verify(lambda i, p=p, q=q: scores[q][p.ranks[i]])]
-        for q, p in plans.items()})
+    return _plan_row(table, candidates, scores, gamma, first_gamma0, models, gamma0,
+                     {q: p.replay(scores[q]) for q, p in plans.items()})
 
 
 def _plan_row(table, candidates, scores, gamma, first_gamma0, models, gamma0, plan):

@@ -222,7 +222,7 @@ def test_cascade_whose_first_stage_is_the_colour_check_of_every_candidate(
                              load_model(models["fast"]))
     scores, _ = read_scores(seq / "pv.h5", names, partial=True)
     assert {q: sorted(s) for q, s in scores.items()} == {
-        q: sorted(_replay(p, dense_scores[q])) for q, p in plans.items()}
+        q: sorted(p.replay(dense_scores[q])) for q, p in plans.items()}
 
 
 def _brute_force_in_turn(cands, gammas, scores, stops, most):
@@ -244,11 +244,6 @@ def _brute_force_in_turn(cands, gammas, scores, stops, most):
     return [c.rank for c in verified]
 
 
-def _replay(plan, scores: dict) -> list[int]:
-    """The ranks `plan` verifies, in turn, given every candidate's score (rank → score)."""
-    return [plan.ranks[i] for i in plan.verify(lambda i: scores[plan.ranks[i]])]
-
-
 @given(queries, st.floats(0.0, 1.0), st.integers(1, 4), st.integers(0, 2**16))
 def test_what_the_sequential_cascade_verifies_matches_its_rule(spec, stop_gamma, most, seed):
     from confidence.cascade import STOP_GRID, sequential_plans
@@ -263,7 +258,7 @@ def test_what_the_sequential_cascade_verifies_matches_its_rule(spec, stop_gamma,
                   for c in cands}
         plan = plans[q]
         assert set(plan.stop_scores) <= {stop}
-        verified = _replay(plan, scores)
+        verified = plan.replay(scores)
         g = dict(zip((c.rank for c in cands), gamma[table.query == q], strict=True))
         assert verified == _brute_force_in_turn(cands, g, scores, dict.fromkeys(g, stop), most)
 
@@ -293,7 +288,7 @@ def test_sequential_cascade_verifies_in_turn_what_its_rule_gives_with_full_pv_sc
     full_scores, _ = read_scores(full / "pv.h5", names)
     plans = sequential_plans(table, gamma_of(load_model(tiny_model), table),
                              read_run_candidates(full, names), load_model(pv_model), 0.6, 2)
-    replayed = {q: sorted(_replay(p, full_scores[q])) for q, p in plans.items()}
+    replayed = {q: sorted(p.replay(full_scores[q])) for q, p in plans.items()}
     scores, _ = read_scores(seq / "pv.h5", names, partial=True)
     assert {q: sorted(s) for q, s in scores.items()} == replayed
     assert all(s == pytest.approx(full_scores[q][r]) for q in names for r, s in scores[q].items())
