@@ -15,13 +15,15 @@ model without PV.
 The sequential cascade (`--pv sequential`) decides while it renders instead: a query's valid
 candidates are verified one at a time in order of γ without PV, a candidate whose pose is
 within `SAME_POSE` of one already verified is passed over (its render would look the same),
-and the query stops at the first candidate whose PV score brings γ with PV to `stop_gamma`,
-or after `max_verified` renders. γ with PV chooses among the verified ones, as above. Where
+and the query stops at the first candidate whose PV score brings γ with PV to `stop_gamma`
+— and to no less than its γ without PV minus `max_drop`: a verification that takes much of a
+candidate's confidence away does not convince, however confident it was —, or after
+`max_verified` renders. γ with PV chooses among the verified ones, as above. Where
 the candidates γ without PV ranks first are right, one render answers; where it is unsure,
 the renders go down its list until one is convincing — the right candidate ranked far down
 that the rule above leaves unrendered is found this way, and a query with nothing convincing
 costs `max_verified` renders, not ten. A candidate's stop is a PV score (`stop_scores`): the
-lowest of `STOP_GRID` at which the PV model's γ reaches `stop_gamma`, so the rule is the same
+lowest of `STOP_GRID` at which the PV model's γ reaches both, so the rule is the same
 numbers wherever it runs (a worker process, or a benchmark replaying full PV's scores).
 """
 
@@ -45,10 +47,15 @@ DEFAULT_RIVAL_RATIO = 0.7
 # (scripts/bench_pv_cascade.py --colour; the γ that sees the colour check ranks most twins
 # low already, so only rivals with as many inliers as the best are rendered)
 COLOUR_FIRST_RIVAL_RATIO = 1.0
-# the sequential cascade's rule, chosen on the default building's development seed 1
-# (scripts/bench_pv_cascade.py --sequential) before default seeds 21 and 22 were made
+# the sequential cascade's rule: the stop γ chosen on the default building's development seed
+# 1 (scripts/bench_pv_cascade.py --sequential) before default seeds 21 and 22 were made; the
+# most renders (6 then) and the max drop (none then, i.e. 1) chosen on that seed and the nine
+# buildings made for the first rule (default 21-25, large 7-10), then kept over the first rule
+# on five buildings made for the choice (default 26-28, large 11-12; see the README)
 DEFAULT_STOP_GAMMA = 0.5
-DEFAULT_MAX_VERIFIED = 6
+DEFAULT_MAX_VERIFIED = 7
+DEFAULT_MAX_DROP = 0.2  # 1: no candidate's γ can drop by more, so only `stop_gamma` counts
+DEFAULT_SEQUENTIAL = (DEFAULT_STOP_GAMMA, DEFAULT_MAX_VERIFIED, DEFAULT_MAX_DROP)
 SAME_POSE = (0.5, 5.0)  # metres, degrees
 # the PV scores (1 / median descriptor distance) a candidate's stop is looked for among
 STOP_GRID = np.concatenate([[0.0], np.geomspace(1e-2, 1e3, 251)])
@@ -94,9 +101,10 @@ def to_verify(table: CandidateTable, gamma: np.ndarray,
     return plan
 
 
-def check_sequential(stop_gamma: float, max_verified: int) -> None:
-    if not (isinstance(stop_gamma, int | float) and 0.0 <= stop_gamma <= 1.0):
-        raise ValueError(f"--pv-stop-gamma must be a number in [0, 1], got {stop_gamma!r}")
+def check_sequential(stop_gamma: float, max_verified: int, max_drop: float = 1.0) -> None:
+    for option, value in (("--pv-stop-gamma", stop_gamma), ("--pv-max-drop", max_drop)):
+        if isinstance(value, bool) or not (isinstance(value, int | float) and 0 <= value <= 1):
+            raise ValueError(f"{option} must be a number in [0, 1], got {value!r}")
     if isinstance(max_verified, bool) or not isinstance(max_verified, int) or max_verified < 1:
         raise ValueError(f"--pv-max-verified must be a whole number >= 1, got {max_verified!r}")
 
@@ -137,9 +145,10 @@ class SequentialPlan:
                 self.near.astype(int).tolist(), self.max_verified]
 
 
-def stop_scores(table: CandidateTable, pv_model, stop_gamma: float) -> np.ndarray:
+def stop_scores(table: CandidateTable, pv_model, stop_gamma: float | np.ndarray
+                ) -> np.ndarray:
     """Per row, the lowest score of `STOP_GRID` whose γ under `pv_model` reaches `stop_gamma`
-    (inf where none does)."""
+    (one for all rows, or each row's own; inf where none does)."""
     stops = np.full(len(table.query), np.inf)
     for score in STOP_GRID[::-1]:  # the lowest that reaches it is written last
         column = np.full(len(table.query), score)
@@ -152,11 +161,12 @@ def stop_scores(table: CandidateTable, pv_model, stop_gamma: float) -> np.ndarra
 def sequential_plans(table: CandidateTable, gamma: np.ndarray,
                      candidates: Mapping[str, Sequence[Candidate]], pv_model,
                      stop_gamma: float = DEFAULT_STOP_GAMMA,
-                     max_verified: int = DEFAULT_MAX_VERIFIED) -> dict[str, SequentialPlan]:
+                     max_verified: int = DEFAULT_MAX_VERIFIED,
+                     max_drop: float = DEFAULT_MAX_DROP) -> dict[str, SequentialPlan]:
     """Per query of `candidates`, its sequential plan (no ranks: nothing to verify). `gamma`
     is γ without PV of every row of `table`."""
-    check_sequential(stop_gamma, max_verified)
-    stops = stop_scores(table, pv_model, stop_gamma)
+    check_sequential(stop_gamma, max_verified, max_drop)
+    stops = stop_scores(table, pv_model, np.maximum(stop_gamma, gamma - max_drop))
     rows_of = table.rows_by_query()
     poses = {(q, c.rank): c.pose for q, cands in candidates.items() for c in cands}
     plans = {}

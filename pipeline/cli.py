@@ -136,7 +136,11 @@ def _add_localize(sub) -> None:
                    help="--pv sequential: stop at the first verified candidate whose γ with "
                         "PV reaches G (default 0.5, confidence.cascade.DEFAULT_STOP_GAMMA)")
     p.add_argument("--pv-max-verified", type=int, default=None, metavar="N",
-                   help="--pv sequential: verify at most N candidates a query (default 6)")
+                   help="--pv sequential: verify at most N candidates a query (default 7)")
+    p.add_argument("--pv-max-drop", type=float, default=None, metavar="D",
+                   help="--pv sequential: a candidate stops the query only if its γ with PV "
+                        "is at least its γ without PV minus D (default 0.2; 1: no such "
+                        "condition)")
     p.add_argument("--gate-model", type=Path, default=None, metavar="GATE",
                    help="a gate model from `trustloc train --gate-out` for MODEL: the final "
                         "pose is accepted on its γ (fitted for the chosen candidates) and its γ0")

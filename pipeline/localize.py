@@ -19,6 +19,7 @@ import h5py
 
 from confidence.cascade import (
     DEFAULT_MARGIN,
+    DEFAULT_MAX_DROP,
     DEFAULT_MAX_VERIFIED,
     DEFAULT_STOP_GAMMA,
     check_cascade,
@@ -50,7 +51,7 @@ logger = logging.getLogger("pipeline")
 PV_MODES = ("full", "cascade", "sequential")
 # the PV modes that verify where a model is unsure, each with its rule's options (of `main`)
 CASCADE_OPTIONS = {"cascade": ("pv_margin", "pv_rival_ratio"),
-                   "sequential": ("pv_stop_gamma", "pv_max_verified")}
+                   "sequential": ("pv_stop_gamma", "pv_max_verified", "pv_max_drop")}
 CASCADES = tuple(CASCADE_OPTIONS)
 # the folder of a cascade's first-stage scores (the colour check of every candidate: its own
 # pv.h5 and journal, resumed as the verification's are)
@@ -145,14 +146,16 @@ def main(dataset: str | Path, out: str | Path, top_k: int = 10, conf: str = "def
          pv_margin: float = DEFAULT_MARGIN,
          pv_rival_ratio: float | None = None, only: list[str] | None = None,
          pv_stop_gamma: float = DEFAULT_STOP_GAMMA,
-         pv_max_verified: int = DEFAULT_MAX_VERIFIED) -> dict:
+         pv_max_verified: int = DEFAULT_MAX_VERIFIED,
+         pv_max_drop: float = DEFAULT_MAX_DROP) -> dict:
     """Localize all queries of `dataset` (or the images of the folder `queries`; of either
     `only` those named, in that order) into `out`;
     returns the metrics (empty without ground truth). The run folder is bound to its inputs:
     a changed database image or query is refused unless `recompute`. `pv`: False, True or
     'full' (verify every candidate), 'cascade' (with `model` and `pv_model`; the rival ratio
     by default `confidence.cascade.default_rival_ratio` of its first stage), 'sequential'
-    (with both models too; `pv_stop_gamma`, `pv_max_verified`: `confidence.cascade`)."""
+    (with both models too; `pv_stop_gamma`, `pv_max_verified`, `pv_max_drop`:
+    `confidence.cascade`)."""
     pv = _pv_mode(pv)
     confidence_model, gater, gamma0 = check_arguments(conf, model, pv, gate, target_precision,
                                                        gate_model, pv_conf)
@@ -161,9 +164,9 @@ def main(dataset: str | Path, out: str | Path, top_k: int = 10, conf: str = "def
     rule = (pv_margin,
             default_rival_ratio(first_conf) if pv_rival_ratio is None else pv_rival_ratio)
     check_cascade(*rule)
-    check_sequential(pv_stop_gamma, pv_max_verified)
+    check_sequential(pv_stop_gamma, pv_max_verified, pv_max_drop)
     if pv == "sequential":
-        rule = (pv_stop_gamma, pv_max_verified)
+        rule = (pv_stop_gamma, pv_max_verified, pv_max_drop)
     data = open_dataset(dataset, format, queries, exclude_database, only)
     if pv:
         for needed in {pv_conf, first_conf} - {None}:

@@ -5,7 +5,7 @@ rival ratios (`confidence.cascade`). Prints a table, writes JSON.
 
     python scripts/bench_pv_cascade.py --train RUN0 --test RUN2 RUN3 --out DIR
         [--margins 0.1 0.2 0.3] [--rival-ratios 0.5 0.7 1] [--target-precision 0.9]
-        [--sequential [--stop-gammas 0.5] [--max-verified 6]] [--colour R]
+        [--sequential [--stop-gammas 0.5] [--max-verified 6] [--max-drops 1]] [--colour R]
 
 Every run must be localized with `--pv` (every candidate verified). Two models are fitted on
 RUN0's training split, one without PV (`--features`, default `all`) and one with (`+pv`),
@@ -16,8 +16,8 @@ real (`localize --pv cascade` on a copy of the run without its PV scores), its P
 measured and its final poses checked to be the simulated ones.
 
 `--sequential` adds the sequential cascade (`localize --pv sequential`) at each of
-`--stop-gammas` × `--max-verified`, replayed on full PV's scores the same way (what it
-verifies next depends only on the scores before), its default rule run for real.
+`--stop-gammas` × `--max-verified` × `--max-drops`, replayed on full PV's scores the same way
+(what it verifies next depends only on the scores before), its default rule run for real.
 
 `--colour R` adds the cascade whose first stage is the colour check of every candidate: each
 run is copied and verified with `--pv-conf colour` (no render; into OUT), a third model
@@ -134,7 +134,7 @@ def _cascade_row(table, candidates, scores, gamma, first_gamma0, models, gamma0,
 
 
 def _sequential_row(table, candidates, scores, gamma, first_gamma0, models, gamma0, rule):
-    """`_cascade_row` of the sequential cascade of `rule` (stop γ, most renders)."""
+    """`_cascade_row` of the sequential cascade of `rule` (stop γ, most renders, max drop)."""
     plans = cascade.sequential_plans(table, gamma, candidates, models["with"], *rule)
     return _plan_row(table, candidates, scores, gamma, first_gamma0, models, gamma0,
                      {q: p.replay(scores[q]) for q, p in plans.items()})
@@ -186,14 +186,13 @@ def _bench_rows(run: Path, out: Path, paths, models, gamma0, rules, target,
         if rule == default:
             _checked_real_run(row, finals, run, out / "cascade", paths, target, rule)
         rows[f"cascade m={rule[0]:g} r={rule[1]:g}"] = row
-    default = (cascade.DEFAULT_STOP_GAMMA, cascade.DEFAULT_MAX_VERIFIED)
     for rule in sequential or []:
         finals, row = _sequential_row(table, candidates, scores, gamma, gamma0["without"],
                                       models, gamma0, rule)
-        if rule == default:
+        if rule == cascade.DEFAULT_SEQUENTIAL:
             _checked_real_run(row, finals, run, out / "sequential", paths, target, rule,
                               mode="sequential")
-        rows[f"sequential g={rule[0]:g} n={rule[1]}"] = row
+        rows[f"sequential {_sequential_name(rule)}"] = row
     if colour_ratio is None:
         return rows
     first = cascade.with_pv(table, read_scores(_colour_copy(run, out) / "pv.h5", names)[0])
@@ -210,11 +209,17 @@ def _bench_rows(run: Path, out: Path, paths, models, gamma0, rules, target,
     for rule in sequential or []:
         finals, row = _sequential_row(table, candidates, scores, gamma, gamma0["colour"],
                                       models, gamma0, rule)
-        if rule == (cascade.DEFAULT_STOP_GAMMA, cascade.DEFAULT_MAX_VERIFIED):
+        if rule == cascade.DEFAULT_SEQUENTIAL:
             _checked_real_run(row, finals, run, out / "sequential-colour", paths, target, rule,
                               "colour", "sequential")
-        rows[f"colour sequential g={rule[0]:g} n={rule[1]}"] = row
+        rows[f"colour sequential {_sequential_name(rule)}"] = row
     return rows
+
+
+def _sequential_name(rule: tuple) -> str:
+    """A sequential rule's row name (its max drop only where it is a condition)."""
+    stop_gamma, most, max_drop = rule
+    return f"g={stop_gamma:g} n={most}" + (f" d={max_drop:g}" if max_drop < 1 else "")
 
 
 def main() -> None:
@@ -232,6 +237,7 @@ def main() -> None:
                              "and most renders; the defaults' rule is run for real")
     parser.add_argument("--stop-gammas", type=float, nargs="+", default=[0.5])
     parser.add_argument("--max-verified", type=int, nargs="+", default=[6])
+    parser.add_argument("--max-drops", type=float, nargs="+", default=[1.0])
     parser.add_argument("--colour", type=float, default=None, metavar="R",
                         help="also the cascade whose first stage is the colour check; its "
                              "rule with rival ratio R is run for real")
@@ -244,8 +250,8 @@ def main() -> None:
                    | {(cascade.DEFAULT_MARGIN, cascade.DEFAULT_RIVAL_RATIO)}
                    | ({(cascade.DEFAULT_MARGIN, args.colour)} if args.colour is not None
                       else set()))
-    sequential = sorted({(g, n) for g in args.stop_gammas for n in args.max_verified}
-                        | {(cascade.DEFAULT_STOP_GAMMA, cascade.DEFAULT_MAX_VERIFIED)}
+    sequential = sorted({(g, n, d) for g in args.stop_gammas for n in args.max_verified
+                         for d in args.max_drops} | {cascade.DEFAULT_SEQUENTIAL}
                         ) if args.sequential else None
     results = {run.name: bench_run(run, args.out / run.name, paths, models, gamma0, rules,
                                    args.target_precision, args.colour, sequential)

@@ -244,23 +244,27 @@ def _brute_force_in_turn(cands, gammas, scores, stops, most):
     return [c.rank for c in verified]
 
 
-@given(queries, st.floats(0.0, 1.0), st.integers(1, 4), st.integers(0, 2**16))
-def test_what_the_sequential_cascade_verifies_matches_its_rule(spec, stop_gamma, most, seed):
+@given(queries, st.floats(0.0, 1.0), st.integers(1, 4), st.integers(0, 2**16),
+       st.sampled_from([1.0, 0.0, 0.2, 0.5]))
+def test_what_the_sequential_cascade_verifies_matches_its_rule(spec, stop_gamma, most, seed,
+                                                               max_drop):
     from confidence.cascade import STOP_GRID, sequential_plans
 
     candidates, table, gamma = _run(spec)
-    # γ with PV is the PV score: a candidate's stop is the lowest grid score >= stop_gamma
-    plans = sequential_plans(table, gamma, candidates, _PVOnly(), stop_gamma, most)
-    stop = STOP_GRID[STOP_GRID >= stop_gamma].min()
+    # γ with PV is the PV score: a candidate's stop is the lowest grid score that reaches
+    # stop_gamma and its own γ without PV less max_drop
+    plans = sequential_plans(table, gamma, candidates, _PVOnly(), stop_gamma, most, max_drop)
     rng = np.random.default_rng(seed)
     for q, cands in candidates.items():
-        scores = {c.rank: float(rng.choice([0.0, stop, 2 * stop, rng.random()]))
-                  for c in cands}
-        plan = plans[q]
-        assert set(plan.stop_scores) <= {stop}
-        verified = plan.replay(scores)
         g = dict(zip((c.rank for c in cands), gamma[table.query == q], strict=True))
-        assert verified == _brute_force_in_turn(cands, g, scores, dict.fromkeys(g, stop), most)
+        stops = {k: STOP_GRID[STOP_GRID >= max(stop_gamma, v - max_drop)].min()
+                 for k, v in g.items()}
+        scores = {k: float(rng.choice([0.0, s, 2 * s, s - 1e-9, rng.random()]))
+                  for k, s in stops.items()}
+        plan = plans[q]
+        assert dict(zip(plan.ranks, plan.stop_scores, strict=True)) == {
+            k: stops[k] for k in plan.ranks}
+        assert plan.replay(scores) == _brute_force_in_turn(cands, g, scores, stops, most)
 
 
 @pytest.mark.slow
@@ -280,9 +284,12 @@ def test_sequential_cascade_verifies_in_turn_what_its_rule_gives_with_full_pv_sc
             "--pv-conf", "fast", "--model", str(tiny_model), "--pv-model", str(pv_model)]
     assert cli(args + ["--pv-margin", "0.3"]) == 2  # the other cascade's option
     assert "--pv-margin is for --pv cascade" in capsys.readouterr().err
+    assert cli(args + ["--pv-max-drop", "1.5"]) == 2
+    assert "--pv-max-drop must be a number in [0, 1]" in capsys.readouterr().err
     assert cli(args + ["--pv-max-verified", "2", "--pv-stop-gamma", "0.6"]) == 0
     info = json.loads((seq / "metrics.json").read_text())["pv_cascade"]
-    assert (info["mode"], info["max_verified"], info["stop_gamma"]) == ("sequential", 2, 0.6)
+    assert (info["mode"], info["max_verified"], info["stop_gamma"], info["max_drop"]) == (
+        "sequential", 2, 0.6, 0.2)
     _, table = run_table(full)
     names = sorted(set(table.query.tolist()))
     full_scores, _ = read_scores(full / "pv.h5", names)
