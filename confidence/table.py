@@ -18,6 +18,13 @@ from .candidate_set import COVARIANCE, PLANE, PROJECTION, SET_FEATURES, query_se
 from .features import query_features
 
 MIN_CORRESPONDENCES = 3  # the paper drops pairs with fewer: trivially failed estimates
+# A pose that no more than one correspondence beyond PnP's minimal sample of 3 supports is no
+# evidence: of the candidates with 3 or 4 inliers of the development seeds, none of 578 was
+# right on the default building (seeds 0 and 1) and 1 of 621 on the large one (seed 0), yet
+# features relative to the query's other candidates could give one γ 0.99 (a query whose
+# only posed candidate has 3 inliers: `support_share` 1, no rival). Such a candidate is not
+# valid: γ 0, never chosen or accepted.
+MIN_INLIERS = 5
 FEATURE_COLUMNS = (("inliers", "query_coverage", "db_coverage") + SET_FEATURES + COVARIANCE
                    + PROJECTION + PLANE)
 
@@ -89,8 +96,9 @@ class CandidateTable:
 
     @property
     def valid(self) -> np.ndarray:
-        """Candidates that can be chosen: a pose and at least one inlier (others get γ = 0)."""
-        return self.has_pose & (self.features["inliers"] > 0)
+        """Candidates that can be chosen: a pose and at least `MIN_INLIERS` inliers (others
+        get γ = 0)."""
+        return self.has_pose & (self.features["inliers"] >= MIN_INLIERS)
 
 
 def extended(table: CandidateTable) -> CandidateTable:

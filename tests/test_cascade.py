@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
 from confidence.cascade import cascade_final_poses, to_verify, with_pv
-from confidence.table import CandidateTable
+from confidence.table import MIN_INLIERS, CandidateTable
 from core.pose import Pose, rotation_angle_deg
 from localizer.candidate import Candidate
 from pipeline.cli import main as cli
@@ -21,7 +21,7 @@ from pipeline.cli import main as cli
 THRESHOLD = (1.0, 10.0)
 
 queries = st.lists(st.lists(st.tuples(
-    st.integers(0, 50),  # inliers (0: not valid)
+    st.integers(0, 50),  # inliers (fewer than MIN_INLIERS: not valid)
     st.one_of(st.none(), st.tuples(st.sampled_from([0.0, 0.5, 3.0]),
                                    st.sampled_from([0.0, 5.0, 90.0]))),
     st.floats(0.0, 1.0)), min_size=1, max_size=6), min_size=1, max_size=4)
@@ -52,7 +52,7 @@ def _run(spec):
 
 def _brute_force(cands, gammas, gamma0, margin, ratio):
     valid = [(g, -c.rank, c) for c, g in zip(cands, gammas, strict=True)
-             if c.pose is not None and c.num_inliers > 0]
+             if c.pose is not None and c.num_inliers >= MIN_INLIERS]
     if not valid:
         return []
     best_g, _, best = max(valid, key=lambda v: v[:2])
@@ -106,7 +106,7 @@ def test_the_final_pose_is_the_pv_choice_among_the_verified_or_gamma_without_pv(
         else:
             valid = [(g, -c.rank, c) for c, g in zip(cands, gamma[table.query == q],
                                                      strict=True)
-                     if c.pose is not None and c.num_inliers > 0]
+                     if c.pose is not None and c.num_inliers >= MIN_INLIERS]
             assert final.rank == (max(valid, key=lambda v: v[:2])[2].rank if valid else None)
             assert final.gamma0 == gamma0
             assert not valid or final.accepted  # skipped: its γ already reached γ0
@@ -229,7 +229,7 @@ def _brute_force_in_turn(cands, gammas, scores, stops, most):
     """The sequential rule read off its definition: valid candidates best γ first (ties: the
     better retrieval rank), a pose within 0.5 m, 5° of a verified one passed over, stop at the
     first whose score reaches its stop or after `most`."""
-    valid = sorted((c for c in cands if c.pose is not None and c.num_inliers > 0),
+    valid = sorted((c for c in cands if c.pose is not None and c.num_inliers >= MIN_INLIERS),
                    key=lambda c: (-gammas[c.rank], c.rank))
     verified = []
     for c in valid:

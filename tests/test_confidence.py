@@ -182,6 +182,47 @@ def test_candidates_without_pose_or_inliers_get_zero_never_nan():
         ConfidenceModel("inliers").fit(np.ones((5, 1)), np.zeros(5, bool))
 
 
+def test_a_pose_on_fewer_than_min_inliers_is_not_valid_whatever_its_features(
+        tiny_building, tiny_run, tmp_path):
+    """A query of the tiny run whose one posed candidate keeps only 3 of its inliers: its
+    candidate-set features say nothing else is there (`support_share` 1, no rival), yet it
+    is no evidence — γ 0 and no final pose, even at γ0 = 0; with `MIN_INLIERS` kept it is
+    chosen and accepted."""
+    import dataclasses
+
+    from confidence.stage import final_poses
+    from confidence.table import MIN_INLIERS, gamma_of
+    from pipeline import train
+    from pipeline.datasets import load_dataset
+    from pipeline.runs import candidate_table, read_run_candidates
+
+    dataset = load_dataset(tiny_building)
+    every = read_run_candidates(tiny_run, dataset.query_names())
+    query = max(every, key=lambda q: max(c.num_inliers for c in every[q]))
+    cands = every[query]
+    best = max(cands, key=lambda c: c.num_inliers)
+    assert best.num_inliers > MIN_INLIERS
+    model = train.main(tiny_run, tmp_path / "model.json", features="all")
+
+    def keeping(n):
+        return [dataclasses.replace(
+            c, num_inliers=n, inliers_query=c.inliers_query[:n], inliers_db=c.inliers_db[:n],
+            inliers_points3d=c.inliers_points3d[:n]) if c is best else dataclasses.replace(
+            c, pose=None, num_inliers=0, pose_std=None, projection=None,
+            inliers_query=c.inliers_query[:0], inliers_db=c.inliers_db[:0],
+            inliers_points3d=c.inliers_points3d[:0]) for c in cands]
+
+    for n, valid in ((3, False), (MIN_INLIERS - 1, False), (MIN_INLIERS, True)):
+        table = candidate_table(dataset, {query: keeping(n)})
+        row = table.rank == best.rank
+        assert table.features["support_share"][row] == 1.0
+        assert table.features["rival_ratio"][row] == 0.0
+        assert bool(table.valid[row][0]) == valid
+        assert bool(gamma_of(model, table)[row][0] > 0) == valid
+        final = final_poses(table, {query: keeping(n)}, model, 0.0)[0][query]
+        assert (final.candidate is not None and bool(final.accepted)) == valid
+
+
 @given(st.integers(0, 1000), st.integers(4, 60))
 def test_split_keeps_each_query_on_one_side(seed, n_queries):
     table, _ = _toy(n_queries=n_queries)
