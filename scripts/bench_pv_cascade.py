@@ -62,6 +62,11 @@ def _models(train_run: Path, out: Path, features: str, target: float, colour: bo
     return paths, models, {k: m.gate_for_precision(target) for k, m in models.items()}
 
 
+# what a real cascade run's copy keeps once it has been read
+REAL_RUN_KEPT = {"metrics.json", "queries.jsonl", "run.json", "pv.h5", "results.txt",
+                 "results_all.txt", "results_pv.txt", "results_inliers.txt"}
+
+
 def _copy_without_pv(run: Path, out: Path) -> dict:
     """`run` copied to `out` (replacing it) without its PV scores; returns its record."""
     shutil.rmtree(out, ignore_errors=True)
@@ -112,9 +117,10 @@ def _with_differences(rows: dict, samples: int = 1000, seed: int = 0) -> dict:
 
 def _real_cascade(run: Path, out: Path, paths, target: float, rule: tuple,
                   first: str = "without", mode: str = "cascade"):
-    """`localize --pv MODE` (its first model `paths[first]`, `rule` the mode's two options) on
-    a copy of `run` without its PV scores: its final poses (query → rank) and its PV seconds
-    per query."""
+    """`localize --pv MODE` (its first model `paths[first]`, `rule` the mode's options) on a
+    copy of `run` without its PV scores: its final poses (query → rank) and its PV seconds
+    per query. Of the copy only its results are kept (`REAL_RUN_KEPT`): its localizer stages
+    are the run's, 1–2 GB a large building, and a rerun makes the copy anew."""
     info = _copy_without_pv(run, out)
     metrics = localize.main(info["dataset"], out, conf=info["conf"], pv=mode,
                             model=paths[first], pv_model=paths["with"], target_precision=target,
@@ -123,6 +129,9 @@ def _real_cascade(run: Path, out: Path, paths, target: float, rule: tuple,
     for line in (out / "queries.jsonl").read_text().splitlines():
         record = json.loads(line)
         chosen[record["query"]] = record["chosen_rank"]
+    for path in out.iterdir():
+        if path.name not in REAL_RUN_KEPT:
+            shutil.rmtree(path) if path.is_dir() else path.unlink()
     return chosen, metrics["timing_s_per_query"]["pv"], metrics["pv_cascade"]
 
 
