@@ -101,7 +101,7 @@ def to_verify(table: CandidateTable, gamma: np.ndarray,
     return plan
 
 
-def check_sequential(stop_gamma: float, max_verified: int, max_drop: float = 1.0) -> None:
+def check_sequential(stop_gamma: float, max_verified: int, max_drop: float) -> None:
     for option, value in (("--pv-stop-gamma", stop_gamma), ("--pv-max-drop", max_drop)):
         if isinstance(value, bool) or not (isinstance(value, int | float) and 0 <= value <= 1):
             raise ValueError(f"{option} must be a number in [0, 1], got {value!r}")

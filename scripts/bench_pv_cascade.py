@@ -188,40 +188,33 @@ def _bench_rows(run: Path, out: Path, paths, models, gamma0, rules, target,
             "γ with full PV": _summary(final_poses(table, candidates, models["with"],
                                                    gamma0["with"])[0], table, posed,
                                        full_seconds)}
-    default = (cascade.DEFAULT_MARGIN, cascade.DEFAULT_RIVAL_RATIO)
-    for rule in rules:
-        finals, row = _cascade_row(table, candidates, scores, gamma, gamma0["without"],
-                                   models, gamma0, rule)
-        if rule == default:
-            _checked_real_run(row, finals, run, out / "cascade", paths, target, rule)
-        rows[f"cascade m={rule[0]:g} r={rule[1]:g}"] = row
-    for rule in sequential or []:
-        finals, row = _sequential_row(table, candidates, scores, gamma, gamma0["without"],
-                                      models, gamma0, rule)
-        if rule == cascade.DEFAULT_SEQUENTIAL:
-            _checked_real_run(row, finals, run, out / "sequential", paths, target, rule,
-                              mode="sequential")
-        rows[f"sequential {_sequential_name(rule)}"] = row
+
+    def add(mode: str, mode_rules, real_rule: tuple, first: str, first_gamma) -> None:
+        """A row for each rule of `mode` whose first γ is `first_gamma` (model `first`);
+        `real_rule` also run for real."""
+        row_of, name = ((_cascade_row, lambda r: f"cascade m={r[0]:g} r={r[1]:g}")
+                        if mode == "cascade" else
+                        (_sequential_row, lambda r: f"sequential {_sequential_name(r)}"))
+        prefix, folder = ("", mode) if first == "without" else (f"{first} ", f"{mode}-{first}")
+        for rule in mode_rules:
+            finals, row = row_of(table, candidates, scores, first_gamma, gamma0[first], models,
+                                 gamma0, rule)
+            if rule == real_rule:
+                _checked_real_run(row, finals, run, out / folder, paths, target, rule, first,
+                                  mode)
+            rows[prefix + name(rule)] = row
+
+    add("cascade", rules, (cascade.DEFAULT_MARGIN, cascade.DEFAULT_RIVAL_RATIO), "without",
+        gamma)
+    add("sequential", sequential or [], cascade.DEFAULT_SEQUENTIAL, "without", gamma)
     if colour_ratio is None:
         return rows
     first = cascade.with_pv(table, read_scores(_colour_copy(run, out) / "pv.h5", names)[0])
     rows["γ with the colour check"] = _summary(
         final_poses(first, candidates, models["colour"], gamma0["colour"])[0], table, 0.0, 0.0)
     gamma = gamma_of(models["colour"], first)
-    for rule in rules:
-        finals, row = _cascade_row(table, candidates, scores, gamma, gamma0["colour"],
-                                   models, gamma0, rule)
-        if rule == (cascade.DEFAULT_MARGIN, colour_ratio):
-            _checked_real_run(row, finals, run, out / "cascade-colour", paths, target, rule,
-                              "colour")
-        rows[f"colour cascade m={rule[0]:g} r={rule[1]:g}"] = row
-    for rule in sequential or []:
-        finals, row = _sequential_row(table, candidates, scores, gamma, gamma0["colour"],
-                                      models, gamma0, rule)
-        if rule == cascade.DEFAULT_SEQUENTIAL:
-            _checked_real_run(row, finals, run, out / "sequential-colour", paths, target, rule,
-                              "colour", "sequential")
-        rows[f"colour sequential {_sequential_name(rule)}"] = row
+    add("cascade", rules, (cascade.DEFAULT_MARGIN, colour_ratio), "colour", gamma)
+    add("sequential", sequential or [], cascade.DEFAULT_SEQUENTIAL, "colour", gamma)
     return rows
 
 
