@@ -45,7 +45,7 @@ class BoostedConfidenceModel(TrainingRecord, ClassifierMixin, BaseEstimator):
         constraints; the isotonic or sigmoid calibration keeps the order): without it the
         trees learn the training building's accidents, and on seven unseen buildings its
         gate at 0.9 accepted 27% of the unmapped queries at 84% precision; with it 7% at 91%
-        (the README).
+        (docs/results.md).
     """
 
     kind = KIND

@@ -51,7 +51,7 @@ COLOUR_FIRST_RIVAL_RATIO = 1.0
 # 1 (scripts/bench_pv_cascade.py --sequential) before default seeds 21 and 22 were made; the
 # most renders (6 then) and the max drop (none then, i.e. 1) chosen on that seed and the nine
 # buildings made for the first rule (default 21-25, large 7-10), then kept over the first rule
-# on five buildings made for the choice (default 26-28, large 11-12; see the README)
+# on five buildings made for the choice (default 26-28, large 11-12; see docs/results.md)
 DEFAULT_STOP_GAMMA = 0.5
 DEFAULT_MAX_VERIFIED = 7
 DEFAULT_MAX_DROP = 0.2  # 1: no candidate's γ can drop by more, so only `stop_gamma` counts

@@ -14,7 +14,7 @@ over metres) that the ranker has learnt to score low; a linear model fitted on s
 extrapolates on them (a 4-inlier pose at γ 0.999). On the development buildings (default
 seeds 0 and 1, each trained on one and tested on the other) it accepted 5–10% of the unmapped
 queries at target precision 0.9 where the refitted gate accepted 15%, at 1–4 points higher
-precision and the same share of mapped queries within 1–5 points (the README).
+precision and the same share of mapped queries within 1–5 points (docs/results.md).
 """
 
 from __future__ import annotations

@@ -60,7 +60,7 @@ confs = {
     # `default` with PCA-whitened VLAD (256 words), whose first ranking is good enough to
     # rerank 30 images instead of 100 (scripts/bench_retrieval.py). Not the default: on
     # seven unseen buildings the gate of a model trained on it accepted 19 of 140 unmapped
-    # queries where `default`'s accepted 7 (the README)
+    # queries where `default`'s accepted 7 (docs/results.md)
     "whitened": {"features": "sift", "retrieval": "vlad256-w400", "matcher": "mnn-ratio",
                  "ratio": 0.8, "max_error": 8.0, "top_k": 10, "shortlist": 30,
                  "rerank_keypoints": 512, "seed": 0, "triangulation": "default"},

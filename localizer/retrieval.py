@@ -22,7 +22,7 @@ from core.errors import DataError
 confs = {
     "vlad64": {"num_words": 64, "sample_per_image": 300, "seed": 0},
     # larger vocabularies and multiple assignment, measured against vlad64 by
-    # scripts/bench_retrieval.py (none of them pays on version 2: see the README)
+    # scripts/bench_retrieval.py (none of them pays on version 2: see docs/results.md)
     "vlad128": {"num_words": 128, "sample_per_image": 300, "seed": 0},
     "vlad256": {"num_words": 256, "sample_per_image": 300, "seed": 0},
     "vlad64-ma3": {"num_words": 64, "sample_per_image": 300, "seed": 0, "assignments": 3},

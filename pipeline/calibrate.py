@@ -9,7 +9,7 @@ Platt scaling (`sigmoid`, two parameters, enough with ~20 queries) or `isotonic`
 A labelled query's ground truth labels every one of its candidates, not only its final
 pose: `--on candidates` (the default) fits the map on all of them (about ten labels a query,
 most of the wrong ones among them), `--on finals` on the final poses alone. On real 7-Scenes
-frames with 20 labelled queries the first halves the distance to a calibrated γ (README).
+frames with 20 labelled queries the first halves the distance to a calibrated γ (docs/results.md).
 The rest of the run's queries measure it, on their final poses (what the gate sees): M2
 records the expected calibration error before and after on them. M2 is M with the map (and
 its gate curve mapped too).

@@ -1,5 +1,5 @@
 """The colour check (`verification.colour`, `--pv-conf colour`) of every candidate of a
-localized run, against the inlier count (the README's "Colour agreement"): the database
+localized run, against the inlier count ("Colour agreement" in docs/results.md): the database
 image's RGB-D, sampled every STEP px, projected into the query at each candidate's pose; its
 score is the share of the samples in view whose chroma agrees with the query pixel's.
 
