@@ -221,6 +221,10 @@ def _add_confidence(sub) -> None:
                    metavar=("T_M", "R_DEG"), help="correct at T_M metres and R_DEG degrees")
     p.add_argument("--split-seed", type=int, default=0,
                    help="seed of the train/test split of the run's queries")
+    p.add_argument("--test-share", type=float, default=0.25, metavar="S",
+                   help="share of the run's queries held out for `evaluate` (0: fit on every "
+                        "query, as the benchmarks do; such a model is evaluated on another "
+                        "run or with --split all)")
     p.add_argument("--kind", default="logistic", choices=["logistic", "boosted",
                                                           "boosted-monotone"],
                    help="logistic: the paper's model (OUT .json); boosted: gradient-boosted "
@@ -402,7 +406,8 @@ def _run(args) -> None:
 
         train.main(args.run, args.out, features=args.features,
                    threshold=tuple(args.threshold), split_seed=args.split_seed, kind=args.kind,
-                   gate_out=args.gate_out, gate_method=args.gate_method)
+                   gate_out=args.gate_out, gate_method=args.gate_method,
+                   test_share=args.test_share)
     elif args.command == "evaluate":
         from . import evaluate
 
@@ -438,12 +443,20 @@ def _run(args) -> None:
 
 
 def _silence_progress_bars() -> None:
-    """`-q`: tqdm reads TQDM_DISABLE only when imported, so set the default directly."""
-    from functools import partialmethod
-
+    """`-q`: tqdm reads TQDM_DISABLE only when imported, so every bar is made disabled here,
+    also one whose caller passes `disable=False` (a default would not override that)."""
     import tqdm
 
-    tqdm.tqdm.__init__ = partialmethod(tqdm.tqdm.__init__, disable=True)
+    if getattr(tqdm.tqdm.__init__, "silenced", False):
+        return
+    shown = tqdm.tqdm.__init__
+
+    def silenced(self, *args, **kwargs) -> None:
+        kwargs["disable"] = True
+        shown(self, *args, **kwargs)
+
+    silenced.silenced = True
+    tqdm.tqdm.__init__ = silenced
 
 
 INTERRUPTED = "interrupted; rerun the same command to resume"

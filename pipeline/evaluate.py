@@ -119,7 +119,12 @@ def _split(full: CandidateTable, dataset, model: ConfidenceModel, split: str,
     if split == "test":
         names = dataset.query_names()
         train_q = set(names) - model_held_out(model, names)
-    return _Split(full, threshold, train_q, np.array(sorted(set(full.query) - train_q)))
+    test_q = np.array(sorted(set(full.query) - train_q))
+    if not len(test_q):
+        raise DataError("the model holds out none of this run's queries (trained with "
+                        f"--test-share {model.training_.get('test_share', 0.25)}): evaluate "
+                        "it with --split all, or on another run")
+    return _Split(full, threshold, train_q, test_q)
 
 
 def _ranking(s: _Split) -> dict:

@@ -35,6 +35,8 @@ def main(run: str | Path, out: str | Path, features: str = "full",
     `confidence.compare.fit_gate_model`), bound to OUT."""
     if kind not in MODEL_KINDS:
         raise ValueError(f"--kind must be one of {', '.join(MODEL_KINDS)}, not {kind!r}")
+    if not 0 <= test_share < 1:
+        raise ValueError(f"--test-share must be in [0, 1), not {test_share}")
     if gate_method not in GATE_METHODS:
         raise ValueError(f"--gate-method must be one of {', '.join(GATE_METHODS)}, not "
                          f"{gate_method!r}")

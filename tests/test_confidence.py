@@ -287,6 +287,34 @@ def test_train_and_evaluate_on_a_tiny_run(tiny_run, tmp_path):
     assert cli(["evaluate", str(run), "--model", str(bad), "--out", str(out)]) == 1
 
 
+def test_a_model_fitted_on_every_query_is_evaluated_on_all_or_refused(tiny_run, tmp_path,
+                                                                       capsys):
+    """`train --test-share 0` fits on every query of the run (as the benchmarks do); its
+    `evaluate` on the default split, which would hold out nothing, is refused in a line;
+    a share outside [0, 1) is a usage error."""
+    from pipeline.runs import open_run
+
+    model = tmp_path / "every.json"
+    assert cli(["-q", "train", str(tiny_run), "--out", str(model), "--test-share", "0"]) == 0
+    training = json.loads(model.read_text())["training"]
+    dataset, _ = open_run(tiny_run)
+    assert training["test_share"] == 0
+    assert training["num_queries"] == len(dataset.query_names())
+    held = tmp_path / "held.json"
+    assert cli(["-q", "train", str(tiny_run), "--out", str(held)]) == 0
+    assert json.loads(held.read_text())["training"]["num_queries"] < training["num_queries"]
+    out = tmp_path / "eval"
+    capsys.readouterr()
+    assert cli(["-q", "evaluate", str(tiny_run), "--model", str(model), "--out", str(out)]) == 1
+    error = capsys.readouterr().err  # -q: the error line alone, no progress bar
+    assert len(error.splitlines()) == 1 and "holds out none" in error and "--split all" in error
+    assert cli(["-q", "evaluate", str(tiny_run), "--model", str(model), "--out", str(out),
+                "--split", "all"]) == 0
+    for share in ("1", "-0.1"):
+        assert cli(["-q", "train", str(tiny_run), "--out", str(held), "--test-share",
+                    share]) == 2
+
+
 def test_plots_show_the_computed_curves(tmp_path):
     """The PR figure plots each score's precision-recall curve and names its AUC; the
     reliability diagram plots the observed share correct per γ bin."""
