@@ -92,7 +92,7 @@ def tiny_building_v2(tmp_path_factory) -> Path:
 @pytest.fixture(scope="session")
 def tiny_walk(tmp_path_factory) -> Path:
     """`tiny_building` (version 1, seed 7) with a walk as its queries (`--trajectory`), every
-    fourth frame of it (0.4 m, at most 16° apart): its database is `tiny_building`'s."""
+    sixth frame of it (0.6 m, at most 24° apart): its database is `tiny_building`'s."""
     from pipeline.synthetic import generate
 
     return _shared(tmp_path_factory, "tiny-walk", lambda folder: generate.main(
@@ -100,7 +100,7 @@ def tiny_walk(tmp_path_factory) -> Path:
         trajectory_stride=WALK_STRIDE)) / "building"
 
 
-WALK_STRIDE = 4
+WALK_STRIDE = 6
 
 
 @pytest.fixture(scope="session")

@@ -15,6 +15,8 @@ from pipeline.datasets import load_dataset
 from pipeline.synthetic import generate
 from verification.model import load_mesh
 
+from .conftest import WALK_STRIDE
+
 
 def triangle_soup(meshes: list):
     """All meshes' vertices (float32) and faces (uint32) concatenated, for ray casting."""
@@ -410,7 +412,7 @@ def test_the_trajectory_dataset(tiny_walk, tiny_building, mesh_renderer):
     names = (tiny_walk / "queries" / "sequence.txt").read_text().split()
     assert names == data.query_names() == [f"walk/frame_{k:04d}.jpg" for k in range(len(names))]
     info = json.loads((tiny_walk / "dataset.json").read_text())
-    assert info["trajectory"]["step_m"] == pytest.approx(0.4)
+    assert info["trajectory"]["step_m"] == pytest.approx(0.1 * WALK_STRIDE)
     assert 0 < len(info["unmapped_queries"]) < len(names) / 2
     assert data.has_query_depth and not load_dataset(tiny_building).has_query_depth
     ratios = []
