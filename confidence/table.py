@@ -25,6 +25,9 @@ MIN_CORRESPONDENCES = 3  # the paper drops pairs with fewer: trivially failed es
 # only posed candidate has 3 inliers: `support_share` 1, no rival). Such a candidate is not
 # valid: γ 0, never chosen or accepted.
 MIN_INLIERS = 5
+# The share of a run's queries `train` holds out by default (its test split), and the share a
+# model file that does not record its own was trained with.
+TEST_SHARE = 0.25
 FEATURE_COLUMNS = (("inliers", "query_coverage", "db_coverage") + SET_FEATURES + COVARIANCE
                    + PROJECTION + PLANE)
 
@@ -106,7 +109,7 @@ def extended(table: CandidateTable) -> CandidateTable:
     return table.subset(table.num_correspondences >= MIN_CORRESPONDENCES)
 
 
-def held_out_queries(queries, test_share: float = 0.25, seed: int = 0) -> set[str]:
+def held_out_queries(queries, test_share: float = TEST_SHARE, seed: int = 0) -> set[str]:
     """The held-out share of `queries` (names), drawn with `seed` from their sorted list, so
     the split depends only on the names and the seed — not on how localization went."""
     names = np.unique(np.asarray(list(queries), dtype=str))
@@ -114,13 +117,18 @@ def held_out_queries(queries, test_share: float = 0.25, seed: int = 0) -> set[st
     return set(shuffled[: int(round(test_share * len(names)))].tolist())
 
 
+def model_test_share(model) -> float:
+    """The share of its run's queries `model` was trained without."""
+    return float(model.training_.get("test_share", TEST_SHARE))
+
+
 def model_held_out(model, queries) -> set[str]:
     """The queries `model` was not trained on: its training split's held-out share."""
-    return held_out_queries(queries, float(model.training_.get("test_share", 0.25)),
+    return held_out_queries(queries, model_test_share(model),
                             int(model.training_.get("split_seed", 0)))
 
 
-def split_by_query(table: CandidateTable, test_share: float = 0.25, seed: int = 0,
+def split_by_query(table: CandidateTable, test_share: float = TEST_SHARE, seed: int = 0,
                    queries=None) -> tuple[np.ndarray, np.ndarray]:
     """Boolean train/test masks; all candidates of one query fall on the same side. The split
     is drawn over `queries` (default: the table's own queries)."""

@@ -209,6 +209,7 @@ def _add_gate_options(p) -> None:
 
 def _add_confidence(sub) -> None:
     from confidence.features import FEATURE_SETS
+    from confidence.table import TEST_SHARE
 
     p = _parser(sub, "train", "fit the confidence model on a run's training split",
                 "MODEL.json: features, scaler, weights, bias, training threshold, the split "
@@ -221,7 +222,7 @@ def _add_confidence(sub) -> None:
                    metavar=("T_M", "R_DEG"), help="correct at T_M metres and R_DEG degrees")
     p.add_argument("--split-seed", type=int, default=0,
                    help="seed of the train/test split of the run's queries")
-    p.add_argument("--test-share", type=float, default=0.25, metavar="S",
+    p.add_argument("--test-share", type=float, default=TEST_SHARE, metavar="S",
                    help="share of the run's queries held out for `evaluate` (0: fit on every "
                         "query, as the benchmarks do; such a model is evaluated on another "
                         "run or with --split all)")

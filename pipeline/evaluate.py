@@ -16,7 +16,14 @@ from confidence import metrics as cm
 from confidence.features import FEATURE_SETS
 from confidence.gate import check_target_precision, gate_for_precision
 from confidence.model import ConfidenceModel, load_gate_model, load_model
-from confidence.table import CandidateTable, extended, gamma_of, model_held_out, rerank
+from confidence.table import (
+    CandidateTable,
+    extended,
+    gamma_of,
+    model_held_out,
+    model_test_share,
+    rerank,
+)
 from confidence.validation import finals
 from core.errors import DataError
 from core.jsonfile import write_json
@@ -122,7 +129,7 @@ def _split(full: CandidateTable, dataset, model: ConfidenceModel, split: str,
     test_q = np.array(sorted(set(full.query) - train_q))
     if not len(test_q):
         raise DataError("the model holds out none of this run's queries (trained with "
-                        f"--test-share {model.training_.get('test_share', 0.25)}): evaluate "
+                        f"--test-share {model_test_share(model)}): evaluate "
                         "it with --split all, or on another run")
     return _Split(full, threshold, train_q, test_q)
 

@@ -10,7 +10,7 @@ from pathlib import Path
 from confidence.boosted import SUFFIX as BOOSTED_SUFFIX
 from confidence.compare import GATE_METHODS, MODEL_KINDS, fit_gate_model, fit_model, make_model
 from confidence.model import ConfidenceModel, file_digest
-from confidence.table import extended, gamma_of, rerank, split_by_query
+from confidence.table import TEST_SHARE, extended, gamma_of, rerank, split_by_query
 from core.errors import DataError
 
 from .runs import recorded_pv_conf, run_table
@@ -27,7 +27,7 @@ def load_extended(run: str | Path):
 
 def main(run: str | Path, out: str | Path, features: str = "full",
          threshold: tuple[float, float] = (1.0, 10.0), split_seed: int = 0,
-         test_share: float = 0.25, kind: str = "logistic",
+         test_share: float = TEST_SHARE, kind: str = "logistic",
          gate_out: str | Path | None = None,
          gate_method: str = "recalibrate") -> ConfidenceModel:
     """Fit the ranker (OUT); with `gate_out`, also a gate model fitted on each training
