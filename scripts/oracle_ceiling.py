@@ -11,6 +11,12 @@ close-ups, views no single image shares enough of). Prints a table and writes JS
 RUN is a run folder of DATASET (made if missing; cached stages are reused). Database images
 are tried nearest first (by camera centre to the query's true one) and the scan stops at the
 first right pose, so only queries that no image localizes cost a full scan.
+
+`--coverage` (a dataset with a dense model) says why each unreachable miss is: the share of
+its visible surface (true depth, every 8th pixel) that the database image seeing most of it
+from within 30° of its viewing direction sees (z-buffered), how many of that image's 3D
+keypoints land within 3 px of a query keypoint at the true pose (what a perfect descriptor
+could match), and its best pose from that image with and without the ratio test.
 """
 
 from __future__ import annotations
@@ -30,7 +36,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from core.errors import DataError  # noqa: E402
-from core.pose import is_correct  # noqa: E402
+from core.pose import is_correct, pose_error  # noqa: E402
 from localizer import localize  # noqa: E402
 from localizer.candidate import read_candidates  # noqa: E402
 from localizer.matching import MATCHERS  # noqa: E402
@@ -38,6 +44,9 @@ from localizer.pnp import estimate_pose  # noqa: E402
 from pipeline.datasets import load_dataset  # noqa: E402
 
 THRESHOLD = (1.0, 10.0)
+COVERAGE_STEP_PX = 8  # the query's surface: every 8th pixel of its true depth
+MAX_VIEW_ANGLE_DEG = 30.0  # a database image "sees" the surface from within this angle
+LANDING_PX = 3.0
 _WORKER: dict = {}  # one process's dataset and stores
 
 
@@ -71,6 +80,98 @@ def first_right_image(query: str) -> tuple[str, dict | None]:
     return query, None
 
 
+def visible_surface(renderer, camera, pose, step: int = COVERAGE_STEP_PX) -> np.ndarray:
+    """N×3 world points of the surface `camera` sees at `pose`: every `step`-th pixel."""
+    depth = renderer.render(camera, pose, depth_only=True)[1]
+    rows, cols = np.mgrid[step // 2:depth.shape[0]:step, step // 2:depth.shape[1]:step]
+    z = depth[rows, cols]
+    ok = z > 0
+    xy = camera.unproject(np.stack([cols[ok] + 0.5, rows[ok] + 0.5], axis=1))
+    return pose.inverse().transform(np.column_stack([xy * z[ok, None], z[ok]]))
+
+
+def seen_share(points: np.ndarray, camera, pose, depth: np.ndarray) -> float:
+    """The share of `points` (world) that a view with z-depth `depth` at `pose` sees: inside
+    the image, in front, and not hidden (its depth within 3% + 3 cm of the rendered one)."""
+    if not len(points):
+        return 0.0
+    local = pose.transform(points)
+    uv = camera.project(local)
+    h, w = depth.shape
+    inside = (np.isfinite(uv).all(axis=1) & (local[:, 2] > 0.05) & (uv[:, 0] >= 0)
+              & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h))
+    z = depth[uv[inside, 1].astype(int), uv[inside, 0].astype(int)]
+    return float(np.sum(np.abs(z - local[inside, 2]) < 0.03 * local[inside, 2] + 0.03)
+                 / len(points))
+
+
+def _viewing_direction(pose) -> np.ndarray:
+    return pose.R.T @ np.array([0.0, 0.0, 1.0])
+
+
+def coverage(query: str, dataset, renderer, stores, conf: dict, depths: dict) -> dict:
+    """Why `query` is unreachable (`--coverage`); `depths` caches database renders."""
+    camera, truth = dataset.query_camera(query), dataset.query_pose(query)
+    surface = visible_surface(renderer, camera, truth)
+    direction = _viewing_direction(truth)
+    best, best_name = 0.0, None
+    for name in dataset.database_names():
+        pose = dataset.database_pose(name)
+        if _viewing_direction(pose) @ direction < np.cos(np.radians(MAX_VIEW_ANGLE_DEG)):
+            continue
+        if name not in depths:
+            depths[name] = renderer.render(dataset.database_camera(name), pose,
+                                           depth_only=True)[1]
+        share = seen_share(surface, dataset.database_camera(name), pose, depths[name])
+        if share > best:
+            best, best_name = share, name
+    result = {"seen_share": best, "image": best_name}
+    if best_name is None:
+        return result
+    features, db = stores.queries[query], stores.database[best_name]
+    kp, desc = features["keypoints"][()], features["descriptors"][()]
+    xyz = stores.points3d(best_name)
+    landing = camera.project(truth.transform(xyz[np.isfinite(xyz).all(axis=1)]))
+    landing = landing[np.isfinite(landing).all(axis=1)]
+    near = np.linalg.norm(landing[:, None, :] - kp[None, :, :2], axis=2).min(axis=1) \
+        if len(landing) and len(kp) else np.zeros(0)
+    result["landing_keypoints"] = int(np.sum(near < LANDING_PX))
+    for matcher in ("mnn-ratio", "mnn"):
+        matches = MATCHERS[matcher](desc, db["descriptors"][()], conf)
+        corr = matches[np.isfinite(xyz[matches[:, 1]]).all(axis=1)]
+        pose = estimate_pose(kp[corr[:, 0]], xyz[corr[:, 1]], camera, conf["max_error"],
+                             seed=conf["seed"])
+        error = pose_error(pose.pose, truth) if pose.pose is not None else None
+        result[matcher] = {"inliers": int(pose.inlier_mask.sum()) if pose.pose is not None
+                           else 0, "error": None if error is None else list(error)}
+    return result
+
+
+def _coverage_of(unreachable: list[str], dataset, run: Path, conf: dict) -> dict:
+    from verification.model import load_mesh
+    from verification.render import Renderer
+
+    renderer, depths = Renderer(load_mesh(dataset.dense_model)), {}
+    stores = localize.PoseEstimator(dataset, run, conf)
+    try:
+        return {q: coverage(q, dataset, renderer, stores, conf, depths)
+                for q in tqdm(unreachable, desc="coverage", unit="query")}
+    finally:
+        stores.close()
+        renderer.close()
+
+
+def _print_coverage(found: dict) -> None:
+    print(f"{'unreachable':20s} {'seen share':>10s} {'landing kp':>10s} "
+          f"{'ratio: inliers, m, deg':>24s} {'no ratio: inliers, m, deg':>26s}")
+    for query, c in found.items():
+        cells = [f"{c[m]['inliers']:4d}, " + ("—" if c[m]["error"] is None else
+                                             "{:.2f}, {:.0f}".format(*c[m]["error"]))
+                 if m in c else "no image" for m in ("mnn-ratio", "mnn")]
+        print(f"{query:20s} {c['seen_share']:10.2f} {c.get('landing_keypoints', 0):10d} "
+              f"{cells[0]:>24s} {cells[1]:>26s}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -79,9 +180,13 @@ def main() -> None:
     parser.add_argument("--conf", default="default", choices=sorted(localize.confs))
     parser.add_argument("--jobs", type=int, default=2)
     parser.add_argument("--out", type=Path, default=Path("ceiling.json"))
+    parser.add_argument("--coverage", action="store_true",
+                        help="say why each unreachable miss is (needs the dense model)")
     args = parser.parse_args()
     try:
         dataset = load_dataset(args.dataset)
+        if args.coverage and dataset.dense_model is None:
+            raise DataError(f"{args.dataset}: --coverage needs the dataset's dense model")
         path = localize.main(dataset, args.run, conf=args.conf, jobs=args.jobs)
     except (DataError, OSError) as error:
         print(f"oracle_ceiling: error: {error}", file=sys.stderr)
@@ -114,11 +219,15 @@ def main() -> None:
         if reachable else None,
         "reachable": reachable, "unreachable": sorted(set(misses) - set(reachable)),
     }
+    if args.coverage:
+        result["coverage"] = _coverage_of(result["unreachable"], dataset, args.run, conf)
     print(f"{'dataset':28s} {'queries':>7s} {'oracle':>7s} {'misses':>7s} {'reachable':>9s} "
           f"{'ceiling':>8s} {'ceiling (mapped)':>16s}")
     print(f"{str(args.dataset):28s} {len(truth):7d} {100 * result['oracle']:6.1f}% "
           f"{len(misses):7d} {len(reachable):9d} {100 * result['ceiling']:7.1f}% "
           f"{100 * result['ceiling_mapped']:15.1f}%")
+    if args.coverage:
+        _print_coverage(result["coverage"])
     args.out.write_text(json.dumps(result, indent=1))
     print(f"wrote {args.out}")
 

@@ -507,11 +507,13 @@ def test_oracle_ceiling_finds_the_image_that_localizes_a_missed_query(tiny_build
     run = tmp_path / "run"
     shutil.copytree(tiny_run, run)
     done = subprocess.run([sys.executable, str(script), str(tiny_building), "--run", str(run),
-                           "--jobs", "1", "--out", str(tmp_path / "c.json")],
+                           "--jobs", "1", "--out", str(tmp_path / "c.json"), "--coverage"],
                           capture_output=True, text=True, check=False)
     assert done.returncode == 0, done.stderr
     result = json.loads((tmp_path / "c.json").read_text())
     assert result["reachable"] and result["ceiling"] > result["oracle"]
+    assert sorted(result["coverage"]) == result["unreachable"]
+    assert all(0 <= c["seen_share"] <= 1 for c in result["coverage"].values())
     assert result["ceiling"] == pytest.approx(
         result["oracle"] + len(result["reachable"]) / result["queries"])
     dataset, conf = load_dataset(tiny_building), localize.confs["default"]
@@ -533,6 +535,30 @@ def test_oracle_ceiling_finds_the_image_that_localizes_a_missed_query(tiny_build
     bad = subprocess.run([sys.executable, str(script), str(tmp_path / "nothing"), "--run",
                           str(tmp_path / "r2")], capture_output=True, text=True, check=False)
     assert bad.returncode == 1 and bad.stderr.startswith("oracle_ceiling: error: ")
+
+
+def test_coverage_sees_a_view_from_its_own_pose_only(tiny_dataset, mesh_renderer):
+    """oracle_ceiling.py --coverage: a database view's surface is seen whole from its own
+    pose, not at all when it is hidden (every depth nearer) or behind the camera, and partly
+    from a step aside."""
+    from core.scripts import load_script
+
+    module = load_script("oracle_ceiling")
+    name = tiny_dataset.database_names()[3]
+    camera, pose = tiny_dataset.database_camera(name), tiny_dataset.database_pose(name)
+    surface = module.visible_surface(mesh_renderer, camera, pose)
+    depth = mesh_renderer.render(camera, pose, depth_only=True)[1]
+    assert len(surface) > 500
+    assert module.seen_share(surface, camera, pose, depth) > 0.97
+    assert module.seen_share(surface, camera, pose, 0.5 * depth) == 0
+    turned = Pose.from_center(Rotation.from_euler("y", 180, degrees=True).as_matrix() @ pose.R,
+                              pose.center)
+    assert module.seen_share(surface, camera, turned,
+                             mesh_renderer.render(camera, turned, depth_only=True)[1]) == 0
+    aside = Pose.from_center(pose.R, pose.center + pose.R.T @ np.array([0.5, 0.0, 0.0]))
+    share = module.seen_share(surface, camera, aside,
+                              mesh_renderer.render(camera, aside, depth_only=True)[1])
+    assert 0.3 < share < 0.97
 
 
 def test_float16_descriptors_become_the_float32_numpy_gives():
