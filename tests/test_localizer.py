@@ -487,10 +487,11 @@ def test_mutual_nn_ratio_gives_one_block_the_matches_of_many():
 
 
 def test_oracle_ceiling_finds_the_image_that_localizes_a_missed_query(tiny_building, tiny_run,
-                                                                        tmp_path):
+                                                                        cambridge, tmp_path):
     """scripts/oracle_ceiling.py on the tiny building: every query it calls reachable is a
     miss of the run's candidates that its named database image localizes with one PnP (done
-    again here), and the ceiling counts them; a folder that is no dataset is refused."""
+    again here), and the ceiling counts them; a folder that is no dataset is refused, and
+    `--coverage` on a dataset without a dense model before any work."""
     import json
     import shutil
     import subprocess
@@ -535,6 +536,11 @@ def test_oracle_ceiling_finds_the_image_that_localizes_a_missed_query(tiny_build
     bad = subprocess.run([sys.executable, str(script), str(tmp_path / "nothing"), "--run",
                           str(tmp_path / "r2")], capture_output=True, text=True, check=False)
     assert bad.returncode == 1 and bad.stderr.startswith("oracle_ceiling: error: ")
+    bad = subprocess.run([sys.executable, str(script), str(cambridge[0]), "--run",
+                          str(tmp_path / "r3"), "--coverage"], capture_output=True, text=True,
+                         check=False)
+    assert bad.returncode == 1 and "needs the dataset's dense model" in bad.stderr
+    assert not (tmp_path / "r3").exists()
 
 
 def test_coverage_sees_a_view_from_its_own_pose_only(tiny_dataset, mesh_renderer):
