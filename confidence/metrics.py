@@ -72,13 +72,35 @@ def threshold_for_precision(scores: np.ndarray, labels: np.ndarray, target: floa
     return float(s[ok[-1]]) if len(ok) else float("inf")
 
 
+def wilson_interval(successes: int, trials: int, z: float = 1.96) -> tuple[float, float]:
+    """The Wilson score interval of a binomial proportion (95% by default): the p for which
+    successes/trials lies within z standard errors √(p(1 − p)/trials) of p. Unlike the
+    normal approximation it stays inside [0, 1] and is not empty at 0 or all successes,
+    which is what a gate's precision on a few dozen held-out queries needs."""
+    if trials <= 0 or not 0 <= successes <= trials:
+        raise ValueError(f"need 0 <= successes <= trials and trials > 0, got {successes} of "
+                         f"{trials}")
+    share, z2 = successes / trials, z * z
+    centre = (share + z2 / (2 * trials)) / (1 + z2 / trials)
+    half = z * np.sqrt(share * (1 - share) / trials + z2 / (4 * trials * trials)) / (
+        1 + z2 / trials)
+    low = 0.0 if successes == 0 else max(centre - half, 0.0)  # exact at the ends, where
+    high = 1.0 if successes == trials else min(centre + half, 1.0)  # rounding would miss
+    return float(low), float(high)
+
+
 def gate_report(scores: np.ndarray, labels: np.ndarray, threshold: float,
                 unmapped: np.ndarray | None = None) -> dict:
-    """Precision and share accepted at `threshold`; share of unmapped queries accepted."""
+    """Precision (with its 95% Wilson interval over the accepted queries) and share accepted
+    at `threshold`; share of unmapped queries accepted."""
     scores, labels = np.asarray(scores, np.float64), np.asarray(labels, bool)
     accepted = scores >= threshold
+    num_accepted, num_correct = int(accepted.sum()), int(labels[accepted].sum())
     out = {"gamma0": threshold if np.isfinite(threshold) else None,
            "precision": float(labels[accepted].mean()) if accepted.any() else None,
+           "accepted": num_accepted, "correct": num_correct,
+           "precision_interval": (list(wilson_interval(num_correct, num_accepted))
+                                  if num_accepted else None),
            "accepted_fraction": float(accepted.mean()) if len(accepted) else None}
     if unmapped is not None and np.any(unmapped):
         out["unmapped_accepted_fraction"] = float(accepted[np.asarray(unmapped, bool)].mean())

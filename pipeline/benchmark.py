@@ -163,6 +163,16 @@ def main(dataset: str | Path, out: str | Path, pv: bool = False, jobs: int = 1,
     return metrics
 
 
+def precision_counts(gate: dict) -> str:
+    """' (12 of 15; 95% interval 55–93%)' after a gate's precision: how much a precision on
+    a few dozen held-out queries says ('' where nothing was accepted)."""
+    if not gate.get("precision_interval"):
+        return ""
+    low, high = gate["precision_interval"]
+    return (f" ({gate['correct']} of {gate['accepted']}; 95% interval "
+            f"{100 * low:.0f}–{100 * high:.0f}%)")
+
+
 def _pct(value) -> str:
     return "—" if value is None else f"{100 * value:.1f}%"
 
@@ -221,7 +231,8 @@ def report(m: dict, dataset) -> str:
               f"Gate for a target precision of {gate['target_precision']}: γ0 = "
               f"{gate['gamma0'] if gate['gamma0'] is None else round(gate['gamma0'], 3)} "
               f"(chosen on the {gate['chosen_on']} queries); on the held-out queries the "
-              f"accepted poses are {_pct(gate['precision'])} correct and "
+              f"accepted poses are {_pct(gate['precision'])} correct"
+              f"{precision_counts(gate)} and "
               f"{_pct(gate['accepted_fraction'])} of the queries are accepted; "
               f"{_pct(gate.get('unmapped_accepted_fraction'))} of the unmapped queries are "
               "accepted (risk_coverage.png)."]

@@ -54,7 +54,7 @@ def main(out: str | Path = "outputs/demo", size: str = "default", seed: int = 0,
     gate = m["gate"]
     print(f"  gate at precision {gate['target_precision']}: accepts "
           f"{pct(gate['accepted_fraction'])} of queries, {pct(gate['precision'])} of them "
-          "correct")
+          f"correct{benchmark.precision_counts(gate)}")
     total = sum(v for k, v in m["timing_s_per_query"].items() if k != "pv")
     print(f"  time per query: localization {1000 * total:.0f} ms, PV "
           f"{1000 * m['timing_s_per_query'].get('pv', 0):.0f} ms"

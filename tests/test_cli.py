@@ -105,6 +105,10 @@ def test_demo_runs_end_to_end_on_tiny(tiny_building, tiny_run, tmp_path, capsys)
         r["chosen_rank"] is not None for r in records)
     assert str(tmp_path / "site" / "index.html") in text
     assert len(list((tmp_path / "site" / "q").glob("*.html"))) == 4
+    gate = metrics["gate"]  # the gate's precision is printed with its counts and interval
+    low, high = gate["precision_interval"]  # (2 of the 4 held-out queries accepted)
+    assert (f"({gate['correct']} of {gate['accepted']}; 95% interval "
+            f"{100 * low:.0f}–{100 * high:.0f}%)") in text
 
 
 def test_every_option_and_positional_has_a_help_line():

@@ -253,6 +253,31 @@ def test_threshold_for_precision_against_brute_force(pairs, target):
     assert got == (min(feasible) if feasible else np.inf)
 
 
+@settings(max_examples=100)
+@given(st.integers(1, 300).flatmap(lambda n: st.tuples(st.integers(0, n), st.just(n))))
+def test_wilson_interval_against_brute_force(counts):
+    """The interval is the set of p whose z-score of the observed share is within 1.96,
+    found here on a grid of p."""
+    k, n = counts
+    p = np.linspace(0, 1, 200_001)
+    inside = p[(k / n - p) ** 2 <= 1.96 ** 2 * p * (1 - p) / n]
+    low, high = cm.wilson_interval(k, n)
+    assert low == pytest.approx(inside.min(), abs=1e-5)
+    assert high == pytest.approx(inside.max(), abs=1e-5)
+    assert low <= k / n <= high
+
+
+def test_gate_report_counts_the_accepted_and_bounds_their_precision():
+    scores = np.array([0.95, 0.9, 0.85, 0.2, 0.1])
+    labels = np.array([True, False, True, True, False])
+    report = cm.gate_report(scores, labels, 0.8)
+    assert (report["accepted"], report["correct"]) == (3, 2)
+    assert report["precision_interval"] == list(cm.wilson_interval(2, 3))
+    assert cm.gate_report(scores, labels, 0.99)["precision_interval"] is None
+    with pytest.raises(ValueError):
+        cm.wilson_interval(4, 3)
+
+
 def test_reliability_of_a_calibrated_and_a_wrong_predictor():
     rng = np.random.default_rng(0)
     gamma = rng.random(20000)
