@@ -109,11 +109,11 @@ def _viewing_direction(pose) -> np.ndarray:
     return pose.R.T @ np.array([0.0, 0.0, 1.0])
 
 
-def coverage(query: str, dataset, renderer, stores, conf: dict, depths: dict) -> dict:
-    """Why `query` is unreachable (`--coverage`); `depths` caches database renders."""
-    camera, truth = dataset.query_camera(query), dataset.query_pose(query)
-    surface = visible_surface(renderer, camera, truth)
-    direction = _viewing_direction(truth)
+def best_seeing_image(dataset, renderer, camera, truth, depths: dict) -> tuple[float, str | None]:
+    """(share, name) of the database image seeing most of the surface `camera` sees at
+    `truth`, among those within MAX_VIEW_ANGLE_DEG of its viewing direction; `depths` caches
+    the database renders."""
+    surface, direction = visible_surface(renderer, camera, truth), _viewing_direction(truth)
     best, best_name = 0.0, None
     for name in dataset.database_names():
         pose = dataset.database_pose(name)
@@ -125,25 +125,41 @@ def coverage(query: str, dataset, renderer, stores, conf: dict, depths: dict) ->
         share = seen_share(surface, dataset.database_camera(name), pose, depths[name])
         if share > best:
             best, best_name = share, name
-    result = {"seen_share": best, "image": best_name}
-    if best_name is None:
-        return result
-    features, db = stores.queries[query], stores.database[best_name]
+    return best, best_name
+
+
+def _single_image_evidence(query: str, image: str, dataset, stores, conf: dict) -> dict:
+    """The image's 3D keypoints landing on the query's at the true pose, and its pose from
+    the image with and without the ratio test (inliers, [m, °] error)."""
+    from scipy.spatial import cKDTree
+
+    camera, truth = dataset.query_camera(query), dataset.query_pose(query)
+    features, db = stores.queries[query], stores.database[image]
     kp, desc = features["keypoints"][()], features["descriptors"][()]
-    xyz = stores.points3d(best_name)
+    xyz = stores.points3d(image)
     landing = camera.project(truth.transform(xyz[np.isfinite(xyz).all(axis=1)]))
     landing = landing[np.isfinite(landing).all(axis=1)]
-    near = np.linalg.norm(landing[:, None, :] - kp[None, :, :2], axis=2).min(axis=1) \
-        if len(landing) and len(kp) else np.zeros(0)
-    result["landing_keypoints"] = int(np.sum(near < LANDING_PX))
+    near = (cKDTree(kp[:, :2]).query(landing, distance_upper_bound=LANDING_PX)[0]
+            if len(landing) and len(kp) else np.zeros(0))
+    out = {"landing_keypoints": int(np.sum(near < LANDING_PX))}
     for matcher in ("mnn-ratio", "mnn"):
         matches = MATCHERS[matcher](desc, db["descriptors"][()], conf)
         corr = matches[np.isfinite(xyz[matches[:, 1]]).all(axis=1)]
-        pose = estimate_pose(kp[corr[:, 0]], xyz[corr[:, 1]], camera, conf["max_error"],
-                             seed=conf["seed"])
-        error = pose_error(pose.pose, truth) if pose.pose is not None else None
-        result[matcher] = {"inliers": int(pose.inlier_mask.sum()) if pose.pose is not None
-                           else 0, "error": None if error is None else list(error)}
+        estimate = estimate_pose(kp[corr[:, 0]], xyz[corr[:, 1]], camera, conf["max_error"],
+                                 seed=conf["seed"])
+        placed = estimate.pose is not None
+        out[matcher] = {"inliers": int(estimate.inlier_mask.sum()) if placed else 0,
+                        "error": list(pose_error(estimate.pose, truth)) if placed else None}
+    return out
+
+
+def coverage(query: str, dataset, renderer, stores, conf: dict, depths: dict) -> dict:
+    """Why `query` is unreachable (`--coverage`); `depths` caches database renders."""
+    share, image = best_seeing_image(dataset, renderer, dataset.query_camera(query),
+                                     dataset.query_pose(query), depths)
+    result = {"seen_share": share, "image": image}
+    if image is not None:
+        result.update(_single_image_evidence(query, image, dataset, stores, conf))
     return result
 
 
