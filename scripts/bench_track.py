@@ -12,9 +12,11 @@ its odometry journal; remove odometry.journal/ to time the odometry again).
 
 The comparisons, for each of the two γ fusions (`gamma`: the accepted fixes weighted by γ;
 `weighted`: every fix weighted by γ in the segments holding an accepted one): its ATE and
-every fix's on the frames both place (the relative reduction), its ATE and the inlier-count
-gate's (the difference), and its share of all frames within 1 m, 10° against localization
-alone's.
+every fix's on the frames both place (the relative reduction), the same with each fusion's
+ATE over the frames it places itself (`..._own_frames`: how evo reads a trajectory's ATE,
+which does not charge a fusion for the frames it leaves unplaced — the placed shares and the
+within-1 m comparison do), its ATE and the inlier-count gate's (the difference), and its
+share of all frames within 1 m, 10° against localization alone's.
 """
 
 from __future__ import annotations
@@ -55,6 +57,12 @@ def _interval(statistic, n: int, seed: int = 0) -> tuple[float, float, float]:
     return float(statistic(np.arange(n))), float(low), float(high)
 
 
+def _ate(metres: np.ndarray, idx: np.ndarray) -> float:
+    """RMSE of the frames `idx` that are placed (NaN: not placed; NaN if none is)."""
+    chosen = metres[idx][np.isfinite(metres[idx])]
+    return float(np.sqrt(np.mean(chosen ** 2))) if len(chosen) else np.nan
+
+
 def comparisons(errors: dict[str, list], within: tuple[float, float] = (1.0, 10.0)) -> dict:
     """The paired comparisons of one run's per-frame errors ([m, °] or None; see the
     docstring)."""
@@ -63,8 +71,8 @@ def comparisons(errors: dict[str, list], within: tuple[float, float] = (1.0, 10.
                 if x is not None and y is not None]
         return np.array(both, float).reshape(-1, 2).T
 
-    def ate(e: np.ndarray, idx: np.ndarray) -> float:
-        return float(np.sqrt(np.mean(e[idx] ** 2)))
+    def placed(key: str) -> np.ndarray:  # each frame's error in metres, NaN where unplaced
+        return np.array([np.nan if e is None else e[0] for e in errors[key]], float)
 
     def inside(key: str) -> np.ndarray:
         return np.array([e is not None and e[0] <= within[0] and e[1] <= within[1]
@@ -75,11 +83,15 @@ def comparisons(errors: dict[str, list], within: tuple[float, float] = (1.0, 10.
         g, a = common(f"fusion_{mode}", "fusion_all")
         if len(g):
             out[f"{mode}_vs_all_ate_reduction"] = _interval(
-                lambda i, g=g, a=a: 1.0 - ate(g, i) / ate(a, i), len(g))
+                lambda i, g=g, a=a: 1.0 - _ate(g, i) / _ate(a, i), len(g))
+        g, a = placed(f"fusion_{mode}"), placed("fusion_all")
+        if np.isfinite(g).any():
+            out[f"{mode}_vs_all_ate_reduction_own_frames"] = _interval(
+                lambda i, g=g, a=a: 1.0 - _ate(g, i) / _ate(a, i), len(g))
         g, b = common(f"fusion_{mode}", "fusion_inliers")
         if len(g):
             out[f"{mode}_minus_inliers_ate_m"] = _interval(
-                lambda i, g=g, b=b: ate(g, i) - ate(b, i), len(g))
+                lambda i, g=g, b=b: _ate(g, i) - _ate(b, i), len(g))
         fused = inside(f"fusion_{mode}")
         out[f"{mode}_minus_localization_within_1m"] = _interval(
             lambda i, fused=fused: fused[i].mean() - alone[i].mean(), len(alone))

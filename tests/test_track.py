@@ -248,6 +248,28 @@ def test_a_bridge_over_one_bad_frame_keeps_the_walk_in_one_segment():
                                  strict=True) if p is not None) < 1e-6
 
 
+def test_bench_track_compares_on_common_frames_and_on_each_fusions_own():
+    """scripts/bench_track.py's comparisons: every fix places 100 frames (the last 40 two
+    metres off), γ only the first 60 (0.05 m off, where every fix is 0.1 m off): on the
+    frames both place γ is half every fix's ATE; over each one's own frames (evo's reading)
+    it is 0.05 against every fix's RMSE over all 100; the intervals hold the point."""
+    from core.scripts import load_script
+
+    module = load_script("bench_track")
+    every = [[0.1, 1.0]] * 60 + [[2.0, 5.0]] * 40
+    gamma = [[0.05, 1.0]] * 60 + [None] * 40
+    errors = {"localization": every, "fusion_all": every, "fusion_inliers": every,
+              "fusion_gamma": gamma, "fusion_weighted": every}
+    paired = module.comparisons(errors)
+    value, low, high = paired["gamma_vs_all_ate_reduction"]
+    assert value == pytest.approx(0.5) and low <= value <= high
+    every_ate = np.sqrt((60 * 0.1 ** 2 + 40 * 2.0 ** 2) / 100)
+    value, low, high = paired["gamma_vs_all_ate_reduction_own_frames"]
+    assert value == pytest.approx(1 - 0.05 / every_ate) and low <= value <= high
+    assert paired["weighted_vs_all_ate_reduction_own_frames"][0] == pytest.approx(0.0)
+    assert paired["gamma_minus_localization_within_1m"][0] == pytest.approx(0.0)
+
+
 def test_trajectory_reads_back_in_evo_with_the_same_ate(tmp_path):
     """TUM output as evo reads it, and evo's APE (translation, no alignment) equals ours."""
     from evo.core import metrics, sync
