@@ -41,7 +41,7 @@ from localizer import localize  # noqa: E402
 from localizer.candidate import read_candidates  # noqa: E402
 from localizer.matching import MATCHERS  # noqa: E402
 from localizer.pnp import estimate_pose  # noqa: E402
-from pipeline.datasets import load_dataset  # noqa: E402
+from pipeline.datasets import depth_to_world, load_dataset  # noqa: E402
 
 THRESHOLD = (1.0, 10.0)
 COVERAGE_STEP_PX = 8  # the query's surface: every 8th pixel of its true depth
@@ -83,11 +83,8 @@ def first_right_image(query: str) -> tuple[str, dict | None]:
 def visible_surface(renderer, camera, pose, step: int = COVERAGE_STEP_PX) -> np.ndarray:
     """N×3 world points of the surface `camera` sees at `pose`: every `step`-th pixel."""
     depth = renderer.render(camera, pose, depth_only=True)[1]
-    rows, cols = np.mgrid[step // 2:depth.shape[0]:step, step // 2:depth.shape[1]:step]
-    z = depth[rows, cols]
-    ok = z > 0
-    xy = camera.unproject(np.stack([cols[ok] + 0.5, rows[ok] + 0.5], axis=1))
-    return pose.inverse().transform(np.column_stack([xy * z[ok, None], z[ok]]))
+    points = depth_to_world(depth, camera, pose)[step // 2::step, step // 2::step].reshape(-1, 3)
+    return points[np.isfinite(points[:, 0])]
 
 
 def seen_share(points: np.ndarray, camera, pose, depth: np.ndarray) -> float:
@@ -105,20 +102,16 @@ def seen_share(points: np.ndarray, camera, pose, depth: np.ndarray) -> float:
                  / len(points))
 
 
-def _viewing_direction(pose) -> np.ndarray:
-    return pose.R.T @ np.array([0.0, 0.0, 1.0])
-
-
-def best_seeing_image(dataset, renderer, camera, truth, depths: dict) -> tuple[float, str | None]:
+def best_seeing_image(dataset, renderer, around, camera, truth,
+                      depths: dict) -> tuple[float, str | None]:
     """(share, name) of the database image seeing most of the surface `camera` sees at
-    `truth`, among those within MAX_VIEW_ANGLE_DEG of its viewing direction; `depths` caches
-    the database renders."""
-    surface, direction = visible_surface(renderer, camera, truth), _viewing_direction(truth)
+    `truth`, among those whose optical axis is within MAX_VIEW_ANGLE_DEG of its (`around`:
+    the database cameras' `DatabasePoses`); `depths` caches the database renders."""
+    surface = visible_surface(renderer, camera, truth)
+    aligned = around.axes @ truth.R[2] >= np.cos(np.radians(MAX_VIEW_ANGLE_DEG))
     best, best_name = 0.0, None
-    for name in dataset.database_names():
+    for name in (around.names[i] for i in np.flatnonzero(aligned)):
         pose = dataset.database_pose(name)
-        if _viewing_direction(pose) @ direction < np.cos(np.radians(MAX_VIEW_ANGLE_DEG)):
-            continue
         if name not in depths:
             depths[name] = renderer.render(dataset.database_camera(name), pose,
                                            depth_only=True)[1]
@@ -155,8 +148,9 @@ def _single_image_evidence(query: str, image: str, dataset, stores, conf: dict) 
 
 def coverage(query: str, dataset, renderer, stores, conf: dict, depths: dict) -> dict:
     """Why `query` is unreachable (`--coverage`); `depths` caches database renders."""
-    share, image = best_seeing_image(dataset, renderer, dataset.query_camera(query),
-                                     dataset.query_pose(query), depths)
+    share, image = best_seeing_image(dataset, renderer, stores.around,
+                                     dataset.query_camera(query), dataset.query_pose(query),
+                                     depths)
     result = {"seen_share": share, "image": image}
     if image is not None:
         result.update(_single_image_evidence(query, image, dataset, stores, conf))
