@@ -97,7 +97,7 @@ def gate_report(scores: np.ndarray, labels: np.ndarray, threshold: float,
     accepted = scores >= threshold
     num_accepted, num_correct = int(accepted.sum()), int(labels[accepted].sum())
     out = {"gamma0": threshold if np.isfinite(threshold) else None,
-           "precision": float(labels[accepted].mean()) if accepted.any() else None,
+           "precision": num_correct / num_accepted if num_accepted else None,
            "accepted": num_accepted, "correct": num_correct,
            "precision_interval": (list(wilson_interval(num_correct, num_accepted))
                                   if num_accepted else None),
