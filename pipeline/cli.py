@@ -177,7 +177,8 @@ def _add_track(sub) -> None:
                    help="which fixes the pose graph uses: every one, those on at least "
                         "--min-inliers inliers, those the gate accepts weighted by γ, or "
                         "(weighted) every one weighted by γ in the odometry segments that "
-                        "hold an accepted one")
+                        "hold an accepted one, or (mixture) those, each right with "
+                        "probability γ (the pose graph's EM)")
     p.add_argument("--min-inliers", type=int, default=None,
                    help="the inlier count a fix needs with --fixes inliers (default: chosen "
                         "on the model's training queries at --target-precision; 50 with "

@@ -16,6 +16,14 @@ its frames get no pose.
 The solver (Levenberg–Marquardt) starts from the odometry chained from a fix: from the
 heaviest and from the one the most fix weight agrees with (`consensus_anchor`), the solution
 of lower robust cost kept (`starts`).
+
+`fuse_mixture` (`--fixes mixture`) reads a fix's weight as the probability γ that it is
+right instead: each fix is a mixture of a right one (a Gaussian prior of the fix σ) and a
+wrong one (a flat density, MIXTURE_CHI2), solved by expectation–maximisation — each fix's
+posterior probability of being right given the trajectory, then the pose graph with Gaussian
+priors weighted by those probabilities, until they settle. A right fix at low γ that agrees
+with the odometry and the other fixes counts in full (where `weighted` counts it γ² as
+much), and a confident fix that disagrees with them counts for nothing.
 """
 
 from __future__ import annotations
@@ -25,6 +33,8 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.special import expit
+from scipy.stats import chi2
 
 from core.pose import Pose
 from localizer.odometry import Edge
@@ -38,6 +48,15 @@ ODO_REFERENCE_INLIERS = 100
 # benchmarks' 1 m, a fix's σ ten times over)
 AGREE_M = 1.0
 ANCHOR_CHUNK = 256  # placements scored at once (memory: chunk × frames × 3 floats)
+# `fuse_mixture`: a wrong fix's flat density, as the Gaussian's at this squared Mahalanobis
+# distance (6 degrees of freedom, 99.9%: 22.5, 0.47 m with no rotation error), so that a fix
+# at γ = 0.5 that far from the trajectory is as likely right as wrong; γ is clipped to
+# [MIXTURE_MIN_GAMMA, 1 − MIXTURE_MIN_GAMMA] (a fix at γ = 1 would pull however far off it
+# is); the EM stops when no fix's probability moves by more than MIXTURE_TOLERANCE.
+MIXTURE_CHI2 = float(chi2.ppf(0.999, 6))
+MIXTURE_MIN_GAMMA = 1e-6
+MIXTURE_ITERATIONS, MIXTURE_TOLERANCE = 30, 1e-4
+MIN_RESPONSIBILITY = 1e-6  # a fix less likely right than this is left out of the M step
 
 
 @dataclass
@@ -140,27 +159,37 @@ def consensus_anchor(joined: Mapping[tuple[int, int], Edge], frames: Sequence[in
 def fuse(edges: Sequence[Edge | None], fixes: dict[int, Fix],
          bridges: Bridges | None = None) -> list[Pose | None]:
     """The fused pose of every frame (None for frames of a segment without a fix)."""
+    return _by_segment(edges, fixes, bridges, _solve)[0]
+
+
+def fuse_mixture(edges: Sequence[Edge | None], fixes: dict[int, Fix],
+                 bridges: Bridges | None = None
+                 ) -> tuple[list[Pose | None], dict[int, float]]:
+    """`fuse` with each fix's weight read as the probability γ that it is right (see the
+    module's docstring): the fused poses, and each fix's posterior probability of being
+    right given them."""
+    return _by_segment(edges, fixes, bridges, _solve_mixture)
+
+
+def _by_segment(edges, fixes, bridges, solve) -> tuple[list[Pose | None], dict[int, float]]:
     out: list[Pose | None] = [None] * (len(edges) + 1)
+    posteriors: dict[int, float] = {}
     joined = links(edges, bridges)
     for frames in segments(edges, bridges):
         inside = set(frames)
         used = {i: f for i, f in fixes.items() if i in inside}
         if used:
-            for i, pose in _solve(joined, frames, used).items():
+            poses, segment_posteriors = solve(joined, frames, used)
+            for i, pose in poses.items():
                 out[i] = pose
-    return out
+            posteriors.update(segment_posteriors)
+    return out, posteriors
 
 
-def _solve(joined: Mapping[tuple[int, int], Edge], frames: list[int], fixes: dict[int, Fix]
-           ) -> dict[int, Pose]:
+def _odometry_graph(joined: Mapping[tuple[int, int], Edge], frames: list[int]):
     import gtsam
 
     graph = gtsam.NonlinearFactorGraph()
-    cauchy = gtsam.noiseModel.mEstimator.Cauchy.Create(1.0)
-    for i, fix in fixes.items():
-        noise = gtsam.noiseModel.Diagonal.Sigmas(_sigmas(FIX_SIGMA_R, FIX_SIGMA_T) / fix.weight)
-        graph.add(gtsam.PriorFactorPose3(i, _gtsam_pose(fix.pose),
-                                         gtsam.noiseModel.Robust.Create(cauchy, noise)))
     inside = set(frames)
     for (a, b), edge in joined.items():
         if a not in inside:
@@ -170,16 +199,97 @@ def _solve(joined: Mapping[tuple[int, int], Edge], frames: list[int], fixes: dic
         # T_wc(a)⁻¹ · T_wc(b) maps cam_b's points into cam_a's: the inverse of the edge's
         # cam_b ← cam_a, which is how _gtsam_pose turns a cam_from_world around
         graph.add(gtsam.BetweenFactorPose3(a, b, _gtsam_pose(edge.relative), noise))
+    return graph
+
+
+def _fix_prior(i: int, fix: Fix, scale: float = 1.0, robust: bool = False):
+    """The prior of a fix, its σ divided by `scale` (with a Cauchy kernel if `robust`)."""
+    import gtsam
+
+    noise = gtsam.noiseModel.Diagonal.Sigmas(_sigmas(FIX_SIGMA_R, FIX_SIGMA_T) / scale)
+    if robust:
+        noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Cauchy.Create(1.0),
+                                               noise)
+    return gtsam.PriorFactorPose3(i, _gtsam_pose(fix.pose), noise)
+
+
+def _start(joined, frames, fixes, anchor):
+    import gtsam
+
+    initial = gtsam.Values()
+    for i, pose in chain(joined, frames, anchor, fixes[anchor].pose).items():
+        initial.insert(i, _gtsam_pose(pose))
+    return initial
+
+
+def _poses(values, frames: list[int]) -> dict[int, Pose]:
+    return {i: _from_gtsam(values.atPose3(i)) for i in frames}
+
+
+def _solve(joined: Mapping[tuple[int, int], Edge], frames: list[int], fixes: dict[int, Fix]
+           ) -> tuple[dict[int, Pose], dict[int, float]]:
+    import gtsam
+
+    graph = _odometry_graph(joined, frames)
+    for i, fix in fixes.items():
+        graph.add(_fix_prior(i, fix, fix.weight, robust=True))
     best, best_cost = None, np.inf
     for anchor in starts(joined, frames, fixes):
-        initial = gtsam.Values()
-        for i, pose in chain(joined, frames, anchor, fixes[anchor].pose).items():
-            initial.insert(i, _gtsam_pose(pose))
-        result = gtsam.LevenbergMarquardtOptimizer(graph, initial).optimize()
+        result = gtsam.LevenbergMarquardtOptimizer(
+            graph, _start(joined, frames, fixes, anchor)).optimize()
         cost = graph.error(result)
         if best is None or cost < best_cost:
             best, best_cost = result, cost
-    return {i: _from_gtsam(best.atPose3(i)) for i in frames}
+    return _poses(best, frames), {}
+
+
+def _solve_mixture(joined: Mapping[tuple[int, int], Edge], frames: list[int],
+                   fixes: dict[int, Fix]) -> tuple[dict[int, Pose], dict[int, float]]:
+    """EM from each of `starts`, the solution of lowest negative log-likelihood kept."""
+    import gtsam
+
+    odometry = _odometry_graph(joined, frames)
+    ids = sorted(fixes)
+    priors = [_fix_prior(i, fixes[i]) for i in ids]
+    gamma = np.clip([fixes[i].weight for i in ids], MIXTURE_MIN_GAMMA, 1 - MIXTURE_MIN_GAMMA)
+    best, best_cost = None, np.inf
+    for anchor in starts(joined, frames, fixes):
+        values = _start(joined, frames, fixes, anchor)
+        right = mixture_posteriors(_squared_distances(priors, values), gamma)
+        for _ in range(MIXTURE_ITERATIONS):
+            graph = odometry.clone()
+            kept = np.flatnonzero(right >= MIN_RESPONSIBILITY)
+            for k in kept if len(kept) else [int(np.argmax(right))]:
+                graph.add(_fix_prior(ids[k], fixes[ids[k]], np.sqrt(right[k])))
+            values = gtsam.LevenbergMarquardtOptimizer(graph, values).optimize()
+            previous, right = right, mixture_posteriors(_squared_distances(priors, values),
+                                                        gamma)
+            if np.max(np.abs(right - previous)) < MIXTURE_TOLERANCE:
+                break
+        cost = odometry.error(values) + mixture_cost(_squared_distances(priors, values), gamma)
+        if best is None or cost < best_cost:
+            best, best_cost, best_right = values, cost, right
+    return _poses(best, frames), {i: float(q) for i, q in zip(ids, best_right, strict=True)}
+
+
+def _squared_distances(priors: list, values) -> np.ndarray:
+    """Each fix's squared Mahalanobis distance from the trajectory (a Gaussian factor's
+    error is half of it)."""
+    return np.array([2.0 * prior.error(values) for prior in priors])
+
+
+def mixture_posteriors(squared: np.ndarray, gamma: np.ndarray) -> np.ndarray:
+    """Each fix's probability of being right: γ·N(d) / (γ·N(d) + (1 − γ)·flat), the flat
+    density being the Gaussian's at d² = MIXTURE_CHI2."""
+    log_odds = np.log(gamma) - np.log1p(-gamma) - 0.5 * (squared - MIXTURE_CHI2)
+    return expit(log_odds)
+
+
+def mixture_cost(squared: np.ndarray, gamma: np.ndarray) -> float:
+    """The fixes' negative log-likelihood under the mixture (up to a constant), in the
+    units of gtsam's factor error (half a squared distance)."""
+    return float(-np.sum(np.logaddexp(np.log(gamma) - 0.5 * squared,
+                                      np.log1p(-gamma) - 0.5 * MIXTURE_CHI2)))
 
 
 def starts(joined: Mapping[tuple[int, int], Edge], frames: Sequence[int],

@@ -25,7 +25,10 @@ Writes, beside what `localize --model` writes into RUN (the per-frame candidates
   known) and the share of all frames within 0.25 m, 10° and 1 m, 10°, for localization
   alone, odometry alone (chained from the first accepted fix of each segment), and fusion
   with every fix, with fixes gated by inlier count, with fixes gated and weighted by γ, and
-  with every fix weighted by γ in the segments the gate anchors (`--fixes weighted`).
+  with every fix weighted by γ in the segments the gate anchors (`--fixes weighted`), and
+  with those fixes each right with probability γ (`--fixes mixture`: the pose graph's EM,
+  `posegraph.fuse_mixture`, whose probability that each fix is right `frames.jsonl` keeps
+  as `fix_right`).
 """
 
 from __future__ import annotations
@@ -51,11 +54,11 @@ from localizer.odometry import Edge, Frame, RGBDOdometry
 
 from . import localize
 from .datasets import layout, open_dataset
-from .posegraph import Fix, chain, fuse, links, segments
+from .posegraph import Fix, chain, fuse, fuse_mixture, links, segments
 
 logger = logging.getLogger("pipeline")
 
-FIXES = ("all", "inliers", "gamma", "weighted")
+FIXES = ("all", "inliers", "gamma", "weighted", "mixture")
 ODOMETRY, ODOMETRY_JOURNAL = "odometry.jsonl", "odometry.journal"
 EDGE_BATCH = 16  # edges per journal shard: a kill loses at most this many
 THRESHOLDS = ((0.25, 10.0), (1.0, 10.0))
@@ -95,7 +98,8 @@ def select_fixes(fixes: list[FrameFix], mode: str, min_inliers: float,
     """The fixes the fusion uses: every pose (`all`), those on at least `min_inliers` inliers
     (`inliers`), those the gate accepts, weighted by their γ (`gamma`), or every pose of each
     of the `groups` (the odometry's segments) that holds one the gate accepts, weighted by
-    its γ (`weighted`).
+    its γ (`weighted`; `mixture` the same fixes, their weight read as the probability that
+    each is right: `posegraph.fuse_mixture`).
 
     `weighted` lets the gate decide where the map may place the walk at all and γ how hard
     each fix pulls: a rejected fix still counts a little, so the many right fixes just below
@@ -107,9 +111,9 @@ def select_fixes(fixes: list[FrameFix], mode: str, min_inliers: float,
     def by_gamma(f: FrameFix) -> Fix:
         return Fix(f.pose, max(f.gamma, 1e-3))
 
-    if mode == "weighted":
+    if mode in ("weighted", "mixture"):
         if groups is None:
-            raise ValueError("--fixes weighted needs the odometry's segments")
+            raise ValueError(f"--fixes {mode} needs the odometry's segments")
         return {i: by_gamma(fixes[i]) for g in groups
                 if any(fixes[k].accepted and fixes[k].pose is not None for k in g)
                 for i in g if fixes[i].pose is not None}
@@ -334,9 +338,12 @@ def main(dataset: str | Path, out: str | Path, model: str | Path,
     start = time.perf_counter()
     groups = segments(edges, bridges)
     selected = {mode: select_fixes(frame_fixes, mode, min_inliers, groups) for mode in FIXES}
-    fused = {mode: fuse(edges, used, bridges) for mode, used in selected.items()}
+    fused = {mode: fuse(edges, used, bridges) for mode, used in selected.items()
+             if mode != "mixture"}
+    fused["mixture"], right = fuse_mixture(edges, selected["mixture"], bridges)
     fusion_s = (time.perf_counter() - start) / len(FIXES)
-    _write_outputs(out, names, fused[fixes], frame_fixes, edges, selected[fixes])
+    _write_outputs(out, names, fused[fixes], frame_fixes, edges, selected[fixes],
+                   right if fixes == "mixture" else None)
     truth = [data.query_pose(n) for n in names]
     if any(t is None for t in truth):
         return {}
@@ -362,15 +369,18 @@ def main(dataset: str | Path, out: str | Path, model: str | Path,
 
 
 def _write_outputs(out: Path, names: list[str], fused: list[Pose | None],
-                   frame_fixes: list[FrameFix], edges: list[Edge], used: dict[int, Fix]) -> None:
-    """trajectory.txt (TUM), results_track.txt and frames.jsonl of the chosen fusion."""
+                   frame_fixes: list[FrameFix], edges: list[Edge], used: dict[int, Fix],
+                   right: dict[int, float] | None = None) -> None:
+    """trajectory.txt (TUM), results_track.txt and frames.jsonl of the chosen fusion (with
+    `right`, the mixture's probability that each fix used is right, as `fix_right`)."""
     write_trajectory(out / "trajectory.txt", fused)
     write_poses(out / "results_track.txt",
                 {n: p for n, p in zip(names, fused, strict=True) if p is not None})
     atomic_write_text(out / "frames.jsonl", "".join(dumps({
         "frame": name, "gamma": f.gamma, "accepted": f.accepted, "fix_used": i in used,
         "fix_inliers": f.inliers, "odometry_inliers": edges[i - 1].inliers if i else None,
-        "placed": fused[i] is not None}, indent=None) + "\n"
+        "placed": fused[i] is not None,
+        **({} if right is None else {"fix_right": right.get(i)})}, indent=None) + "\n"
         for i, (name, f) in enumerate(zip(names, frame_fixes, strict=True))))
 
 

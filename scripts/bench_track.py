@@ -11,12 +11,14 @@ Each dataset's run folder is DIR/<dataset folder's name> (a rerun reuses its can
 its odometry journal; remove odometry.journal/ to time the odometry again).
 
 The comparisons, for each of the two γ fusions (`gamma`: the accepted fixes weighted by γ;
-`weighted`: every fix weighted by γ in the segments holding an accepted one): its ATE and
+`weighted`: every fix weighted by γ in the segments holding an accepted one; `mixture`: those
+fixes each right with probability γ, the pose graph's EM): its ATE and
 every fix's on the frames both place (the relative reduction), the same with each fusion's
 ATE over the frames it places itself (`..._own_frames`: how evo reads a trajectory's ATE,
 which does not charge a fusion for the frames it leaves unplaced — the placed shares and the
 within-1 m comparison do), its ATE and the inlier-count gate's (the difference), and its
-share of all frames within 1 m, 10° against localization alone's.
+share of all frames within 1 m, 10° against localization alone's; and for `weighted` and
+`mixture` their ATE minus `gamma`'s on the frames both place.
 """
 
 from __future__ import annotations
@@ -36,9 +38,10 @@ from pipeline import track  # noqa: E402
 ROWS = {"localization": "localization alone", "odometry": "odometry alone (first fix)",
         "fusion_all": "fusion, every fix", "fusion_inliers": "fusion, fixes by inliers",
         "fusion_gamma": "fusion, fixes by γ",
-        "fusion_weighted": "fusion, weighted by γ"}
-GAMMA_FUSIONS = ("gamma", "weighted")  # each compared with every fix, the inlier gate and
-# localization alone
+        "fusion_weighted": "fusion, weighted by γ",
+        "fusion_mixture": "fusion, right with prob. γ"}
+GAMMA_FUSIONS = ("gamma", "weighted", "mixture")  # each compared with every fix, the inlier
+# gate and localization alone, and those after `gamma` with `gamma`
 BLOCK = 25  # frames per bootstrap block (2.5 m of walk)
 RESAMPLES = 2000
 
@@ -91,6 +94,10 @@ def comparisons(errors: dict[str, list], within: tuple[float, float] = (1.0, 10.
         g, b = common(f"fusion_{mode}", "fusion_inliers")
         if len(g):
             out[f"{mode}_minus_inliers_ate_m"] = _interval(
+                lambda i, g=g, b=b: _ate(g, i) - _ate(b, i), len(g))
+        g, b = common(f"fusion_{mode}", "fusion_gamma")
+        if mode != "gamma" and len(g):
+            out[f"{mode}_minus_gamma_ate_m"] = _interval(
                 lambda i, g=g, b=b: _ate(g, i) - _ate(b, i), len(g))
         fused = inside(f"fusion_{mode}")
         out[f"{mode}_minus_localization_within_1m"] = _interval(

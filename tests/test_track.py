@@ -202,12 +202,99 @@ def test_weighted_fixes_outvote_a_few_confident_wrong_ones():
     groups = posegraph.segments(edges)
     fused = {mode: posegraph.fuse(edges, track.select_fixes(fixes, mode, 100, groups))
              for mode in ("gamma", "weighted", "all")}
+    fused["mixture"], right = posegraph.fuse_mixture(
+        edges, track.select_fixes(fixes, "mixture", 100, groups))
     assert max(_errors(fused["weighted"][:30], truth[:30])) < 0.05
+    assert max(_errors(fused["mixture"][:30], truth[:30])) < 0.05
     assert min(_errors(fused["gamma"][:30], truth[:30])) > 4.0
-    assert all(p is None for mode in ("gamma", "weighted") for p in fused[mode][30:])
+    assert all(p is None for mode in ("gamma", "weighted", "mixture") for p in fused[mode][30:])
     assert min(_errors(fused["all"][30:], truth[30:])) > 7.0
-    with pytest.raises(ValueError, match="segments"):
-        track.select_fixes(fixes, "weighted", 100)
+    # the mixture's verdict on each fix: the right ones right, the confident wrong ones wrong
+    assert sorted(right) == [*range(0, 26, 2), 26, 27]
+    assert min(right[i] for i in range(0, 26, 2)) > 0.99 and max(right[26], right[27]) < 1e-3
+    for mode in ("weighted", "mixture"):
+        with pytest.raises(ValueError, match="segments"):
+            track.select_fixes(fixes, mode, 100)
+
+
+def _jittered(poses: list[Pose], metres: float, seed: int) -> list[Pose]:
+    rng = np.random.default_rng(seed)
+    return [Pose.from_center(p.R, p.center + rng.normal(0, metres, 3)) for p in poses]
+
+
+def test_mixture_counts_right_fixes_at_low_gamma_in_full():
+    """A drifting walk (2 cm of odometry noise a frame) whose fixes are all right (2 cm of
+    noise), two accepted at γ 0.9 and the rest rejected at γ 0.3: the mixture finds them
+    all right and fuses them as well as every fix does, well below the drift `gamma` keeps
+    between its two fixes; `weighted` counts them γ² as much."""
+    truth = _walk(60)
+    edges = _edges(truth, noise=0.02, seed=3)
+    seen = _jittered(truth, 0.02, seed=4)
+    fixes = [track.FrameFix(p, 0.9 if i in (0, 59) else 0.3, i in (0, 59), 100)
+             for i, p in enumerate(seen)]
+    groups = posegraph.segments(edges)
+    mixture, right = posegraph.fuse_mixture(
+        edges, track.select_fixes(fixes, "mixture", 100, groups))
+    assert min(right.values()) > 0.99 and len(right) == 60
+    rmse = {mode: float(np.sqrt(np.mean(np.square(_errors(poses, truth)))))
+            for mode, poses in (("mixture", mixture), *(
+                (m, posegraph.fuse(edges, track.select_fixes(fixes, m, 100, groups)))
+                for m in ("all", "gamma", "weighted")))}
+    assert rmse["mixture"] < 1.1 * rmse["all"], rmse
+    assert rmse["mixture"] < 0.75 * rmse["gamma"], rmse
+    assert rmse["mixture"] < rmse["weighted"], rmse
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.tuples(st.floats(0.0, 60.0), st.floats(1e-4, 1 - 1e-4)), min_size=1,
+                max_size=8))
+def test_mixture_posteriors_and_cost_against_bayes(specs):
+    """Each fix's probability of being right is Bayes' rule on its two densities (a
+    Gaussian in its squared distance d², a flat one at the Gaussian's d² = MIXTURE_CHI2),
+    and the cost is minus the log of their γ-weighted sum, computed here the long way."""
+    squared, gamma = (np.array(v, float) for v in zip(*specs, strict=True))
+    right = gamma * np.exp(-squared / 2)
+    wrong = (1 - gamma) * np.exp(-posegraph.MIXTURE_CHI2 / 2)
+    np.testing.assert_allclose(posegraph.mixture_posteriors(squared, gamma),
+                               right / (right + wrong), rtol=1e-9, atol=1e-12)
+    assert posegraph.mixture_cost(squared, gamma) == pytest.approx(
+        -np.sum(np.log(right + wrong)), rel=1e-9)
+
+
+def test_mixture_ends_where_its_probabilities_and_poses_agree():
+    """EM's fixed point: the probabilities it reports are those of its own residuals (a fix
+    5 m off at γ 0.95 among right ones at γ 0.5 ends with none), the cost is lower than at
+    the walk fused from every fix, and it is a stationary point of the mixture's
+    likelihood: moving the whole walk (which leaves the odometry's cost as it is) does not
+    lower the fixes' cost to first order (a 5 cm move gives a slope of ~55 a metre; the
+    M step weighting a fix by its probability squared, 0.4)."""
+    truth = _walk(30)
+    edges = _edges(truth, noise=0.005, seed=1)
+    seen = _jittered(truth, 0.03, seed=2)
+    fixes = {i: posegraph.Fix(seen[i], 0.5) for i in range(0, 30, 3)}
+    fixes[16] = posegraph.Fix(_shifted(truth[16], 5.0), 0.95)
+    fixes[22] = posegraph.Fix(_shifted(truth[22], 0.4), 0.5)  # neither clearly right nor wrong
+    fused, right = posegraph.fuse_mixture(edges, fixes)
+    assert right[16] < 1e-6 and min(q for i, q in right.items() if i != 16) > 0.9
+    ids = sorted(fixes)
+
+    def squared(poses):
+        return np.array([pose_error(poses[i], fixes[i].pose)[0] ** 2
+                         / posegraph.FIX_SIGMA_T ** 2 for i in ids])
+
+    gamma = np.array([fixes[i].weight for i in ids])
+    np.testing.assert_allclose([right[i] for i in ids],
+                               posegraph.mixture_posteriors(squared(fused), gamma), atol=0.05)
+    every = posegraph.fuse(edges, {i: posegraph.Fix(f.pose) for i, f in fixes.items()})
+    assert posegraph.mixture_cost(squared(fused), gamma) < posegraph.mixture_cost(
+        squared(every), gamma)
+
+    def moved(shift):
+        return posegraph.mixture_cost(squared([Pose.from_center(p.R, p.center + shift)
+                                               for p in fused]), gamma)
+
+    slope = [(moved(1e-3 * e) - moved(-1e-3 * e)) / 2e-3 for e in np.eye(3)]
+    assert np.max(np.abs(slope)) < 0.05, slope
 
 
 def test_a_broken_odometry_edge_splits_the_sequence():
@@ -252,14 +339,15 @@ def test_bench_track_compares_on_common_frames_and_on_each_fusions_own():
     """scripts/bench_track.py's comparisons: every fix places 100 frames (the last 40 two
     metres off), γ only the first 60 (0.05 m off, where every fix is 0.1 m off): on the
     frames both place γ is half every fix's ATE; over each one's own frames (evo's reading)
-    it is 0.05 against every fix's RMSE over all 100; the intervals hold the point."""
+    it is 0.05 against every fix's RMSE over all 100; the intervals hold the point. The
+    mixture (as every fix here) is compared with γ on the frames both place: 0.05 m worse."""
     from core.scripts import load_script
 
     module = load_script("bench_track")
     every = [[0.1, 1.0]] * 60 + [[2.0, 5.0]] * 40
     gamma = [[0.05, 1.0]] * 60 + [None] * 40
     errors = {"localization": every, "fusion_all": every, "fusion_inliers": every,
-              "fusion_gamma": gamma, "fusion_weighted": every}
+              "fusion_gamma": gamma, "fusion_weighted": every, "fusion_mixture": every}
     paired = module.comparisons(errors)
     value, low, high = paired["gamma_vs_all_ate_reduction"]
     assert value == pytest.approx(0.5) and low <= value <= high
@@ -268,6 +356,8 @@ def test_bench_track_compares_on_common_frames_and_on_each_fusions_own():
     assert value == pytest.approx(1 - 0.05 / every_ate) and low <= value <= high
     assert paired["weighted_vs_all_ate_reduction_own_frames"][0] == pytest.approx(0.0)
     assert paired["gamma_minus_localization_within_1m"][0] == pytest.approx(0.0)
+    assert paired["mixture_minus_gamma_ate_m"][0] == pytest.approx(0.05)
+    assert "gamma_minus_gamma_ate_m" not in paired
 
 
 def test_trajectory_reads_back_in_evo_with_the_same_ate(tmp_path):
@@ -354,6 +444,16 @@ def test_track_on_a_synthetic_walk(tiny_walk, tiny_run, tiny_model, tmp_path):
               for e in edges if e["qvec"] is not None]
     assert len(errors) > len(edges) / 2
     assert np.median([t for t, _ in errors]) < 0.03 and np.median([r for _, r in errors]) < 1.0
+
+    # the mixture's fusion, on the same run's caches: each fix used with its probability
+    assert cli(["-q", "track", str(tiny_walk), "--out", str(run), "--model", str(tiny_model),
+                "--fixes", "mixture"]) == 0
+    mixed = [json.loads(line) for line in (run / "frames.jsonl").read_text().splitlines()]
+    used = [f for f in mixed if f["fix_used"]]
+    assert len(used) > sum(f["accepted"] for f in mixed)  # rejected fixes of gated segments
+    assert all(0.0 <= f["fix_right"] <= 1.0 for f in used)
+    assert all(f["fix_right"] is None for f in mixed if not f["fix_used"])
+    assert not any(f["fix_used"] for f in mixed if not info[f["frame"]]["mapped"])
 
     # the same walk gated by a gate model of the same features: the fixes follow its γ and γ0
     from confidence.model import load_model
