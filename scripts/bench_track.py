@@ -1,6 +1,6 @@
 """Sequence mode on datasets with RGB-D queries (7-Scenes; the synthetic building made with
 `--trajectory`): `trustloc track` on each, then the trajectory error of localization alone,
-odometry alone and the four fusions side by side, the time per frame beyond localization,
+odometry alone and the five fusions side by side, the time per frame beyond localization,
 and paired comparisons with 95% block-bootstrap intervals (blocks of consecutive frames, so
 that the frames' correlation along the walk is kept). Prints a table and writes JSON.
 
