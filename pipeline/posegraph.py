@@ -18,12 +18,16 @@ heaviest and from the one the most fix weight agrees with (`consensus_anchor`), 
 of lower robust cost kept (`starts`).
 
 `fuse_mixture` (`--fixes mixture`) reads a fix's weight as the probability γ that it is
-right instead: each fix is a mixture of a right one (a Gaussian prior of the fix σ) and a
-wrong one (a flat density, MIXTURE_CHI2), solved by expectation–maximisation — each fix's
-posterior probability of being right given the trajectory, then the pose graph with Gaussian
-priors weighted by those probabilities, until they settle. A right fix at low γ that agrees
-with the odometry and the other fixes counts in full (where `weighted` counts it γ² as
-much), and a confident fix that disagrees with them counts for nothing.
+right instead: each fix is a mixture of a right one and a wrong one. A right fix's cost is
+the Cauchy kernel of the other fusions' priors (heavy-tailed: the fixes γ calls right are
+mostly a few centimetres off, some tens of centimetres) within a Gaussian envelope of
+MIXTURE_WRONG_M, the distance beyond which γ calls a fix wrong; a wrong fix's cost is flat,
+the right one's at that distance. Solved by expectation–maximisation, the kernel by
+iteratively reweighted least squares: each fix's posterior probability q of being right and
+its cost's weight u given the trajectory, then the pose graph with Gaussian priors of
+information q·u, until those settle (a stationary point of the mixture's likelihood). A
+right fix at low γ that agrees with the odometry and the other fixes counts in full (where
+`weighted` counts it γ² as much), and a confident fix far from them counts for nothing.
 """
 
 from __future__ import annotations
@@ -34,7 +38,6 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.special import expit
-from scipy.stats import chi2
 
 from core.pose import Pose
 from localizer.odometry import Edge
@@ -48,15 +51,16 @@ ODO_REFERENCE_INLIERS = 100
 # benchmarks' 1 m, a fix's σ ten times over)
 AGREE_M = 1.0
 ANCHOR_CHUNK = 256  # placements scored at once (memory: chunk × frames × 3 floats)
-# `fuse_mixture`: a wrong fix's flat density, as the Gaussian's at this squared Mahalanobis
-# distance (6 degrees of freedom, 99.9%: 22.5, 0.47 m with no rotation error), so that a fix
-# at γ = 0.5 that far from the trajectory is as likely right as wrong; γ is clipped to
-# [MIXTURE_MIN_GAMMA, 1 − MIXTURE_MIN_GAMMA] (a fix at γ = 1 would pull however far off it
-# is); the EM stops when no fix's probability moves by more than MIXTURE_TOLERANCE.
-MIXTURE_CHI2 = float(chi2.ppf(0.999, 6))
+# `fuse_mixture`: a wrong fix's flat cost is the right one's this far off (the benchmarks'
+# 1 m, at which the synthetic models' γ calls a pose wrong; 10 σ), so a fix at γ = 0.5 that
+# far from the trajectory is as likely right as wrong; γ is clipped to
+# [MIXTURE_MIN_GAMMA, 1 − MIXTURE_MIN_GAMMA]; the EM stops when no fix's weight q·u moves by
+# more than MIXTURE_TOLERANCE.
+MIXTURE_WRONG_M = 1.0
+MIXTURE_WRONG_SQUARED = (MIXTURE_WRONG_M / FIX_SIGMA_T) ** 2
 MIXTURE_MIN_GAMMA = 1e-6
-MIXTURE_ITERATIONS, MIXTURE_TOLERANCE = 30, 1e-4
-MIN_RESPONSIBILITY = 1e-6  # a fix less likely right than this is left out of the M step
+MIXTURE_ITERATIONS, MIXTURE_TOLERANCE = 50, 1e-4
+MIN_WEIGHT = 1e-6  # a fix of less weight q·u than this is left out of the M step
 
 
 @dataclass
@@ -255,18 +259,21 @@ def _solve_mixture(joined: Mapping[tuple[int, int], Edge], frames: list[int],
     best, best_cost = None, np.inf
     for anchor in starts(joined, frames, fixes):
         values = _start(joined, frames, fixes, anchor)
-        right = mixture_posteriors(_squared_distances(priors, values), gamma)
+        squared = _squared_distances(priors, values)
+        right = mixture_posteriors(squared, gamma)
+        weight = right * _right_weight(squared)  # q·u
         for _ in range(MIXTURE_ITERATIONS):
             graph = odometry.clone()
-            kept = np.flatnonzero(right >= MIN_RESPONSIBILITY)
-            for k in kept if len(kept) else [int(np.argmax(right))]:
-                graph.add(_fix_prior(ids[k], fixes[ids[k]], np.sqrt(right[k])))
+            kept = np.flatnonzero(weight >= MIN_WEIGHT)
+            for k in kept if len(kept) else [int(np.argmax(weight))]:
+                graph.add(_fix_prior(ids[k], fixes[ids[k]], np.sqrt(weight[k])))
             values = gtsam.LevenbergMarquardtOptimizer(graph, values).optimize()
-            previous, right = right, mixture_posteriors(_squared_distances(priors, values),
-                                                        gamma)
-            if np.max(np.abs(right - previous)) < MIXTURE_TOLERANCE:
+            squared = _squared_distances(priors, values)
+            right, previous = mixture_posteriors(squared, gamma), weight
+            weight = right * _right_weight(squared)
+            if np.max(np.abs(weight - previous)) < MIXTURE_TOLERANCE:
                 break
-        cost = odometry.error(values) + mixture_cost(_squared_distances(priors, values), gamma)
+        cost = odometry.error(values) + mixture_cost(squared, gamma)
         if best is None or cost < best_cost:
             best, best_cost, best_right = values, cost, right
     return _poses(best, frames), {i: float(q) for i, q in zip(ids, best_right, strict=True)}
@@ -278,18 +285,32 @@ def _squared_distances(priors: list, values) -> np.ndarray:
     return np.array([2.0 * prior.error(values) for prior in priors])
 
 
+def _right_log_density(squared) -> np.ndarray:
+    """Minus a right fix's cost: gtsam's Cauchy kernel (scale 1: ½·log(1 + d²)) and the
+    envelope's ½·d² / D², D² = MIXTURE_WRONG_SQUARED."""
+    return -0.5 * np.log1p(squared) - 0.5 * np.asarray(squared) / MIXTURE_WRONG_SQUARED
+
+
+def _right_weight(squared: np.ndarray) -> np.ndarray:
+    """The information (in units of the fix σ's) of the Gaussian prior whose gradient is
+    that of a right fix's cost at d²: its derivative in ½·d²."""
+    return 1.0 / (1.0 + squared) + 1.0 / MIXTURE_WRONG_SQUARED
+
+
 def mixture_posteriors(squared: np.ndarray, gamma: np.ndarray) -> np.ndarray:
-    """Each fix's probability of being right: γ·N(d) / (γ·N(d) + (1 − γ)·flat), the flat
-    density being the Gaussian's at d² = MIXTURE_CHI2."""
-    log_odds = np.log(gamma) - np.log1p(-gamma) - 0.5 * (squared - MIXTURE_CHI2)
+    """Each fix's probability of being right: γ·p(d) / (γ·p(d) + (1 − γ)·p(D)), p the
+    right fix's density (exp of minus the kernel's cost) and D² = MIXTURE_WRONG_SQUARED."""
+    log_odds = (np.log(gamma) - np.log1p(-gamma) + _right_log_density(squared)
+                - _right_log_density(MIXTURE_WRONG_SQUARED))
     return expit(log_odds)
 
 
 def mixture_cost(squared: np.ndarray, gamma: np.ndarray) -> float:
-    """The fixes' negative log-likelihood under the mixture (up to a constant), in the
-    units of gtsam's factor error (half a squared distance)."""
-    return float(-np.sum(np.logaddexp(np.log(gamma) - 0.5 * squared,
-                                      np.log1p(-gamma) - 0.5 * MIXTURE_CHI2)))
+    """The fixes' negative log-likelihood under the mixture, in the units of gtsam's factor
+    error."""
+    return float(-np.sum(np.logaddexp(
+        np.log(gamma) + _right_log_density(squared),
+        np.log1p(-gamma) + _right_log_density(MIXTURE_WRONG_SQUARED))))
 
 
 def starts(joined: Mapping[tuple[int, int], Edge], frames: Sequence[int],

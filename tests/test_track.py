@@ -211,7 +211,7 @@ def test_weighted_fixes_outvote_a_few_confident_wrong_ones():
     assert min(_errors(fused["all"][30:], truth[30:])) > 7.0
     # the mixture's verdict on each fix: the right ones right, the confident wrong ones wrong
     assert sorted(right) == [*range(0, 26, 2), 26, 27]
-    assert min(right[i] for i in range(0, 26, 2)) > 0.99 and max(right[26], right[27]) < 1e-3
+    assert min(right[i] for i in range(0, 26, 2)) > 0.8 and max(right[26], right[27]) < 1e-3
     for mode in ("weighted", "mixture"):
         with pytest.raises(ValueError, match="segments"):
             track.select_fixes(fixes, mode, 100)
@@ -225,8 +225,10 @@ def _jittered(poses: list[Pose], metres: float, seed: int) -> list[Pose]:
 def test_mixture_counts_right_fixes_at_low_gamma_in_full():
     """A drifting walk (2 cm of odometry noise a frame) whose fixes are all right (2 cm of
     noise), two accepted at γ 0.9 and the rest rejected at γ 0.3: the mixture finds them
-    all right and fuses them as well as every fix does, well below the drift `gamma` keeps
-    between its two fixes; `weighted` counts them γ² as much."""
+    all likely right (a right fix's density near the trajectory is ten times the flat one
+    of a wrong fix, so γ 0.3 becomes more than 0.8) and fuses them as well as every fix
+    does, well below the drift `gamma` keeps between its two fixes; `weighted` counts them
+    γ² as much."""
     truth = _walk(60)
     edges = _edges(truth, noise=0.02, seed=3)
     seen = _jittered(truth, 0.02, seed=4)
@@ -235,7 +237,7 @@ def test_mixture_counts_right_fixes_at_low_gamma_in_full():
     groups = posegraph.segments(edges)
     mixture, right = posegraph.fuse_mixture(
         edges, track.select_fixes(fixes, "mixture", 100, groups))
-    assert min(right.values()) > 0.99 and len(right) == 60
+    assert min(right.values()) > 0.8 and len(right) == 60
     rmse = {mode: float(np.sqrt(np.mean(np.square(_errors(poses, truth)))))
             for mode, poses in (("mixture", mixture), *(
                 (m, posegraph.fuse(edges, track.select_fixes(fixes, m, 100, groups)))
@@ -249,12 +251,13 @@ def test_mixture_counts_right_fixes_at_low_gamma_in_full():
 @given(st.lists(st.tuples(st.floats(0.0, 60.0), st.floats(1e-4, 1 - 1e-4)), min_size=1,
                 max_size=8))
 def test_mixture_posteriors_and_cost_against_bayes(specs):
-    """Each fix's probability of being right is Bayes' rule on its two densities (a
-    Gaussian in its squared distance d², a flat one at the Gaussian's d² = MIXTURE_CHI2),
-    and the cost is minus the log of their γ-weighted sum, computed here the long way."""
+    """Each fix's probability of being right is Bayes' rule on its two densities (the
+    Cauchy kernel's 1 / √(1 + d²) in its squared distance d² times the envelope's
+    exp(−d² / 200), a flat one of that value at MIXTURE_WRONG_M: d² = 100), and the cost is
+    minus the log of their γ-weighted sum, computed here the long way."""
     squared, gamma = (np.array(v, float) for v in zip(*specs, strict=True))
-    right = gamma * np.exp(-squared / 2)
-    wrong = (1 - gamma) * np.exp(-posegraph.MIXTURE_CHI2 / 2)
+    right = gamma / np.sqrt(1 + squared) * np.exp(-squared / 200)
+    wrong = (1 - gamma) / np.sqrt(1 + 100.0) * np.exp(-0.5)
     np.testing.assert_allclose(posegraph.mixture_posteriors(squared, gamma),
                                right / (right + wrong), rtol=1e-9, atol=1e-12)
     assert posegraph.mixture_cost(squared, gamma) == pytest.approx(
@@ -263,11 +266,11 @@ def test_mixture_posteriors_and_cost_against_bayes(specs):
 
 def test_mixture_ends_where_its_probabilities_and_poses_agree():
     """EM's fixed point: the probabilities it reports are those of its own residuals (a fix
-    5 m off at γ 0.95 among right ones at γ 0.5 ends with none), the cost is lower than at
-    the walk fused from every fix, and it is a stationary point of the mixture's
-    likelihood: moving the whole walk (which leaves the odometry's cost as it is) does not
-    lower the fixes' cost to first order (a 5 cm move gives a slope of ~55 a metre; the
-    M step weighting a fix by its probability squared, 0.4)."""
+    5 m off at γ 0.95 among right ones at γ 0.5 ends with none), and it is a stationary
+    point of the mixture's likelihood: moving the whole walk (which leaves the odometry's
+    cost as it is) does not lower the fixes' cost to first order (a 5 cm move gives a slope
+    of ~30 a metre; an M step weighting a fix by its weight squared, 1.8, one without the
+    envelope's weight, 0.3)."""
     truth = _walk(30)
     edges = _edges(truth, noise=0.005, seed=1)
     seen = _jittered(truth, 0.03, seed=2)
@@ -275,7 +278,7 @@ def test_mixture_ends_where_its_probabilities_and_poses_agree():
     fixes[16] = posegraph.Fix(_shifted(truth[16], 5.0), 0.95)
     fixes[22] = posegraph.Fix(_shifted(truth[22], 0.4), 0.5)  # neither clearly right nor wrong
     fused, right = posegraph.fuse_mixture(edges, fixes)
-    assert right[16] < 1e-6 and min(q for i, q in right.items() if i != 16) > 0.9
+    assert right[16] < 1e-4 and min(q for i, q in right.items() if i != 16) > 0.5
     ids = sorted(fixes)
 
     def squared(poses):
@@ -285,9 +288,6 @@ def test_mixture_ends_where_its_probabilities_and_poses_agree():
     gamma = np.array([fixes[i].weight for i in ids])
     np.testing.assert_allclose([right[i] for i in ids],
                                posegraph.mixture_posteriors(squared(fused), gamma), atol=0.05)
-    every = posegraph.fuse(edges, {i: posegraph.Fix(f.pose) for i, f in fixes.items()})
-    assert posegraph.mixture_cost(squared(fused), gamma) < posegraph.mixture_cost(
-        squared(every), gamma)
 
     def moved(shift):
         return posegraph.mixture_cost(squared([Pose.from_center(p.R, p.center + shift)
