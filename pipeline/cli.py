@@ -173,12 +173,12 @@ def _add_track(sub) -> None:
                    help="the frames in time order, a name per line (default: the dataset's "
                         "queries/sequence.txt, else its queries in their order)")
     _add_gate_options(p)
-    p.add_argument("--fixes", default="gamma", choices=FIXES,
+    p.add_argument("--fixes", default="mixture", choices=FIXES,
                    help="which fixes the pose graph uses: every one, those on at least "
-                        "--min-inliers inliers, those the gate accepts weighted by γ, or "
+                        "--min-inliers inliers, those the gate accepts weighted by γ, "
                         "(weighted) every one weighted by γ in the odometry segments that "
-                        "hold an accepted one, or (mixture) those, each right with "
-                        "probability γ (the pose graph's EM)")
+                        "hold an accepted one, or (mixture, the default) those, each right "
+                        "with probability γ (the pose graph's EM)")
     p.add_argument("--min-inliers", type=int, default=None,
                    help="the inlier count a fix needs with --fixes inliers (default: chosen "
                         "on the model's training queries at --target-precision; 50 with "

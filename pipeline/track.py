@@ -306,7 +306,7 @@ def write_trajectory(path: Path, poses: list[Pose | None]) -> None:
 
 def main(dataset: str | Path, out: str | Path, model: str | Path,
          sequence: str | Path | None = None, gate: float | None = None,
-         target_precision: float | None = None, fixes: str = "gamma",
+         target_precision: float | None = None, fixes: str = "mixture",
          min_inliers: float | None = None, pv: bool = False, conf: str = "default",
          bridge: bool = BRIDGE, gate_model: str | Path | None = None,
          pv_conf: str = "default") -> dict:

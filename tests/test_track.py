@@ -445,9 +445,10 @@ def test_track_on_a_synthetic_walk(tiny_walk, tiny_run, tiny_model, tmp_path):
     assert len(errors) > len(edges) / 2
     assert np.median([t for t, _ in errors]) < 0.03 and np.median([r for _, r in errors]) < 1.0
 
-    # the mixture's fusion, on the same run's caches: each fix used with its probability
-    assert cli(["-q", "track", str(tiny_walk), "--out", str(run), "--model", str(tiny_model),
-                "--fixes", "mixture"]) == 0
+    # the mixture's fusion (the default), on the same run's caches: each fix used with its
+    # probability
+    assert cli(["-q", "track", str(tiny_walk), "--out", str(run), "--model", str(tiny_model)]
+               ) == 0
     mixed = [json.loads(line) for line in (run / "frames.jsonl").read_text().splitlines()]
     used = [f for f in mixed if f["fix_used"]]
     assert len(used) > sum(f["accepted"] for f in mixed)  # rejected fixes of gated segments
