@@ -32,6 +32,7 @@ right fix at low γ that agrees with the odometry and the other fixes counts in 
 
 from __future__ import annotations
 
+import functools
 from collections import deque
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -51,13 +52,13 @@ ODO_REFERENCE_INLIERS = 100
 # benchmarks' 1 m, a fix's σ ten times over)
 AGREE_M = 1.0
 ANCHOR_CHUNK = 256  # placements scored at once (memory: chunk × frames × 3 floats)
-# `fuse_mixture`: a wrong fix's flat cost is the right one's this far off (the benchmarks'
-# 1 m, at which the synthetic models' γ calls a pose wrong; 10 σ), so a fix at γ = 0.5 that
-# far from the trajectory is as likely right as wrong; γ is clipped to
+# `fuse_mixture`: a wrong fix's flat cost is the right one's this far off, by default (`track`
+# passes the threshold its model's γ was trained at) the benchmarks' 1 m, at which the
+# synthetic models' γ calls a pose wrong (10 σ), so a fix at γ = 0.5 that far from the
+# trajectory is as likely right as wrong; γ is clipped to
 # [MIXTURE_MIN_GAMMA, 1 − MIXTURE_MIN_GAMMA]; the EM stops when no fix's weight q·u moves by
 # more than MIXTURE_TOLERANCE.
 MIXTURE_WRONG_M = 1.0
-MIXTURE_WRONG_SQUARED = (MIXTURE_WRONG_M / FIX_SIGMA_T) ** 2
 MIXTURE_MIN_GAMMA = 1e-6
 MIXTURE_ITERATIONS, MIXTURE_TOLERANCE = 50, 1e-4
 MIN_WEIGHT = 1e-6  # a fix of less weight q·u than this is left out of the M step
@@ -167,12 +168,19 @@ def fuse(edges: Sequence[Edge | None], fixes: dict[int, Fix],
 
 
 def fuse_mixture(edges: Sequence[Edge | None], fixes: dict[int, Fix],
-                 bridges: Bridges | None = None
+                 bridges: Bridges | None = None, wrong_m: float = MIXTURE_WRONG_M
                  ) -> tuple[list[Pose | None], dict[int, float]]:
     """`fuse` with each fix's weight read as the probability γ that it is right (see the
-    module's docstring): the fused poses, and each fix's posterior probability of being
-    right given them."""
-    return _by_segment(edges, fixes, bridges, _solve_mixture)
+    module's docstring), a fix more than `wrong_m` off being wrong (the threshold γ was
+    trained at): the fused poses, and each fix's posterior probability of being right given
+    them."""
+    return _by_segment(edges, fixes, bridges, functools.partial(
+        _solve_mixture, wrong_squared=wrong_squared(wrong_m)))
+
+
+def wrong_squared(wrong_m: float) -> float:
+    """The squared distance, in fix σ's, at which a fix is `wrong_m` off."""
+    return (float(wrong_m) / FIX_SIGMA_T) ** 2
 
 
 def _by_segment(edges, fixes, bridges, solve) -> tuple[list[Pose | None], dict[int, float]]:
@@ -248,7 +256,8 @@ def _solve(joined: Mapping[tuple[int, int], Edge], frames: list[int], fixes: dic
 
 
 def _solve_mixture(joined: Mapping[tuple[int, int], Edge], frames: list[int],
-                   fixes: dict[int, Fix]) -> tuple[dict[int, Pose], dict[int, float]]:
+                   fixes: dict[int, Fix], wrong_squared: float
+                   ) -> tuple[dict[int, Pose], dict[int, float]]:
     """EM from each of `starts`, the solution of lowest negative log-likelihood kept."""
     import gtsam
 
@@ -260,8 +269,8 @@ def _solve_mixture(joined: Mapping[tuple[int, int], Edge], frames: list[int],
     for anchor in starts(joined, frames, fixes):
         values = _start(joined, frames, fixes, anchor)
         squared = _squared_distances(priors, values)
-        right = mixture_posteriors(squared, gamma)
-        weight = right * _right_weight(squared)  # q·u
+        right = mixture_posteriors(squared, gamma, wrong_squared)
+        weight = right * _right_weight(squared, wrong_squared)  # q·u
         for _ in range(MIXTURE_ITERATIONS):
             graph = odometry.clone()
             kept = np.flatnonzero(weight >= MIN_WEIGHT)
@@ -269,11 +278,11 @@ def _solve_mixture(joined: Mapping[tuple[int, int], Edge], frames: list[int],
                 graph.add(_fix_prior(ids[k], fixes[ids[k]], np.sqrt(weight[k])))
             values = gtsam.LevenbergMarquardtOptimizer(graph, values).optimize()
             squared = _squared_distances(priors, values)
-            right, previous = mixture_posteriors(squared, gamma), weight
-            weight = right * _right_weight(squared)
+            right, previous = mixture_posteriors(squared, gamma, wrong_squared), weight
+            weight = right * _right_weight(squared, wrong_squared)
             if np.max(np.abs(weight - previous)) < MIXTURE_TOLERANCE:
                 break
-        cost = odometry.error(values) + mixture_cost(squared, gamma)
+        cost = odometry.error(values) + mixture_cost(squared, gamma, wrong_squared)
         if best is None or cost < best_cost:
             best, best_cost, best_right = values, cost, right
     return _poses(best, frames), {i: float(q) for i, q in zip(ids, best_right, strict=True)}
@@ -285,32 +294,37 @@ def _squared_distances(priors: list, values) -> np.ndarray:
     return np.array([2.0 * prior.error(values) for prior in priors])
 
 
-def _right_log_density(squared) -> np.ndarray:
+DEFAULT_WRONG_SQUARED = wrong_squared(MIXTURE_WRONG_M)
+
+
+def _right_log_density(squared, wrong: float) -> np.ndarray:
     """Minus a right fix's cost: gtsam's Cauchy kernel (scale 1: ½·log(1 + d²)) and the
-    envelope's ½·d² / D², D² = MIXTURE_WRONG_SQUARED."""
-    return -0.5 * np.log1p(squared) - 0.5 * np.asarray(squared) / MIXTURE_WRONG_SQUARED
+    envelope's ½·d² / D², D² = `wrong` (the squared distance at which a fix is wrong)."""
+    return -0.5 * np.log1p(squared) - 0.5 * np.asarray(squared) / wrong
 
 
-def _right_weight(squared: np.ndarray) -> np.ndarray:
+def _right_weight(squared: np.ndarray, wrong: float) -> np.ndarray:
     """The information (in units of the fix σ's) of the Gaussian prior whose gradient is
     that of a right fix's cost at d²: its derivative in ½·d²."""
-    return 1.0 / (1.0 + squared) + 1.0 / MIXTURE_WRONG_SQUARED
+    return 1.0 / (1.0 + squared) + 1.0 / wrong
 
 
-def mixture_posteriors(squared: np.ndarray, gamma: np.ndarray) -> np.ndarray:
+def mixture_posteriors(squared: np.ndarray, gamma: np.ndarray,
+                       wrong: float = DEFAULT_WRONG_SQUARED) -> np.ndarray:
     """Each fix's probability of being right: γ·p(d) / (γ·p(d) + (1 − γ)·p(D)), p the
-    right fix's density (exp of minus the kernel's cost) and D² = MIXTURE_WRONG_SQUARED."""
-    log_odds = (np.log(gamma) - np.log1p(-gamma) + _right_log_density(squared)
-                - _right_log_density(MIXTURE_WRONG_SQUARED))
+    right fix's density (exp of minus its cost) and D² = `wrong`."""
+    log_odds = (np.log(gamma) - np.log1p(-gamma) + _right_log_density(squared, wrong)
+                - _right_log_density(wrong, wrong))
     return expit(log_odds)
 
 
-def mixture_cost(squared: np.ndarray, gamma: np.ndarray) -> float:
+def mixture_cost(squared: np.ndarray, gamma: np.ndarray,
+                 wrong: float = DEFAULT_WRONG_SQUARED) -> float:
     """The fixes' negative log-likelihood under the mixture, in the units of gtsam's factor
     error."""
     return float(-np.sum(np.logaddexp(
-        np.log(gamma) + _right_log_density(squared),
-        np.log1p(-gamma) + _right_log_density(MIXTURE_WRONG_SQUARED))))
+        np.log(gamma) + _right_log_density(squared, wrong),
+        np.log1p(-gamma) + _right_log_density(wrong, wrong))))
 
 
 def starts(joined: Mapping[tuple[int, int], Edge], frames: Sequence[int],

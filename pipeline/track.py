@@ -27,8 +27,9 @@ Writes, beside what `localize --model` writes into RUN (the per-frame candidates
   with every fix, with fixes gated by inlier count, with fixes gated and weighted by γ, and
   with every fix weighted by γ in the segments the gate anchors (`--fixes weighted`), and
   with those fixes each right with probability γ (`--fixes mixture`: the pose graph's EM,
-  `posegraph.fuse_mixture`, whose probability that each fix is right `frames.jsonl` keeps
-  as `fix_right`).
+  `posegraph.fuse_mixture`, a fix being wrong beyond the distance the model's γ was trained
+  at, `mixture_wrong_m`; `frames.jsonl` keeps the probability that each fix is right as
+  `fix_right`).
 """
 
 from __future__ import annotations
@@ -145,6 +146,14 @@ def inlier_gate(model_path: str | Path, target_precision: float) -> float:
     train = table.subset(~np.isin(table.query, sorted(held_out)))
     _, inliers, correct, _ = finals(train, train.features["inliers"], tuple(model.threshold_))
     return gate_for_precision(inliers, correct, target_precision)
+
+
+def gamma_threshold(model_path: str | Path) -> float:
+    """The distance in metres beyond which the model's γ calls a pose wrong (its training
+    threshold): where `--fixes mixture` deems a fix wrong."""
+    from confidence.model import load_model
+
+    return float(load_model(model_path).threshold_[0])
 
 
 def odometry_alone(edges: list[Edge | None], fixes: list[FrameFix],
@@ -340,7 +349,8 @@ def main(dataset: str | Path, out: str | Path, model: str | Path,
     selected = {mode: select_fixes(frame_fixes, mode, min_inliers, groups) for mode in FIXES}
     fused = {mode: fuse(edges, used, bridges) for mode, used in selected.items()
              if mode != "mixture"}
-    fused["mixture"], right = fuse_mixture(edges, selected["mixture"], bridges)
+    wrong_m = gamma_threshold(gate_model or model)
+    fused["mixture"], right = fuse_mixture(edges, selected["mixture"], bridges, wrong_m)
     fusion_s = (time.perf_counter() - start) / len(FIXES)
     _write_outputs(out, names, fused[fixes], frame_fixes, edges, selected[fixes],
                    right if fixes == "mixture" else None)
@@ -352,6 +362,7 @@ def main(dataset: str | Path, out: str | Path, model: str | Path,
                  **{f"fusion_{mode}": fused[mode] for mode in FIXES}}
     errors = {key: frame_errors(poses, truth) for key, poses in estimates.items()}
     metrics = {"frames": len(names), "fixes": fixes, "min_inliers": min_inliers,
+               "mixture_wrong_m": wrong_m,
                "segments": len(groups),
                "bridges": {"tried": len(bridges), "working": sum(e.ok for e in bridges.values())},
                # beyond localization, per frame: odometry (≈ 0 where the journal had the

@@ -249,19 +249,39 @@ def test_mixture_counts_right_fixes_at_low_gamma_in_full():
 
 @settings(max_examples=60, deadline=None)
 @given(st.lists(st.tuples(st.floats(0.0, 60.0), st.floats(1e-4, 1 - 1e-4)), min_size=1,
-                max_size=8))
-def test_mixture_posteriors_and_cost_against_bayes(specs):
+                max_size=8), st.sampled_from([0.25, 0.5, 1.0]))
+def test_mixture_posteriors_and_cost_against_bayes(specs, wrong_m):
     """Each fix's probability of being right is Bayes' rule on its two densities (the
     Cauchy kernel's 1 / √(1 + d²) in its squared distance d² times the envelope's
-    exp(−d² / 200), a flat one of that value at MIXTURE_WRONG_M: d² = 100), and the cost is
-    minus the log of their γ-weighted sum, computed here the long way."""
+    exp(−d² / 2D²), a flat one of that value at the distance a fix is wrong, D² = 100 at
+    1 m), and the cost is minus the log of their γ-weighted sum, computed here the long
+    way."""
     squared, gamma = (np.array(v, float) for v in zip(*specs, strict=True))
-    right = gamma / np.sqrt(1 + squared) * np.exp(-squared / 200)
-    wrong = (1 - gamma) / np.sqrt(1 + 100.0) * np.exp(-0.5)
-    np.testing.assert_allclose(posegraph.mixture_posteriors(squared, gamma),
+    wrong_squared = (wrong_m / 0.1) ** 2  # the fix σ, 0.1 m
+    assert posegraph.wrong_squared(wrong_m) == pytest.approx(wrong_squared)
+    right = gamma / np.sqrt(1 + squared) * np.exp(-squared / (2 * wrong_squared))
+    wrong = (1 - gamma) / np.sqrt(1 + wrong_squared) * np.exp(-0.5)
+    np.testing.assert_allclose(posegraph.mixture_posteriors(squared, gamma, wrong_squared),
                                right / (right + wrong), rtol=1e-9, atol=1e-12)
-    assert posegraph.mixture_cost(squared, gamma) == pytest.approx(
+    assert posegraph.mixture_cost(squared, gamma, wrong_squared) == pytest.approx(
         -np.sum(np.log(right + wrong)), rel=1e-9)
+    if wrong_m == 1.0:  # the default
+        np.testing.assert_allclose(posegraph.mixture_posteriors(squared, gamma),
+                                   right / (right + wrong), rtol=1e-9, atol=1e-12)
+
+
+def test_mixture_deems_a_fix_wrong_beyond_the_threshold_gamma_was_trained_at():
+    """One fix 0.75 m off at γ 0.9 among right ones: likely right within a 1 m model's
+    threshold, wrong beyond a 0.25 m one's, where it pulls the walk less (the Cauchy kernel
+    already discounts it to millimetres either way)."""
+    truth = _walk(30)
+    edges = _edges(truth, noise=0.002, seed=5)
+    fixes = {i: posegraph.Fix(truth[i], 0.9) for i in range(0, 30, 5)}
+    fixes[12] = posegraph.Fix(_shifted(truth[12], 0.75), 0.9)
+    wide, wide_right = posegraph.fuse_mixture(edges, fixes, wrong_m=1.0)
+    narrow, narrow_right = posegraph.fuse_mixture(edges, fixes, wrong_m=0.25)
+    assert wide_right[12] > 0.9 and narrow_right[12] < 0.1
+    assert _errors(narrow, truth)[12] < _errors(wide, truth)[12] < 0.02
 
 
 def test_mixture_ends_where_its_probabilities_and_poses_agree():
@@ -433,6 +453,7 @@ def test_track_on_a_synthetic_walk(tiny_walk, tiny_run, tiny_model, tmp_path):
     assert len(wing) >= 10 and not any(f["accepted"] for f in wing)
     metrics = json.loads((run / "track_metrics.json").read_text())
     assert metrics["segments"] >= 2
+    assert metrics["mixture_wrong_m"] == 1.0  # the tiny model's threshold
     assert metrics["fusion_gamma"]["ate_rmse_m"] < metrics["fusion_all"]["ate_rmse_m"] / 1.5
     data = track.open_dataset(tiny_walk)
     names = data.query_names()
@@ -461,11 +482,12 @@ def test_track_on_a_synthetic_walk(tiny_walk, tiny_run, tiny_model, tmp_path):
 
     ranker, gate = tmp_path / "ranker.json", tmp_path / "gate.json"
     assert cli(["-q", "train", str(tiny_run), "--out", str(ranker), "--gate-out", str(gate),
-                "--features", "full"]) == 0
+                "--features", "full", "--threshold", "0.5", "10"]) == 0
     assert load_model(ranker).features_ == load_model(tiny_model).features_
     assert cli(["-q", "track", str(tiny_walk), "--out", str(run), "--model", str(ranker),
                 "--gate-model", str(gate), "--target-precision", "0.9"]) == 0
     gamma0 = load_model(gate).gate_for_precision(0.9)
+    assert json.loads((run / "track_metrics.json").read_text())["mixture_wrong_m"] == 0.5
     records = {r["query"]: r for r in map(json.loads,
                                           (run / "queries.jsonl").read_text().splitlines())}
     gated = [json.loads(line) for line in (run / "frames.jsonl").read_text().splitlines()]
