@@ -265,21 +265,25 @@ def _solve_mixture(joined: Mapping[tuple[int, int], Edge], frames: list[int],
     ids = sorted(fixes)
     priors = [_fix_prior(i, fixes[i]) for i in ids]
     gamma = np.clip([fixes[i].weight for i in ids], MIXTURE_MIN_GAMMA, 1 - MIXTURE_MIN_GAMMA)
+
+    def expectation(values):
+        """Each fix's squared distance, probability q of being right, and weight q·u."""
+        squared = _squared_distances(priors, values)
+        right = mixture_posteriors(squared, gamma, wrong_squared)
+        return squared, right, right * _right_weight(squared, wrong_squared)
+
     best, best_cost = None, np.inf
     for anchor in starts(joined, frames, fixes):
         values = _start(joined, frames, fixes, anchor)
-        squared = _squared_distances(priors, values)
-        right = mixture_posteriors(squared, gamma, wrong_squared)
-        weight = right * _right_weight(squared, wrong_squared)  # q·u
+        squared, right, weight = expectation(values)
         for _ in range(MIXTURE_ITERATIONS):
             graph = odometry.clone()
             kept = np.flatnonzero(weight >= MIN_WEIGHT)
             for k in kept if len(kept) else [int(np.argmax(weight))]:
                 graph.add(_fix_prior(ids[k], fixes[ids[k]], np.sqrt(weight[k])))
             values = gtsam.LevenbergMarquardtOptimizer(graph, values).optimize()
-            squared = _squared_distances(priors, values)
-            right, previous = mixture_posteriors(squared, gamma, wrong_squared), weight
-            weight = right * _right_weight(squared, wrong_squared)
+            previous = weight
+            squared, right, weight = expectation(values)
             if np.max(np.abs(weight - previous)) < MIXTURE_TOLERANCE:
                 break
         cost = odometry.error(values) + mixture_cost(squared, gamma, wrong_squared)

@@ -10,7 +10,7 @@ that the frames' correlation along the walk is kept). Prints a table and writes 
 Each dataset's run folder is DIR/<dataset folder's name> (a rerun reuses its candidates and
 its odometry journal; remove odometry.journal/ to time the odometry again).
 
-The comparisons, for each of the two γ fusions (`gamma`: the accepted fixes weighted by γ;
+The comparisons, for each of the three γ fusions (`gamma`: the accepted fixes weighted by γ;
 `weighted`: every fix weighted by γ in the segments holding an accepted one; `mixture`: those
 fixes each right with probability γ, the pose graph's EM): its ATE and
 every fix's on the frames both place (the relative reduction), the same with each fusion's
@@ -81,6 +81,11 @@ def comparisons(errors: dict[str, list], within: tuple[float, float] = (1.0, 10.
         return np.array([e is not None and e[0] <= within[0] and e[1] <= within[1]
                          for e in errors[key]], float)
 
+    def minus(key: str, a: str, b: str) -> None:  # ATE of a − b on the frames both place
+        g, h = common(f"fusion_{a}", f"fusion_{b}")
+        if len(g):
+            out[key] = _interval(lambda i: _ate(g, i) - _ate(h, i), len(g))
+
     out, alone = {}, inside("localization")
     for mode in GAMMA_FUSIONS:
         g, a = common(f"fusion_{mode}", "fusion_all")
@@ -91,14 +96,9 @@ def comparisons(errors: dict[str, list], within: tuple[float, float] = (1.0, 10.
         if np.isfinite(g).any():
             out[f"{mode}_vs_all_ate_reduction_own_frames"] = _interval(
                 lambda i, g=g, a=a: 1.0 - _ate(g, i) / _ate(a, i), len(g))
-        g, b = common(f"fusion_{mode}", "fusion_inliers")
-        if len(g):
-            out[f"{mode}_minus_inliers_ate_m"] = _interval(
-                lambda i, g=g, b=b: _ate(g, i) - _ate(b, i), len(g))
-        g, b = common(f"fusion_{mode}", "fusion_gamma")
-        if mode != "gamma" and len(g):
-            out[f"{mode}_minus_gamma_ate_m"] = _interval(
-                lambda i, g=g, b=b: _ate(g, i) - _ate(b, i), len(g))
+        minus(f"{mode}_minus_inliers_ate_m", mode, "inliers")
+        if mode != "gamma":
+            minus(f"{mode}_minus_gamma_ate_m", mode, "gamma")
         fused = inside(f"fusion_{mode}")
         out[f"{mode}_minus_localization_within_1m"] = _interval(
             lambda i, fused=fused: fused[i].mean() - alone[i].mean(), len(alone))
