@@ -17,10 +17,12 @@ from confidence.coverage import coverage_map  # noqa: E402
 LABELS = {"inliers": "inlier count", "confidence": "confidence γ"}
 
 
-def _save(fig, path: Path):
+def _save(fig, path: Path, tight: bool = True):
     """Write the figure and close it; the closed figure is returned, so what was plotted can
-    be read back (`fig.axes[0].lines[0].get_xydata()`)."""
-    fig.tight_layout()
+    be read back (`fig.axes[0].lines[0].get_xydata()`). `tight=False` keeps the figure's
+    own margins (tight_layout draws the figure once more to measure its text)."""
+    if tight:
+        fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
     return fig
@@ -44,7 +46,9 @@ HISTOGRAM_COLUMNS = 4  # the feature sets reach 17 features: rows of four stay r
 
 def histograms(path: Path, features: dict, labels: np.ndarray) -> Figure:
     """One histogram per feature, correct against incorrect candidates, four to a row
-    (filled outlines: one polygon each, not a patch per bin)."""
+    (filled outlines: one polygon each, not a patch per bin), with one legend for all and
+    margins set in inches: a panel's legend and tight_layout made this figure of up to 20
+    panels cost half of an evaluation (3.1 against 1.6 s on this machine)."""
     columns = min(HISTOGRAM_COLUMNS, len(features))
     rows = -(-len(features) // columns)
     fig, axes = plt.subplots(rows, columns, figsize=(4 * columns, 3.2 * rows), squeeze=False)
@@ -53,10 +57,13 @@ def histograms(path: Path, features: dict, labels: np.ndarray) -> Figure:
         for subset, label in ((values[labels], "correct"), (values[~labels], "incorrect")):
             ax.hist(subset, bins, alpha=0.6, density=True, label=label, histtype="stepfilled")
         ax.set(title=name, xlabel=name)
-        ax.legend()
     for ax in axes.ravel()[len(features):]:
         ax.set_visible(False)
-    return _save(fig, path)
+    width, height = fig.get_size_inches()
+    fig.legend(*axes[0, 0].get_legend_handles_labels(), loc="upper right", ncols=2)
+    fig.subplots_adjust(left=0.65 / width, right=1 - 0.2 / width, bottom=0.55 / height,
+                        top=1 - 0.75 / height, wspace=0.3, hspace=0.55)
+    return _save(fig, path, tight=False)
 
 
 def reliability_figure(path: Path, rel: dict) -> Figure:

@@ -246,9 +246,12 @@ def _rounded_digest(path) -> str:
 
 
 def test_version_1_is_what_it_always_was(tmp_path, tiny_building, tiny_building_v2):
-    out = generate.main(tmp_path / "v1", size="tiny", seed=7, version="1")
-    assert _digest(out) == _digest(tiny_building)  # the same bytes again, images included
-    for name, digest in V1_TINY_SEED7.items():  # and the plan and poses it always had
+    """The session's tiny building (version 1, seed 7, made by `generate.main` as a user
+    would) has the plan and poses it always had; that a seed gives the same bytes again,
+    images included, is `test_same_seed_same_bytes`'s (on version 2, through the same
+    renderer)."""
+    out = tiny_building
+    for name, digest in V1_TINY_SEED7.items():
         assert hashlib.sha256((out / name).read_bytes()).hexdigest() == digest, name
     for name, digest in V1_TINY_SEED7_POSES.items():
         assert _rounded_digest(out / name) == digest, name
