@@ -20,7 +20,7 @@ Cost: ~3 ms a candidate on 2 cores (one KD-tree query per candidate; `bench_loca
 from __future__ import annotations
 
 from collections import OrderedDict
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -65,10 +65,24 @@ class QueryFeatures:
         self.camera = camera
 
 
+def _take_rows(parts: np.ndarray | Sequence[np.ndarray], rows: np.ndarray) -> np.ndarray:
+    """Rows `rows` (ascending) of `parts` stacked (one array, or a list of them), gathered
+    from each part: a candidate's neighbours' 16,000 descriptors are never copied into one
+    array for the few thousand that project into the view."""
+    if isinstance(parts, np.ndarray):
+        return parts[rows]
+    starts = np.cumsum([0, *map(len, parts)])
+    pieces = np.split(rows, np.searchsorted(rows, starts[1:-1]))
+    return np.concatenate([part[r - start] for part, r, start
+                           in zip(parts, pieces, starts[:-1], strict=True)])
+
+
 def projected_support(pose: Pose, query: QueryFeatures, points: np.ndarray,
-                      descriptors: np.ndarray, conf: dict = CONF) -> tuple[int, int]:
+                      descriptors: np.ndarray | Sequence[np.ndarray],
+                      conf: dict = CONF) -> tuple[int, int]:
     """(database points projected into the query's view at `pose`, those supported by a
-    query keypoint near the projection with a matching descriptor)."""
+    query keypoint near the projection with a matching descriptor). `descriptors`: the
+    points', as one array or as the list of each image's (`DatabasePoints.around`)."""
     camera = query.camera
     in_camera = pose.transform(np.asarray(points, np.float64).reshape(-1, 3))
     front = in_camera[:, 2] > conf["min_depth"]
@@ -78,7 +92,7 @@ def projected_support(pose: Pose, query: QueryFeatures, points: np.ndarray,
     if not inside.any() or not len(query.descriptors):
         return int(inside.sum()), 0
     pixels = pixels[inside]
-    wanted = as_float32(np.asarray(descriptors)[front][inside])
+    wanted = as_float32(_take_rows(descriptors, np.flatnonzero(front)[inside]))
     radius = conf["pixels"] * camera.width / REFERENCE_WIDTH
     k = min(NEIGHBOURS_CHECKED, len(query.descriptors))
     dist, index = query.tree.query(pixels, k=k, distance_upper_bound=radius)
@@ -113,6 +127,8 @@ class DatabasePoints:
             self._cache.popitem(last=False)
         return entry
 
-    def around(self, names: list[str]) -> tuple[np.ndarray, np.ndarray]:
+    def around(self, names: list[str]) -> tuple[np.ndarray, list[np.ndarray]]:
+        """The images' 3D points stacked, and their descriptors image by image (for
+        `projected_support`, which gathers only those of the points in view)."""
         parts = [self[n] for n in names]
-        return np.vstack([p[0] for p in parts]), np.vstack([p[1] for p in parts])
+        return np.vstack([p[0] for p in parts]), [p[1] for p in parts]

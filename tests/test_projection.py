@@ -62,8 +62,12 @@ def test_projected_support_matches_brute_force(seed, num_points, num_keypoints):
         query_desc[i] = desc[j] + rng.normal(0, 0.15, 8)
     query_desc /= np.linalg.norm(query_desc, axis=1, keepdims=True)
     conf = {**projection.CONF, "pixels": 8.0}
-    got = projection.projected_support(
-        pose, projection.QueryFeatures(keypoints, query_desc, camera), points, desc, conf)
+    seen_by = projection.QueryFeatures(keypoints, query_desc, camera)
+    got = projection.projected_support(pose, seen_by, points, desc, conf)
+    # the descriptors image by image, as the pose stage passes them: the same counts
+    cuts = np.sort(rng.integers(0, num_points + 1, 3))
+    assert projection.projected_support(pose, seen_by, points, np.split(desc, cuts),
+                                        conf) == got
     radius = conf["pixels"] * camera.width / projection.REFERENCE_WIDTH
     crowded = any((np.linalg.norm(keypoints - k, axis=1) < radius).sum()
                   > projection.NEIGHBOURS_CHECKED for k in keypoints)
@@ -71,6 +75,19 @@ def test_projected_support_matches_brute_force(seed, num_points, num_keypoints):
     assert got[0] == seen and got[1] <= supported
     if not crowded:  # the fast path looks at the nearest few keypoints only
         assert got[1] == supported
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.integers(0, 6), min_size=1, max_size=5), st.data())
+def test_rows_taken_from_parts_are_the_rows_of_the_parts_stacked(lengths, data):
+    """Any ascending subset of rows, parts empty or not: as indexing the stacked array."""
+    parts = [np.arange(n * 3, dtype=np.float16).reshape(n, 3) + 100 * k
+             for k, n in enumerate(lengths)]
+    stacked = np.vstack(parts)
+    rows = np.array(sorted(data.draw(st.sets(st.integers(0, max(len(stacked) - 1, 0)))
+                                     if len(stacked) else st.just(set()))), np.intp)
+    np.testing.assert_array_equal(projection._take_rows(parts, rows), stacked[rows])
+    assert projection._take_rows(parts, rows).dtype == np.float16
 
 
 def test_database_images_around_a_pose():
