@@ -82,6 +82,8 @@ def _pr(score: np.ndarray, labels: np.ndarray) -> tuple[float | None, float | No
 
 def _first_per_group(group: np.ndarray, keys: tuple) -> np.ndarray:
     """Rows of the first element of each group when sorted by `keys` (last key first)."""
+    if len(group) == 0:
+        return np.zeros(0, int)
     order = np.lexsort((*keys, group))
     first = np.r_[True, group[order][1:] != group[order][:-1]]
     return order[first]
@@ -136,6 +138,63 @@ def ranking_metrics(table: CandidateTable, scores: Mapping[str, np.ndarray],
                                                  for k, v in scores.items()})
 
 
+def _weighted_pr(score: np.ndarray, labels: np.ndarray, query: np.ndarray,
+                 counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """`_pr` of rows (score, labels, query index) in every bootstrap sample at once: each
+    sample (a row of `counts`, samples × queries) holds every row of a query as many times as
+    it drew the query. A score none of a sample's rows has adds a point equal to its
+    neighbour (no area); NaN where a sample has no positive."""
+    nan = np.full(len(counts), np.nan)
+    if len(score) == 0:
+        return nan, nan
+    order = np.argsort(-score, kind="mergesort")
+    last = np.r_[np.nonzero(np.diff(score[order]))[0], len(score) - 1]
+    weight = counts[:, query[order]].astype(np.float64)
+    tps = np.cumsum(weight * labels[order], axis=1)[:, last]
+    seen = np.cumsum(weight, axis=1)[:, last]
+    positives = tps[:, -1:]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        precision = np.where(seen > 0, tps / seen, 1.0)  # 1: no row yet, as at recall 0
+        recall = tps / positives
+    ones = np.ones((len(counts), 1))
+    precision_down = np.hstack([precision[:, ::-1], ones])  # recall decreasing to 0, as `_pr`
+    recall_down = np.hstack([recall[:, ::-1], 0.0 * ones])
+    ap = -np.sum(np.diff(recall_down, axis=1) * precision_down[:, :-1], axis=1)
+    auc = np.trapezoid(precision_down[:, ::-1], recall_down[:, ::-1], axis=1)
+    none = positives[:, 0] == 0
+    return np.where(none, np.nan, auc), np.where(none, np.nan, ap)
+
+
+def _resampled_ranking(r: _Rows, scores: Mapping[str, np.ndarray], draws: np.ndarray
+                       ) -> dict[str, dict[str, np.ndarray]]:
+    """`_ranking` of every bootstrap sample (a row of `draws`: the query indices drawn, a
+    query drawn twice counting twice) at once, NaN for None. A query's choices do not depend
+    on the sample that holds it (its best candidate, each score's final), so they are found
+    once; each sample only weighs them by its draws."""
+    num_samples, n = draws.shape
+    counts = np.bincount((np.arange(num_samples)[:, None] * n + draws).ravel(),
+                         minlength=num_samples * n).reshape(num_samples, n)
+    ext = np.nonzero(r.extended)[0]
+    best = ext[_first_per_group(r.qid[ext], (r.rank[ext], -r.inliers[ext]))]
+    out = {}
+    for name, score in scores.items():
+        chosen = _first_per_group(r.qid, (r.rank, -np.where(r.valid, score, -np.inf)))
+        correct = r.label[chosen] & r.valid[chosen]
+        final = np.where(r.valid[chosen], score[chosen], 0.0)[draws]
+        order = np.argsort(-final, axis=1, kind="stable")  # `aurc` of each sample's finals
+        hits = np.take_along_axis(correct[draws], order, axis=1)
+        precision = np.cumsum(hits, axis=1) / np.arange(1, n + 1)
+        pr_best, ap_best = _weighted_pr(score[best], r.label[best], r.qid[best], counts)
+        pr_ext, _ = _weighted_pr(score[ext], r.label[ext], r.qid[ext], counts)
+        out[name] = {"pr_auc_best": pr_best, "ap_best": ap_best, "pr_auc_extended": pr_ext,
+                     "accuracy": (counts @ correct) / n,
+                     "aurc": np.mean(1.0 - precision, axis=1)}
+    return out
+
+
+_SAMPLE_BLOCK = 200  # bootstrap samples computed at once (memory: samples × rows floats)
+
+
 def bootstrap(table: CandidateTable, scores: Mapping[str, np.ndarray],
               threshold: tuple[float, float], baseline: str = "inliers",
               num_samples: int = 1000, seed: int = 0, level: float = 0.95) -> dict:
@@ -146,29 +205,19 @@ def bootstrap(table: CandidateTable, scores: Mapping[str, np.ndarray],
     rows_of = _Rows.of(table, threshold)
     scores = {k: np.asarray(v, np.float64) for k, v in scores.items()}
     point = _ranking(rows_of, scores)
-    order = np.argsort(rows_of.qid, kind="stable")
-    _, starts, sizes = np.unique(rows_of.qid[order], return_index=True, return_counts=True)
-    groups = np.split(order, starts[1:])
-    rng = np.random.default_rng(seed)
-    samples: dict[str, dict[str, list[float]]] = {s: {} for s in scores}
-    for _ in range(num_samples):
-        chosen = rng.integers(len(groups), size=len(groups))
-        rows = np.concatenate([groups[i] for i in chosen])
-        qid = np.repeat(np.arange(len(chosen)), sizes[chosen])  # a query drawn twice counts twice
-        values = _ranking(rows_of.take(rows, qid), {k: v[rows] for k, v in scores.items()})
-        for s, metrics in values.items():
-            for m, v in metrics.items():
-                base = values[baseline][m]
-                samples[s].setdefault(m, []).append(np.nan if v is None else v)
-                samples[s].setdefault(f"{m}_diff", []).append(
-                    np.nan if v is None or base is None else v - base)
+    n = len(np.unique(rows_of.qid))
+    draws = np.random.default_rng(seed).integers(n, size=(num_samples, n))
+    blocks = [_resampled_ranking(rows_of, scores, draws[k:k + _SAMPLE_BLOCK])
+              for k in range(0, num_samples, _SAMPLE_BLOCK)]
+    samples = {s: {m: np.concatenate([b[s][m] for b in blocks]) for m in point[s]}
+               for s in scores}
     alpha = (1.0 - level) / 2
     out: dict = {}
     for s, metrics in point.items():
         out[s] = {}
         for m, v in metrics.items():
             lo, hi = np.nanquantile(samples[s][m], [alpha, 1 - alpha])
-            dlo, dhi = np.nanquantile(samples[s][f"{m}_diff"], [alpha, 1 - alpha])
+            dlo, dhi = np.nanquantile(samples[s][m] - samples[baseline][m], [alpha, 1 - alpha])
             base = point[baseline][m]
             out[s][m] = {"value": v, "interval": [float(lo), float(hi)],
                          "difference": None if v is None or base is None else v - base,

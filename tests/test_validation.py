@@ -15,7 +15,16 @@ from confidence.boosted import BoostedConfidenceModel
 from confidence.compare import compare, cross_validate
 from confidence.model import ConfidenceModel, ModelFileError, load_model
 from confidence.table import CandidateTable
-from confidence.validation import _pr, bootstrap, gate_metrics, out_of_fold, query_folds
+from confidence.validation import (
+    _pr,
+    _ranking,
+    _resampled_ranking,
+    _Rows,
+    bootstrap,
+    gate_metrics,
+    out_of_fold,
+    query_folds,
+)
 
 THRESHOLD = (1.0, 10.0)
 
@@ -60,6 +69,48 @@ def test_grouped_cv_never_tests_a_query_with_a_model_that_saw_it():
         assert trained_on == set(table.query) - set(fold)
     with pytest.raises(ValueError, match="2 ≤ K"):
         query_folds(table.query, 1)
+
+
+@st.composite
+def _small_tables(draw):
+    """Tables of a few queries with ties everywhere: inliers and scores from a few values,
+    rows without a pose or below 3 correspondences, queries with no right candidate."""
+    per_query = draw(st.lists(st.integers(1, 4), min_size=1, max_size=7))
+    n = sum(per_query)
+    values = st.lists(st.sampled_from([0.0, 5.0, 12.0, 40.0]), min_size=n, max_size=n)
+    flags = st.lists(st.booleans(), min_size=n, max_size=n)
+    query = np.repeat([f"q{i}" for i in range(len(per_query))], per_query)
+    rank = np.concatenate([np.arange(k) for k in per_query])
+    correct, posed, many = (np.array(draw(flags)) for _ in range(3))
+    inliers = np.array(draw(values))
+    table = CandidateTable(query, np.array([f"db{i}" for i in range(n)]), rank,
+                           np.where(many, 20, 2), posed, {"inliers": inliers},
+                           np.where(correct, 0.2, 5.0), np.zeros(n), {})
+    score = np.array(draw(st.lists(st.sampled_from([0.1, 0.5, 0.9]), min_size=n, max_size=n)))
+    draws = np.array(draw(st.lists(st.lists(st.integers(0, len(per_query) - 1),
+                                            min_size=len(per_query), max_size=len(per_query)),
+                                   min_size=1, max_size=5)))
+    return table, {"inliers": inliers, "score": score}, draws
+
+
+@settings(max_examples=200, deadline=None)
+@given(case=_small_tables())
+def test_resampled_ranking_is_the_ranking_of_each_resampled_table(case):
+    """Every bootstrap sample's metrics at once equal the metrics of the sample's queries
+    stacked one after the other (a query drawn twice as two), computed sample by sample."""
+    table, scores, draws = case
+    rows = _Rows.of(table, THRESHOLD)
+    batched = _resampled_ranking(rows, scores, draws)
+    groups = [np.nonzero(rows.qid == q)[0] for q in range(draws.shape[1])]
+    for k, drawn in enumerate(draws):
+        taken = np.concatenate([groups[q] for q in drawn])
+        qid = np.concatenate([np.full(len(groups[q]), i) for i, q in enumerate(drawn)])
+        expected = _ranking(rows.take(taken, qid), {s: v[taken] for s, v in scores.items()})
+        for s, metrics in expected.items():
+            for m, v in metrics.items():
+                got = batched[s][m][k]
+                assert (np.isnan(got) if v is None else got == pytest.approx(v, abs=1e-12)), \
+                    (s, m, k)
 
 
 def test_bootstrap_interval_of_a_known_difference_covers_it():
