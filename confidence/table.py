@@ -28,8 +28,8 @@ MIN_INLIERS = 5
 # The share of a run's queries `train` holds out by default (its test split), and the share a
 # model file that does not record its own was trained with.
 TEST_SHARE = 0.25
-FEATURE_COLUMNS = (("inliers", "query_coverage", "db_coverage") + SET_FEATURES + COVARIANCE
-                   + PROJECTION + PLANE)
+PAPER_COLUMNS = ("inliers", "query_coverage", "db_coverage")
+FEATURE_COLUMNS = PAPER_COLUMNS + SET_FEATURES + COVARIANCE + PROJECTION + PLANE
 
 
 @dataclass
@@ -165,14 +165,17 @@ def build_table(candidates: Mapping[str, Sequence[Candidate]],
                 db_size: Callable[[str], tuple[int, int]],
                 pv: Mapping[str, Mapping[int, float]] | None = None,
                 truth: Mapping[str, Pose] | None = None,
-                unmapped: Collection[str] = (), progress: bool = True) -> CandidateTable:
+                unmapped: Collection[str] = (), progress: bool = True,
+                candidate_set: bool = True) -> CandidateTable:
     """One row per candidate with its features (inliers, the two coverage scores, the
     candidate-set features of `candidate_set`, PV where given); with `truth` (every query's
     pose), its pose errors. `query_camera(query)` gives the query's camera, `db_size(database
     name)` a database image's (width, height). `progress`: a progress bar over the queries
-    (not for one frame of a live loop)."""
+    (not for one frame of a live loop). `candidate_set=False`: the paper's three features
+    only (for readers of the inlier count alone: the other features are most of the time)."""
     rows, inliers_query = [], []
-    feats: dict[str, list[float]] = {k: [] for k in FEATURE_COLUMNS + (("pv",) if pv else ())}
+    columns = FEATURE_COLUMNS if candidate_set else PAPER_COLUMNS
+    feats: dict[str, list[float]] = {k: [] for k in columns + (("pv",) if pv else ())}
     errors = []
     for query in tqdm(sorted(candidates), desc="confidence features", unit="query",
                       disable=not progress):
@@ -182,7 +185,8 @@ def build_table(candidates: Mapping[str, Sequence[Candidate]],
         camera = query_camera(query)
         f = query_features([c.inliers_query for c in cands], [c.inliers_db for c in cands],
                            (camera.width, camera.height), [db_size(c.db_name) for c in cands])
-        f.update(query_set_features(cands, camera))
+        if candidate_set:
+            f.update(query_set_features(cands, camera))
         if pv is not None:
             f["pv"] = np.array([float(pv[query].get(c.rank, 0.0)) for c in cands])
         for key in feats:

@@ -121,9 +121,11 @@ def run_table(run: str | Path) -> tuple[Dataset, CandidateTable]:
 
 
 def candidate_table(dataset: Dataset, candidates: dict[str, list[Candidate]],
-                    pv: dict[str, dict[int, float]] | None = None) -> CandidateTable:
+                    pv: dict[str, dict[int, float]] | None = None,
+                    candidate_set: bool = True) -> CandidateTable:
     """The confidence table of a run's candidates on `dataset`: image sizes from its cameras,
-    pose errors from its ground truth, its unmapped queries flagged."""
+    pose errors from its ground truth, its unmapped queries flagged (`candidate_set`: as
+    `build_table`'s)."""
     def size(camera) -> tuple[int, int]:
         return camera.width, camera.height
 
@@ -131,4 +133,4 @@ def candidate_table(dataset: Dataset, candidates: dict[str, list[Candidate]],
     return build_table(candidates, dataset.query_camera,
                        lambda name: size(dataset.database_camera(name)), pv=pv,
                        truth=truth if len(truth) == len(candidates) else None,
-                       unmapped=dataset.unmapped_queries)
+                       unmapped=dataset.unmapped_queries, candidate_set=candidate_set)

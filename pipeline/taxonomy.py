@@ -179,7 +179,7 @@ def main(run: str | Path, out: str | Path | None = None, dataset: str | Path | N
     if any(p is None for p in truth.values()):
         raise DataError(f"{run}: the run's dataset has no ground truth for every query")
     found = failures(candidates, truth, data.unmapped_queries, threshold, floor_height)
-    table = candidate_table(data, candidates)
+    table = candidate_table(data, candidates, candidate_set=False)  # it reads the inliers
     result = summarize(found, table, data.unmapped_queries, threshold)
     result["failures"] = [asdict(f) for f in found]
     out.mkdir(parents=True, exist_ok=True)

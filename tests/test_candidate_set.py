@@ -341,3 +341,21 @@ def test_packed_candidates_read_back_as_written_and_as_the_old_layout_reads(
         Candidate(**{**c.__dict__, "pose": None if c.pose is None else
                      Pose.from_qt(c.pose.qvec, c.pose.t)}).stored_fields() for c in by_rank]
     assert [c.stored_fields() for c in old] == [c.stored_fields() for c in packed]
+
+
+def test_a_table_of_the_paper_features_only_is_the_full_tables_first_columns(tiny_run):
+    """`candidate_set=False` (the taxonomy's table) leaves out the candidate-set features and
+    nothing else: the same rows, errors and paper features as the full table."""
+    from pipeline.runs import candidate_table, open_run, read_run_candidates
+
+    dataset, _ = open_run(tiny_run)
+    candidates = read_run_candidates(tiny_run, dataset.query_names())
+    full = candidate_table(dataset, candidates)
+    paper = candidate_table(dataset, candidates, candidate_set=False)
+    assert set(paper.features) == {"inliers", "query_coverage", "db_coverage"}
+    assert set(full.features) > set(paper.features)
+    for name in paper.features:
+        np.testing.assert_array_equal(paper.features[name], full.features[name])
+    for column in ("query", "db_name", "rank", "t_err", "r_err"):
+        np.testing.assert_array_equal(getattr(paper, column), getattr(full, column))
+    np.testing.assert_array_equal(paper.valid, full.valid)
