@@ -77,6 +77,9 @@ def _add_dataset(sub) -> None:
     syn.add_argument("--trajectory-stride", type=int, default=1, metavar="K",
                      help="keep every K-th frame of the walk (K × 0.1 m apart)")
     syn.add_argument("--overwrite", action="store_true", help="replace a non-empty OUT")
+    syn.add_argument("--jobs", type=int, choices=(1, 2), default=None,
+                     help="processes drawing the frames (default: 2 where two cores are "
+                          "free to this process); the same bytes either way")
     syn.add_argument("--gl", choices=["osmesa", "egl"], default=None,
                      help="offscreen GL platform (default: osmesa, or $TRUSTLOC_GL)")
 
@@ -380,7 +383,8 @@ def _run(args) -> None:
 
         generate.main(args.out, size=args.size, seed=args.seed, overwrite=args.overwrite,
                       platform=args.gl, version=args.generator_version,
-                      trajectory=args.trajectory, trajectory_stride=args.trajectory_stride)
+                      trajectory=args.trajectory, trajectory_stride=args.trajectory_stride,
+                      jobs=args.jobs)
     elif args.command == "localize":
         from . import localize
 

@@ -26,7 +26,7 @@ def main(out: str | Path = "outputs/demo", size: str = "default", seed: int = 0,
     if (data_dir / "dataset.json").is_file():
         logger.info("reusing the building already in %s", data_dir)
     else:
-        generate.main(data_dir, size=size, seed=seed, overwrite=True)
+        generate.main(data_dir, size=size, seed=seed, overwrite=True, jobs=min(2, jobs))
     dataset = load_dataset(data_dir)
     m = benchmark.main(data_dir, out, pv=True, jobs=jobs)
     loc = m["localization"]

@@ -40,6 +40,11 @@ def signum_of(exc: BaseException) -> int | None:
     return signal.SIGTERM if isinstance(exc, Terminated) else None
 
 
+# the name of the thread that sends a signal again; it only waits on its queue, holding no
+# lock a forked child could need (`pipeline.synthetic.generate.can_fork`)
+RESEND_THREAD = "resend-signal"
+
+
 class _Answering:
     """One command's signals: those received, and a thread that sends one again to the main
     thread (a thread started beforehand: starting one inside a handler could wait forever on
@@ -50,7 +55,7 @@ class _Answering:
         self.running = True
         self._main = threading.main_thread().ident
         self._to_resend: queue.SimpleQueue = queue.SimpleQueue()  # put() is reentrant
-        self._thread = threading.Thread(target=self._resend, name="resend-signal", daemon=True)
+        self._thread = threading.Thread(target=self._resend, name=RESEND_THREAD, daemon=True)
         self._thread.start()
 
     def resend(self, signum: int) -> None:

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import hashlib
 import json
+import subprocess
+import sys
 import time
 
 import numpy as np
@@ -172,14 +174,58 @@ def _digest(root):
             for p in sorted(root.rglob("*")) if p.is_file()}
 
 
+def _synthetic_in_a_new_process(out, *args: str, code: str = ""):
+    """`trustloc -v dataset synthetic OUT --size tiny --seed 7 ARGS` in a fresh process (one
+    thread, no GL context yet: one that may fork its second renderer), after `code`."""
+    run = ("import sys\n" + code + "\nfrom pipeline.cli import main\n"
+           "sys.exit(main(sys.argv[1:]))")
+    return subprocess.run([sys.executable, "-c", run, "-v", "dataset", "synthetic", str(out),
+                           "--size", "tiny", "--seed", "7", *args],
+                          capture_output=True, text=True)
+
+
 def test_same_seed_same_bytes(tmp_path, tiny_building_v2):
+    """The same seed gives the same bytes, also drawn by two processes (the fixture, made in
+    this multi-threaded process, was drawn by one)."""
     start = time.perf_counter()
-    again = generate.main(tmp_path / "again", size="tiny", seed=7)  # version 2, the default
+    made = _synthetic_in_a_new_process(tmp_path / "again", "--jobs", "2")
     elapsed = time.perf_counter() - start
-    assert _digest(again) == _digest(tiny_building_v2)
+    assert made.returncode == 0, made.stderr[-2000:]
+    assert "rendering in two processes" in made.stderr
+    assert _digest(tmp_path / "again") == _digest(tiny_building_v2)
     # "tiny is made in seconds": a loose bound that catches pathologies (e.g. shaders
     # recompiled every frame, which made it 15x slower); speed itself is in bench_render.py
     assert elapsed < 120
+
+
+@pytest.mark.slow
+def test_a_failing_second_renderer_fails_the_dataset_and_leaves_nothing(tmp_path):
+    """The forked renderer's error (it draws the queries) is the command's, with its
+    traceback; nothing of the dataset stays behind, the second renderer's result file
+    neither."""
+    boom = ("from pipeline.synthetic import generate\n"
+            "def boom(*args, **kwargs):\n    raise OSError('no space left for the queries')\n"
+            "generate._render_queries = boom")
+    failed = _synthetic_in_a_new_process(tmp_path / "out", code=boom)
+    assert failed.returncode != 0
+    assert "the second renderer failed" in failed.stderr
+    assert "no space left for the queries" in failed.stderr
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_a_process_that_has_drawn_does_not_fork_a_renderer():
+    """A GL context once made, `can_fork` says no (and a test process, with its threads, never
+    forks): the serial path draws the same bytes, as `test_same_seed_same_bytes` shows."""
+    import trimesh
+
+    from core.camera import Camera
+    from verification import render
+
+    before = render.contexts_made()
+    with render.Renderer([trimesh.creation.box()]) as renderer:
+        renderer.render(Camera.pinhole(32, 24, 30.0), generate.pose_from_angles([3, 0, 0], 180, 0))
+    assert render.contexts_made() == before + 1
+    assert not generate.can_fork()
 
 
 def test_refuses_to_overwrite_unless_asked(tmp_path):

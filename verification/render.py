@@ -248,6 +248,15 @@ class Lighting:
 
 
 NEAR_M, FAR_M = 0.05, 200.0  # the clipping planes of every render
+_CONTEXTS = [0]  # GL contexts this process has made (`contexts_made`)
+
+
+def contexts_made() -> int:
+    """How many GL contexts this process has made (a process that made one is not forked:
+    `pipeline.synthetic.generate.can_fork`)."""
+    return _CONTEXTS[0]
+
+
 _BOX_CORNERS = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)])
 
 
@@ -368,6 +377,7 @@ class Renderer:
         if self._renderer is not None:
             self._renderer.delete()
         try:
+            _CONTEXTS[0] += 1
             self._renderer = self._pyrender.OffscreenRenderer(width, height)
         except Exception as err:  # pyrender raises plain Exceptions from the GL layer
             platform = os.environ.get("PYOPENGL_PLATFORM", "osmesa")

@@ -11,10 +11,18 @@ from __future__ import annotations
 import json
 import logging
 import math
+import os
+import pickle
 import shutil
+import signal
 import tempfile
+import threading
+import time
+import traceback
+from collections.abc import Callable
 from dataclasses import asdict
 from pathlib import Path
+from typing import NamedTuple
 
 import cv2
 import numpy as np
@@ -25,8 +33,10 @@ from tqdm import tqdm
 from core.atomic import atomic_write_text
 from core.camera import Camera
 from core.pose import Pose, write_poses
+from verification import render as render_module
 from verification.render import Lighting, Renderer
 
+from .. import interrupts
 from ..datasets import layout
 from .building import Building, Space, furniture_meshes, structure_builder
 from .plan import PlanSettings, PlanSettingsV2, make_plan, make_plan_v2
@@ -170,17 +180,24 @@ def _prepare_output(out: Path, overwrite: bool) -> Path:
 
 def main(out: str | Path, size: str = "default", seed: int = 0, overwrite: bool = False,
          platform: str | None = None, version: str = GENERATOR_VERSION,
-         trajectory: bool = False, trajectory_stride: int = 1) -> Path:
+         trajectory: bool = False, trajectory_stride: int = 1, jobs: int | None = None,
+         ) -> Path:
     """Render the synthetic building `size` from `seed` into `out` with generator `version`;
     returns `out`. With `trajectory` the queries are a continuous RGB-D walk (`walk.py`;
     every `trajectory_stride`-th frame of it) instead of the scattered queries: the database
-    and the model are the same bytes as without it."""
+    and the model are the same bytes as without it. `jobs`: processes drawing the frames (1
+    or 2; default 2 where this process may use two cores or more; see `_render_all`); the
+    same bytes either way."""
     if size not in SIZES:
         raise ValueError(f"unknown size {size!r}; valid sizes: {', '.join(SIZES)}")
     version = str(version)
     if version not in GENERATOR_VERSIONS:
         raise ValueError(f"unknown generator version {version!r}; valid versions: "
                          f"{', '.join(GENERATOR_VERSIONS)}")
+    if jobs is None:
+        jobs = min(2, len(os.sched_getaffinity(0)))
+    if jobs not in (1, 2):
+        raise ValueError(f"the building is drawn by 1 or 2 processes, not {jobs}")
     if trajectory_stride < 1:
         raise ValueError(f"the trajectory's stride must be at least 1, got {trajectory_stride}")
     preset = SIZES[size]
@@ -188,7 +205,7 @@ def main(out: str | Path, size: str = "default", seed: int = 0, overwrite: bool 
     tmp = _prepare_output(out, overwrite)
     try:
         _generate(tmp, size, preset, seed, platform, version,
-                  trajectory_stride if trajectory else None)
+                  trajectory_stride if trajectory else None, jobs)
         if out.exists():
             shutil.rmtree(out)
         tmp.rename(out)
@@ -215,14 +232,14 @@ def structured_light_depth(depth: np.ndarray, rng: np.random.Generator) -> np.nd
 
 
 def _render_walk(root: Path, renderer: Renderer, camera: Camera, frames: list[WalkFrame],
-                 seed: int) -> tuple[dict[str, Pose], dict[str, dict]]:
+                 seed: int, tick: Callable[[], None]) -> tuple[dict[str, Pose], dict[str, dict]]:
     """The walk's frames as queries, with a structured-light sensor's depth: one lighting per
     leg (a recording's light does not change frame to frame), sensor noise and an occasional
     motion blur per frame."""
     rng = np.random.default_rng([seed, WALK_STREAM, 1])
     conditions = {leg: query_conditions(rng) for leg in sorted({f.leg for f in frames})}
     poses, meta = {}, {}
-    for k, frame in enumerate(tqdm(frames, desc="walk", unit="frame")):
+    for k, frame in enumerate(frames):
         name = f"walk/frame_{k:04d}.jpg"
         pose = pose_from_angles(*frame.view)
         cond = {**conditions[frame.leg],
@@ -234,11 +251,166 @@ def _render_walk(root: Path, renderer: Renderer, camera: Camera, frames: list[Wa
         poses[name] = pose
         meta[name] = {"space": frame.space, "mapped": frame.mapped, "leg": frame.leg,
                       **_conditions_record(cond)}
+        tick()
     return poses, meta
 
 
+def _render_queries(root: Path, renderer: Renderer, camera: Camera, queries: list,
+                    rng: np.random.Generator, tick: Callable[[], None],
+                    ) -> tuple[dict[str, Pose], dict[str, dict]]:
+    """The scattered queries: a pose, lighting and sensor drawn from `rng` for each."""
+    poses, meta = {}, {}
+    for k, (space, center) in enumerate(queries):
+        name = f"query_{k:04d}.jpg"
+        pose = pose_from_angles(center, rng.uniform(0, 360), rng.uniform(-20, 20),
+                                rng.uniform(-5, 5))
+        cond = query_conditions(rng)
+        color, _ = renderer.render(camera, pose, cond["lighting"])
+        _write_jpeg(root / layout.QUERY_IMAGES / name, apply_sensor(color, cond, rng))
+        poses[name] = pose
+        meta[name] = {"space": space.name, "mapped": space.mapped, **_conditions_record(cond)}
+        tick()
+    return poses, meta
+
+
+class _Scene(NamedTuple):
+    """What a renderer of the building needs: its structure and both sets of furniture."""
+    structure: list
+    map_furniture: list
+    query_furniture: list
+    platform: str | None
+
+
+QueryPhase = Callable[[Renderer, Callable[[], None]], tuple[dict[str, Pose], dict[str, dict]]]
+
+
+def _render_share(root: Path, scene: _Scene, camera: Camera, views: list[tuple[str, Pose]],
+                  queries: QueryPhase | None, tick: Callable[[], None],
+                  ) -> tuple[dict[str, Pose], dict[str, dict]]:
+    """One renderer's share of the building: database `views` (name, pose) with the map's
+    furniture, then, with `queries`, the query phase with the query-time furniture."""
+    with Renderer(scene.structure, platform=scene.platform) as renderer:
+        renderer.add_meshes(scene.map_furniture)
+        for name, pose in views:
+            color, depth = renderer.render(camera, pose)
+            _write_jpeg(root / layout.DB_IMAGES / name, color)
+            _write_depth(root / layout.DB_DEPTH / layout.depth_name(name), depth)
+            tick()
+        if queries is None:
+            return {}, {}
+        renderer.clear_extra()
+        renderer.add_meshes(scene.query_furniture)
+        return queries(renderer, tick)
+
+
+def _render_all(root: Path, scene: _Scene, camera: Camera, views: list[tuple[str, Pose]],
+                queries: QueryPhase, num_queries: int, jobs: int,
+                ) -> tuple[dict[str, Pose], dict[str, dict]]:
+    """Every database view and the query phase. With `jobs` = 2 (and `can_fork()`) a
+    forked process draws the last database views and the queries, as many frames as this
+    one draws of the first views: one renderer's frame keeps only about 1.5 cores busy
+    (llvmpipe's threads; pyrender's Python holds the GIL, so a second renderer in a thread
+    gained nothing). A frame's pixels depend neither on the renderer nor on the frames drawn
+    before it, so the bytes are those of one renderer."""
+    total = len(views) + num_queries
+    if jobs < 2 or not can_fork():  # (asked before a progress bar starts its thread)
+        with tqdm(total=total, desc="renders", unit="img") as bar:
+            return _render_share(root, scene, camera, views, queries, lambda: bar.update(1))
+    first = min(len(views), (total + 1) // 2)
+    logger.debug("rendering in two processes: %d frames here, %d in a forked one", first,
+                 total - first)
+    child = _ForkedShare(root, lambda tick: _render_share(root, scene, camera, views[first:],
+                                                          queries, tick))
+    try:
+        with tqdm(total=total, desc="renders", unit="img") as bar:
+            drawn = [0]
+
+            def show() -> None:
+                bar.update(drawn[0] + child.progress() - bar.n)
+
+            def tick() -> None:
+                drawn[0] += 1
+                show()
+
+            _render_share(root, scene, camera, views[:first], None, tick)
+            return child.result(show)
+    finally:
+        child.stop()
+
+
+def can_fork() -> bool:
+    """Whether this process may fork a renderer: no Python thread but the main one and the
+    CLI's signal thread (which only waits on its queue; a lock another thread held would stay
+    locked in the child) and no GL context made yet (Mesa's state is not meant to be shared
+    across a fork)."""
+    others = [t for t in threading.enumerate()
+              if t is not threading.main_thread() and t.name != interrupts.RESEND_THREAD]
+    return hasattr(os, "fork") and not others and not render_module.contexts_made()
+
+
+class _ForkedShare:
+    """`work(tick)` in a forked child: its result (or its error's traceback) comes back
+    through a file, `tick()` counts its frames in shared memory, and it ends when this
+    process does."""
+
+    def __init__(self, folder: Path, work: Callable[[Callable[[], None]], object]) -> None:
+        import multiprocessing
+
+        self._count = multiprocessing.get_context("fork").Value("i", 0, lock=False)
+        handle, name = tempfile.mkstemp(prefix=".second-renderer-", dir=folder)
+        os.close(handle)
+        self._file = Path(name)
+        parent = os.getpid()
+        self.pid = os.fork()
+        if self.pid == 0:  # the child: never returns
+            code = 1
+            try:
+                def tick() -> None:
+                    if os.getppid() != parent:  # its parent is gone: so is the work
+                        os._exit(1)
+                    self._count.value += 1
+
+                outcome = ("ok", work(tick))
+                code = 0
+            except BaseException:
+                outcome = ("error", traceback.format_exc())
+            try:
+                self._file.write_bytes(pickle.dumps(outcome))
+            finally:
+                os._exit(code)
+
+    def progress(self) -> int:
+        return self._count.value
+
+    def result(self, show: Callable[[], None]):
+        """Wait for the child (calling `show()` as it goes); its result, or a RuntimeError
+        with its traceback."""
+        while True:
+            pid, status = os.waitpid(self.pid, os.WNOHANG)
+            show()
+            if pid:
+                break
+            time.sleep(0.1)
+        self.pid = 0
+        try:
+            kind, value = pickle.loads(self._file.read_bytes())
+        except (OSError, EOFError, pickle.UnpicklingError):
+            kind, value = "error", f"it ended with status {status} and no result"
+        if kind != "ok":
+            raise RuntimeError(f"the second renderer failed:\n{value}")
+        return value
+
+    def stop(self) -> None:
+        """Kill the child if it still runs (this process failed or was interrupted)."""
+        if self.pid:
+            os.kill(self.pid, signal.SIGKILL)
+            os.waitpid(self.pid, 0)
+            self.pid = 0
+        self._file.unlink(missing_ok=True)
+
+
 def _generate(root: Path, size: str, preset: SizePreset, seed: int, platform: str | None,
-              version: str, walk_stride: int | None) -> None:
+              version: str, walk_stride: int | None, jobs: int) -> None:
     rng = np.random.default_rng(seed)
     if version == "1":
         settings = PlanSettings(rooms_per_side=preset.rooms_per_side)
@@ -256,39 +428,26 @@ def _generate(root: Path, size: str, preset: SizePreset, seed: int, platform: st
     scans = scan_positions(building, preset.scan_spacing)
     queries = sample_query_positions(building, rng, preset.num_queries)
 
-    db_poses: dict[str, Pose] = {}
-    with Renderer(structure, platform=platform) as renderer:
-        renderer.add_meshes(map_furniture)
-        views = [(k, space, c, yaw, pitch) for k, (space, c) in enumerate(scans)
-                 for yaw in np.arange(preset.yaws) * 360.0 / preset.yaws
-                 for pitch in preset.pitches]
-        for k, space, center, yaw, pitch in tqdm(views, desc="database cutouts", unit="img"):
-            name = f"F{space.floor}/{k:03d}/cutout_{k:03d}_{yaw:g}_{pitch:g}.jpg"
-            pose = pose_from_angles(center, yaw, pitch)
-            color, depth = renderer.render(db_camera, pose)
-            _write_jpeg(root / layout.DB_IMAGES / name, color)
-            _write_depth(root / layout.DB_DEPTH / layout.depth_name(name), depth)
-            db_poses[name] = pose
-        renderer.clear_extra()
-        renderer.add_meshes(query_furniture)
-        query_poses: dict[str, Pose] = {}
-        query_meta: dict[str, dict] = {}
-        if walk_stride is not None:  # drawn from a stream of its own: the rest is unchanged
-            frames = plan_walk(building, doors, np.random.default_rng([seed, WALK_STREAM]))
-            queries = []
-            query_poses, query_meta = _render_walk(root, renderer, query_camera,
-                                                   frames[::walk_stride], seed)
-        for k, (space, center) in enumerate(tqdm(queries, desc="queries", unit="img",
-                                                 disable=not queries)):
-            name = f"query_{k:04d}.jpg"
-            pose = pose_from_angles(center, rng.uniform(0, 360), rng.uniform(-20, 20),
-                                    rng.uniform(-5, 5))
-            cond = query_conditions(rng)
-            color, _ = renderer.render(query_camera, pose, cond["lighting"])
-            _write_jpeg(root / layout.QUERY_IMAGES / name, apply_sensor(color, cond, rng))
-            query_poses[name] = pose
-            query_meta[name] = {"space": space.name, "mapped": space.mapped,
-                                **_conditions_record(cond)}
+    db_poses = {f"F{space.floor}/{k:03d}/cutout_{k:03d}_{yaw:g}_{pitch:g}.jpg":
+                pose_from_angles(center, yaw, pitch)
+                for k, (space, center) in enumerate(scans)
+                for yaw in np.arange(preset.yaws) * 360.0 / preset.yaws
+                for pitch in preset.pitches}
+    if walk_stride is not None:  # drawn from a stream of its own: the rest is unchanged
+        frames = plan_walk(building, doors, np.random.default_rng([seed, WALK_STREAM]))
+        frames = frames[::walk_stride]
+        num_queries = len(frames)
+
+        def query_phase(renderer, tick):
+            return _render_walk(root, renderer, query_camera, frames, seed, tick)
+    else:
+        num_queries = len(queries)
+
+        def query_phase(renderer, tick):
+            return _render_queries(root, renderer, query_camera, queries, rng, tick)
+    scene = _Scene(structure, map_furniture, query_furniture, platform)
+    query_poses, query_meta = _render_all(root, scene, db_camera, list(db_poses.items()),
+                                          query_phase, num_queries, jobs)
 
     layout.write_cameras(root / layout.DB_CAMERAS, {n: db_camera for n in db_poses})
     write_poses(root / layout.DB_POSES, db_poses)
