@@ -33,8 +33,7 @@ from tqdm import tqdm
 from core.atomic import atomic_write_text
 from core.camera import Camera
 from core.pose import Pose, write_poses
-from verification import render as render_module
-from verification.render import Lighting, Renderer
+from verification.render import Lighting, Renderer, contexts_made
 
 from .. import interrupts
 from ..datasets import layout
@@ -345,7 +344,7 @@ def can_fork() -> bool:
     across a fork)."""
     others = [t for t in threading.enumerate()
               if t is not threading.main_thread() and t.name != interrupts.RESEND_THREAD]
-    return hasattr(os, "fork") and not others and not render_module.contexts_made()
+    return hasattr(os, "fork") and not others and not contexts_made()
 
 
 class _ForkedShare:
