@@ -32,11 +32,19 @@ def _noise(rng: np.random.Generator, h: int, w: int, scale: float, amplitude: fl
 
 
 def _to_u8(img: np.ndarray) -> np.ndarray:
-    return np.clip(np.rint(img), 0, 255).astype(np.uint8)
+    rounded = np.rint(img)
+    return np.clip(rounded, 0, 255, out=rounded).astype(np.uint8)
 
 
-def _colorize(gray: np.ndarray, color: np.ndarray) -> np.ndarray:
-    return gray[..., None] * (np.asarray(color, np.float32) / 255.0)
+def _colorized(gray: np.ndarray, color: np.ndarray) -> np.ndarray:
+    """`gray` tinted by `color` (0–255 per channel) as uint8 RGB. Channel by channel: the
+    same products as `gray[..., None] * scale` (a broadcast over a last axis of 3 is numpy's
+    slowest loop), in a quarter of the time."""
+    scale = np.asarray(color, np.float32) / 255.0
+    out = np.empty(gray.shape + (3,), np.uint8)
+    for channel in range(3):
+        out[..., channel] = _to_u8(gray * scale[channel])
+    return out
 
 
 def ceiling_tiles(rng: np.random.Generator, period_m: float = 2.4,
@@ -71,7 +79,7 @@ def carpet(rng: np.random.Generator, color: np.ndarray, period_m: float = 1.0) -
     base = 0.75 + _noise(rng, size, size, 1.2, 0.08) + _noise(rng, size, size, 8.0, 0.05)
     yy, xx = np.mgrid[0:size, 0:size]
     base += 0.04 * np.sin(2 * np.pi * (xx + yy) / (size / 8))
-    return _to_u8(_colorize(np.clip(base, 0, 1.3) * 255, color))
+    return _colorized(np.clip(base, 0, 1.3) * 255, color)
 
 
 def floor_tiles(rng: np.random.Generator, color: np.ndarray, tile_m: float = 0.5,
@@ -85,14 +93,14 @@ def floor_tiles(rng: np.random.Generator, color: np.ndarray, tile_m: float = 0.5
     img *= np.kron(shades, np.ones((tile, tile), np.float32))
     img[::tile, :] = 0.5
     img[:, ::tile] = 0.5
-    return _to_u8(_colorize(img * 255, color))
+    return _colorized(img * 255, color)
 
 
 def plain_wall(rng: np.random.Generator, color: np.ndarray, width_m: float = 2.0) -> np.ndarray:
     """A painted wall: nearly textureless."""
     w, h = int(width_m * PX_PER_M), int(3.0 * PX_PER_M)
     img = 1.0 + _noise(rng, h, w, 3.0, 0.015)
-    return _to_u8(_colorize(img * 255, color))
+    return _colorized(img * 255, color)
 
 
 def brick_wall(rng: np.random.Generator, color: np.ndarray, width_m: float = 6.0) -> np.ndarray:
@@ -108,7 +116,7 @@ def brick_wall(rng: np.random.Generator, color: np.ndarray, width_m: float = 6.0
             cv2.rectangle(img, (x + 2, y + 2), (x + bw - 3, y + bh - 3), float(shade), -1)
         row += 1
     img += _noise(rng, h, w, 1.0, 0.05)
-    return _to_u8(_colorize(np.clip(img, 0, 1.2) * 255, color))
+    return _colorized(np.clip(img, 0, 1.2) * 255, color)
 
 
 def wood_panels(rng: np.random.Generator, color: np.ndarray, width_m: float = 4.8) -> np.ndarray:
@@ -121,7 +129,7 @@ def wood_panels(rng: np.random.Generator, color: np.ndarray, width_m: float = 4.
              + _noise(rng, h, w, 1.5, 0.04) + _noise(rng, h, w, 12.0, 0.05))
     grain[:, ::panel] = 0.45
     grain[int(0.9 * PX_PER_M)::int(1.2 * PX_PER_M), :] *= 0.7  # a rail at chair height
-    return _to_u8(_colorize(np.clip(grain, 0, 1.2) * 255, color))
+    return _colorized(np.clip(grain, 0, 1.2) * 255, color)
 
 
 def wallpaper(rng: np.random.Generator, color: np.ndarray, width_m: float = 0.8) -> np.ndarray:
@@ -134,7 +142,7 @@ def wallpaper(rng: np.random.Generator, color: np.ndarray, width_m: float = 0.8)
         for x in range(0, w, cell):
             for k, (dy, dx) in enumerate(motif):
                 cv2.circle(img, (x + int(dx), y + int(dy)), 3 + k, 0.55, -1 if k % 2 else 2)
-    return _to_u8(_colorize(img * 255, color))
+    return _colorized(img * 255, color)
 
 
 WALL_STYLES = ("plain", "brick", "wood", "wallpaper")
@@ -214,14 +222,14 @@ def furniture(kind: str, rng: np.random.Generator) -> np.ndarray:
         for y in range(0, size, size // 3):
             cv2.rectangle(img, (6, y + 6), (size - 6, y + size // 3 - 6), 0.5, 2)
             cv2.rectangle(img, (size // 2 - 20, y + 16), (size // 2 + 20, y + 24), 0.3, -1)
-        return _to_u8(_colorize(img * 255, rng.uniform(150, 230, size=3)))
+        return _colorized(img * 255, rng.uniform(150, 230, size=3))
     if kind == "fabric":
         img = 0.8 + _noise(rng, size, size, 1.0, 0.1)
-        return _to_u8(_colorize(np.clip(img, 0, 1.2) * 255, rng.uniform(60, 200, size=3)))
+        return _colorized(np.clip(img, 0, 1.2) * 255, rng.uniform(60, 200, size=3))
     if kind == "cardboard":
         img = 0.8 + _noise(rng, size, size, 4.0, 0.05)
         img[size // 2 - 6:size // 2 + 6, :] = 0.6  # tape
-        return _to_u8(_colorize(img * 255, np.array([190.0, 150.0, 100.0])))
+        return _colorized(img * 255, np.array([190.0, 150.0, 100.0]))
     return wood_panels(rng, rng.uniform(140, 210, size=3) * np.array([1.0, 0.8, 0.6]), 1.0)[:size]
 
 
@@ -286,7 +294,7 @@ def radiator(rng: np.random.Generator, width_m: float = 1.0, height_m: float = 0
     for x in range(0, w, 10):
         img[:, x:x + 3] = 0.62
     img[:8], img[-8:] = 0.7, 0.7
-    return _to_u8(_colorize(img * 255, np.array([235.0, 235.0, 228.0])))
+    return _colorized(img * 255, np.array([235.0, 235.0, 228.0]))
 
 
 def ceiling_tiles_v2(rng: np.random.Generator, period_m: float = 2.4,
