@@ -48,12 +48,19 @@ def decode_names(array) -> list[str]:
 # The names each shard file holds, by (path, size, mtime): shards are immutable once renamed
 # into place, so a worker process that opens a store again (a batch of a few queries each)
 # reads only the shards written since, not every shard of a per-query store each time.
+# Likewise what each name was computed from (`ShardedH5.inputs`), filled on first asking.
 _NAMES_CACHE: dict[tuple[Path, int, int], list[str]] = {}
+_INPUTS_CACHE: dict[tuple[Path, int, int], dict[str, tuple[object, bool]]] = {}
 
 
-def _shard_names(shard: Path) -> list[str]:
+def _shard_key(shard: Path, folder: Path) -> tuple[Path, int, int]:
+    """A shard file's identity; `folder`: its folder, resolved (once for all its shards:
+    resolving each shard's path took two thirds of opening a store of 200 shards)."""
     stat = shard.stat()
-    key = (shard.resolve(), stat.st_size, stat.st_mtime_ns)
+    return folder / shard.name, stat.st_size, stat.st_mtime_ns
+
+
+def _shard_names(shard: Path, key: tuple[Path, int, int]) -> list[str]:
     if key not in _NAMES_CACHE:
         with h5py.File(shard, "r") as h5:
             _NAMES_CACHE[key] = decode_names(h5["names"][()])
@@ -66,19 +73,23 @@ class ShardedH5:
     def __init__(self, folder: str | Path) -> None:
         self.folder = Path(folder)
         self._where: dict[str, Path] = {}
+        self._keys: dict[Path, tuple[Path, int, int]] = {}
         self._handles: dict[Path, h5py.File] = {}
         self.refresh()
 
     def refresh(self) -> None:
-        self._where = {}
+        self._where, self._keys = {}, {}
         if not self.folder.is_dir():
             return
+        folder = self.folder.resolve()
         for shard in sorted(self.folder.glob("shard-*.h5")):
             try:
-                names = _shard_names(shard)
+                key = _shard_key(shard, folder)
+                names = _shard_names(shard, key)
             except (OSError, KeyError, UnicodeDecodeError) as err:
                 _set_aside(shard, err)
                 continue
+            self._keys[shard] = key
             for name in names:
                 self._where[name] = shard
 
@@ -105,6 +116,17 @@ class ShardedH5:
         if shard not in self._handles:
             self._handles[shard] = h5py.File(shard, "r")
         return self._handles[shard][name]
+
+    def inputs(self, name: str) -> tuple[object, bool]:
+        """`name`'s `inputs` attribute (the digest of what it was computed from; None
+        without one) and whether it failed (an `error` attribute): read once per shard file
+        in a process, as every stage checks them for every query before it works."""
+        key = self._keys[self._where[name]]
+        if key not in _INPUTS_CACHE:
+            handle = self[name].file
+            _INPUTS_CACHE[key] = {n: (handle[n].attrs.get("inputs"), "error" in handle[n].attrs)
+                                  for n in _NAMES_CACHE[key]}
+        return _INPUTS_CACHE[key][name]
 
     def close(self) -> None:
         for handle in self._handles.values():

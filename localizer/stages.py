@@ -163,15 +163,15 @@ def bind_store(folder: Path, params: dict, recompute: bool) -> None:
 def stale_entries(folder: Path, digests: dict[str, str]) -> list[str]:
     """The queries a store holds with other inputs than `digests` says (failed ones aside)."""
     with ShardedH5(folder) as store:
-        return [q for q in digests if q in store and "error" not in store[q].attrs
-                and store[q].attrs.get("inputs") != digests[q]]
+        return [q for q in digests if q in store and not store.inputs(q)[1]
+                and store.inputs(q)[0] != digests[q]]
 
 
 def to_compute(folder: Path, queries: Iterable[str], digests: dict[str, str]) -> list[str]:
     """The queries a store lacks, holds with other inputs, or holds as failed (tried again)."""
     with ShardedH5(folder) as store:
-        return [q for q in queries if q not in store or "error" in store[q].attrs
-                or store[q].attrs.get("inputs") != digests.get(q)]
+        return [q for q in queries if q not in store or store.inputs(q)[1]
+                or store.inputs(q)[0] != digests.get(q)]
 
 
 def extracted_queries(out: Path, features: str) -> dict[str, str]:

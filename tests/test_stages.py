@@ -3,6 +3,8 @@ several confs side by side in one run folder."""
 
 from __future__ import annotations
 
+import functools
+
 import h5py
 import numpy as np
 import pytest
@@ -11,7 +13,7 @@ from hypothesis import strategies as st
 
 from core.errors import DataError
 from core.pose import is_correct
-from core.store import ShardedH5
+from core.store import ShardedH5, write_shard
 from localizer import localize, match_features, pairs_from_retrieval, stages
 from localizer.candidate import read_candidates
 from localizer.matching import mutual_nn, mutual_nn_ratio
@@ -164,6 +166,38 @@ def test_a_pairs_file_line_of_another_form_is_named(tmp_path):
     path.write_text("q1.jpg db1.jpg\nq2.jpg db1.jpg\nq1.jpg db2.jpg\n")
     assert pairs_from_retrieval.read_pairs(path) == {"q1.jpg": ["db1.jpg", "db2.jpg"],
                                                       "q2.jpg": ["db1.jpg"]}
+
+
+_WRITES = st.lists(st.lists(st.tuples(st.sampled_from("abcd"), st.sampled_from([None, "d1", "d2"]),
+                                      st.booleans()), min_size=1, max_size=3,
+                             unique_by=lambda w: w[0]), min_size=1, max_size=6)
+
+
+@settings(max_examples=25, deadline=None)
+@given(writes=_WRITES)
+def test_a_stores_inputs_are_the_attributes_of_the_last_shard_holding_each_name(
+        tmp_path_factory, writes):
+    """`ShardedH5.inputs` (cached per shard file, across stores of a process) against the
+    attributes read from the shard itself, after each write: a name written again wins,
+    a shard read before and a store opened again are served from the cache."""
+    folder = tmp_path_factory.mktemp("store") / "store"
+
+    def fill(group, inputs, failed):
+        if inputs is not None:
+            group.attrs["inputs"] = inputs
+        if failed:
+            group.attrs["error"] = "unreadable image"
+
+    for k, shard in enumerate(writes):
+        write_shard(folder, {name: functools.partial(fill, inputs=inputs, failed=failed)
+                             for name, inputs, failed in shard})
+        with ShardedH5(folder) as store:
+            for name in store.names():
+                attrs = store[name].attrs
+                assert store.inputs(name) == (attrs.get("inputs"), "error" in attrs)
+            last = {name: (inputs, failed) for s in writes[:k + 1]
+                    for name, inputs, failed in s}
+            assert {name: store.inputs(name) for name in store.names()} == last
 
 
 @settings(max_examples=60, deadline=None)
