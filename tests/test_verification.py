@@ -331,6 +331,35 @@ def test_orientation_channels_match_a_pixel_by_pixel_reference(seed):
     np.testing.assert_array_equal(_orientation_channels(lower, upper, floor), reference)
 
 
+@settings(max_examples=15, deadline=None)
+@given(placements=st.lists(st.tuples(st.integers(0, 2), st.floats(-3, 3), st.floats(0, 6.3)),
+                           min_size=1, max_size=6))
+def test_a_models_meshes_are_its_scenes_dumped_instances(tmp_path_factory, placements):
+    """`load_mesh` moves a geometry placed once in place instead of copying it: the same
+    meshes, in the same order, as trimesh's `Scene.dump` (each instance copied and moved),
+    also for a geometry placed several times."""
+    import trimesh
+
+    shapes = [trimesh.creation.box(), trimesh.creation.icosphere(1), trimesh.creation.annulus(
+        0.5, 1.0, 0.2)]
+    scene = trimesh.Scene()
+    for k, (shape, shift, angle) in enumerate(placements):
+        move = trimesh.transformations.rotation_matrix(angle, [0, 0, 1])
+        move[:3, 3] = [shift, 0.5 * k, 0.0]
+        if f"shape{shape}" not in scene.geometry:
+            scene.add_geometry(shapes[shape], geom_name=f"shape{shape}")
+        scene.graph.update(frame_to=f"node{k}", frame_from=scene.graph.base_frame, matrix=move,
+                           geometry=f"shape{shape}")  # an instance of a geometry
+    path = tmp_path_factory.mktemp("model") / "mesh.glb"
+    path.write_bytes(scene.export(file_type="glb"))
+    reference = trimesh.load(path, force="scene").dump()
+    meshes = load_mesh(path)
+    assert [m.metadata["node"] for m in meshes] == [m.metadata["node"] for m in reference]
+    for mesh, dumped in zip(meshes, reference, strict=True):
+        np.testing.assert_array_equal(mesh.vertices, dumped.vertices)
+        np.testing.assert_array_equal(mesh.faces, dumped.faces)
+
+
 def test_missing_dense_model_is_named_with_how_to_build_it(tmp_path, tiny_building, capsys):
     with pytest.raises(DenseModelError, match="missing.*trustloc dataset synthetic"):
         load_mesh(tmp_path / "mesh.glb")

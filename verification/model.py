@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections import Counter
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -26,7 +27,27 @@ def load_mesh(path: str | Path) -> list[trimesh.Trimesh]:
         scene = trimesh.load(path, force="scene")
     except Exception as err:  # trimesh raises many types on bad files
         raise DenseModelError(f"{path}: cannot read the dense model ({err}); {hint}") from None
-    meshes = [m for m in scene.dump() if isinstance(m, trimesh.Trimesh) and len(m.faces)]
+    meshes = _placed_meshes(scene)
     if not meshes:
         raise DenseModelError(f"{path}: the dense model holds no triangles; {hint}")
+    return meshes
+
+
+def _placed_meshes(scene: trimesh.Scene) -> list[trimesh.Trimesh]:
+    """The scene's triangle meshes moved to where its graph places them, in the graph's
+    order: `scene.dump()`'s, without its copy of every geometry and its texture (0.9 of
+    loading a building's model) — a geometry placed once is moved in place."""
+    import trimesh
+
+    placed = [scene.graph[node] + (node,) for node in scene.graph.nodes_geometry]
+    uses = Counter(name for _, name, _ in placed)
+    meshes = []
+    for transform, name, node in placed:
+        geometry = scene.geometry[name]
+        if not isinstance(geometry, trimesh.Trimesh) or not len(geometry.faces):
+            continue
+        mesh = geometry if uses[name] == 1 else geometry.copy()
+        mesh.apply_transform(transform)
+        mesh.metadata["name"], mesh.metadata["node"] = name, node
+        meshes.append(mesh)
     return meshes
