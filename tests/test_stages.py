@@ -4,6 +4,7 @@ several confs side by side in one run folder."""
 from __future__ import annotations
 
 import functools
+import os
 
 import h5py
 import numpy as np
@@ -127,6 +128,49 @@ def test_worker_threads_yield_in_order_with_a_worker_each_and_close_them(monkeyp
         list(stages.run_batches(_SlowWorker, [*todo[:5], "fail", *todo[5:]], threads=2))
     assert all(w.closed for w in _SlowWorker.made)
     assert sum(len(w.done) for w in _SlowWorker.made) <= 5 + 2 * 2
+
+
+class _LoggingWorker:
+    """A worker that writes when it is made and closed, and answers with its process and
+    its own id (in loky's processes, where the test cannot look)."""
+
+    def __init__(self, log) -> None:
+        self.log, self.id = log, f"{os.getpid()}:{id(self)}"
+        self._write("made")
+
+    def _write(self, event: str) -> None:
+        with open(self.log, "a", encoding="utf-8") as f:
+            f.write(f"{event} {self.id}\n")
+
+    def __call__(self, query: str) -> tuple[str, str]:
+        return query, self.id
+
+    def close(self) -> None:
+        self._write("closed")
+
+
+def test_processes_keep_one_worker_for_a_run_and_close_it_when_the_next_begins(tmp_path):
+    log = tmp_path / "workers.log"
+    first = [str(i) for i in range(6 * stages.QUERY_BATCH)]
+    second = [f"b{i}" for i in range(6 * stages.QUERY_BATCH)]
+    make = functools.partial(_LoggingWorker, log)
+    results = dict(stages.run_batches(make, first, jobs=2))
+    assert sorted(results) == sorted(first)
+    by_process = {}
+    for _, worker in results.values():
+        by_process.setdefault(worker.split(":")[0], set()).add(worker)
+    assert all(len(workers) == 1 for workers in by_process.values())  # one a process
+    again = dict(stages.run_batches(make, second, jobs=2))
+    assert sorted(again) == sorted(second)
+    assert not {w for _, w in again.values()} & {w for _, w in results.values()}
+    events = [line.split() for line in log.read_text().splitlines()]
+    for process in {w.split(":")[0] for _, w in [*results.values(), *again.values()]}:
+        mine = [(event, worker) for event, worker in events if worker.startswith(process + ":")]
+        # a process's workers: each made once, and closed before the process makes the next
+        made = [worker for event, worker in mine if event == "made"]
+        assert len(made) == len(set(made))
+        for earlier, later in zip(made, made[1:], strict=False):
+            assert mine.index(("closed", earlier)) < mine.index(("made", later))
 
 
 def test_two_confs_side_by_side_share_only_their_common_stages(tiny_dataset, tiny_run, tmp_path,
