@@ -244,9 +244,12 @@ def run_batches(make_worker: Callable, todo: list[str], jobs: int = 1,
 
         parallel = Parallel(n_jobs=jobs, backend="loky", return_as="generator_unordered")
         run = f"{os.getpid()}-{next(_RUNS)}"
-        for batch in parallel(delayed(_run_batch)(make_worker, b, run)
-                              for b in batches(todo, QUERY_BATCH)):
-            yield from batch
+        try:
+            for batch in parallel(delayed(_run_batch)(make_worker, b, run)
+                                  for b in batches(todo, QUERY_BATCH)):
+                yield from batch
+        finally:  # where joblib ran the batches here (nested in a worker, say): not kept
+            _release(run)
     elif todo and threads > 1:
         yield from _in_worker_threads(make_worker, todo, threads)
     elif todo:
@@ -351,8 +354,12 @@ _HELD: dict[str, object] = {}
 
 def _held_worker(make_worker: Callable, run: str):
     if run not in _HELD:
-        for worker in _HELD.values():
-            worker.close()
-        _HELD.clear()
+        _release()
         _HELD[run] = make_worker()
     return _HELD[run]
+
+
+def _release(run: str | None = None) -> None:
+    """Close the worker this process keeps (only if it is `run`'s, with `run`)."""
+    for held in [r for r in _HELD if run in (None, r)]:
+        _HELD.pop(held).close()

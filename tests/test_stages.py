@@ -171,6 +171,14 @@ def test_processes_keep_one_worker_for_a_run_and_close_it_when_the_next_begins(t
         assert len(made) == len(set(made))
         for earlier, later in zip(made, made[1:], strict=False):
             assert mine.index(("closed", earlier)) < mine.index(("made", later))
+    # batches run in this process (as joblib may, nested in a worker): kept for the run only
+    log.write_text("")
+    first = stages._run_batch(make, ["q1"], "here-1")[0][1][1]
+    assert stages._run_batch(make, ["q2"], "here-1")[0][1][1] == first
+    stages._release("here-2")
+    assert "closed" not in log.read_text()
+    stages._release("here-1")
+    assert log.read_text().splitlines() == [f"made {first}", f"closed {first}"]
 
 
 def test_two_confs_side_by_side_share_only_their_common_stages(tiny_dataset, tiny_run, tmp_path,
