@@ -4,6 +4,7 @@ several confs side by side in one run folder."""
 from __future__ import annotations
 
 import functools
+import itertools
 import os
 
 import h5py
@@ -134,8 +135,10 @@ class _LoggingWorker:
     """A worker that writes when it is made and closed, and answers with its process and
     its own id (in loky's processes, where the test cannot look)."""
 
+    made = itertools.count()  # per process: an address may be a later worker's again
+
     def __init__(self, log) -> None:
-        self.log, self.id = log, f"{os.getpid()}:{id(self)}"
+        self.log, self.id = log, f"{os.getpid()}:{next(self.made)}"
         self._write("made")
 
     def _write(self, event: str) -> None:
