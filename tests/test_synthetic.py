@@ -97,6 +97,21 @@ def test_database_depth_lands_on_the_mesh(tiny_dataset):
         assert np.quantile(dist, 0.95) < 0.01, name
 
 
+def test_depth_maps_are_stored_deflated(tiny_building):
+    """16-bit millimetres, written with zlib's default strategy: in all, a quarter or less
+    of OpenCV's default (run-length) encoding of the same values (a sixteenth here; a
+    nearly constant map may come out a little larger alone)."""
+    import cv2
+
+    stored = run_length = 0
+    for path in sorted((tiny_building / "database" / "depth").rglob("*.png")):
+        mm = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        assert mm.dtype == np.uint16 and mm.max() > 0
+        stored += path.stat().st_size
+        run_length += len(cv2.imencode(".png", mm)[1])
+    assert stored < run_length / 4
+
+
 def test_mesh_projects_where_the_renderer_drew_it(tiny_dataset, mesh_renderer):
     """open3d's ray cast through COLMAP pixel centres agrees with pyrender's depth."""
     scene = _raycaster(tiny_dataset)

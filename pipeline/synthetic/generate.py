@@ -164,7 +164,10 @@ def _write_depth(path: Path, depth: np.ndarray) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     # millimetres in 16 bits; 65535 is left unused, as some readers take it for "no data"
     mm = np.clip(np.rint(depth * 1000.0), 0, 65534).astype(np.uint16)
-    if not cv2.imwrite(str(path), mm):
+    # a compression level named makes OpenCV use zlib's default strategy instead of its
+    # run-length one: a rendered depth map (planes) in ~7 KB instead of ~150, read in half
+    # the time, the same values
+    if not cv2.imwrite(str(path), mm, [cv2.IMWRITE_PNG_COMPRESSION, 1]):
         raise OSError(f"cannot write {path}")
 
 
