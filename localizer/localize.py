@@ -81,6 +81,7 @@ CANDIDATES = "candidates.h5"
 # threads of the pose stage in one process (one a process with --jobs: the processes share
 # the cores already)
 POSE_THREADS = 2
+KEYPOINTS_KEPT = 256  # database images whose keypoints and 3D a pose worker keeps
 CONF_FILE = "localizer_conf.json"  # the conf whose candidates candidates.h5 holds
 LEGACY = ("features", "retrieval.h5", "candidates.journal", "sfm_matches", "triangulation.h5")
 
@@ -107,6 +108,10 @@ class PoseEstimator:
         self.around = projection.DatabasePoses(names, [dataset.database_pose(n) for n in names])
         self.points = projection.DatabasePoints(
             lambda name: (self.points3d(name), self.database[name]["descriptors"][()]))
+        # a pair's database keypoints and their 3D (40 KB an image of 2,048), kept for the
+        # images used last: a kept worker (`stages`) meets each image again and again
+        self._keypoints_3d = functools.lru_cache(maxsize=KEYPOINTS_KEPT)(
+            lambda name: (self.database[name]["keypoints"][()], self.points3d(name)))
 
     def close(self) -> None:
         if self._pool is not None:
@@ -164,7 +169,7 @@ class PoseEstimator:
         return candidates
 
     def _lifted(self, rank: int, db_name: str, score: float, matches: np.ndarray) -> _Pair:
-        db_kp, db_xyz = self.database[db_name]["keypoints"][()], self.points3d(db_name)
+        db_kp, db_xyz = self._keypoints_3d(db_name)
         corr = matches[np.isfinite(db_xyz[matches[:, 1]]).all(axis=1)]
         return _Pair(rank, db_name, score, matches, corr, db_kp, db_xyz)
 
