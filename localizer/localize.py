@@ -106,12 +106,13 @@ class PoseEstimator:
                     h5py.File(triangulation.triangulation_file(out, conf["features"]), "r"))
         names = dataset.database_names()
         self.around = projection.DatabasePoses(names, [dataset.database_pose(n) for n in names])
-        self.points = projection.DatabasePoints(
-            lambda name: (self.points3d(name), self.database[name]["descriptors"][()]))
-        # a pair's database keypoints and their 3D (40 KB an image of 2,048), kept for the
-        # images used last: a kept worker (`stages`) meets each image again and again
+        # a database image's keypoints and their 3D (40 KB an image of 2,048), kept for the
+        # images used last: a kept worker (`stages`) meets each image again and again, as a
+        # pair and as a neighbour of the projected support
         self._keypoints_3d = functools.lru_cache(maxsize=KEYPOINTS_KEPT)(
             lambda name: (self.database[name]["keypoints"][()], self.points3d(name)))
+        self.points = projection.DatabasePoints(
+            lambda name: (self._keypoints_3d(name)[1], self.database[name]["descriptors"][()]))
 
     def close(self) -> None:
         if self._pool is not None:
