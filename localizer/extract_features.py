@@ -176,8 +176,11 @@ def extract_queries(dataset: MapDataset, out: Path, conf: str = "sift",
     """Features of the queries not yet in the store (or failed before, or whose inputs
     digest changed), one atomic shard per query; descriptors are kept as float32, the
     precision they are matched at. A query whose image cannot be read is stored as failed
-    (tried again on the next run). One image at a time in one process: two threads
-    extracted a query in 66 against 90 ms, but held 85 MB more at once."""
+    (tried again on the next run). With `jobs` > 1, extracted in that many threads of this
+    process (OpenCV's SIFT runs without the GIL), as the database is: the demo's 200 queries
+    in 11.1 s with two threads, 19.6 s with two processes, 14.3 s one at a time (which stays
+    the way without --jobs: each query's time is then its own, not shared with another's,
+    and one image is held at once, 206 against 292 MB)."""
     queries = dataset.query_names() if queries is None else queries
     digests = digests if digests is not None else query_digests(dataset, queries)
     max_side = database_max_side(dataset)
@@ -192,7 +195,8 @@ def extract_queries(dataset: MapDataset, out: Path, conf: str = "sift",
               "downscale_above": DOWNSCALE_ABOVE}
     return stages.run_stage(stages.query_features(out, conf), params,
                             functools.partial(QueryExtractor, dataset, conf, max_side), queries,
-                            digests, _write_query, "query features", jobs, client, recompute)
+                            digests, _write_query, "query features", jobs, client, recompute,
+                            threaded=True)
 
 
 def query_digests(dataset: MapDataset, queries: list[str]) -> dict[str, str]:

@@ -205,17 +205,20 @@ def stage_cli(doc: str, argv: list[str] | None, presets: dict, default: str,
 
 def run_stage(folder: Path, params: dict, make_worker: Callable, queries: list[str],
               digests: dict[str, str], fill: Callable, desc: str, jobs: int = 1, client=None,
-              recompute: bool = False) -> Path:
+              recompute: bool = False, threaded: bool = False) -> Path:
     """Run a per-query stage into its store (bound to `params`) on the queries it lacks,
     holds with other inputs, or holds as failed; each result is written as it arrives as
     one shard (`fill(group, result, digest)`). A query whose worker gives None (its features
-    failed) loses the entry an earlier image of it may have left."""
+    failed) loses the entry an earlier image of it may have left. `threaded`: the work runs
+    without the GIL, so `jobs` > 1 runs it in that many threads of this process instead of
+    processes (a Dask `client` is used all the same)."""
     bind_store(folder, params, recompute)
     clean_temporaries(folder)
     todo = to_compute(folder, queries, digests)
+    workers = {"threads": jobs} if threaded and client is None else {"jobs": jobs}
     failed = []
-    for query, result in tqdm(run_batches(make_worker, todo, jobs, client), total=len(todo),
-                              desc=desc, unit="query"):
+    for query, result in tqdm(run_batches(make_worker, todo, client=client, **workers),
+                              total=len(todo), desc=desc, unit="query"):
         if result is None:
             failed.append(query)
         else:

@@ -75,13 +75,20 @@ def test_jobs_2_gives_results_identical_to_serial(tiny_building, tiny_dataset, t
                                                   tmp_path):
     """Two processes: the queries' candidates (from the session run's database stages) are
     those of the serial run (whose pose stage estimates a query's candidates in two threads,
-    each process's in one); the database features (of 24 images, in `jobs` threads) too."""
+    each process's in one); the queries' features (in `jobs` threads, the serial run's one
+    at a time) and the database's (of 24 images, in `jobs` threads) too."""
     from core.store import ShardedH5
     from localizer import extract_features
 
     run, _ = trained_run
     localize.main(tiny_building, with_database_of(run, tmp_path / "par"), jobs=2)
     _same(_candidates(run), _candidates(tmp_path / "par"))
+    with ShardedH5(tmp_path / "par" / "features-sift-queries") as par, \
+            ShardedH5(run / "features-sift-queries") as serial:
+        assert sorted(par.names()) == sorted(serial.names())
+        for name in serial.names():
+            for key in ("keypoints", "descriptors"):
+                np.testing.assert_array_equal(par[name][key][()], serial[name][key][()])
     some = every_nth_database_image(tiny_dataset, 5)
     extract_features.extract_database(some, tmp_path / "db", "sift", jobs=2)
     with ShardedH5(tmp_path / "db" / "features-sift-database") as par, \

@@ -92,6 +92,33 @@ def test_database_features_in_threads_are_the_ones_extracted_one_at_a_time(
                 np.testing.assert_array_equal(serial[name][key][()], threaded[name][key][()])
 
 
+def test_query_features_with_jobs_are_extracted_in_threads_of_this_process(
+        tiny_dataset, tiny_run, tmp_path, monkeypatch):
+    """`--jobs 2`: two extractors made here, in two threads (not in worker processes, which
+    would not see this patch), and the features those of the serial run."""
+    import threading
+
+    from localizer import extract_features
+
+    made = []
+    original = extract_features.QueryExtractor.__init__
+
+    def spy(self, *args, **kwargs):
+        made.append(threading.get_ident())
+        original(self, *args, **kwargs)
+
+    monkeypatch.setattr(extract_features.QueryExtractor, "__init__", spy)
+    queries = tiny_dataset.query_names()[:6]
+    folder = extract_features.extract_queries(tiny_dataset, tmp_path, "sift", queries, jobs=2)
+    assert len(made) == 2 and len(set(made)) == 2
+    with ShardedH5(folder) as threaded, \
+            ShardedH5(stages.query_features(tiny_run, "sift")) as serial:
+        assert sorted(threaded.names()) == sorted(queries)
+        for name in queries:
+            for key in ("keypoints", "descriptors"):
+                np.testing.assert_array_equal(threaded[name][key][()], serial[name][key][()])
+
+
 class _SlowWorker:
     """A per-query worker whose queries take unequal times, so that threads finish out of
     order; records the thread it ran each query in, and whether it was closed."""
