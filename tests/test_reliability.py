@@ -761,6 +761,56 @@ def test_pv_in_two_processes_scores_as_one_does(tiny_dataset, tiny_run, tmp_path
                                               "dict_keys")), err[-2000:]
 
 
+def test_a_pv_worker_killed_fails_the_stage_and_a_rerun_resumes(tiny_dataset, tiny_run,
+                                                                 tmp_path, monkeypatch):
+    """A PV worker SIGKILLed (as the OOM killer does) after the first query is written: the
+    stage raises WorkerDied within seconds (multiprocessing's Pool waited forever for the
+    query it had lost), the finished queries stay in the journal, and a rerun verifies the
+    rest with the serial stage's scores. Run in a thread so that a hang fails the test."""
+    import signal
+    import threading
+
+    import core.store
+    from verification import verify
+
+    with h5py.File(tiny_run / "candidates.h5", "r") as h5:
+        names = tiny_dataset.query_names()[:6]
+        candidates = {q: read_candidates(h5, q) for q in names}
+    pools, real_pool, real_write = [], verify.ProcessPoolExecutor, core.store.write_shard
+    monkeypatch.setattr(verify, "ProcessPoolExecutor",
+                        lambda *a, **k: pools.append(real_pool(*a, **k)) or pools[-1])
+
+    def write_then_kill(*args, **kwargs):
+        real_write(*args, **kwargs)
+        for process in list(pools[0]._processes.values()):
+            os.kill(process.pid, signal.SIGKILL)
+
+    monkeypatch.setattr(core.store, "write_shard", write_then_kill)
+    raised = []
+
+    def stage():
+        try:
+            verify.main(tiny_dataset, candidates, tmp_path / "par", conf="fast", jobs=2)
+        except verify.WorkerDied as err:
+            raised.append(err)
+
+    thread = threading.Thread(target=stage, daemon=True)
+    thread.start()
+    thread.join(timeout=120)
+    assert not thread.is_alive(), "the stage waits for a dead worker"
+    assert raised and "rerun to resume" in str(raised[0])
+    journal = tmp_path / "par" / verify.PV_JOURNAL
+    kept = len(list(journal.glob("shard-*.h5")))
+    assert 1 <= kept < len(names)
+    monkeypatch.setattr(core.store, "write_shard", real_write)
+    resumed = verify.read_scores(verify.main(tiny_dataset, candidates, tmp_path / "par",
+                                             conf="fast", jobs=2), names)[0]
+    assert len(list(journal.glob("shard-*.h5"))) == len(names)  # the rest, not all again
+    serial = verify.read_scores(verify.main(tiny_dataset, candidates, tmp_path / "serial",
+                                            conf="fast"), names)[0]
+    assert resumed == serial
+
+
 def test_a_run_without_ground_truth_is_a_data_error_for_train(tiny_building, tiny_run,
                                                              tmp_path, capsys):
     """Data errors exit 1 whatever module raises them (here `train` on photos without ground
