@@ -24,7 +24,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import multiprocessing
 import sys
 from pathlib import Path
 
@@ -37,6 +36,7 @@ sys.path.insert(0, str(ROOT))
 
 from core.errors import DataError  # noqa: E402
 from core.pose import is_correct, pose_error  # noqa: E402
+from core.processes import unordered_in_processes  # noqa: E402
 from localizer import localize  # noqa: E402
 from localizer.candidate import read_candidates  # noqa: E402
 from localizer.matching import MATCHERS  # noqa: E402
@@ -211,12 +211,10 @@ def main() -> None:
                    for c in candidates[q])}
     unmapped = set(dataset.unmapped_queries) & set(truth)
     misses = sorted(set(truth) - hits - unmapped)
-    context = multiprocessing.get_context("spawn")
-    with context.Pool(args.jobs, _open_worker, (str(args.dataset), str(args.run), conf)) as pool:
-        found = dict(tqdm(pool.imap_unordered(first_right_image, misses), total=len(misses),
-                          desc="scanning the database", unit="query"))
-        pool.close()  # workers end by themselves: terminating them makes glog print traces
-        pool.join()
+    found = dict(tqdm(unordered_in_processes(
+        first_right_image, misses, args.jobs, _open_worker,
+        (str(args.dataset), str(args.run), conf), "scanning the database"),
+        total=len(misses), desc="scanning the database", unit="query"))
     reachable = {q: f for q, f in found.items() if f is not None}
     result = {
         "dataset": str(args.dataset), "conf": args.conf, "threshold": list(THRESHOLD),

@@ -770,14 +770,16 @@ def test_a_pv_worker_killed_fails_the_stage_and_a_rerun_resumes(tiny_dataset, ti
     import signal
     import threading
 
+    import core.processes
     import core.store
     from verification import verify
 
     with h5py.File(tiny_run / "candidates.h5", "r") as h5:
         names = tiny_dataset.query_names()[:6]
         candidates = {q: read_candidates(h5, q) for q in names}
-    pools, real_pool, real_write = [], verify.ProcessPoolExecutor, core.store.write_shard
-    monkeypatch.setattr(verify, "ProcessPoolExecutor",
+    pools, real_pool = [], core.processes.ProcessPoolExecutor
+    real_write = core.store.write_shard
+    monkeypatch.setattr(core.processes, "ProcessPoolExecutor",
                         lambda *a, **k: pools.append(real_pool(*a, **k)) or pools[-1])
 
     def write_then_kill(*args, **kwargs):
@@ -791,7 +793,7 @@ def test_a_pv_worker_killed_fails_the_stage_and_a_rerun_resumes(tiny_dataset, ti
     def stage():
         try:
             verify.main(tiny_dataset, candidates, tmp_path / "par", conf="fast", jobs=2)
-        except verify.WorkerDied as err:
+        except core.processes.WorkerDied as err:
             raised.append(err)
 
     thread = threading.Thread(target=stage, daemon=True)

@@ -20,8 +20,6 @@ import multiprocessing
 import multiprocessing.util
 import time
 from collections.abc import Iterator
-from concurrent.futures import ProcessPoolExecutor, as_completed
-from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 
 import h5py
@@ -29,6 +27,7 @@ import numpy as np
 from tqdm import tqdm
 
 from core.dataset import MapDataset
+from core.processes import unordered_in_processes
 
 from . import colour
 from .densepv import DensePV
@@ -229,9 +228,12 @@ def _scored(dataset: MapDataset, candidates: dict, todo: list[str], conf: str,
     """(query, the ranks verified, their PV results, seconds) as each query is scored: here, or in
     `jobs` spawned processes that open the dense model once each (a GL context is not
     shared across a fork); the scores do not depend on which."""
-    if jobs > 1 and len(todo) > 1:
-        yield from _scored_in_processes(dataset, candidates, todo, conf, platform,
-                                        min(jobs, len(todo)), plans)
+    if jobs > 1 and len(todo) > 1:  # a worker that dies fails the stage (`core.processes`)
+        yield from unordered_in_processes(
+            _score_in_worker, [(q, candidates[q], plans.get(q)) for q in todo],
+            min(jobs, len(todo)), _open_worker, (dataset, conf, platform),
+            "pose verification", "the queries verified are kept: rerun to resume, with fewer "
+            "--jobs if memory ran out")
         return
     scorer = _Scorer(dataset, conf, platform)
     try:
@@ -239,43 +241,6 @@ def _scored(dataset: MapDataset, candidates: dict, todo: list[str], conf: str,
             yield scorer((query, candidates[query], plans.get(query)))
     finally:
         scorer.close()
-
-
-class WorkerDied(RuntimeError):
-    """A PV worker process ended without its result (killed, or crashed)."""
-
-
-def _scored_in_processes(dataset: MapDataset, candidates: dict, todo: list[str], conf: str,
-                         platform: str | None, jobs: int, plans: dict
-                         ) -> Iterator[tuple[str, list[int], list, float]]:
-    """`_scored` in `jobs` spawned processes. A worker that dies (the kernel's OOM killer, a
-    crash in GL) fails the stage with an error saying so, where multiprocessing's `Pool`
-    waited forever for the query it had been given (and started a new worker again and
-    again when one failed to open the dense model)."""
-    pool = ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn"),
-                               initializer=_open_worker, initargs=(dataset, conf, platform))
-    finished = False
-    try:
-        futures = [pool.submit(_score_in_worker, (q, candidates[q], plans.get(q)))
-                   for q in todo]
-        try:
-            for future in as_completed(futures):
-                yield future.result()
-        except BrokenProcessPool:
-            left = sum(not f.done() or f.exception() is not None for f in futures)
-            raise WorkerDied(
-                f"pose verification: a worker process ended abruptly (killed, e.g. for lack "
-                f"of memory, or crashed; its error, if it had one, is above) with {left} of "
-                f"{len(todo)} queries not verified; those verified are kept: rerun to resume, "
-                "with fewer --jobs if memory ran out") from None
-        finished = True
-    finally:
-        if not finished:  # an error or an interrupt here: the workers are not waited for
-            # (a terminated worker's SIGTERM makes glog, in pycolmap, print a stack trace;
-            # workers that finished end by themselves, quietly)
-            for process in list((getattr(pool, "_processes", None) or {}).values()):
-                process.terminate()
-        pool.shutdown(wait=True, cancel_futures=True)
 
 
 def main(dataset: MapDataset, candidates: dict, out: str | Path, conf: str = "default",
