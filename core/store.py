@@ -12,6 +12,7 @@ import functools
 import json
 import logging
 import os
+from collections import OrderedDict
 from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
 
@@ -67,14 +68,22 @@ def _shard_names(shard: Path, key: tuple[Path, int, int]) -> list[str]:
     return _NAMES_CACHE[key]
 
 
+# Shard files a store keeps open at once, the least recently used closed first: a stage's
+# worker keeps its stores for a whole run, and kept every shard it had read open, one file
+# a query and store — the pose stage of 200 queries failed at its 89th with at most 300
+# files open (`ulimit -n`; Debian's default is 1,024: a run of ~330 queries).
+MAX_OPEN_SHARDS = 64
+
+
 class ShardedH5:
-    """Read access to every complete shard of a store folder."""
+    """Read access to every complete shard of a store folder. A group it gives is valid
+    until MAX_OPEN_SHARDS other shards of the store have been opened after it."""
 
     def __init__(self, folder: str | Path) -> None:
         self.folder = Path(folder)
         self._where: dict[str, Path] = {}
         self._keys: dict[Path, tuple[Path, int, int]] = {}
-        self._handles: dict[Path, h5py.File] = {}
+        self._handles: OrderedDict[Path, h5py.File] = OrderedDict()
         self.refresh()
 
     def refresh(self) -> None:
@@ -113,9 +122,14 @@ class ShardedH5:
 
     def __getitem__(self, name: str) -> h5py.Group:
         shard = self._where[name]
-        if shard not in self._handles:
-            self._handles[shard] = h5py.File(shard, "r")
-        return self._handles[shard][name]
+        handle = self._handles.get(shard)
+        if handle is None:
+            handle = self._handles[shard] = h5py.File(shard, "r")
+            if len(self._handles) > MAX_OPEN_SHARDS:
+                self._handles.popitem(last=False)[1].close()
+        else:
+            self._handles.move_to_end(shard)
+        return handle[name]
 
     def inputs(self, name: str) -> tuple[object, bool]:
         """`name`'s `inputs` attribute (the digest of what it was computed from; None
@@ -131,7 +145,7 @@ class ShardedH5:
     def close(self) -> None:
         for handle in self._handles.values():
             handle.close()
-        self._handles = {}
+        self._handles = OrderedDict()
 
     def __enter__(self) -> ShardedH5:
         return self
@@ -140,17 +154,43 @@ class ShardedH5:
         self.close()
 
 
+# The index the next shard of a folder takes, by the folder's resolved path: one past the
+# last this process wrote there, with the folder's modification time after that write.
+# Listing the folder for each shard made writing a store of N per-query shards cost O(N²)
+# (0.9 ms a shard at 200 shards, ~80 ms at 17,000).
+_NEXT_SHARD: dict[Path, tuple[int, int]] = {}
+
+
+def _shard_path(folder: Path, index: int) -> Path:
+    return folder / f"shard-{index:06d}.h5"
+
+
+def _next_index(folder: Path) -> int:
+    """One past the highest shard index in `folder`: this process's record of what it wrote
+    last where nothing else has changed the folder since (its modification time as recorded,
+    that shard still there, none after it); else the folder is listed (another writer, a
+    store removed or a shard discarded since)."""
+    index, mtime = _NEXT_SHARD.get(folder, (None, None))
+    if index is not None and folder.stat().st_mtime_ns == mtime \
+            and _shard_path(folder, index - 1).is_file() \
+            and not _shard_path(folder, index).exists():
+        return index
+    existing = sorted(folder.glob("shard-*.h5"))
+    return int(existing[-1].stem.split("-")[1]) + 1 if existing else 0
+
+
 def write_shard(folder: str | Path, items: Mapping[str, Callable[[h5py.Group], None]]) -> Path:
     """Write `items` (name → function filling that name's group) as one new shard."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    existing = sorted(folder.glob("shard-*.h5"))
-    index = int(existing[-1].stem.split("-")[1]) + 1 if existing else 0
-    target = folder / f"shard-{index:06d}.h5"
+    key = folder.resolve()
+    index = _next_index(key)
+    target = _shard_path(folder, index)
     with atomic_path(target) as tmp, h5py.File(tmp, "w") as h5:
         for name, fill in items.items():
             fill(h5.create_group(name))
         h5.create_dataset("names", data=encode_names(items))
+    _NEXT_SHARD[key] = index + 1, key.stat().st_mtime_ns
     _kill_if_asked(folder, index)
     return target
 

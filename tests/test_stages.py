@@ -282,6 +282,65 @@ def test_a_stores_inputs_are_the_attributes_of_the_last_shard_holding_each_name(
             assert {name: store.inputs(name) for name in store.names()} == last
 
 
+def test_a_store_keeps_at_most_its_bound_of_shard_files_open(tmp_path, monkeypatch):
+    """Reading every name of a store of more shards than MAX_OPEN_SHARDS (here 4, of 10)
+    again and again: every value read right, at most 4 files open at once (the process's
+    open file descriptors counted), all closed with the store."""
+    import core.store
+
+    monkeypatch.setattr(core.store, "MAX_OPEN_SHARDS", 4)
+    folder = tmp_path / "store"
+    for k in range(10):
+        write_shard(folder, {f"q{k}": lambda group, k=k: group.create_dataset("v", data=[k])})
+
+    def open_files() -> int:
+        return sum(1 for fd in os.listdir("/proc/self/fd")
+                   if os.path.realpath(f"/proc/self/fd/{fd}").startswith(str(folder)))
+
+    with ShardedH5(folder) as store:
+        for k in [*range(10), 3, 9, 0, *range(10)]:
+            assert store[f"q{k}"]["v"][()].tolist() == [k]
+            assert open_files() <= 4
+        assert open_files() == 4
+    assert open_files() == 0
+
+
+_SHARD_OPS = st.lists(st.one_of(st.just(("ours",)), st.just(("other",)), st.just(("rmtree",)),
+                                st.tuples(st.just("unlink"), st.integers(0, 20))),
+                      min_size=1, max_size=12)
+
+
+@settings(max_examples=40, deadline=None)
+@given(ops=_SHARD_OPS)
+def test_a_new_shard_always_comes_after_every_shard_in_its_folder(tmp_path_factory, ops):
+    """`write_shard`'s index (kept from this process's last write to the folder) against
+    listing the folder: one past its highest shard, whatever else wrote a shard (a file made
+    here without `write_shard`), removed one or removed the folder in between."""
+    import shutil
+
+    folder = tmp_path_factory.mktemp("store") / "store"
+
+    def listed() -> list[int]:
+        return sorted(int(p.stem.split("-")[1]) for p in folder.glob("shard-*.h5"))
+
+    for k, op in enumerate(ops):
+        shards = listed() if folder.is_dir() else []
+        expected = shards[-1] + 1 if shards else 0
+        if op[0] == "ours":
+            path = write_shard(folder, {f"n{k}": lambda group: None})
+            assert path.name == f"shard-{expected:06d}.h5"
+            with ShardedH5(folder) as store:
+                assert store.shard_of(f"n{k}") == path
+        elif op[0] == "other":
+            folder.mkdir(parents=True, exist_ok=True)
+            with h5py.File(folder / f"shard-{expected:06d}.h5", "w") as h5:
+                h5.create_dataset("names", data=np.array([f"o{k}".encode()]))
+        elif op[0] == "unlink" and shards:
+            (folder / f"shard-{shards[op[1] % len(shards)]:06d}.h5").unlink()
+        elif op[0] == "rmtree":
+            shutil.rmtree(folder, ignore_errors=True)
+
+
 @settings(max_examples=60, deadline=None)
 @given(st.data())
 def test_mutual_nn_matches_brute_force(data):
