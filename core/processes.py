@@ -28,16 +28,22 @@ def unordered_in_processes(work: Callable, items: Iterable, jobs: int,
                                initializer=initializer, initargs=initargs)
     finished = False
     try:
-        futures = [pool.submit(work, item) for item in items]
+        # each future let go of once its result is yielded: holding them all held every
+        # result until the end (PV's renders: 0.4 GB more at the demo's peak)
+        pending = {pool.submit(work, item) for item in items}
+        total, done = len(pending), 0
         try:
-            for future in as_completed(futures):
-                yield future.result()
+            for future in as_completed(pending):
+                pending.discard(future)
+                result = future.result()
+                done += 1
+                del future
+                yield result
         except BrokenProcessPool:
-            left = sum(not f.done() or f.exception() is not None for f in futures)
             raise WorkerDied(
                 f"{what}: a worker process ended abruptly (killed, e.g. for lack of memory, "
-                f"or crashed; its error, if it had one, is above) with {left} of "
-                f"{len(futures)} items unfinished" + (f"; {hint}" if hint else "")) from None
+                f"or crashed; its error, if it had one, is above) with {total - done} of "
+                f"{total} items unfinished" + (f"; {hint}" if hint else "")) from None
         finished = True
     finally:
         if not finished:

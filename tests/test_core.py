@@ -116,3 +116,37 @@ def test_work_in_processes_yields_every_result_and_fails_when_workers_cannot_sta
     assert kind == "error" and isinstance(err, WorkerDied), err
     assert str(err).startswith("the test: a worker process ended abruptly")
     assert str(err).endswith("with 3 of 3 items unfinished; rerun it")
+
+
+class _Box:
+    """A result that can be watched with a weak reference."""
+
+    def __init__(self, value: int) -> None:
+        self.value = value
+
+
+def _boxed(value: int) -> _Box:
+    return _Box(value)
+
+
+def test_work_in_processes_lets_go_of_each_result_once_yielded():
+    """Only the result being handed over is held: every earlier one is garbage once the
+    caller drops it (holding every future held every result, 0.4 GB of PV's renders)."""
+    import gc
+    import weakref
+
+    from core.processes import unordered_in_processes
+
+    def consume():
+        seen, alive = [], []
+        for box in unordered_in_processes(_boxed, list(range(12)), 2):
+            seen.append(box.value)
+            gc.collect()
+            alive.append(sum(ref() is not None for ref in refs))
+            refs.append(weakref.ref(box))
+            del box
+        return sorted(seen), max(alive)
+
+    refs: list = []
+    kind, value = _within(60, consume)
+    assert (kind, value) == ("ok", (list(range(12)), 0))
