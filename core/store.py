@@ -156,8 +156,8 @@ class ShardedH5:
 
 # The index the next shard of a folder takes, by the folder's resolved path: one past the
 # last this process wrote there, with the folder's modification time after that write.
-# Listing the folder for each shard made writing a store of N per-query shards cost O(N²)
-# (0.9 ms a shard at 200 shards, ~80 ms at 17,000).
+# Listing the folder for each shard made writing a store of N per-query shards cost O(N²):
+# 3,000 shards of one attribute in 38.7 s, the last quarter at 19.5 ms a shard (6.3 s so).
 _NEXT_SHARD: dict[Path, tuple[int, int]] = {}
 
 
