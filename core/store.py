@@ -62,9 +62,15 @@ def _shard_key(shard: Path, folder: Path) -> tuple[Path, int, int]:
 
 
 def _shard_names(shard: Path, key: tuple[Path, int, int]) -> list[str]:
+    """The names a shard holds; what each was computed from (`ShardedH5.inputs`) is read in
+    the same opening of the file (opening it a second time for them was half the cost of a
+    stage's first check of its queries)."""
     if key not in _NAMES_CACHE:
         with h5py.File(shard, "r") as h5:
-            _NAMES_CACHE[key] = decode_names(h5["names"][()])
+            names = decode_names(h5["names"][()])
+            _INPUTS_CACHE[key] = {n: (h5[n].attrs.get("inputs"), "error" in h5[n].attrs)
+                                  for n in names}
+        _NAMES_CACHE[key] = names
     return _NAMES_CACHE[key]
 
 
@@ -134,13 +140,9 @@ class ShardedH5:
     def inputs(self, name: str) -> tuple[object, bool]:
         """`name`'s `inputs` attribute (the digest of what it was computed from; None
         without one) and whether it failed (an `error` attribute): read once per shard file
-        in a process, as every stage checks them for every query before it works."""
-        key = self._keys[self._where[name]]
-        if key not in _INPUTS_CACHE:
-            handle = self[name].file
-            _INPUTS_CACHE[key] = {n: (handle[n].attrs.get("inputs"), "error" in handle[n].attrs)
-                                  for n in _NAMES_CACHE[key]}
-        return _INPUTS_CACHE[key][name]
+        in a process (with its names), as every stage checks them for every query before it
+        works."""
+        return _INPUTS_CACHE[self._keys[self._where[name]]][name]
 
     def close(self) -> None:
         for handle in self._handles.values():
