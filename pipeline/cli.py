@@ -27,6 +27,8 @@ DATA_ERRORS = (DataError, DenseModelError, FileExistsError, OSError)
 FORMATS_HELP = ("dataset format: %(choices)s (default: detected — dataset.json, 7-Scenes split "
                 "files, InLoc's database/cutouts, Cambridge's dataset_train.txt, Aachen's "
                 "images_upright, a COLMAP model)")
+JOBS_HELP = ("processes for per-query work (threads for the images' features: OpenCV's SIFT "
+             "runs without the GIL); the results do not depend on it")
 
 
 class _HelpWithDefaults(argparse.HelpFormatter):
@@ -92,8 +94,9 @@ def _add_demo(sub) -> None:
     p.add_argument("--size", default="default", help=argparse.SUPPRESS)
     p.add_argument("--seed", type=int, default=0, help="the building's random seed")
     p.add_argument("--jobs", type=int, default=None,
-                   help="processes for per-query work (default: every core this process may "
-                        "use; the figures do not depend on it)")
+                   help="processes for per-query work, threads for the images' features "
+                        "(default: every core this process may use; the figures do not "
+                        "depend on it)")
 
 
 def _add_localize(sub) -> None:
@@ -148,7 +151,7 @@ def _add_localize(sub) -> None:
                    help="a gate model from `trustloc train --gate-out` for MODEL: the final "
                         "pose is accepted on its γ (fitted for the chosen candidates) and its γ0")
     _add_gate_options(p)
-    p.add_argument("--jobs", type=int, default=1, help="processes for per-query work")
+    p.add_argument("--jobs", type=int, default=1, help=JOBS_HELP)
     p.add_argument("--dask-scheduler", default=None, metavar="ADDR",
                    help="run per-query work on this Dask cluster (shared paths)")
     p.add_argument("--queries", type=Path, default=None, metavar="DIR",
@@ -354,7 +357,7 @@ def _add_benchmark(sub) -> None:
     p.add_argument("--pv", action="store_true", help="with pose verification")
     _add_pv_conf(p)
     _add_conf(p, "localizer preset of the run the model is trained on")
-    p.add_argument("--jobs", type=int, default=1, help="processes for per-query work")
+    p.add_argument("--jobs", type=int, default=1, help=JOBS_HELP)
     p.add_argument("--format", default=None, choices=FORMATS, help=FORMATS_HELP)
     p.add_argument("--generalize", nargs=3, action="append", default=None,
                    metavar=("NAME", "DATASET", "CONF"),
