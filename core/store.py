@@ -46,12 +46,11 @@ def decode_names(array) -> list[str]:
     return [bytes(n).decode("utf-8") for n in array]
 
 
-# The names each shard file holds, by (path, size, mtime): shards are immutable once renamed
-# into place, so a worker process that opens a store again (a batch of a few queries each)
-# reads only the shards written since, not every shard of a per-query store each time.
-# Likewise what each name was computed from (`ShardedH5.inputs`), filled on first asking.
-_NAMES_CACHE: dict[tuple[Path, int, int], list[str]] = {}
-_INPUTS_CACHE: dict[tuple[Path, int, int], dict[str, tuple[object, bool]]] = {}
+# The names each shard file holds, in its order, with what each was computed from and
+# whether it failed (`ShardedH5.inputs`), by (path, size, mtime): shards are immutable once
+# renamed into place, so a worker process that opens a store again (a batch of a few queries
+# each) reads only the shards written since, not every shard of a per-query store each time.
+_SHARDS: dict[tuple[Path, int, int], dict[str, tuple[object, bool]]] = {}
 
 
 def _shard_key(shard: Path, folder: Path) -> tuple[Path, int, int]:
@@ -61,17 +60,15 @@ def _shard_key(shard: Path, folder: Path) -> tuple[Path, int, int]:
     return folder / shard.name, stat.st_size, stat.st_mtime_ns
 
 
-def _shard_names(shard: Path, key: tuple[Path, int, int]) -> list[str]:
-    """The names a shard holds; what each was computed from (`ShardedH5.inputs`) is read in
-    the same opening of the file (opening it a second time for them was half the cost of a
-    stage's first check of its queries)."""
-    if key not in _NAMES_CACHE:
+def _shard_contents(shard: Path, key: tuple[Path, int, int]) -> dict[str, tuple[object, bool]]:
+    """The names a shard holds → (`inputs` attribute, failed), read in one opening of the
+    file (opening it a second time for the attributes was half the cost of a stage's first
+    check of its queries)."""
+    if key not in _SHARDS:
         with h5py.File(shard, "r") as h5:
-            names = decode_names(h5["names"][()])
-            _INPUTS_CACHE[key] = {n: (h5[n].attrs.get("inputs"), "error" in h5[n].attrs)
-                                  for n in names}
-        _NAMES_CACHE[key] = names
-    return _NAMES_CACHE[key]
+            _SHARDS[key] = {n: (h5[n].attrs.get("inputs"), "error" in h5[n].attrs)
+                            for n in decode_names(h5["names"][()])}
+    return _SHARDS[key]
 
 
 # Shard files a store keeps open at once, the least recently used closed first: a stage's
@@ -100,7 +97,7 @@ class ShardedH5:
         for shard in sorted(self.folder.glob("shard-*.h5")):
             try:
                 key = _shard_key(shard, folder)
-                names = _shard_names(shard, key)
+                names = _shard_contents(shard, key)
             except (OSError, KeyError, UnicodeDecodeError) as err:
                 _set_aside(shard, err)
                 continue
@@ -142,7 +139,7 @@ class ShardedH5:
         without one) and whether it failed (an `error` attribute): read once per shard file
         in a process (with its names), as every stage checks them for every query before it
         works."""
-        return _INPUTS_CACHE[self._keys[self._where[name]]][name]
+        return _SHARDS[self._keys[self._where[name]]][name]
 
     def close(self) -> None:
         for handle in self._handles.values():
