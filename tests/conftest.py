@@ -239,3 +239,23 @@ def tiny_model(tiny_run, tmp_path_factory) -> Path:
 
     return _shared(tmp_path_factory, "tiny-model", lambda folder: train.main(
         tiny_run, folder / "model.json")) / "model.json"
+
+
+def within(seconds: float, work):
+    """`work()`'s result or exception, run in a thread so that a hang fails the test."""
+    import threading
+
+    outcome = []
+
+    def run():
+        try:
+            outcome.append(("ok", work()))
+        except BaseException as err:  # noqa: BLE001 (handed back to the test)
+            outcome.append(("error", err))
+
+    thread = threading.Thread(target=run, daemon=True)
+    thread.start()
+    thread.join(seconds)
+    assert not thread.is_alive(), f"still waiting after {seconds} s"
+    return outcome[0]
+

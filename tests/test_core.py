@@ -13,6 +13,8 @@ from hypothesis import strategies as st
 from core.errors import DataError
 from core.textfile import UniqueNames, all_lines, numbered_lines, parse_floats
 
+from .conftest import within
+
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("core", "localizer", "confidence", "verification", "pipeline")
 IO_MODULES = {"atomic", "jsonfile", "store", "textfile"}
@@ -84,34 +86,15 @@ def test_parse_floats_refuses_what_is_not_a_finite_number(tokens):
         parse_floats(tokens, "f.txt:3", "the focal")
 
 
-def _within(seconds: float, work):
-    """`work()`'s result or exception, run in a thread so that a hang fails the test."""
-    import threading
-
-    outcome = []
-
-    def run():
-        try:
-            outcome.append(("ok", work()))
-        except BaseException as err:  # noqa: BLE001 (handed back to the test)
-            outcome.append(("error", err))
-
-    thread = threading.Thread(target=run, daemon=True)
-    thread.start()
-    thread.join(seconds)
-    assert not thread.is_alive(), f"still waiting after {seconds} s"
-    return outcome[0]
-
-
 def test_work_in_processes_yields_every_result_and_fails_when_workers_cannot_start():
     """`abs` of each item in two spawned workers; workers whose initializer fails (`int`
     of "x") are an error naming what is left, where multiprocessing's Pool started new ones
     forever."""
     from core.processes import WorkerDied, unordered_in_processes
 
-    kind, value = _within(60, lambda: sorted(unordered_in_processes(abs, [-1, -2, 3], 2)))
+    kind, value = within(60, lambda: sorted(unordered_in_processes(abs, [-1, -2, 3], 2)))
     assert (kind, value) == ("ok", [1, 2, 3])
-    kind, err = _within(60, lambda: list(unordered_in_processes(
+    kind, err = within(60, lambda: list(unordered_in_processes(
         abs, [-1, -2, 3], 2, int, ("x",), "the test", "rerun it")))
     assert kind == "error" and isinstance(err, WorkerDied), err
     assert str(err).startswith("the test: a worker process ended abruptly")
@@ -148,5 +131,5 @@ def test_work_in_processes_lets_go_of_each_result_once_yielded():
         return sorted(seen), max(alive)
 
     refs: list = []
-    kind, value = _within(60, consume)
+    kind, value = within(60, consume)
     assert (kind, value) == ("ok", (list(range(12)), 0))

@@ -28,7 +28,7 @@ from localizer.candidate import read_candidates, read_error, replace_candidates
 from pipeline.cli import main as cli
 from pipeline.datasets import load_dataset
 
-from .conftest import with_database_of
+from .conftest import with_database_of, within
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -768,7 +768,6 @@ def test_a_pv_worker_killed_fails_the_stage_and_a_rerun_resumes(tiny_dataset, ti
     query it had lost), the finished queries stay in the journal, and a rerun verifies the
     rest with the serial stage's scores. Run in a thread so that a hang fails the test."""
     import signal
-    import threading
 
     import core.processes
     import core.store
@@ -788,19 +787,10 @@ def test_a_pv_worker_killed_fails_the_stage_and_a_rerun_resumes(tiny_dataset, ti
             os.kill(process.pid, signal.SIGKILL)
 
     monkeypatch.setattr(core.store, "write_shard", write_then_kill)
-    raised = []
-
-    def stage():
-        try:
-            verify.main(tiny_dataset, candidates, tmp_path / "par", conf="fast", jobs=2)
-        except core.processes.WorkerDied as err:
-            raised.append(err)
-
-    thread = threading.Thread(target=stage, daemon=True)
-    thread.start()
-    thread.join(timeout=120)
-    assert not thread.is_alive(), "the stage waits for a dead worker"
-    assert raised and "rerun to resume" in str(raised[0])
+    kind, err = within(120, lambda: verify.main(tiny_dataset, candidates, tmp_path / "par",
+                                                conf="fast", jobs=2))
+    assert kind == "error" and isinstance(err, core.processes.WorkerDied), err
+    assert "rerun to resume" in str(err)
     journal = tmp_path / "par" / verify.PV_JOURNAL
     kept = len(list(journal.glob("shard-*.h5")))
     assert 1 <= kept < len(names)
