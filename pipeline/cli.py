@@ -94,9 +94,7 @@ def _add_demo(sub) -> None:
     p.add_argument("--size", default="default", help=argparse.SUPPRESS)
     p.add_argument("--seed", type=int, default=0, help="the building's random seed")
     p.add_argument("--jobs", type=int, default=None,
-                   help="processes for per-query work, threads for the images' features "
-                        "(default: every core this process may use; the figures do not "
-                        "depend on it)")
+                   help=JOBS_HELP + " (default: every core this process may use)")
 
 
 def _add_localize(sub) -> None:
