@@ -13,9 +13,9 @@ is measured beside what it replaced; the rows are named `conf@REV`. `--repeat R`
 (conf, code) R times, the baseline and the change alternately, and reports each figure's
 median over the R runs (every run's total in the JSON): the machine's speed drifts by 10–20%
 within minutes, as much as a change gains, and alternating spreads the drift over both.
-`--jobs N` also times the same queries localized in N processes (`localize --jobs N`, from a
+`--jobs N` also times the same queries localized with `localize --jobs N` (N workers; from a
 copy of the database stages) and prints the wall time a query of both (peak memory is the
-one process's).
+serial run's).
 
 `--scale` measures the retrieval index alone against the database size: a features store of
 N images (1024 random unit RootSIFT-like descriptors each: the index's cost does not depend
@@ -51,13 +51,13 @@ from pathlib import Path
 t = time.perf_counter()
 localize.main(dataset, out, conf=conf, queries=[])  # the database stages alone
 index_s = time.perf_counter() - t
-if jobs > 1:  # the same database stages, for the same queries in `jobs` processes
+if jobs > 1:  # the same database stages, for the same queries with `jobs` workers
     shutil.copytree(out, out + "-jobs")
 queries = dataset.query_names()[:n]
 t = time.perf_counter()
 localize.main(dataset, out, conf=conf, queries=queries)
 wall = {1: (time.perf_counter() - t) / len(queries)}
-peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # one process's
+peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # the serial run's
 if jobs > 1:
     t = time.perf_counter()
     localize.main(dataset, out + "-jobs", conf=conf, queries=queries, jobs=jobs)
@@ -173,7 +173,7 @@ def scale(sizes: list[int], confs: list[str]) -> dict:
 
 def run_conf(dataset: Path, conf: str, queries: int, code: Path = ROOT, jobs: int = 1) -> dict:
     """One conf localized in a fresh process that imports trustloc from `code` (and with
-    `jobs` > 1 the same queries again in that many processes, from a copy of the database
+    `jobs` > 1 the same queries again with that many workers, from a copy of the database
     stages)."""
     with tempfile.TemporaryDirectory() as tmp:
         out = str(Path(tmp) / "run")
@@ -286,7 +286,7 @@ def main() -> None:
                   f" ms a query ({steps}); candidates the stages' for "
                   f"{r['live']['same_candidates']} of {r['queries']} queries")
     for conf, r in results.items():
-        walls = ", ".join(f"{1000 * s:.0f} ms with {j} process{'es' if int(j) > 1 else ''}"
+        walls = ", ".join(f"{1000 * s:.0f} ms with --jobs {j}"
                           for j, s in r.get("wall_s_per_query", {}).items())
         print(f"{conf}: wall time a query, {walls}")
     args.out.write_text(json.dumps({"dataset": str(args.dataset or args.size),
