@@ -195,7 +195,8 @@ def extract_queries(dataset: MapDataset, out: Path, conf: str = "sift",
               "downscale_above": DOWNSCALE_ABOVE}
     return stages.run_stage(stages.query_features(out, conf), params,
                             functools.partial(QueryExtractor, dataset, conf, max_side), queries,
-                            digests, _write_query, "query features", jobs, client, recompute)
+                            digests, _write_query, "query features", jobs, client, recompute,
+                            threaded=True)
 
 
 def query_digests(dataset: MapDataset, queries: list[str]) -> dict[str, str]:

@@ -78,8 +78,8 @@ confs = {
 }
 
 CANDIDATES = "candidates.h5"
-# threads of the pose stage's PnPs without --jobs (one a worker thread with --jobs: the
-# workers share the cores already)
+# threads of the pose stage in one process (one a process with --jobs: the processes share
+# the cores already)
 POSE_THREADS = 2
 KEYPOINTS_KEPT = 256  # database images whose keypoints and 3D a pose worker keeps
 CONF_FILE = "localizer_conf.json"  # the conf whose candidates candidates.h5 holds
@@ -402,7 +402,7 @@ def main(dataset: MapDataset, out: str | Path, conf: dict | str = "default",
          recompute: bool = False, before_work=None) -> Path:
     """Localize every query (or `queries`) of `dataset`; returns the candidates file.
 
-    `jobs` > 1 runs the per-query work in that many threads (`stages.run_batches`); `client`, a
+    `jobs` > 1 runs the per-query work in that many processes (joblib); `client`, a
     `dask.distributed.Client`, runs it on a cluster whose workers see the same paths.
     Finished queries are written as they arrive, so an interrupted run loses none. The
     caches are bound to the inputs they were computed from (`inputs`): a changed database

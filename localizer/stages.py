@@ -28,6 +28,7 @@ import contextlib
 import ctypes
 import functools
 import hashlib
+import itertools
 import json
 import logging
 import os
@@ -37,7 +38,6 @@ from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-from threadpoolctl import threadpool_limits
 from tqdm import tqdm
 
 from core.jsonfile import read_json_object, write_json
@@ -48,8 +48,8 @@ from . import inputs
 logger = logging.getLogger("localizer")
 
 STAGE_CONF = "conf.json"
-# Queries per task of a Dask worker: small enough to balance 2–16 workers over a few hundred
-# queries, large enough that opening the stores is paid once per batch.
+# Queries per task of a worker (joblib, Dask): small enough to balance 2–16 workers over a
+# few hundred queries, large enough that opening the stores is paid once per batch.
 QUERY_BATCH = 4
 
 
@@ -205,17 +205,19 @@ def stage_cli(doc: str, argv: list[str] | None, presets: dict, default: str,
 
 def run_stage(folder: Path, params: dict, make_worker: Callable, queries: list[str],
               digests: dict[str, str], fill: Callable, desc: str, jobs: int = 1, client=None,
-              recompute: bool = False) -> Path:
+              recompute: bool = False, threaded: bool = False) -> Path:
     """Run a per-query stage into its store (bound to `params`) on the queries it lacks,
     holds with other inputs, or holds as failed; each result is written as it arrives as
     one shard (`fill(group, result, digest)`). A query whose worker gives None (its features
-    failed) loses the entry an earlier image of it may have left. `jobs` > 1 runs the work
-    in that many threads of this process (`run_batches`), a Dask `client` on its cluster."""
+    failed) loses the entry an earlier image of it may have left. `threaded`: the work runs
+    without the GIL, so `jobs` > 1 runs it in that many threads of this process instead of
+    processes (a Dask `client` is used all the same)."""
     bind_store(folder, params, recompute)
     clean_temporaries(folder)
     todo = to_compute(folder, queries, digests)
+    workers = {"threads": jobs} if threaded and client is None else {"jobs": jobs}
     failed = []
-    for query, result in tqdm(run_batches(make_worker, todo, client=client, threads=jobs),
+    for query, result in tqdm(run_batches(make_worker, todo, client=client, **workers),
                               total=len(todo), desc=desc, unit="query"):
         if result is None:
             failed.append(query)
@@ -226,17 +228,13 @@ def run_stage(folder: Path, params: dict, make_worker: Callable, queries: list[s
     return folder
 
 
-def run_batches(make_worker: Callable, todo: list[str], client=None, threads: int = 1
-                ) -> Iterator[tuple]:
-    """Yield each query's (query, result): serially with one worker, in `threads` threads of
-    this process (one worker each, in the queries' order), or on a Dask cluster (`client`)
-    as its batches finish. `make_worker()` (picklable) returns a callable on one query with
-    a `close()`; results do not depend on how they are run.
-
-    Threads, not processes: the stages' work runs without the GIL (OpenCV's SIFT, the matrix
-    products, pycolmap's RANSAC), and on 2 cores two threads localized the demo building's
-    queries in 12% less CPU time than two worker processes did (no process to start and
-    import the stages into, one copy of the stores' handles), with the same candidates."""
+def run_batches(make_worker: Callable, todo: list[str], jobs: int = 1,
+                client=None, threads: int = 1) -> Iterator[tuple]:
+    """Yield each query's result as batches finish: serially with one worker, with joblib
+    processes, or on a Dask cluster (`client`). `make_worker()` (picklable) returns a
+    callable on one query with a `close()`; results do not depend on how they are run.
+    In one process (`jobs` ≤ 1, no client), `threads` > 1 runs that many workers in
+    threads, in order: for work that runs without the GIL (OpenCV's SIFT)."""
     if client is not None:
         from dask.distributed import as_completed
 
@@ -244,6 +242,17 @@ def run_batches(make_worker: Callable, todo: list[str], client=None, threads: in
                    for b in batches(todo, QUERY_BATCH)]
         for future in as_completed(futures):
             yield from future.result()
+    elif jobs > 1:
+        from joblib import Parallel, delayed
+
+        parallel = Parallel(n_jobs=jobs, backend="loky", return_as="generator_unordered")
+        run = f"{os.getpid()}-{next(_RUNS)}"
+        try:
+            for batch in parallel(delayed(_run_batch)(make_worker, b, run)
+                                  for b in batches(todo, QUERY_BATCH)):
+                yield from batch
+        finally:  # where joblib ran the batches here (nested in a worker, say): not kept
+            _release(run)
     elif todo and threads > 1:
         yield from _in_worker_threads(make_worker, todo, threads)
     elif todo:
@@ -307,12 +316,7 @@ def _one_heap() -> Iterator[None]:
 
 def _in_worker_threads(make_worker: Callable, todo: list[str], threads: int
                        ) -> Iterator[tuple]:
-    """(query, result) of each query in order, by one worker per thread. The native thread
-    pools (OpenBLAS's) get the cores a thread's share, as joblib gives each of its worker
-    processes: the threads' matrix products, each in two BLAS threads, spun against each
-    other on 2 cores and took up to 8 times as long."""
-    from joblib import cpu_count  # its processes' share of the cores, the same way
-
+    """(query, result) of each query in order, by one worker per thread."""
     local, made, lock = threading.local(), [], threading.Lock()
 
     def run(query: str) -> tuple:
@@ -323,17 +327,42 @@ def _in_worker_threads(make_worker: Callable, todo: list[str], threads: int
         return query, local.worker(query)
 
     try:
-        with threadpool_limits(max(1, cpu_count() // threads)):
-            yield from _in_threads(run, todo, threads)
+        yield from _in_threads(run, todo, threads)
     finally:
         for worker in made:
             worker.close()
 
 
-def _run_batch(make_worker: Callable, queries: list[str]) -> list[tuple]:
-    """One batch's results, by a worker made for it (a Dask task)."""
+def _run_batch(make_worker: Callable, queries: list[str], run: str | None = None
+               ) -> list[tuple]:
+    """One batch's results; with `run` (the id of a `run_batches` call), by the worker this
+    process made for that run's first batch it got (`_held_worker`)."""
+    if run is not None:
+        worker = _held_worker(make_worker, run)
+        return [(q, worker(q)) for q in queries]
     worker = make_worker()
     try:
         return [(q, worker(q)) for q in queries]
     finally:
         worker.close()
+
+
+# A worker process keeps the worker of the run it serves between that run's batches, so its
+# caches (the rerank's database descriptors, the pose stage's 3D points) warm up over the
+# run instead of being read again every few queries (the retrieval of the demo building,
+# batches of 4: 184 → 143 ms a query); the first batch of another run closes it.
+_RUNS = itertools.count()
+_HELD: dict[str, object] = {}
+
+
+def _held_worker(make_worker: Callable, run: str):
+    if run not in _HELD:
+        _release()
+        _HELD[run] = make_worker()
+    return _HELD[run]
+
+
+def _release(run: str | None = None) -> None:
+    """Close the worker this process keeps (only if it is `run`'s, with `run`)."""
+    for held in [r for r in _HELD if run in (None, r)]:
+        _HELD.pop(held).close()

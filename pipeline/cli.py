@@ -27,9 +27,8 @@ DATA_ERRORS = (DataError, DenseModelError, FileExistsError, OSError)
 FORMATS_HELP = ("dataset format: %(choices)s (default: detected — dataset.json, 7-Scenes split "
                 "files, InLoc's database/cutouts, Cambridge's dataset_train.txt, Aachen's "
                 "images_upright, a COLMAP model)")
-JOBS_HELP = ("workers for per-query work: threads of this process for the localizer's stages "
-             "(their work runs without the GIL), processes for pose verification's renders; "
-             "the results do not depend on it")
+JOBS_HELP = ("processes for per-query work (threads for the images' features: OpenCV's SIFT "
+             "runs without the GIL); the results do not depend on it")
 
 
 class _HelpWithDefaults(argparse.HelpFormatter):

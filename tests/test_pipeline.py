@@ -73,11 +73,10 @@ def _same(a, b):
 @pytest.mark.slow
 def test_jobs_2_gives_results_identical_to_serial(tiny_building, tiny_dataset, trained_run,
                                                   tmp_path):
-    """Two threads: the queries' candidates (from the session run's database stages) are
+    """Two processes: the queries' candidates (from the session run's database stages) are
     those of the serial run (whose pose stage estimates a query's candidates in two threads,
-    each worker thread's in one, and whose matrix products run in two BLAS threads, each
-    worker thread's in one); the queries' features (the serial run's one at a time) and the
-    database's (of 24 images, in `jobs` threads) too."""
+    each process's in one); the queries' features (in `jobs` threads, the serial run's one
+    at a time) and the database's (of 24 images, in `jobs` threads) too."""
     from core.store import ShardedH5
     from localizer import extract_features
 

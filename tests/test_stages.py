@@ -4,6 +4,7 @@ several confs side by side in one run folder."""
 from __future__ import annotations
 
 import functools
+import itertools
 import os
 
 import h5py
@@ -157,45 +158,57 @@ def test_worker_threads_yield_in_order_with_a_worker_each_and_close_them(monkeyp
     assert sum(len(w.done) for w in _SlowWorker.made) <= 5 + 2 * 2
 
 
-def _blas_threads() -> list[int]:
-    from threadpoolctl import threadpool_info
+class _LoggingWorker:
+    """A worker that writes when it is made and closed, and answers with its process and
+    its own id (in loky's processes, where the test cannot look)."""
 
-    return [pool["num_threads"] for pool in threadpool_info() if pool["user_api"] == "blas"]
+    made = itertools.count()  # per process: an address may be a later worker's again
+
+    def __init__(self, log) -> None:
+        self.log, self.id = log, f"{os.getpid()}:{next(self.made)}"
+        self._write("made")
+
+    def _write(self, event: str) -> None:
+        with open(self.log, "a", encoding="utf-8") as f:
+            f.write(f"{event} {self.id}\n")
+
+    def __call__(self, query: str) -> tuple[str, str]:
+        return query, self.id
+
+    def close(self) -> None:
+        self._write("closed")
 
 
-def test_query_stages_with_jobs_run_in_threads_of_this_process(tiny_dataset, tiny_run, tmp_path,
-                                                               monkeypatch):
-    """`jobs=2`: every per-query stage runs its queries in two threads of this process (not
-    in worker processes, which would not see this patch), each BLAS call in the threads'
-    share of the cores (two threads of two BLAS threads each spun against each other), the
-    limit lifted after; the candidates are those of the serial run."""
-    import threading
-
-    from joblib import cpu_count
-
-    from localizer import extract_features
-
-    seen: dict[str, set] = {}
-    for stage in (extract_features.QueryExtractor, pairs_from_retrieval.Retriever,
-                  match_features.Matcher, localize.PoseEstimator):
-        def spy(self, query, original=stage.__call__, name=stage.__name__):
-            seen.setdefault(name, set()).add((threading.get_ident(), *_blas_threads()))
-            return original(self, query)
-
-        monkeypatch.setattr(stage, "__call__", spy)
-    before = _blas_threads()
-    queries = tiny_dataset.query_names()[:6]
-    run = with_database_of(tiny_run, tmp_path / "run")
-    localize.main(tiny_dataset, run, queries=queries, jobs=2)
-    share = max(1, cpu_count() // 2)
-    assert sorted(seen) == ["Matcher", "PoseEstimator", "QueryExtractor", "Retriever"]
-    for calls in seen.values():
-        assert {thread for thread, *_ in calls} & {threading.get_ident()} == set()
-        assert len({thread for thread, *_ in calls}) == 2
-        assert {tuple(blas) for _, *blas in calls} == {(share,) * len(before)}
-    assert _blas_threads() == before
-    expected = _candidates(tiny_run / "candidates.h5")
-    assert _candidates(run / "candidates.h5") == {q: expected[q] for q in queries}
+def test_processes_keep_one_worker_for_a_run_and_close_it_when_the_next_begins(tmp_path):
+    log = tmp_path / "workers.log"
+    first = [str(i) for i in range(6 * stages.QUERY_BATCH)]
+    second = [f"b{i}" for i in range(6 * stages.QUERY_BATCH)]
+    make = functools.partial(_LoggingWorker, log)
+    results = dict(stages.run_batches(make, first, jobs=2))
+    assert sorted(results) == sorted(first)
+    by_process = {}
+    for _, worker in results.values():
+        by_process.setdefault(worker.split(":")[0], set()).add(worker)
+    assert all(len(workers) == 1 for workers in by_process.values())  # one a process
+    again = dict(stages.run_batches(make, second, jobs=2))
+    assert sorted(again) == sorted(second)
+    assert not {w for _, w in again.values()} & {w for _, w in results.values()}
+    events = [line.split() for line in log.read_text().splitlines()]
+    for process in {w.split(":")[0] for _, w in [*results.values(), *again.values()]}:
+        mine = [(event, worker) for event, worker in events if worker.startswith(process + ":")]
+        # a process's workers: each made once, and closed before the process makes the next
+        made = [worker for event, worker in mine if event == "made"]
+        assert len(made) == len(set(made))
+        for earlier, later in zip(made, made[1:], strict=False):
+            assert mine.index(("closed", earlier)) < mine.index(("made", later))
+    # batches run in this process (as joblib may, nested in a worker): kept for the run only
+    log.write_text("")
+    first = stages._run_batch(make, ["q1"], "here-1")[0][1][1]
+    assert stages._run_batch(make, ["q2"], "here-1")[0][1][1] == first
+    stages._release("here-2")
+    assert "closed" not in log.read_text()
+    stages._release("here-1")
+    assert log.read_text().splitlines() == [f"made {first}", f"closed {first}"]
 
 
 def test_two_confs_side_by_side_share_only_their_common_stages(tiny_dataset, tiny_run, tmp_path,
