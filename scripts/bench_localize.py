@@ -211,6 +211,39 @@ def medians(runs: list[dict]) -> dict:
                                              for r in runs)}
 
 
+SPEED_CHILD = """
+import os, sys, time
+if sys.argv[1] != "all":
+    os.environ["OPENBLAS_NUM_THREADS"] = sys.argv[1]
+import numpy as np
+a = np.random.default_rng(0).random((2000, 2000), dtype=np.float32)
+times = []
+for _ in range(4):
+    start = time.perf_counter()
+    a @ a
+    times.append(time.perf_counter() - start)
+print(2 * 2000 ** 3 / min(times[1:]) / 1e9)
+"""
+
+
+def machine_speed() -> dict[str, float]:
+    """GFLOP/s of a 2,000² float32 matrix product (numpy's OpenBLAS) on one core and on every
+    core, each in a fresh process: this machine's speed drifts 1.5–2× between hours, so an
+    absolute target (0.2 s a query) is met or missed with it, and a figure from another hour
+    is compared through this."""
+    def gflops(threads: str) -> float:
+        result = subprocess.run([sys.executable, "-c", SPEED_CHILD, threads], check=True,
+                                capture_output=True, text=True)
+        return round(float(result.stdout.strip()), 1)
+
+    return {"one_core_gflops": gflops("1"), "all_cores_gflops": gflops("all")}
+
+
+def speed_line(speed: dict[str, float]) -> str:
+    return (f"{speed['one_core_gflops']:.0f} GFLOP/s on one core, "
+            f"{speed['all_cores_gflops']:.0f} on all (a 2,000² float32 product)")
+
+
 def export_revision(rev: str, folder: Path) -> Path:
     """The tracked files of git revision `rev`, written under `folder`."""
     folder.mkdir(parents=True, exist_ok=True)
@@ -243,6 +276,7 @@ def main() -> None:
         print(f"wrote {args.out}")
         return
     args.confs = args.confs or ["fast", "vlad", "default"]
+    speed = {"before": machine_speed()}
     with tempfile.TemporaryDirectory() as tmp:
         dataset = args.dataset and args.dataset.resolve()  # the children run elsewhere
         if dataset is None:
@@ -263,6 +297,7 @@ def main() -> None:
                 for suffix, code in codes.items():
                     runs[suffix].append(run_conf(dataset, conf, args.queries, code, args.jobs))
             results.update({conf + suffix: medians(r) for suffix, r in runs.items()})
+    speed["after"] = machine_speed()
     stages = ["features", "retrieval", "rerank", "matching", "pnp", "projection"]
     print(f"{'conf':16s} {'index img/s':>11s} " + " ".join(f"{s + ' ms':>12s}" for s in stages)
           + f" {'total ms':>9s} {'peak MB':>8s}")
@@ -289,9 +324,10 @@ def main() -> None:
         walls = ", ".join(f"{1000 * s:.0f} ms with --jobs {j}"
                           for j, s in r.get("wall_s_per_query", {}).items())
         print(f"{conf}: wall time a query, {walls}")
+    print(f"machine before: {speed_line(speed['before'])}; after: {speed_line(speed['after'])}")
     args.out.write_text(json.dumps({"dataset": str(args.dataset or args.size),
                                     "baseline": args.baseline, "repeat": args.repeat,
-                                    "results": results}, indent=1))
+                                    "machine": speed, "results": results}, indent=1))
     print(f"wrote {args.out}")
 
 

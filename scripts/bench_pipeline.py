@@ -20,6 +20,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from bench_localize import machine_speed, speed_line  # noqa: E402
+
 
 def run(dataset: Path, jobs: int) -> dict:
     with tempfile.TemporaryDirectory() as out:
@@ -46,6 +48,7 @@ def main() -> None:
     parser.add_argument("--jobs", type=int, nargs="*", default=[1, 2])
     parser.add_argument("--out", type=Path, default=Path("bench_pipeline.json"))
     args = parser.parse_args()
+    speed = {"before": machine_speed()}
     with tempfile.TemporaryDirectory() as tmp:
         dataset = args.dataset
         if dataset is None:
@@ -56,13 +59,15 @@ def main() -> None:
 
             dataset = generate.main(Path(tmp) / args.size, size=args.size, seed=0)
         results = [run(dataset, jobs) for jobs in args.jobs]
+    speed["after"] = machine_speed()
     print(f"{'jobs':>4s} {'wall s':>8s} {'s/query':>8s} {'peak MB':>8s} {'acc@1m':>7s}")
     for r in results:
         print(f"{r['jobs']:4d} {r['wall_s']:8.1f} {r['s_per_query_end_to_end']:8.3f} "
               f"{r['peak_rss_mb_largest_process']:8.0f} {100 * r['accuracy_inliers_1m']:6.1f}%")
     print("(identical accuracy across rows: the per-query work is deterministic)")
+    print(f"machine before: {speed_line(speed['before'])}; after: {speed_line(speed['after'])}")
     args.out.write_text(json.dumps({"dataset": str(args.dataset or args.size),
-                                    "results": results}, indent=1))
+                                    "machine": speed, "results": results}, indent=1))
     print(f"wrote {args.out}")
 
 

@@ -28,7 +28,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from bench_localize import export_revision  # noqa: E402
+from bench_localize import export_revision, machine_speed, speed_line  # noqa: E402
 
 # one conf, measured with the trustloc found at sys.argv[4]
 CHILD = """
@@ -161,6 +161,7 @@ def main() -> None:
     parser.add_argument("--jobs-queries", type=int, default=200)
     args = parser.parse_args()
     results, through_jobs = {}, {}
+    speed = {"before": machine_speed()}
     with tempfile.TemporaryDirectory() as tmp:
         baseline = export_revision(args.baseline, Path(tmp)) if args.baseline else None
         for conf in args.confs:
@@ -186,8 +187,10 @@ def main() -> None:
                                                                 args.jobs_queries, jobs)
             print(f"{conf}×{jobs} (localize's path, {row['queries']} queries): "
                   f"{row['ms_per_query']:.1f} ms a query of wall time, opening included")
+    speed["after"] = machine_speed()
+    print(f"machine before: {speed_line(speed['before'])}; after: {speed_line(speed['after'])}")
     args.out.write_text(json.dumps({"run": str(args.run), "queries": count,
-                                    "baseline": args.baseline, "pv": results,
+                                    "baseline": args.baseline, "machine": speed, "pv": results,
                                     "inliers_accuracy_1m_10deg": inliers,
                                     "through_jobs": through_jobs}, indent=1))
     print(f"wrote {args.out}")
