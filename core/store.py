@@ -20,6 +20,7 @@ import h5py
 import numpy as np
 
 from .atomic import atomic_path, clean_temporaries  # noqa: F401  (clean_temporaries: re-exported)
+from .jsonfile import write_json
 
 logger = logging.getLogger("core")
 
@@ -71,6 +72,56 @@ def _shard_contents(shard: Path, key: tuple[Path, int, int]) -> dict[str, tuple[
     return _SHARDS[key]
 
 
+# What each shard of a store held when a process last read them, in the store's folder:
+# {"shards": {file name: {"size", "mtime_ns", "names": [[name, inputs, failed], ...]}}}. A
+# fresh process (every command, every worker) opened every shard of every store it read
+# for its names, ~1.3 ms a shard: 2,000 shards a command on a finished run of 200 queries.
+# An entry is used only while its shard's size and modification time are as recorded
+# (shards are immutable once renamed into place, as `_SHARDS` relies on); a missing,
+# damaged or stale file only costs the openings it would have saved. Written by whoever
+# read at least SAVE_CONTENTS_AFTER shards from their files, best effort (a read-only
+# folder, or another process's write at the same moment, leaves it as it was).
+CONTENTS_FILE = "contents.json"
+SAVE_CONTENTS_AFTER = 8
+
+
+def _saved_contents(folder: Path) -> dict:
+    try:
+        saved = json.loads((folder / CONTENTS_FILE).read_text(encoding="utf-8"))["shards"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return {}
+    return saved if isinstance(saved, dict) else {}
+
+
+def _recall(saved: dict, shard: Path, key: tuple[Path, int, int]) -> bool:
+    """Whether `saved` holds the shard as it is now (then into `_SHARDS`)."""
+    entry = saved.get(shard.name)
+    try:
+        if (entry["size"], entry["mtime_ns"]) != key[1:]:
+            return False
+        contents = {str(name): (inputs, bool(failed)) for name, inputs, failed in entry["names"]}
+    except (KeyError, TypeError, ValueError):
+        return False
+    if not all(inputs is None or isinstance(inputs, str) for inputs, _ in contents.values()):
+        return False
+    _SHARDS[key] = contents
+    return True
+
+
+def _save_contents(folder: Path, keys) -> None:
+    shards = {}
+    for key in keys:
+        contents = _SHARDS[key]
+        if not all(inputs is None or isinstance(inputs, str) for inputs, _ in contents.values()):
+            return  # an attribute JSON would not give back as it is: nothing saved
+        shards[key[0].name] = {"size": key[1], "mtime_ns": key[2],
+                               "names": [[n, i, f] for n, (i, f) in contents.items()]}
+    try:
+        write_json(folder / CONTENTS_FILE, {"shards": shards}, indent=None)
+    except OSError as err:
+        logger.debug("%s: contents not saved (%s)", folder, err)
+
+
 # Shard files a store keeps open at once, the least recently used closed first: a stage's
 # worker keeps its stores for a whole run, and kept every shard it had read open, one file
 # a query and store — the pose stage of 200 queries failed at its 89th with at most 300
@@ -94,9 +145,13 @@ class ShardedH5:
         if not self.folder.is_dir():
             return
         folder = self.folder.resolve()
+        saved, read = None, 0
         for shard in sorted(self.folder.glob("shard-*.h5")):
             try:
                 key = _shard_key(shard, folder)
+                if key not in _SHARDS:
+                    saved = _saved_contents(folder) if saved is None else saved
+                    read += not _recall(saved, shard, key)
                 names = _shard_contents(shard, key)
             except (OSError, KeyError, UnicodeDecodeError) as err:
                 _set_aside(shard, err)
@@ -104,6 +159,8 @@ class ShardedH5:
             self._keys[shard] = key
             for name in names:
                 self._where[name] = shard
+        if read >= SAVE_CONTENTS_AFTER:
+            _save_contents(folder, self._keys.values())
 
     def shard_of(self, name: str) -> Path:
         return self._where[name]

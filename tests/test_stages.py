@@ -10,7 +10,7 @@ import os
 import h5py
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from core.errors import DataError
@@ -280,6 +280,85 @@ def test_a_stores_inputs_are_the_attributes_of_the_last_shard_holding_each_name(
             last = {name: (inputs, failed) for s in writes[:k + 1]
                     for name, inputs, failed in s}
             assert {name: store.inputs(name) for name in store.names()} == last
+
+
+class _CountingH5py:
+    """h5py for `core.store`, its `File` openings recorded by file name."""
+
+    def __init__(self) -> None:
+        self.opened: list[str] = []
+
+    def __getattr__(self, name):
+        return getattr(h5py, name)
+
+    def File(self, path, *args, **kwargs):  # noqa: N802 (h5py's name)
+        self.opened.append(os.path.basename(path))
+        return h5py.File(path, *args, **kwargs)
+
+
+_STORE_OPS = st.lists(st.one_of(
+    st.tuples(st.just("write"), st.lists(st.tuples(st.sampled_from("abcde"),
+                                                   st.none() | st.sampled_from(["d1", "d2"]),
+                                                   st.booleans()),
+                                         min_size=1, max_size=3, unique_by=lambda w: w[0])),
+    st.tuples(st.just("discard"), st.sampled_from("abcde")),
+    st.tuples(st.just("garble"), st.sampled_from([b"", b"{", b"[]", b'{"shards": 3}',
+                                                  b'{"shards": {"shard-000000.h5": 1}}'])),
+    st.tuples(st.just("remove"),)), min_size=1, max_size=10)
+
+
+@settings(max_examples=40, deadline=None)
+@given(ops=_STORE_OPS)
+# the index of a discarded last shard taken again by the next: a stale entry of that name
+@example(ops=[("write", [("a", "d1", False)]), ("write", [("b", "d1", False)]),
+              ("discard", "b"), ("write", [("c", "d2", True)])])
+def test_a_store_opened_afresh_takes_from_its_contents_file_what_its_shards_hold(
+        tmp_path_factory, ops):
+    """A store opened by a fresh process (this process's cache of shards emptied) against
+    the shards read one by one, after shards written, a name discarded (its shard rewritten,
+    an index taken again), the contents file garbled or removed: the same names and inputs;
+    and opened afresh once more, not one shard file opened for them."""
+    import core.store
+
+    folder = tmp_path_factory.mktemp("store") / "store"
+
+    def fill(group, inputs, failed):
+        if inputs is not None:
+            group.attrs["inputs"] = inputs
+        if failed:
+            group.attrs["error"] = "unreadable image"
+
+    def read_one_by_one() -> dict:
+        held = {}
+        for shard in sorted(folder.glob("shard-*.h5")):
+            with h5py.File(shard, "r") as h5:
+                for name in (n.decode() for n in h5["names"][()]):
+                    held[name] = (h5[name].attrs.get("inputs"), "error" in h5[name].attrs)
+        return held
+
+    def opened_afresh() -> dict:
+        core.store._SHARDS.clear()
+        with ShardedH5(folder) as store:
+            return {name: store.inputs(name) for name in store.names()}
+
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(core.store, "SAVE_CONTENTS_AFTER", 1)
+        for op in ops:
+            if op[0] == "write":
+                write_shard(folder, {name: functools.partial(fill, inputs=inputs, failed=failed)
+                                     for name, inputs, failed in op[1]})
+            elif op[0] == "discard" and folder.is_dir():
+                core.store.discard(folder, [op[1]])
+            elif op[0] == "garble" and folder.is_dir():
+                (folder / core.store.CONTENTS_FILE).write_bytes(op[1])
+            elif op[0] == "remove":
+                (folder / core.store.CONTENTS_FILE).unlink(missing_ok=True)
+            assert opened_afresh() == read_one_by_one()
+            counting = _CountingH5py()
+            patch.setattr(core.store, "h5py", counting)
+            assert opened_afresh() == read_one_by_one()
+            patch.setattr(core.store, "h5py", h5py)
+            assert counting.opened == []
 
 
 def test_a_store_keeps_at_most_its_bound_of_shard_files_open(tmp_path, monkeypatch):
