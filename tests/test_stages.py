@@ -361,6 +361,28 @@ def test_a_store_opened_afresh_takes_from_its_contents_file_what_its_shards_hold
             assert counting.opened == []
 
 
+def test_a_store_whose_contents_file_cannot_be_written_opens_all_the_same(tmp_path,
+                                                                          monkeypatch):
+    """A folder its contents file cannot be written to (read-only media; as root, a test
+    cannot make one, so the write fails here as it would there): the store opens afresh
+    with every name, and leaves no file behind."""
+    import core.store
+
+    folder = tmp_path / "store"
+    for k in range(core.store.SAVE_CONTENTS_AFTER + 2):
+        write_shard(folder, {f"q{k}": lambda group, k=k: group.attrs.update(inputs=f"d{k}")})
+
+    def read_only(path, *args, **kwargs):
+        raise PermissionError(13, "Read-only file system", str(path))
+
+    monkeypatch.setattr(core.store, "write_json", read_only)
+    core.store._SHARDS.clear()
+    with ShardedH5(folder) as store:
+        assert {n: store.inputs(n) for n in store.names()} == {
+            f"q{k}": (f"d{k}", False) for k in range(core.store.SAVE_CONTENTS_AFTER + 2)}
+    assert not (folder / core.store.CONTENTS_FILE).exists()
+
+
 def test_a_store_keeps_at_most_its_bound_of_shard_files_open(tmp_path, monkeypatch):
     """Reading every name of a store of more shards than MAX_OPEN_SHARDS (here 4, of 10)
     again and again: every value read right, at most 4 files open at once (the process's
