@@ -255,6 +255,14 @@ _WRITES = st.lists(st.lists(st.tuples(st.sampled_from("abcd"), st.sampled_from([
                              unique_by=lambda w: w[0]), min_size=1, max_size=6)
 
 
+def _fill_entry(group, inputs, failed) -> None:
+    """A store entry of nothing but its inputs digest (None: none) and failure mark."""
+    if inputs is not None:
+        group.attrs["inputs"] = inputs
+    if failed:
+        group.attrs["error"] = "unreadable image"
+
+
 @settings(max_examples=25, deadline=None)
 @given(writes=_WRITES)
 def test_a_stores_inputs_are_the_attributes_of_the_last_shard_holding_each_name(
@@ -264,14 +272,8 @@ def test_a_stores_inputs_are_the_attributes_of_the_last_shard_holding_each_name(
     a shard read before and a store opened again are served from the cache."""
     folder = tmp_path_factory.mktemp("store") / "store"
 
-    def fill(group, inputs, failed):
-        if inputs is not None:
-            group.attrs["inputs"] = inputs
-        if failed:
-            group.attrs["error"] = "unreadable image"
-
     for k, shard in enumerate(writes):
-        write_shard(folder, {name: functools.partial(fill, inputs=inputs, failed=failed)
+        write_shard(folder, {name: functools.partial(_fill_entry, inputs=inputs, failed=failed)
                              for name, inputs, failed in shard})
         with ShardedH5(folder) as store:
             for name in store.names():
@@ -322,12 +324,6 @@ def test_a_store_opened_afresh_takes_from_its_contents_file_what_its_shards_hold
 
     folder = tmp_path_factory.mktemp("store") / "store"
 
-    def fill(group, inputs, failed):
-        if inputs is not None:
-            group.attrs["inputs"] = inputs
-        if failed:
-            group.attrs["error"] = "unreadable image"
-
     def read_one_by_one() -> dict:
         held = {}
         for shard in sorted(folder.glob("shard-*.h5")):
@@ -345,7 +341,8 @@ def test_a_store_opened_afresh_takes_from_its_contents_file_what_its_shards_hold
         patch.setattr(core.store, "SAVE_CONTENTS_AFTER", 1)
         for op in ops:
             if op[0] == "write":
-                write_shard(folder, {name: functools.partial(fill, inputs=inputs, failed=failed)
+                write_shard(folder, {name: functools.partial(_fill_entry, inputs=inputs,
+                                                             failed=failed)
                                      for name, inputs, failed in op[1]})
             elif op[0] == "discard" and folder.is_dir():
                 core.store.discard(folder, [op[1]])
