@@ -164,22 +164,23 @@ def bind_store(folder: Path, params: dict, recompute: bool) -> None:
 def stale_entries(folder: Path, digests: dict[str, str]) -> list[str]:
     """The queries a store holds with other inputs than `digests` says (failed ones aside)."""
     with ShardedH5(folder) as store:
-        return [q for q in digests if q in store and not store.inputs(q)[1]
-                and store.inputs(q)[0] != digests[q]]
+        held = {q: store.inputs(q) for q in digests if q in store}
+    return [q for q, (inputs, failed) in held.items() if not failed and inputs != digests[q]]
 
 
 def to_compute(folder: Path, queries: Iterable[str], digests: dict[str, str]) -> list[str]:
     """The queries a store lacks, holds with other inputs, or holds as failed (tried again)."""
+    queries = list(queries)
     with ShardedH5(folder) as store:
-        return [q for q in queries if q not in store or store.inputs(q)[1]
-                or store.inputs(q)[0] != digests.get(q)]
+        held = {q: store.inputs(q) for q in queries if q in store}
+    return [q for q in queries if q not in held or held[q][1] or held[q][0] != digests.get(q)]
 
 
 def extracted_queries(out: Path, features: str) -> dict[str, str]:
     """The queries of a query features store and their inputs digests: what a later stage
-    run alone (its CLI) works on."""
+    run alone (its CLI) works on (read with the store's names, no shard opened for them)."""
     with ShardedH5(query_features(out, features)) as store:
-        return {q: str(store[q].attrs.get("inputs", "")) for q in store.names()}
+        return {q: str(store.inputs(q)[0] or "") for q in store.names()}
 
 
 def stage_cli(doc: str, argv: list[str] | None, presets: dict, default: str,
