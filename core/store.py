@@ -93,6 +93,12 @@ def _saved_contents(folder: Path) -> dict:
     return saved if isinstance(saved, dict) else {}
 
 
+def _as_json(contents: dict[str, tuple[object, bool]]) -> bool:
+    """Whether JSON gives a shard's contents back as they are (each `inputs` a string or
+    None; anything else is not saved, and not taken from the file)."""
+    return all(inputs is None or isinstance(inputs, str) for inputs, _ in contents.values())
+
+
 def _recall(saved: dict, shard: Path, key: tuple[Path, int, int]) -> bool:
     """Whether `saved` holds the shard as it is now (then into `_SHARDS`)."""
     entry = saved.get(shard.name)
@@ -102,7 +108,7 @@ def _recall(saved: dict, shard: Path, key: tuple[Path, int, int]) -> bool:
         contents = {str(name): (inputs, bool(failed)) for name, inputs, failed in entry["names"]}
     except (KeyError, TypeError, ValueError):
         return False
-    if not all(inputs is None or isinstance(inputs, str) for inputs, _ in contents.values()):
+    if not _as_json(contents):
         return False
     _SHARDS[key] = contents
     return True
@@ -112,8 +118,8 @@ def _save_contents(folder: Path, keys) -> None:
     shards = {}
     for key in keys:
         contents = _SHARDS[key]
-        if not all(inputs is None or isinstance(inputs, str) for inputs, _ in contents.values()):
-            return  # an attribute JSON would not give back as it is: nothing saved
+        if not _as_json(contents):
+            return  # nothing saved
         shards[key[0].name] = {"size": key[1], "mtime_ns": key[2],
                                "names": [[n, i, f] for n, (i, f) in contents.items()]}
     try:

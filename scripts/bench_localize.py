@@ -239,9 +239,14 @@ def machine_speed() -> dict[str, float]:
     return {"one_core_gflops": gflops("1"), "all_cores_gflops": gflops("all")}
 
 
-def speed_line(speed: dict[str, float]) -> str:
-    return (f"{speed['one_core_gflops']:.0f} GFLOP/s on one core, "
-            f"{speed['all_cores_gflops']:.0f} on all (a 2,000² float32 product)")
+def speed_line(speed: dict[str, dict[str, float]]) -> str:
+    """The machine's speed `before` and `after` a benchmark (each `machine_speed()`)."""
+    def line(s: dict[str, float]) -> str:
+        return (f"{s['one_core_gflops']:.0f} GFLOP/s on one core, "
+                f"{s['all_cores_gflops']:.0f} on all")
+
+    return (f"machine before: {line(speed['before'])}; after: {line(speed['after'])} "
+            "(a 2,000² float32 product)")
 
 
 def export_revision(rev: str, folder: Path) -> Path:
@@ -324,7 +329,7 @@ def main() -> None:
         walls = ", ".join(f"{1000 * s:.0f} ms with --jobs {j}"
                           for j, s in r.get("wall_s_per_query", {}).items())
         print(f"{conf}: wall time a query, {walls}")
-    print(f"machine before: {speed_line(speed['before'])}; after: {speed_line(speed['after'])}")
+    print(speed_line(speed))
     args.out.write_text(json.dumps({"dataset": str(args.dataset or args.size),
                                     "baseline": args.baseline, "repeat": args.repeat,
                                     "machine": speed, "results": results}, indent=1))

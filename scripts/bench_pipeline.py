@@ -65,7 +65,7 @@ def main() -> None:
         print(f"{r['jobs']:4d} {r['wall_s']:8.1f} {r['s_per_query_end_to_end']:8.3f} "
               f"{r['peak_rss_mb_largest_process']:8.0f} {100 * r['accuracy_inliers_1m']:6.1f}%")
     print("(identical accuracy across rows: the per-query work is deterministic)")
-    print(f"machine before: {speed_line(speed['before'])}; after: {speed_line(speed['after'])}")
+    print(speed_line(speed))
     args.out.write_text(json.dumps({"dataset": str(args.dataset or args.size),
                                     "machine": speed, "results": results}, indent=1))
     print(f"wrote {args.out}")

@@ -188,7 +188,7 @@ def main() -> None:
             print(f"{conf}×{jobs} (localize's path, {row['queries']} queries): "
                   f"{row['ms_per_query']:.1f} ms a query of wall time, opening included")
     speed["after"] = machine_speed()
-    print(f"machine before: {speed_line(speed['before'])}; after: {speed_line(speed['after'])}")
+    print(speed_line(speed))
     args.out.write_text(json.dumps({"run": str(args.run), "queries": count,
                                     "baseline": args.baseline, "machine": speed, "pv": results,
                                     "inliers_accuracy_1m_10deg": inliers,
