@@ -101,6 +101,36 @@ def test_work_in_processes_yields_every_result_and_fails_when_workers_cannot_sta
     assert str(err).endswith("with 3 of 3 items unfinished; rerun it")
 
 
+def _die_while_sending(item: int) -> int:
+    """Item 0: die as the OOM killer would while the result is half sent (a message's
+    header and its first bytes in the results pipe, written on the pipe of
+    concurrent.futures' worker loop, the caller); the others take a while."""
+    import os
+    import signal
+    import struct
+    import sys
+    import time
+
+    if item != 0:
+        time.sleep(0.5)
+        return item
+    results = sys._getframe(1).f_locals["result_queue"]
+    os.write(results._writer.fileno(), struct.pack("!i", 1 << 20) + b"x" * 1000)
+    os.kill(os.getpid(), signal.SIGKILL)
+    return item
+
+
+def test_a_worker_that_dies_while_sending_its_result_fails_the_work():
+    """CPython's pool then waits for the rest of the message for ever (reproduced on 3.11:
+    the PV stage's test hung once in a full suite); here it breaks within seconds."""
+    from core.processes import WorkerDied, unordered_in_processes
+
+    kind, err = within(60, lambda: list(unordered_in_processes(
+        _die_while_sending, [0, 1, 2], 2, what="the test")))
+    assert kind == "error" and isinstance(err, WorkerDied), err
+    assert str(err).startswith("the test: a worker process ended abruptly")
+
+
 class _Box:
     """A result that can be watched with a weak reference."""
 

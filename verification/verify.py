@@ -188,7 +188,9 @@ def _write_scores(group, scores, valid, ranks, seconds, key, cascade) -> None:
 
 class _Scorer:
     """The dense model opened once (it costs seconds, a query a few hundred milliseconds) and
-    a (query, candidates) → (query, PV results, seconds) callable on it."""
+    a (query, candidates) → (query, ranks verified, their (score, valid fraction), seconds)
+    callable on it. Only the two numbers are handed on: a worker sent its renders and error
+    maps too (2.7 MB a query of 10 at the default conf), which nobody read."""
 
     def __init__(self, dataset: MapDataset, conf: str, platform: str | None) -> None:
         self.dataset = dataset
@@ -197,11 +199,13 @@ class _Scorer:
         else:
             self.pv, self.model = DensePV(**confs[conf]), open_dense_model(dataset, platform)
 
-    def __call__(self, item: tuple[str, list, object]) -> tuple[str, list[int], list, float]:
+    def __call__(self, item: tuple[str, list, object]
+                 ) -> tuple[str, list[int], list[tuple[float, float]], float]:
         query, cands, plan = item
         start = time.perf_counter()
         ranks, results = _score_query(self.pv, self.model, self.dataset, query, cands, plan)
-        return query, ranks, results, time.perf_counter() - start
+        scores = [(float(r.score), float(r.valid_fraction)) for r in results]
+        return query, ranks, scores, time.perf_counter() - start
 
     def close(self) -> None:
         self.model.close()
@@ -218,16 +222,17 @@ def _open_worker(dataset: MapDataset, conf: str, platform: str | None) -> None:
     multiprocessing.util.Finalize(scorer, scorer.close, exitpriority=10)
 
 
-def _score_in_worker(item: tuple[str, list, object]) -> tuple[str, list[int], list, float]:
+def _score_in_worker(item: tuple[str, list, object]
+                     ) -> tuple[str, list[int], list[tuple[float, float]], float]:
     return _WORKER["scorer"](item)
 
 
 def _scored(dataset: MapDataset, candidates: dict, todo: list[str], conf: str,
             platform: str | None, jobs: int, plans: dict
-            ) -> Iterator[tuple[str, list[int], list, float]]:
-    """(query, the ranks verified, their PV results, seconds) as each query is scored: here, or in
-    `jobs` spawned processes that open the dense model once each (a GL context is not
-    shared across a fork); the scores do not depend on which."""
+            ) -> Iterator[tuple[str, list[int], list[tuple[float, float]], float]]:
+    """(query, the ranks verified, their (PV score, valid fraction), seconds) as each query is
+    scored: here, or in `jobs` spawned processes that open the dense model once each (a GL
+    context is not shared across a fork); the scores do not depend on which."""
     if jobs > 1 and len(todo) > 1:  # a worker that dies fails the stage (`core.processes`)
         yield from unordered_in_processes(
             _score_in_worker, [(q, candidates[q], plans.get(q)) for q in todo],
@@ -275,8 +280,8 @@ def main(dataset: MapDataset, candidates: dict, out: str | Path, conf: str = "de
         for query, ranks, results, seconds in tqdm(scored, total=len(todo),
                                                    desc="pose verification", unit="query"):
             write_shard(journal, {query: functools.partial(
-                _write_scores, scores=[r.score for r in results],
-                valid=[r.valid_fraction for r in results], ranks=ranks, seconds=seconds,
+                _write_scores, scores=[score for score, _ in results],
+                valid=[valid for _, valid in results], ranks=ranks, seconds=seconds,
                 key=keys[query], cascade=cascade)})
     merge(journal, out / PV_FILE)
     return out / PV_FILE
