@@ -133,7 +133,7 @@ def main(dataset: str | Path, out: str | Path, pv: bool = False, jobs: int = 1,
     out = Path(out)
     run = out / "run"
     loc = localize.main(dataset, run, conf=conf, pv=pv, jobs=jobs, format=format,
-                        pv_conf=pv_conf)
+                        pv_conf=pv_conf, pv_images=pv)  # for the site's held-out queries
     model_path = out / "model.json"
     train.main(run, model_path, features="full")
     metrics = evaluate.main(run, model_path, out / "eval", cv=CV_FOLDS)

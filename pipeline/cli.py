@@ -124,6 +124,11 @@ def _add_localize(sub) -> None:
                         "γ without PV until one convinces (--pv sequential, with both "
                         "models too)")
     _add_pv_conf(p)
+    p.add_argument("--pv-images", action="store_true",
+                   help="keep DensePV's render and error map of each candidate verified in "
+                        "RUN/pv.h5 (~20 KB a candidate), so that `trustloc inspect --pv` "
+                        "shows them without rendering again (queries verified before are "
+                        "not verified again for it)")
     p.add_argument("--model", type=Path, default=None, metavar="MODEL.json",
                    help="confidence model: rerank by γ and gate the final pose")
     p.add_argument("--pv-model", type=Path, default=None, metavar="PV_MODEL",
@@ -400,7 +405,8 @@ def _run(args) -> None:
                       target_precision=args.target_precision, jobs=args.jobs,
                       dask_scheduler=args.dask_scheduler, queries=args.queries,
                       recompute=args.recompute, exclude_database=args.exclude_database,
-                      gate_model=args.gate_model, pv_model=args.pv_model, **rule)
+                      gate_model=args.gate_model, pv_model=args.pv_model,
+                      pv_images=args.pv_images, **rule)
     elif args.command == "track":
         from . import track
 

@@ -30,7 +30,9 @@ from confidence.model import load_model
 from confidence.stage import final_poses
 from confidence.table import gamma_of
 from core.errors import DataError
+from core.images import encode
 from localizer.candidate import Candidate, pick_by_inliers
+from verification.verify import BLANK, IMAGE_SUFFIX, PV_FILE, read_images, result_images
 
 from .runs import (
     candidate_table,
@@ -46,7 +48,6 @@ THUMB_WIDTH = 160  # index and candidate thumbnails
 IMAGE_WIDTH = 480  # a query on its page, a match drawing (two of 240); never over 640
 THREADS = 2  # image writing (OpenCV releases the GIL): a 360-query site in about a minute
 MAX_LINES = 150  # match lines drawn (evenly chosen); every inlier gets its dot
-JPEG_QUALITY = 75  # a 360-query site stays under ~200 MB
 THRESHOLD = (1.0, 10.0)  # right or wrong without a model (a model brings its own)
 
 
@@ -107,7 +108,7 @@ def main(run: str | Path, out: str | Path, model: str | Path | None = None,
     table = candidate_table(dataset, candidates, pv=scores)
     views = _query_views(dataset, table, candidates, loaded, gamma0)
     _write_all_images(out, dataset, views, candidates,
-                      _pv_images(dataset, info.get("pv_conf")) if pv else None)
+                      _pv_images(dataset, info.get("pv_conf"), run) if pv else None)
     summary = _summary(views, loaded, gamma0)
     _figures(out, views)
     return _write_pages(out, run, views, summary, loaded)
@@ -204,19 +205,18 @@ def _resized(image: np.ndarray, width: int) -> np.ndarray:
     return cv2.resize(image, (width, max(1, round(h * width / w))), interpolation=cv2.INTER_AREA)
 
 
-def _write(out: Path, relative: str, make: Callable[[], np.ndarray]) -> str:
-    """The RGB image `make()` written once (atomically: two threads may write one database
-    thumbnail) as JPEG (photos) or PNG (maps), made only when the file is not there yet;
-    returns its relative path."""
+def _write(out: Path, relative: str, make: Callable[[], np.ndarray | bytes]) -> str:
+    """The RGB image `make()` (or its file's bytes, kept by PV) written once (atomically:
+    two threads may write one database thumbnail) as JPEG (photos) or PNG (maps), made only
+    when the file is not there yet; returns its relative path."""
     from core.atomic import atomic_path
 
     path = out / relative
     if not path.is_file():
-        bgr = cv2.cvtColor(np.ascontiguousarray(make()), cv2.COLOR_RGB2BGR)
-        params = [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY] if path.suffix == ".jpg" else []
+        made = make()
+        data = made if isinstance(made, bytes) else encode(made, path.suffix)
         with atomic_path(path) as tmp:
-            if not cv2.imwrite(str(tmp), bgr, params):
-                raise OSError(f"{path}: cannot write the image")
+            tmp.write_bytes(data)
     return relative
 
 
@@ -331,11 +331,10 @@ def _write_images(out: Path, dataset, view: QueryView, cands: list[Candidate],
 
 
 # the PV images of a candidate: DensePV's render and error map, or the colour check's samples
-PV_IMAGE_SUFFIX = {"render": ".jpg", "pv_error": ".png", "colour": ".jpg"}
-_BLANK = np.zeros((8, 8, 3), np.uint8)
+PV_IMAGE_SUFFIX = {**IMAGE_SUFFIX, "colour": ".jpg"}
 
 
-def _pv_images(dataset, pv_conf: str | None) -> _PVImages | _ColourImages:
+def _pv_images(dataset, pv_conf: str | None, run: Path) -> _PVImages | _ColourImages:
     """The images of the verification the run used: the colour check's samples for a run
     localized with `--pv-conf colour`, DensePV's render and error map otherwise (a run
     without PV is verified by DensePV's default conf, as `--pv` does)."""
@@ -343,44 +342,43 @@ def _pv_images(dataset, pv_conf: str | None) -> _PVImages | _ColourImages:
 
     if pv_conf in colour_confs:
         return _ColourImages(dataset, pv_conf)
-    return _PVImages(dataset, pv_conf or "default")
+    return _PVImages(dataset, pv_conf or "default", run / PV_FILE)
 
 
 class _PVImages:
-    """The view rendered at a candidate pose and DensePV's error map, at PV's resolution."""
+    """The view rendered at a candidate pose and DensePV's error map, at PV's resolution:
+    those the run's PV kept (`localize --pv-images`) as they are, the others rendered and
+    compared here (the dense model opened only then)."""
 
-    def __init__(self, dataset, conf: str = "default") -> None:
+    def __init__(self, dataset, conf: str = "default", kept: Path | None = None) -> None:
         from verification.densepv import DensePV, confs
-        from verification.verify import open_dense_model
 
-        self.dataset = dataset
-        self.model = open_dense_model(dataset)
+        self.dataset, self.conf, self.kept = dataset, conf, kept
+        self.model = None
         self.pv = DensePV(**confs[conf])
+        self.rendered = 0  # candidates rendered here, not taken from the run
 
     def __call__(self, query_name: str, query: np.ndarray, candidates: list[Candidate]
-                 ) -> list[tuple[dict[str, np.ndarray], float]]:
-        """({"render", "pv_error"}, PV score) of each of a query's posed `candidates`, from
-        one DensePV pass over them (renders and comparisons overlapped; each keeps its
-        render)."""
-        camera = self.dataset.query_camera(query_name)
-        results = self.pv.score_all(query, camera, (
-            (c.pose, self.model.renderer_for(c.db_name)) for c in candidates))
-        return [self._images(result) for result in results]
+                 ) -> list[tuple[dict[str, np.ndarray | bytes], float | None]]:
+        """({"render", "pv_error"}, PV score or None where kept) of each of a query's posed
+        `candidates`; those not kept from one DensePV pass over them (renders and
+        comparisons overlapped; each keeps its render)."""
+        from verification.verify import open_dense_model
 
-    @staticmethod
-    def _images(result) -> tuple[dict[str, np.ndarray], float]:
-        color = (_BLANK if result.rendered is None  # no finite pose
-                 else np.asarray(result.rendered, np.uint8))
-        if result.error_map is None:
-            return {"render": color, "pv_error": _BLANK}, result.score
-        error = result.error_map
-        scaled = np.nan_to_num(error / max(float(np.nanmax(error)), 1e-9), nan=0.0)
-        heat = cv2.applyColorMap((255 * scaled).astype(np.uint8), cv2.COLORMAP_INFERNO)
-        heat[np.isnan(error)] = 0  # at the descriptor grid's resolution: the page scales it
-        return {"render": color, "pv_error": cv2.cvtColor(heat, cv2.COLOR_BGR2RGB)}, result.score
+        kept = read_images(self.kept, query_name, candidates, self.conf) if self.kept else {}
+        todo = [c for c in candidates if c.rank not in kept]
+        if todo and self.model is None:
+            self.model = open_dense_model(self.dataset)
+        camera = self.dataset.query_camera(query_name)
+        fresh = iter(self.pv.score_all(query, camera, (
+            (c.pose, self.model.renderer_for(c.db_name)) for c in todo)) if todo else ())
+        self.rendered += len(todo)
+        return [(kept[c.rank], None) if c.rank in kept else
+                (result_images(result := next(fresh)), result.score) for c in candidates]
 
     def close(self) -> None:
-        self.model.close()
+        if self.model is not None:
+            self.model.close()
 
 
 class _ColourImages:
@@ -403,7 +401,7 @@ class _ColourImages:
         for c in candidates:
             result, agreement = self.check.score_with_agreement(
                 query, camera, c.pose, self.samples.renderer_for(c.db_name))
-            image = (_BLANK if agreement is None or not len(agreement[0])  # nothing to draw
+            image = (BLANK if agreement is None or not len(agreement[0])  # nothing to draw
                      else agreement_image(query, *agreement))
             out.append(({"colour": image}, result.score))
         return out

@@ -147,7 +147,7 @@ def main(dataset: str | Path, out: str | Path, top_k: int = 10, conf: str = "def
          pv_rival_ratio: float | None = None, only: list[str] | None = None,
          pv_stop_gamma: float = DEFAULT_STOP_GAMMA,
          pv_max_verified: int = DEFAULT_MAX_VERIFIED,
-         pv_max_drop: float = DEFAULT_MAX_DROP) -> dict:
+         pv_max_drop: float = DEFAULT_MAX_DROP, pv_images: bool = False) -> dict:
     """Localize all queries of `dataset` (or the images of the folder `queries`; of either
     `only` those named, in that order) into `out`;
     returns the metrics (empty without ground truth). The run folder is bound to its inputs:
@@ -155,7 +155,8 @@ def main(dataset: str | Path, out: str | Path, top_k: int = 10, conf: str = "def
     'full' (verify every candidate), 'cascade' (with `model` and `pv_model`; the rival ratio
     by default `confidence.cascade.default_rival_ratio` of its first stage), 'sequential'
     (with both models too; `pv_stop_gamma`, `pv_max_verified`, `pv_max_drop`:
-    `confidence.cascade`)."""
+    `confidence.cascade`). `pv_images`: keep DensePV's images in pv.h5 for the inspection
+    site (`verification.verify.read_images`)."""
     pv = _pv_mode(pv)
     confidence_model, gater, gamma0 = check_arguments(conf, model, pv, gate, target_precision,
                                                        gate_model, pv_conf)
@@ -199,10 +200,11 @@ def main(dataset: str | Path, out: str | Path, top_k: int = 10, conf: str = "def
     if pv in CASCADES:
         final, by_pv, cascade_info = _cascade(data, candidates, out, (first_conf, pv_conf),
                                               timings, (confidence_model, gamma0),
-                                              (pv_ranker, pv_gamma0), (pv, rule), jobs)
+                                              (pv_ranker, pv_gamma0), (pv, rule), jobs,
+                                              pv_images)
     else:
-        pv_scores, by_pv = (_verify(data, candidates, out, pv_conf, timings, jobs) if pv
-                            else (None, None))
+        pv_scores, by_pv = (_verify(data, candidates, out, pv_conf, timings, jobs, pv_images)
+                            if pv else (None, None))
         if confidence_model is not None:
             final = _confidence_stage(data, candidates, pv_scores, confidence_model, gater,
                                       gamma0, out, timings)
@@ -281,11 +283,11 @@ def _dask_client(address: str | None):
     return Client(address)
 
 
-def _verify(data, candidates, out, pv_conf, timings, jobs=1):
+def _verify(data, candidates, out, pv_conf, timings, jobs=1, images=False):
     """PV scores (query → rank → score) and InLoc's PV choice (query → pose), written to
     results_pv.txt."""
     scores, seconds = verify.read_scores(verify.main(data, candidates, out, conf=pv_conf,
-                                                     jobs=jobs),
+                                                     jobs=jobs, images=images),
                                          list(candidates))
     for q, t in seconds.items():
         timings[q]["pv"] = t
@@ -311,7 +313,8 @@ def _confidence_stage(data, candidates: dict[str, list[Candidate]], pv_scores, r
 
 
 def _cascade(data, candidates: dict[str, list[Candidate]], out: Path, pv_confs, timings,
-             without_pv, with_pv, rule: tuple[str, tuple], jobs: int = 1):
+             without_pv, with_pv, rule: tuple[str, tuple], jobs: int = 1,
+             images: bool = False):
     """The PV cascade (`confidence.cascade`): γ of the first model (without PV, or with the
     colour check of every candidate), PV of the candidates it is unsure of, the final poses.
     `pv_confs` are (the first stage's PV conf or None, the verification's), `without_pv` and
@@ -344,7 +347,8 @@ def _cascade(data, candidates: dict[str, list[Candidate]], out: Path, pv_confs, 
         chosen = {q: [c for c in candidates[q] if c.rank in plan[q]] for q in candidates}
     seconds = time.perf_counter() - start
     scores, pv_seconds = verify.read_scores(
-        verify.main(data, chosen, out, conf=pv_conf, cascade=True, jobs=jobs, plans=plans),
+        verify.main(data, chosen, out, conf=pv_conf, cascade=True, jobs=jobs, plans=plans,
+                    images=images),
         list(candidates), partial=True)
     if plans is not None:  # what was verified in turn
         plan = {q: sorted(scores[q]) for q in candidates}

@@ -171,6 +171,47 @@ def test_pv_images_and_a_subset(tiny_run, tmp_path):
                  "nope.jpg"]) == 1
 
 
+def test_a_site_takes_the_pv_images_a_run_kept_and_renders_nothing(tiny_building, tiny_run,
+                                                                    tmp_path, monkeypatch):
+    """`localize --pv --pv-images` (in two worker processes) keeps DensePV's images; the
+    site of that run renders none of them and writes the same bytes as the site of a run
+    verified without them, which renders each; a kept image of a candidate whose pose is
+    not the one verified is not served."""
+    from pipeline.cli import main
+    from pipeline.runs import open_run, read_run_candidates
+    from verification import densepv
+    from verification.verify import PV_FILE, read_images
+
+    renders = []
+    real = densepv.DensePV.score_all
+    monkeypatch.setattr(densepv.DensePV, "score_all", lambda self, query, camera, items: (
+        renders.append(items := list(items)) or real(self, query, camera, items)))
+    runs = {}
+    for kept in (True, False):
+        run = runs[kept] = shutil.copytree(tiny_run, tmp_path / f"run-{kept}")
+        assert main(["-q", "localize", str(tiny_building), "--out", str(run), "--pv",
+                     "--jobs", "2"] + ["--pv-images"] * kept) == 0
+    sites = {}
+    for kept, run in runs.items():
+        renders.clear()
+        sites[kept] = tmp_path / f"site-{kept}"
+        assert main(["-q", "inspect", str(run), "--out", str(sites[kept]), "--pv",
+                     "--limit", "3"]) == 0
+        assert (sum(map(len, renders)) == 0) == kept
+    images = sorted(p.relative_to(sites[True]) for p in sites[True].rglob("img/*/*"))
+    assert len([p for p in images if p.name.endswith("_render.jpg")]) >= 3
+    assert [p.relative_to(sites[False]) for p in sorted(sites[False].rglob("img/*/*"))] == images
+    for path in images:
+        assert (sites[True] / path).read_bytes() == (sites[False] / path).read_bytes(), path
+    name = open_run(runs[True])[0].query_names()[0]
+    cands = [c for c in read_run_candidates(runs[True], [name])[name] if c.pose is not None]
+    moved = [dataclasses.replace(cands[0], pose=dataclasses.replace(
+        cands[0].pose, t=cands[0].pose.t + 0.1))] + cands[1:]
+    served = read_images(runs[True] / PV_FILE, name, moved, "default")
+    assert sorted(served) == sorted(c.rank for c in cands[1:])
+    assert read_images(runs[False] / PV_FILE, name, cands, "default") == {}
+
+
 def test_report_html_reads_the_reports_markdown_and_escapes_it(tmp_path):
     from pipeline import report_html
 

@@ -8,7 +8,11 @@ PLY), rendered with one pyrender renderer for the whole run, or, for a dataset t
 candidate's database image was cut from, projected with a z-buffer as InLoc does.
 
 The `colour` conf verifies without a dense model: the colour agreement of the candidate's
-database RGB-D with the query (`colour.py`), for datasets with database depth."""
+database RGB-D with the query (`colour.py`), for datasets with database depth.
+
+With `images`, DensePV's render and error map of each candidate verified are kept in pv.h5
+too, encoded as the inspection site writes them (`read_images`), so that `trustloc inspect
+--pv` shows them without rendering again (~20 KB a candidate at the default conf)."""
 
 from __future__ import annotations
 
@@ -22,11 +26,13 @@ import time
 from collections.abc import Iterator
 from pathlib import Path
 
+import cv2
 import h5py
 import numpy as np
 from tqdm import tqdm
 
 from core.dataset import MapDataset
+from core.images import encode
 from core.processes import unordered_in_processes
 
 from . import colour
@@ -40,6 +46,8 @@ logger = logging.getLogger("verification")
 
 PV_FILE = "pv.h5"
 PV_JOURNAL = "pv.journal"
+IMAGE_SUFFIX = {"render": ".jpg", "pv_error": ".png"}  # DensePV's images of a candidate
+BLANK = np.zeros((8, 8, 3), np.uint8)  # where there is nothing to show
 confs = {**dense_confs, **colour.confs}  # every PV conf, DensePV's and the colour check's
 
 
@@ -177,34 +185,82 @@ def open_dense_model(dataset: MapDataset, platform: str | None = None):
     return MeshModel(path, platform)
 
 
-def _write_scores(group, scores, valid, ranks, seconds, key, cascade) -> None:
+def _write_scores(group, results, ranks, seconds, key, cascade, image_keys) -> None:
+    """A query's scores; and where `results` carry images, each candidate's under images/RANK
+    with the digest of the candidate they show (`image_keys`: rank → digest)."""
     group.attrs["key"] = key
     group.attrs["cascade"] = cascade  # scores of the candidates the cascade chose only
-    group.create_dataset("score", data=np.asarray(scores, np.float64))
-    group.create_dataset("valid_fraction", data=np.asarray(valid, np.float64))
+    group.create_dataset("score", data=np.asarray([r[0] for r in results], np.float64))
+    group.create_dataset("valid_fraction", data=np.asarray([r[1] for r in results], np.float64))
     group.create_dataset("rank", data=np.asarray(ranks, np.int64))
     group.attrs["time_pv"] = seconds
+    for rank, (_, _, images) in zip(ranks, results, strict=True):
+        if images is not None:
+            held = group.create_group(f"images/{rank}")
+            held.attrs["candidate"] = image_keys[rank]
+            for role, data in images.items():
+                held.create_dataset(role, data=np.frombuffer(data, np.uint8))
+
+
+def read_images(path: str | Path, query: str, candidates, conf: str
+                ) -> dict[int, dict[str, bytes]]:
+    """rank → {role: the file's bytes} of the query's `candidates` whose DensePV images
+    pv.h5 holds for that very candidate (database image, rank, pose) and conf; {} where it
+    holds none."""
+    path = Path(path)
+    if not path.is_file():
+        return {}
+    with h5py.File(path, "r") as h5:
+        held = h5.get(f"{query}/images")
+        if held is None:
+            return {}
+        return {c.rank: {role: held[str(c.rank)][role][()].tobytes() for role in IMAGE_SUFFIX}
+                for c in candidates if str(c.rank) in held
+                and held[str(c.rank)].attrs.get("candidate") == candidates_key([c], conf)}
+
+
+def result_images(result) -> dict[str, np.ndarray]:
+    """DensePV's images of a candidate's `PVResult`: the view rendered at its pose (RGB, at
+    PV's resolution) and the error map (the inferno colour map of the descriptor distances,
+    black where invalid, at the descriptor grid's resolution)."""
+    color = BLANK if result.rendered is None else np.asarray(result.rendered, np.uint8)
+    if result.error_map is None:
+        return {"render": color, "pv_error": BLANK}
+    error = result.error_map
+    scaled = np.nan_to_num(error / max(float(np.nanmax(error)), 1e-9), nan=0.0)
+    heat = cv2.applyColorMap((255 * scaled).astype(np.uint8), cv2.COLORMAP_INFERNO)
+    heat[np.isnan(error)] = 0
+    return {"render": color, "pv_error": cv2.cvtColor(heat, cv2.COLOR_BGR2RGB)}
+
+
+def encoded_images(result) -> dict[str, bytes]:
+    """`result_images` encoded as their files (`IMAGE_SUFFIX`)."""
+    return {role: encode(image, IMAGE_SUFFIX[role])
+            for role, image in result_images(result).items()}
 
 
 class _Scorer:
     """The dense model opened once (it costs seconds, a query a few hundred milliseconds) and
-    a (query, candidates) → (query, ranks verified, their (score, valid fraction), seconds)
-    callable on it. Only the two numbers are handed on: a worker sent its renders and error
-    maps too (2.7 MB a query of 10 at the default conf), which nobody read."""
+    a (query, candidates) → (query, ranks verified, their (score, valid fraction, encoded
+    images or None), seconds) callable on it. Only these are handed on: a worker sent each
+    render and error map as arrays (2.7 MB a query of 10 at the default conf), which nobody
+    read; with `images` (DensePV's), their JPEG and PNG (~0.2 MB)."""
 
-    def __init__(self, dataset: MapDataset, conf: str, platform: str | None) -> None:
+    def __init__(self, dataset: MapDataset, conf: str, platform: str | None,
+                 images: bool = False) -> None:
         self.dataset = dataset
+        self.images = images and conf not in colour.confs
         if conf in colour.confs:
             self.pv, self.model = colour.make_check(dataset, **colour.confs[conf])
         else:
             self.pv, self.model = DensePV(**confs[conf]), open_dense_model(dataset, platform)
 
-    def __call__(self, item: tuple[str, list, object]
-                 ) -> tuple[str, list[int], list[tuple[float, float]], float]:
+    def __call__(self, item: tuple[str, list, object]) -> tuple[str, list[int], list, float]:
         query, cands, plan = item
         start = time.perf_counter()
         ranks, results = _score_query(self.pv, self.model, self.dataset, query, cands, plan)
-        scores = [(float(r.score), float(r.valid_fraction)) for r in results]
+        scores = [(float(r.score), float(r.valid_fraction),
+                   encoded_images(r) if self.images else None) for r in results]
         return query, ranks, scores, time.perf_counter() - start
 
     def close(self) -> None:
@@ -215,32 +271,31 @@ class _Scorer:
 _WORKER: dict = {}
 
 
-def _open_worker(dataset: MapDataset, conf: str, platform: str | None) -> None:
-    scorer = _WORKER["scorer"] = _Scorer(dataset, conf, platform)
+def _open_worker(dataset: MapDataset, conf: str, platform: str | None, images: bool) -> None:
+    scorer = _WORKER["scorer"] = _Scorer(dataset, conf, platform, images)
     # the GL context is closed at the worker's exit, before the interpreter's shutdown (where
     # PyOpenGL can no longer import what deleting it needs, and says so on stderr)
     multiprocessing.util.Finalize(scorer, scorer.close, exitpriority=10)
 
 
-def _score_in_worker(item: tuple[str, list, object]
-                     ) -> tuple[str, list[int], list[tuple[float, float]], float]:
+def _score_in_worker(item: tuple[str, list, object]) -> tuple[str, list[int], list, float]:
     return _WORKER["scorer"](item)
 
 
 def _scored(dataset: MapDataset, candidates: dict, todo: list[str], conf: str,
-            platform: str | None, jobs: int, plans: dict
-            ) -> Iterator[tuple[str, list[int], list[tuple[float, float]], float]]:
-    """(query, the ranks verified, their (PV score, valid fraction), seconds) as each query is
-    scored: here, or in `jobs` spawned processes that open the dense model once each (a GL
-    context is not shared across a fork); the scores do not depend on which."""
+            platform: str | None, jobs: int, plans: dict, images: bool
+            ) -> Iterator[tuple[str, list[int], list, float]]:
+    """(query, the ranks verified, their (PV score, valid fraction, images), seconds) as each
+    query is scored: here, or in `jobs` spawned processes that open the dense model once each
+    (a GL context is not shared across a fork); the scores do not depend on which."""
     if jobs > 1 and len(todo) > 1:  # a worker that dies fails the stage (`core.processes`)
         yield from unordered_in_processes(
             _score_in_worker, [(q, candidates[q], plans.get(q)) for q in todo],
-            min(jobs, len(todo)), _open_worker, (dataset, conf, platform),
+            min(jobs, len(todo)), _open_worker, (dataset, conf, platform, images),
             "pose verification", "the queries verified are kept: rerun to resume, with fewer "
             "--jobs if memory ran out")
         return
-    scorer = _Scorer(dataset, conf, platform)
+    scorer = _Scorer(dataset, conf, platform, images)
     try:
         for query in todo:
             yield scorer((query, candidates[query], plans.get(query)))
@@ -250,13 +305,15 @@ def _scored(dataset: MapDataset, candidates: dict, todo: list[str], conf: str,
 
 def main(dataset: MapDataset, candidates: dict, out: str | Path, conf: str = "default",
          platform: str | None = None, cascade: bool = False, jobs: int = 1,
-         plans: dict | None = None) -> Path:
+         plans: dict | None = None, images: bool = False) -> Path:
     """Score `candidates` ({query: [Candidate]}) into out/pv.h5; returns its path. With
     `cascade`, `candidates` are those the PV cascade chose (some of each query's, or none),
     and pv.h5 says so: `read_scores` gives them only to a caller that asks for partial
     scores. `plans` ({query: `confidence.cascade.SequentialPlan`}, a cascade's) verify each
     query's candidates (in the plan's order) in turn, as far as its plan goes.
-    `jobs` > 1 scores queries in that many processes.
+    `jobs` > 1 scores queries in that many processes. `images`: keep DensePV's images of
+    the queries scored now (`read_images`; a query already scored is not scored again for
+    them).
 
     Each finished query is journalled in an atomic shard (out/pv.journal), so an interrupted
     run loses no finished query; pv.h5 is merged from the journal at the end.
@@ -276,13 +333,13 @@ def main(dataset: MapDataset, candidates: dict, out: str | Path, conf: str = "de
         todo = [q for q in sorted(candidates) if q not in done or
                 done[q].attrs.get("key") != keys[q]]
     if todo:
-        scored = _scored(dataset, candidates, todo, conf, platform, jobs, plans)
+        scored = _scored(dataset, candidates, todo, conf, platform, jobs, plans, images)
         for query, ranks, results, seconds in tqdm(scored, total=len(todo),
                                                    desc="pose verification", unit="query"):
+            image_keys = {c.rank: candidates_key([c], conf) for c in candidates[query]}
             write_shard(journal, {query: functools.partial(
-                _write_scores, scores=[score for score, _ in results],
-                valid=[valid for _, valid in results], ranks=ranks, seconds=seconds,
-                key=keys[query], cascade=cascade)})
+                _write_scores, results=results, ranks=ranks, seconds=seconds,
+                key=keys[query], cascade=cascade, image_keys=image_keys)})
     merge(journal, out / PV_FILE)
     return out / PV_FILE
 
