@@ -10,6 +10,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 
@@ -210,6 +212,29 @@ def test_a_site_takes_the_pv_images_a_run_kept_and_renders_nothing(tiny_building
     served = read_images(runs[True] / PV_FILE, name, moved, "default")
     assert sorted(served) == sorted(c.rank for c in cands[1:])
     assert read_images(runs[False] / PV_FILE, name, cands, "default") == {}
+
+
+@settings(max_examples=40, deadline=None)
+@given(width=st.integers(8, 700), height=st.integers(8, 500), colour=st.booleans(),
+       seed=st.integers(0, 2**31), count=st.integers(0, 60))
+def test_a_coverage_image_darkens_exactly_the_pixels_the_map_leaves_uncovered(
+        width, height, colour, seed, count):
+    """Against the plain definition: the image at 320 px wide, a quarter of its brightness
+    (floor) where the coverage map, resized by nearest neighbour, is 0."""
+    from confidence.coverage import coverage_map
+    from pipeline.inspection import _resized, coverage_image
+
+    rng = np.random.default_rng(seed)
+    image = rng.integers(0, 256, (height, width, 3) if colour else (height, width), np.uint8)
+    points = rng.uniform([-5, -5], [width + 5, height + 5], (count, 2))
+    expected = _resized(image, 320).copy()
+    covered = coverage_map(points, width, height).astype(np.uint8)
+    mask = cv2.resize(covered, (expected.shape[1], expected.shape[0]),
+                      interpolation=cv2.INTER_NEAREST)
+    expected[mask == 0] //= 4
+    shown = coverage_image(image, points)
+    assert shown.dtype == np.uint8 and np.array_equal(shown, expected)
+    assert not np.shares_memory(shown, image)
 
 
 def test_report_html_reads_the_reports_markdown_and_escapes_it(tmp_path):
