@@ -358,7 +358,6 @@ class _PVImages:
         self.dataset, self.conf, self.kept = dataset, conf, kept
         self.model = None
         self.pv = DensePV(**confs[conf])
-        self.rendered = 0  # candidates rendered here, not taken from the run
 
     def __call__(self, query_name: str, query: np.ndarray, candidates: list[Candidate]
                  ) -> list[tuple[dict[str, np.ndarray | bytes], float | None]]:
@@ -374,7 +373,6 @@ class _PVImages:
         camera = self.dataset.query_camera(query_name)
         fresh = iter(self.pv.score_all(query, camera, (
             (c.pose, self.model.renderer_for(c.db_name)) for c in todo)) if todo else ())
-        self.rendered += len(todo)
         return [(kept[c.rank], None) if c.rank in kept else
                 (result_images(result := next(fresh)), result.score) for c in candidates]
 

@@ -211,12 +211,12 @@ def read_images(path: str | Path, query: str, candidates, conf: str
     if not path.is_file():
         return {}
     with h5py.File(path, "r") as h5:
-        held = h5.get(f"{query}/images")
-        if held is None:
-            return {}
-        return {c.rank: {role: held[str(c.rank)][role][()].tobytes() for role in IMAGE_SUFFIX}
-                for c in candidates if str(c.rank) in held
-                and held[str(c.rank)].attrs.get("candidate") == candidates_key([c], conf)}
+        held = h5.get(f"{query}/images") or {}
+        found = {c.rank: held[str(c.rank)] for c in candidates if str(c.rank) in held}
+        return {c.rank: {role: found[c.rank][role][()].tobytes() for role in IMAGE_SUFFIX}
+                for c in candidates if c.rank in found
+                and found[c.rank].attrs.get("candidate") == candidates_key([c], conf)
+                and all(role in found[c.rank] for role in IMAGE_SUFFIX)}
 
 
 def result_images(result) -> dict[str, np.ndarray]:
