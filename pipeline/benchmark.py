@@ -112,6 +112,16 @@ def _cross_building(run: Path, other_run: Path) -> dict:
     return compare(run_table(run)[1], run_table(other_run)[1], DEFAULT_THRESHOLD)
 
 
+def _held_out(dataset: str | Path, format: str | None) -> list[str]:  # noqa: A002
+    """The queries `train.main`'s default split holds out, which the site shows: PV keeps
+    their images (a query it does not keep is rendered by the site, as before)."""
+    from confidence.table import TEST_SHARE, held_out_queries
+
+    from .datasets import load_dataset
+
+    return sorted(held_out_queries(load_dataset(dataset, format).query_names(), TEST_SHARE, 0))
+
+
 def _site(run: Path, out: Path, model_path: Path, pv: bool) -> Path:
     """`trustloc inspect` of the held-out queries, gated at the report's target precision."""
     from confidence.model import load_model
@@ -133,7 +143,7 @@ def main(dataset: str | Path, out: str | Path, pv: bool = False, jobs: int = 1,
     out = Path(out)
     run = out / "run"
     loc = localize.main(dataset, run, conf=conf, pv=pv, jobs=jobs, format=format,
-                        pv_conf=pv_conf, pv_images=pv)  # for the site's held-out queries
+                        pv_conf=pv_conf, pv_images=pv and _held_out(dataset, format))
     model_path = out / "model.json"
     train.main(run, model_path, features="full")
     metrics = evaluate.main(run, model_path, out / "eval", cv=CV_FOLDS)

@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import time
+from collections.abc import Collection
 from pathlib import Path
 
 import h5py
@@ -147,7 +148,8 @@ def main(dataset: str | Path, out: str | Path, top_k: int = 10, conf: str = "def
          pv_rival_ratio: float | None = None, only: list[str] | None = None,
          pv_stop_gamma: float = DEFAULT_STOP_GAMMA,
          pv_max_verified: int = DEFAULT_MAX_VERIFIED,
-         pv_max_drop: float = DEFAULT_MAX_DROP, pv_images: bool = False) -> dict:
+         pv_max_drop: float = DEFAULT_MAX_DROP,
+         pv_images: bool | Collection[str] = False) -> dict:
     """Localize all queries of `dataset` (or the images of the folder `queries`; of either
     `only` those named, in that order) into `out`;
     returns the metrics (empty without ground truth). The run folder is bound to its inputs:
@@ -156,7 +158,7 @@ def main(dataset: str | Path, out: str | Path, top_k: int = 10, conf: str = "def
     by default `confidence.cascade.default_rival_ratio` of its first stage), 'sequential'
     (with both models too; `pv_stop_gamma`, `pv_max_verified`, `pv_max_drop`:
     `confidence.cascade`). `pv_images`: keep DensePV's images in pv.h5 for the inspection
-    site (`verification.verify.read_images`)."""
+    site (`verification.verify.read_images`), of every query or of those named."""
     pv = _pv_mode(pv)
     confidence_model, gater, gamma0 = check_arguments(conf, model, pv, gate, target_precision,
                                                        gate_model, pv_conf)

@@ -214,6 +214,20 @@ def test_a_site_takes_the_pv_images_a_run_kept_and_renders_nothing(tiny_building
     assert read_images(runs[False] / PV_FILE, name, cands, "default") == {}
 
 
+def test_the_benchmark_keeps_the_pv_images_of_the_queries_its_site_shows(tiny_building,
+                                                                          tiny_model):
+    """Those the default training split holds out, as the trained model says."""
+    from confidence.model import load_model
+    from confidence.table import model_held_out
+    from pipeline import benchmark
+    from pipeline.datasets import load_dataset
+
+    names = load_dataset(tiny_building).query_names()
+    kept = benchmark._held_out(tiny_building, None)
+    assert kept and len(kept) < len(names)
+    assert kept == sorted(model_held_out(load_model(tiny_model), names))
+
+
 @settings(max_examples=40, deadline=None)
 @given(width=st.integers(8, 700), height=st.integers(8, 500), colour=st.booleans(),
        seed=st.integers(0, 2**31), count=st.integers(0, 60))

@@ -10,9 +10,10 @@ candidate's database image was cut from, projected with a z-buffer as InLoc does
 The `colour` conf verifies without a dense model: the colour agreement of the candidate's
 database RGB-D with the query (`colour.py`), for datasets with database depth.
 
-With `images`, DensePV's render and error map of each candidate verified are kept in pv.h5
-too, encoded as the inspection site writes them (`read_images`), so that `trustloc inspect
---pv` shows them without rendering again (~20 KB a candidate at the default conf)."""
+With `images` (every query, or the queries named), DensePV's render and error map of each
+candidate verified are kept in pv.h5 too, encoded as the inspection site writes them
+(`read_images`), so that `trustloc inspect --pv` shows them without rendering again (~20 KB
+a candidate at the default conf)."""
 
 from __future__ import annotations
 
@@ -23,7 +24,7 @@ import logging
 import multiprocessing
 import multiprocessing.util
 import time
-from collections.abc import Iterator
+from collections.abc import Collection, Iterator
 from pathlib import Path
 
 import cv2
@@ -241,26 +242,27 @@ def encoded_images(result) -> dict[str, bytes]:
 
 class _Scorer:
     """The dense model opened once (it costs seconds, a query a few hundred milliseconds) and
-    a (query, candidates) → (query, ranks verified, their (score, valid fraction, encoded
-    images or None), seconds) callable on it. Only these are handed on: a worker sent each
-    render and error map as arrays (2.7 MB a query of 10 at the default conf), which nobody
-    read; with `images` (DensePV's), their JPEG and PNG (~0.2 MB)."""
+    a (query, candidates, plan, keep images) → (query, ranks verified, their (score, valid
+    fraction, encoded images or None), seconds) callable on it. Only these are handed on: a
+    worker sent each render and error map as arrays (2.7 MB a query of 10 at the default
+    conf), which nobody read; for a query whose images are kept (DensePV's), their JPEG and
+    PNG (~0.2 MB)."""
 
-    def __init__(self, dataset: MapDataset, conf: str, platform: str | None,
-                 images: bool = False) -> None:
+    def __init__(self, dataset: MapDataset, conf: str, platform: str | None) -> None:
         self.dataset = dataset
-        self.images = images and conf not in colour.confs
+        self.dense = conf not in colour.confs
         if conf in colour.confs:
             self.pv, self.model = colour.make_check(dataset, **colour.confs[conf])
         else:
             self.pv, self.model = DensePV(**confs[conf]), open_dense_model(dataset, platform)
 
-    def __call__(self, item: tuple[str, list, object]) -> tuple[str, list[int], list, float]:
-        query, cands, plan = item
+    def __call__(self, item: tuple[str, list, object, bool]
+                 ) -> tuple[str, list[int], list, float]:
+        query, cands, plan, images = item
         start = time.perf_counter()
         ranks, results = _score_query(self.pv, self.model, self.dataset, query, cands, plan)
         scores = [(float(r.score), float(r.valid_fraction),
-                   encoded_images(r) if self.images else None) for r in results]
+                   encoded_images(r) if images and self.dense else None) for r in results]
         return query, ranks, scores, time.perf_counter() - start
 
     def close(self) -> None:
@@ -271,49 +273,52 @@ class _Scorer:
 _WORKER: dict = {}
 
 
-def _open_worker(dataset: MapDataset, conf: str, platform: str | None, images: bool) -> None:
-    scorer = _WORKER["scorer"] = _Scorer(dataset, conf, platform, images)
+def _open_worker(dataset: MapDataset, conf: str, platform: str | None) -> None:
+    scorer = _WORKER["scorer"] = _Scorer(dataset, conf, platform)
     # the GL context is closed at the worker's exit, before the interpreter's shutdown (where
     # PyOpenGL can no longer import what deleting it needs, and says so on stderr)
     multiprocessing.util.Finalize(scorer, scorer.close, exitpriority=10)
 
 
-def _score_in_worker(item: tuple[str, list, object]) -> tuple[str, list[int], list, float]:
+def _score_in_worker(item: tuple[str, list, object, bool]
+                     ) -> tuple[str, list[int], list, float]:
     return _WORKER["scorer"](item)
 
 
 def _scored(dataset: MapDataset, candidates: dict, todo: list[str], conf: str,
-            platform: str | None, jobs: int, plans: dict, images: bool
+            platform: str | None, jobs: int, plans: dict, images: set[str]
             ) -> Iterator[tuple[str, list[int], list, float]]:
     """(query, the ranks verified, their (PV score, valid fraction, images), seconds) as each
     query is scored: here, or in `jobs` spawned processes that open the dense model once each
-    (a GL context is not shared across a fork); the scores do not depend on which."""
+    (a GL context is not shared across a fork); the scores do not depend on which. The
+    images of the queries in `images` are kept."""
+    items = [(q, candidates[q], plans.get(q), q in images) for q in todo]
     if jobs > 1 and len(todo) > 1:  # a worker that dies fails the stage (`core.processes`)
         yield from unordered_in_processes(
-            _score_in_worker, [(q, candidates[q], plans.get(q)) for q in todo],
-            min(jobs, len(todo)), _open_worker, (dataset, conf, platform, images),
+            _score_in_worker, items, min(jobs, len(todo)), _open_worker,
+            (dataset, conf, platform),
             "pose verification", "the queries verified are kept: rerun to resume, with fewer "
             "--jobs if memory ran out")
         return
-    scorer = _Scorer(dataset, conf, platform, images)
+    scorer = _Scorer(dataset, conf, platform)
     try:
-        for query in todo:
-            yield scorer((query, candidates[query], plans.get(query)))
+        for item in items:
+            yield scorer(item)
     finally:
         scorer.close()
 
 
 def main(dataset: MapDataset, candidates: dict, out: str | Path, conf: str = "default",
          platform: str | None = None, cascade: bool = False, jobs: int = 1,
-         plans: dict | None = None, images: bool = False) -> Path:
+         plans: dict | None = None, images: bool | Collection[str] = False) -> Path:
     """Score `candidates` ({query: [Candidate]}) into out/pv.h5; returns its path. With
     `cascade`, `candidates` are those the PV cascade chose (some of each query's, or none),
     and pv.h5 says so: `read_scores` gives them only to a caller that asks for partial
     scores. `plans` ({query: `confidence.cascade.SequentialPlan`}, a cascade's) verify each
     query's candidates (in the plan's order) in turn, as far as its plan goes.
     `jobs` > 1 scores queries in that many processes. `images`: keep DensePV's images of
-    the queries scored now (`read_images`; a query already scored is not scored again for
-    them).
+    the queries scored now (`read_images`), of all (True) or of those named (a query
+    already scored is not scored again for them).
 
     Each finished query is journalled in an atomic shard (out/pv.journal), so an interrupted
     run loses no finished query; pv.h5 is merged from the journal at the end.
@@ -333,7 +338,8 @@ def main(dataset: MapDataset, candidates: dict, out: str | Path, conf: str = "de
         todo = [q for q in sorted(candidates) if q not in done or
                 done[q].attrs.get("key") != keys[q]]
     if todo:
-        scored = _scored(dataset, candidates, todo, conf, platform, jobs, plans, images)
+        keep = set(candidates) if images is True else set(images or ())
+        scored = _scored(dataset, candidates, todo, conf, platform, jobs, plans, keep)
         for query, ranks, results, seconds in tqdm(scored, total=len(todo),
                                                    desc="pose verification", unit="query"):
             image_keys = {c.rank: candidates_key([c], conf) for c in candidates[query]}
