@@ -316,7 +316,7 @@ def _confidence_stage(data, candidates: dict[str, list[Candidate]], pv_scores, r
 
 def _cascade(data, candidates: dict[str, list[Candidate]], out: Path, pv_confs, timings,
              without_pv, with_pv, rule: tuple[str, tuple], jobs: int = 1,
-             images: bool = False):
+             images: bool | Collection[str] = False):
     """The PV cascade (`confidence.cascade`): γ of the first model (without PV, or with the
     colour check of every candidate), PV of the candidates it is unsure of, the final poses.
     `pv_confs` are (the first stage's PV conf or None, the verification's), `without_pv` and

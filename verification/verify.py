@@ -211,13 +211,15 @@ def read_images(path: str | Path, query: str, candidates, conf: str
     path = Path(path)
     if not path.is_file():
         return {}
+    found = {}
     with h5py.File(path, "r") as h5:
         held = h5.get(f"{query}/images") or {}
-        found = {c.rank: held[str(c.rank)] for c in candidates if str(c.rank) in held}
-        return {c.rank: {role: found[c.rank][role][()].tobytes() for role in IMAGE_SUFFIX}
-                for c in candidates if c.rank in found
-                and found[c.rank].attrs.get("candidate") == candidates_key([c], conf)
-                and all(role in found[c.rank] for role in IMAGE_SUFFIX)}
+        for c in candidates:
+            kept = held.get(str(c.rank))
+            if (kept is not None and kept.attrs.get("candidate") == candidates_key([c], conf)
+                    and all(role in kept for role in IMAGE_SUFFIX)):
+                found[c.rank] = {role: kept[role][()].tobytes() for role in IMAGE_SUFFIX}
+    return found
 
 
 def result_images(result) -> dict[str, np.ndarray]:
@@ -342,7 +344,8 @@ def main(dataset: MapDataset, candidates: dict, out: str | Path, conf: str = "de
         scored = _scored(dataset, candidates, todo, conf, platform, jobs, plans, keep)
         for query, ranks, results, seconds in tqdm(scored, total=len(todo),
                                                    desc="pose verification", unit="query"):
-            image_keys = {c.rank: candidates_key([c], conf) for c in candidates[query]}
+            image_keys = ({c.rank: candidates_key([c], conf) for c in candidates[query]}
+                          if query in keep else {})
             write_shard(journal, {query: functools.partial(
                 _write_scores, results=results, ranks=ranks, seconds=seconds,
                 key=keys[query], cascade=cascade, image_keys=image_keys)})
