@@ -32,6 +32,7 @@ import itertools
 import json
 import logging
 import os
+import pickle
 import threading
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator
@@ -240,17 +241,17 @@ def run_batches(make_worker: Callable, todo: list[str], jobs: int = 1,
         from dask.distributed import as_completed
 
         futures = [client.submit(_run_batch, make_worker, b, pure=False)
-                   for b in batches(todo, QUERY_BATCH)]
+                   for b in job_batches(todo, sum(client.nthreads().values()))]
         for future in as_completed(futures):
             yield from future.result()
     elif jobs > 1:
         from joblib import Parallel, delayed
 
         parallel = Parallel(n_jobs=jobs, backend="loky", return_as="generator_unordered")
-        run = f"{os.getpid()}-{next(_RUNS)}"
+        run, factory = f"{os.getpid()}-{next(_RUNS)}", _PickledOnce(make_worker)
         try:
-            for batch in parallel(delayed(_run_batch)(make_worker, b, run)
-                                  for b in batches(todo, QUERY_BATCH)):
+            for batch in parallel(delayed(_run_batch)(factory, b, run)
+                                  for b in job_batches(todo, jobs)):
                 yield from batch
         finally:  # where joblib ran the batches here (nested in a worker, say): not kept
             _release(run)
@@ -263,6 +264,15 @@ def run_batches(make_worker: Callable, todo: list[str], jobs: int = 1,
                 yield query, worker(query)
         finally:
             worker.close()
+
+
+def job_batches(todo: list[str], jobs: int) -> list[list[str]]:
+    """The queries in batches of QUERY_BATCH for `jobs` workers, the last `jobs` ×
+    QUERY_BATCH one a batch: a stage ends when its last batch does, and a last batch of
+    four left the other workers idle for up to three queries' time (three times a run,
+    once a query stage)."""
+    tail = max(0, len(todo) - max(1, jobs) * QUERY_BATCH)
+    return [*batches(todo[:tail], QUERY_BATCH), *([q] for q in todo[tail:])]
 
 
 def _in_threads(work: Callable, items: Iterable, threads: int) -> Iterator:
@@ -346,6 +356,20 @@ def _run_batch(make_worker: Callable, queries: list[str], run: str | None = None
         return [(q, worker(q)) for q in queries]
     finally:
         worker.close()
+
+
+class _PickledOnce:
+    """A worker factory pickled once for all of a run's batches. joblib pickles each task's
+    arguments anew, and the pose stage's factory holds the dataset (258 KB on the demo
+    building: ~14 ms to pickle, with joblib's array reducers more, and ~9 ms to load, for
+    every batch of 4 queries); as bytes a batch carries a copy, and a process loads them
+    only to make its run's worker (`_held_worker`)."""
+
+    def __init__(self, make_worker: Callable) -> None:
+        self.payload = pickle.dumps(make_worker, pickle.HIGHEST_PROTOCOL)
+
+    def __call__(self):
+        return pickle.loads(self.payload)()
 
 
 # A worker process keeps the worker of the run it serves between that run's batches, so its

@@ -169,6 +169,8 @@ class _LoggingWorker:
         self._write("made")
 
     def _write(self, event: str) -> None:
+        if not os.path.isdir(os.path.dirname(self.log)):
+            return  # a worker a process kept from a test whose folder is gone, closed late
         with open(self.log, "a", encoding="utf-8") as f:
             f.write(f"{event} {self.id}\n")
 
@@ -209,6 +211,50 @@ def test_processes_keep_one_worker_for_a_run_and_close_it_when_the_next_begins(t
     assert "closed" not in log.read_text()
     stages._release("here-1")
     assert log.read_text().splitlines() == [f"made {first}", f"closed {first}"]
+
+
+class _CountedFactory:
+    """A worker factory that writes a line each time it is unpickled (in loky's processes,
+    where the test cannot look)."""
+
+    def __init__(self, log) -> None:
+        self.log = log
+
+    def __reduce__(self):
+        return _loaded_factory, (self.log,)
+
+    def __call__(self) -> _LoggingWorker:
+        return _LoggingWorker(self.log)
+
+
+def _loaded_factory(log) -> _CountedFactory:
+    with open(log, "a", encoding="utf-8") as f:
+        f.write(f"loaded {os.getpid()}\n")
+    return _CountedFactory(log)
+
+
+def test_processes_load_a_runs_worker_factory_once_each_not_once_a_batch(tmp_path):
+    # the pose stage's factory holds the dataset: unpickled for every batch, it cost the
+    # worker ~9 ms and the dispatching thread ~14 ms a batch on the demo building
+    log = tmp_path / "factory.log"
+    todo = [str(i) for i in range(8 * stages.QUERY_BATCH)]
+    results = dict(stages.run_batches(_CountedFactory(log), todo, jobs=2))
+    assert sorted(results) == sorted(todo)
+    loads = [line.split()[1] for line in log.read_text().splitlines()
+             if line.startswith("loaded")]
+    processes = {worker.split(":")[0] for _, worker in results.values()}
+    assert sorted(loads) == sorted(processes)  # one load in each process that worked
+
+
+def test_job_batches_end_in_single_queries_so_no_worker_waits_on_a_last_batch():
+    todo = [str(i) for i in range(30)]
+    batches = stages.job_batches(todo, 2)
+    assert [q for b in batches for q in b] == todo
+    tail = 2 * stages.QUERY_BATCH
+    assert all(len(b) == 1 for b in batches[-tail:])
+    assert all(len(b) == stages.QUERY_BATCH for b in batches[:-tail][:-1])
+    assert stages.job_batches(todo[:3], 2) == [["0"], ["1"], ["2"]]
+    assert stages.job_batches([], 2) == []
 
 
 def test_two_confs_side_by_side_share_only_their_common_stages(tiny_dataset, tiny_run, tmp_path,
