@@ -24,8 +24,6 @@ per-query entry carries the digest of the query's inputs (`inputs` attribute).
 from __future__ import annotations
 
 import argparse
-import contextlib
-import ctypes
 import functools
 import hashlib
 import itertools
@@ -41,6 +39,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from core import heap
 from core.jsonfile import read_json_object, write_json
 from core.store import ShardedH5, batches, clean_temporaries, discard, write_shard
 
@@ -256,8 +255,10 @@ def run_batches(make_worker: Callable, todo: list[str], jobs: int = 1,
         finally:  # where joblib ran the batches here (nested in a worker, say): not kept
             _release(run)
     elif todo and threads > 1:
+        heap.hold_freed_memory()
         yield from _in_worker_threads(make_worker, todo, threads)
     elif todo:
+        heap.hold_freed_memory()
         worker = make_worker()
         try:
             for query in todo:
@@ -282,7 +283,7 @@ def _in_threads(work: Callable, items: Iterable, threads: int) -> Iterator:
     would have been yielded; the items not yet started are then not computed."""
     pending: deque = deque()
     # leaving waits for the items running
-    with _one_heap(), ThreadPoolExecutor(threads) as pool:
+    with heap.one_heap(), ThreadPoolExecutor(threads) as pool:
         try:
             for item in items:
                 pending.append(pool.submit(work, item))
@@ -293,36 +294,6 @@ def _in_threads(work: Callable, items: Iterable, threads: int) -> Iterator:
         finally:
             for future in pending:
                 future.cancel()
-
-
-M_ARENA_MAX = -8  # glibc's mallopt parameter
-
-
-def _environment_arena_max() -> int | None:
-    value = os.environ.get("MALLOC_ARENA_MAX", "")
-    return int(value) if value.isdigit() and int(value) > 0 else None
-
-
-@contextlib.contextmanager
-def _one_heap() -> Iterator[None]:
-    """Threads started inside allocate from the process's main heap, and what they freed is
-    given back to the system on leaving. glibc gives each thread a heap of its own that only
-    it reuses, which the process then keeps: the demo building's indexing in two threads
-    peaked 140 MB above one thread's that way, and no higher than one thread's with this.
-    Where the C library is not glibc, nothing changes."""
-    try:
-        libc = ctypes.CDLL(None)
-        mallopt, trim = libc.mallopt, libc.malloc_trim
-    except (OSError, AttributeError):
-        yield
-        return
-    mallopt(M_ARENA_MAX, 1)
-    try:
-        yield
-    finally:
-        # as before: the environment's limit, or glibc's default on 64 bits
-        mallopt(M_ARENA_MAX, _environment_arena_max() or 8 * (os.cpu_count() or 1))
-        trim(0)
 
 
 def _in_worker_threads(make_worker: Callable, todo: list[str], threads: int
@@ -348,6 +319,7 @@ def _run_batch(make_worker: Callable, queries: list[str], run: str | None = None
                ) -> list[tuple]:
     """One batch's results; with `run` (the id of a `run_batches` call), by the worker this
     process made for that run's first batch it got (`_held_worker`)."""
+    heap.hold_freed_memory()  # in a worker process, whose heap this is
     if run is not None:
         worker = _held_worker(make_worker, run)
         return [(q, worker(q)) for q in queries]

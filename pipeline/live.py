@@ -24,6 +24,7 @@ import numpy as np
 
 from confidence.stage import FinalPose, final_poses
 from confidence.table import build_table
+from core import heap
 from core.camera import Camera
 from core.dataset import MapDataset
 from localizer import extract_features, match_features, pairs_from_retrieval, projection, stages
@@ -59,6 +60,7 @@ class LiveLocalizer:
         self.dataset = load_dataset(dataset) if isinstance(dataset, str | Path) else dataset
         self.conf, _ = localizer_stage.resolve_conf(conf, None)
         run = Path(run)
+        heap.hold_freed_memory()  # frames are localized in this thread, image after image
         localizer_stage.main(self.dataset, run, conf=conf, queries=[])  # the map: built once
         max_side = extract_features.database_max_side(self.dataset)
         self.retrieval_features = stages.retrieval_features(self.conf)

@@ -163,3 +163,45 @@ def test_work_in_processes_lets_go_of_each_result_once_yielded():
     refs: list = []
     kind, value = within(60, consume)
     assert (kind, value) == ("ok", (list(range(12)), 0))
+
+
+_FAULTS_PER_IMAGE = """
+import resource, sys
+from core import heap
+from localizer.features import SiftExtractor
+from pipeline.datasets import load_dataset
+if sys.argv[1] == "held":
+    heap.hold_freed_memory()
+dataset = load_dataset(sys.argv[2])
+images = [dataset.query_image(q) for q in dataset.query_names()[:4]]
+sift = SiftExtractor()
+sift(images[0])
+before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+for image in images:
+    sift(image)
+print((resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before) / len(images))
+"""
+
+
+def test_a_held_heap_does_not_fault_sifts_memory_in_again_for_every_image(tiny_building):
+    # the live localizer's features in the main thread: 17,000 page faults an image of the
+    # demo building without (60–70 ms of kernel time), a few with
+    import subprocess
+    import sys
+
+    from core import heap
+
+    if heap._libc() is None:
+        pytest.skip("not glibc: its thresholds are not set")
+    root = Path(__file__).resolve().parents[1]
+
+    def faults(mode: str) -> float:
+        run = subprocess.run([sys.executable, "-c", _FAULTS_PER_IMAGE, mode,
+                              str(tiny_building)], cwd=root,
+                             capture_output=True, text=True, check=True)
+        return float(run.stdout.split()[-1])
+
+    plain = faults("plain")  # ~600–3,700 here: glibc's thresholds follow the heap's history
+    if plain < 200:
+        pytest.skip(f"this C library keeps SIFT's memory by itself ({plain:.0f} faults)")
+    assert faults("held") < 0.1 * plain
