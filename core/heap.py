@@ -12,14 +12,19 @@ from collections.abc import Iterator
 
 # glibc's mallopt parameters
 M_TRIM_THRESHOLD, M_MMAP_THRESHOLD, M_ARENA_MAX = -1, -3, -8
-# Blocks under MMAP_THRESHOLD come from the heap, and up to TRIM_THRESHOLD of freed memory
-# stays at its top for the next image. glibc's own thresholds follow the largest block freed
-# and give the heap's top back at twice that: a frame localized in the main thread (the
-# live localizer) faulted ~17,000 pages in again each time, 60–70 ms of kernel time a frame,
-# and the serial matching stage ~4,000 a query, 11 ms (demo building, 40 frames, 100
-# queries). With these: 700–2,000 and 240, the peak memory the same to within the drift.
-MMAP_THRESHOLD = 16 << 20
-TRIM_THRESHOLD = 64 << 20
+# While images are worked on one after another, blocks under MMAP_THRESHOLD come from the
+# heap and up to TRIM_THRESHOLD of freed memory stays at its top for the next image. glibc's
+# own thresholds follow the largest block freed and give the heap's top back at twice that:
+# a frame localized in the main thread (the live localizer) faulted ~17,000 pages in again
+# each time, 60–70 ms of kernel time a frame, and the serial matching ~4,000 a query, 11 ms
+# (demo building, 40 frames, 100 queries); with these, 700–2,000 and 240. After such a loop
+# (`held`), the free memory is given back and the thresholds are those glibc's own reach at
+# most for blocks (32 MB) with a top kept small (8 MB), so that the code after it (the index
+# build, the journal's merge) holds no more than before: the serial `localize` of the demo's
+# 200 queries peaked at 515 MB against 522 before (with 16 / 64 MB kept after it too: 547).
+MMAP_THRESHOLD, TRIM_THRESHOLD = 16 << 20, 64 << 20
+AFTER_MMAP_THRESHOLD, AFTER_TRIM_THRESHOLD = 32 << 20, 8 << 20
+_HELD = [0]  # loops inside `held` now: only the outermost one's end sets the after-values
 
 
 def _libc():
@@ -37,6 +42,24 @@ def hold_freed_memory() -> None:
     if libc is not None:
         libc.mallopt(M_MMAP_THRESHOLD, MMAP_THRESHOLD)
         libc.mallopt(M_TRIM_THRESHOLD, TRIM_THRESHOLD)
+
+
+@contextlib.contextmanager
+def held() -> Iterator[None]:
+    """`hold_freed_memory` for a stage's loop over its images, and on leaving the heap's
+    free memory given back to the system (what the loop held is not kept for the code after
+    it, whose peak it would raise)."""
+    hold_freed_memory()
+    _HELD[0] += 1
+    try:
+        yield
+    finally:
+        _HELD[0] -= 1
+        libc = _libc()
+        if libc is not None and not _HELD[0]:
+            libc.malloc_trim(0)
+            libc.mallopt(M_MMAP_THRESHOLD, AFTER_MMAP_THRESHOLD)
+            libc.mallopt(M_TRIM_THRESHOLD, AFTER_TRIM_THRESHOLD)
 
 
 def _environment_arena_max() -> int | None:

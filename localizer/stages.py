@@ -255,14 +255,14 @@ def run_batches(make_worker: Callable, todo: list[str], jobs: int = 1,
         finally:  # where joblib ran the batches here (nested in a worker, say): not kept
             _release(run)
     elif todo and threads > 1:
-        heap.hold_freed_memory()
-        yield from _in_worker_threads(make_worker, todo, threads)
+        with heap.held():
+            yield from _in_worker_threads(make_worker, todo, threads)
     elif todo:
-        heap.hold_freed_memory()
         worker = make_worker()
         try:
-            for query in todo:
-                yield query, worker(query)
+            with heap.held():
+                for query in todo:
+                    yield query, worker(query)
         finally:
             worker.close()
 

@@ -60,8 +60,8 @@ class LiveLocalizer:
         self.dataset = load_dataset(dataset) if isinstance(dataset, str | Path) else dataset
         self.conf, _ = localizer_stage.resolve_conf(conf, None)
         run = Path(run)
-        heap.hold_freed_memory()  # frames are localized in this thread, image after image
         localizer_stage.main(self.dataset, run, conf=conf, queries=[])  # the map: built once
+        heap.hold_freed_memory()  # frames are localized in this thread, image after image
         max_side = extract_features.database_max_side(self.dataset)
         self.retrieval_features = stages.retrieval_features(self.conf)
         self.extractors = {features: extract_features.QueryExtractor(self.dataset, features,

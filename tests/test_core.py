@@ -205,3 +205,34 @@ def test_a_held_heap_does_not_fault_sifts_memory_in_again_for_every_image(tiny_b
     if plain < 200:
         pytest.skip(f"this C library keeps SIFT's memory by itself ({plain:.0f} faults)")
     assert faults("held") < 0.1 * plain
+
+
+_HELD_THEN_GIVEN_BACK = """
+import os
+import numpy as np
+from core import heap
+def resident():
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+with heap.held():
+    blocks = [np.ones(1 << 18, np.float32) for _ in range(48)]  # 48 MB from the heap
+    del blocks
+    held = resident()
+print((held - resident()) / 2**20)
+"""
+
+
+def test_a_stage_loops_held_memory_is_given_back_when_it_ends():
+    # what a stage's loop held between its images must not raise the peak of the code
+    # after it (the index build, the journal's merge)
+    import subprocess
+    import sys
+
+    from core import heap
+
+    if heap._libc() is None or not Path("/proc/self/statm").is_file():
+        pytest.skip("not glibc, or no /proc to read the resident memory from")
+    run = subprocess.run([sys.executable, "-c", _HELD_THEN_GIVEN_BACK],
+                         cwd=Path(__file__).resolve().parents[1], capture_output=True,
+                         text=True, check=True)
+    assert float(run.stdout.split()[-1]) > 32  # MB given back on leaving
