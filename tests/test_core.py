@@ -175,7 +175,8 @@ if sys.argv[1] == "held":
 dataset = load_dataset(sys.argv[2])
 images = [dataset.query_image(q) for q in dataset.query_names()[:4]]
 sift = SiftExtractor()
-sift(images[0])
+for image in images:  # the heap grows to what the images need
+    sift(image)
 before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
 for image in images:
     sift(image)
