@@ -319,7 +319,9 @@ def _run_batch(make_worker: Callable, queries: list[str], run: str | None = None
                ) -> list[tuple]:
     """One batch's results; with `run` (the id of a `run_batches` call), by the worker this
     process made for that run's first batch it got (`_held_worker`)."""
-    heap.hold_freed_memory()  # in a worker process, whose heap this is
+    # a worker process's (or Dask worker's) heap, which holds it between batches: trimmed at
+    # the end of each batch (`heap.held`), the matching workers faulted 4× the pages
+    heap.hold_freed_memory()
     if run is not None:
         worker = _held_worker(make_worker, run)
         return [(q, worker(q)) for q in queries]
