@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
+import functools
 import os
 from collections.abc import Iterator
 
@@ -27,6 +28,7 @@ AFTER_MMAP_THRESHOLD, AFTER_TRIM_THRESHOLD = 32 << 20, 8 << 20
 _HELD = [0]  # loops inside `held` now: only the outermost one's end sets the after-values
 
 
+@functools.cache  # called for every batch a worker process runs
 def _libc():
     try:
         libc = ctypes.CDLL(None)

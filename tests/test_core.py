@@ -184,9 +184,9 @@ print((resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before) / len(images
 """
 
 
-def test_a_held_heap_does_not_fault_sifts_memory_in_again_for_every_image(tiny_building):
-    # the live localizer's features in the main thread: 17,000 page faults an image of the
-    # demo building without (60–70 ms of kernel time), a few with
+def _heap_script(script: str, *args: str) -> float:
+    """The number a heap measurement prints last, run in a fresh process (whose heap is its
+    own); skipped where the C library is not glibc."""
     import subprocess
     import sys
 
@@ -194,13 +194,17 @@ def test_a_held_heap_does_not_fault_sifts_memory_in_again_for_every_image(tiny_b
 
     if heap._libc() is None:
         pytest.skip("not glibc: its thresholds are not set")
-    root = Path(__file__).resolve().parents[1]
+    run = subprocess.run([sys.executable, "-c", script, *args],
+                         cwd=Path(__file__).resolve().parents[1], capture_output=True,
+                         text=True, check=True)
+    return float(run.stdout.split()[-1])
 
+
+def test_a_held_heap_does_not_fault_sifts_memory_in_again_for_every_image(tiny_building):
+    # the live localizer's features in the main thread: 17,000 page faults an image of the
+    # demo building without (60–70 ms of kernel time), a few with
     def faults(mode: str) -> float:
-        run = subprocess.run([sys.executable, "-c", _FAULTS_PER_IMAGE, mode,
-                              str(tiny_building)], cwd=root,
-                             capture_output=True, text=True, check=True)
-        return float(run.stdout.split()[-1])
+        return _heap_script(_FAULTS_PER_IMAGE, mode, str(tiny_building))
 
     plain = faults("plain")  # ~600–3,700 here: glibc's thresholds follow the heap's history
     if plain < 200:
@@ -226,14 +230,6 @@ print((held - resident()) / 2**20)
 def test_a_stage_loops_held_memory_is_given_back_when_it_ends():
     # what a stage's loop held between its images must not raise the peak of the code
     # after it (the index build, the journal's merge)
-    import subprocess
-    import sys
-
-    from core import heap
-
-    if heap._libc() is None or not Path("/proc/self/statm").is_file():
-        pytest.skip("not glibc, or no /proc to read the resident memory from")
-    run = subprocess.run([sys.executable, "-c", _HELD_THEN_GIVEN_BACK],
-                         cwd=Path(__file__).resolve().parents[1], capture_output=True,
-                         text=True, check=True)
-    assert float(run.stdout.split()[-1]) > 32  # MB given back on leaving
+    if not Path("/proc/self/statm").is_file():
+        pytest.skip("no /proc to read the resident memory from")
+    assert _heap_script(_HELD_THEN_GIVEN_BACK) > 32  # MB given back on leaving
